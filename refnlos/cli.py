@@ -1,0 +1,436 @@
+"""``refnlos`` command line: a thin layer over :mod:`refnlos.api`.
+
+Commands: ``render``, ``reconstruct``, ``run`` (render + reconstruct + write everything), ``noise``,
+``show``, ``info``, ``scenes``, ``live``, ``validate``, ``paper``. ``refnlos COMMAND --help`` explains
+every option with its unit. Time is optical path length in metres (0.003 m = 10.007 ps).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _grid(text: str):
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--grid: {text!r} is not WIDTHxHEIGHT, e.g. 910x512")
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"--grid: {text!r} needs positive width and height")
+    return (w, h)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(float(text)) if "e" in text.lower() else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def _add_render_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--samples", type=_positive_int, default=None,
+                   help="light paths traced per laser spot (default: the scene's capture.samples)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the scene's)")
+    p.add_argument("--estimator", choices=["vicinity", "connect", "deterministic"], default=None,
+                   help="vicinity: Flatland's capture disc of radius capture_radius_m (biased, "
+                        "O(r)); connect: deterministic connection of every hidden vertex to every "
+                        "SPAD (unbiased); deterministic: quadrature for the third bounce + "
+                        "connection for higher orders (default: the scene's)")
+    p.add_argument("--mode", choices=["single", "confocal", "exhaustive"], default=None,
+                   help="capture mode (default: the scene's capture.mode)")
+    p.add_argument("--backend", choices=["llvm", "cuda"], default=None,
+                   help="Dr.Jit backend (default: $REFNLOS_BACKEND or llvm)")
+    p.add_argument("--threads", type=_positive_int, default=None,
+                   help="CPU worker threads of the LLVM backend (default: all cores)")
+    p.add_argument("--batch-size", type=_positive_int, default=None,
+                   help="paths per kernel launch (default: automatic)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _add_recon_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--camera", choices=["confocal", "time-gated", "steady-state"], default=None,
+                   help="camera model (default: the scene's reconstruction.camera, else confocal)")
+    p.add_argument("--filter", choices=["none", "laplacian", "log", "phasor"], default=None,
+                   help="filter: none, laplacian (3x3 on the image), log (Laplacian of Gaussian on "
+                        "the image), phasor (phasor-field virtual illumination on H)")
+    p.add_argument("--wavelength-m", type=float, default=None,
+                   help="phasor virtual wavelength in metres (default 0.03)")
+    p.add_argument("--sigma-m", type=float, default=None,
+                   help="phasor Gaussian envelope sigma in metres (default 0.03)")
+    p.add_argument("--cycles", type=float, default=None,
+                   help="phasor envelope in cycles as tal defines it: sigma = cycles*wavelength/6 "
+                        "(overrides --sigma-m)")
+    p.add_argument("--grid", type=_grid, default=None,
+                   help="voxel grid WIDTHxHEIGHT (default 910x512)")
+    p.add_argument("--extent", type=float, nargs=4, metavar=("X0", "X1", "Y0", "Y1"),
+                   default=None, help="grid extent in metres (default -1.78 1.78 -1 1)")
+    p.add_argument("--gate-time-m", type=float, default=None,
+                   help="time-gated camera gate t_g (OPL metres, default 0)")
+    p.add_argument("--interpolation", choices=["linear", "nearest"], default="linear",
+                   help="reading H between bins: linear (default) or nearest (Flatland)")
+    p.add_argument("--tone", choices=["linear", "log", "sqrt"], default="linear",
+                   help="PNG tone mapping (the float image is never tone mapped)")
+    p.add_argument("--overlay", default=None, metavar="CONFIG",
+                   help="draw this scene's geometry over the PNG")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="refnlos",
+        description="Reference 2D transient light transport and NLOS imaging. Lengths in metres; "
+                    "time as optical path length (OPL) in metres.")
+    ap.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("render", help="trace light paths and write the capture H (tal HDF5)",
+                       description="Render the NLOS capture of CONFIG (a refnlos .toml, a "
+                                   "Flatland .json or a built-in scene name) into a tal-format "
+                                   "HDF5 file. Ctrl-C stops and keeps the correctly normalised "
+                                   "result so far.")
+    p.add_argument("config", help="scene: .toml, Flatland .json or built-in name (see "
+                                  "`refnlos scenes`)")
+    p.add_argument("-o", "--output", required=True, help="output capture file (.h5)")
+    _add_render_options(p)
+    p.add_argument("--checkpoint-s", type=float, default=60.0,
+                   help="write the running estimate to OUTPUT every this many seconds (default "
+                        "60; 0 disables)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a checkpointed/interrupted OUTPUT up to --samples")
+    p.add_argument("--fluence", default=None, metavar="IMAGE",
+                   help="also write the steady-state fluence picture (.png) or time-gated "
+                        "frames (.gif/.mp4) of the scene")
+
+    p = sub.add_parser("reconstruct", help="image the hidden scene from a capture file",
+                       description="Backproject / filter a capture (tal HDF5) onto a voxel grid.")
+    p.add_argument("input", help="capture file (.h5, tal format)")
+    p.add_argument("-o", "--output", required=True, action="append",
+                   help="output image: .npy (float), .npz/.h5 (float + grid + parameters), .png; "
+                        "repeat for several")
+    _add_recon_options(p)
+    p.add_argument("--backend", choices=["llvm", "cuda"], default=None, help="Dr.Jit backend")
+
+    p = sub.add_parser("run", help="render + reconstruct a scene, writing capture, image and PNG",
+                       description="The main job: render CONFIG, reconstruct it with the scene's "
+                                   "reconstruction settings (overridable), write OUTDIR/"
+                                   "capture.h5, OUTDIR/image.npz, OUTDIR/image.png and "
+                                   "OUTDIR/scene.png.")
+    p.add_argument("config", help="scene: .toml, Flatland .json or built-in name")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    _add_render_options(p)
+    _add_recon_options(p)
+
+    p = sub.add_parser("noise", help="apply sensor noise (jitter, Poisson, dark counts, pile-up)",
+                       description="Read a capture, apply SPAD noise, write a new capture.")
+    p.add_argument("input", help="capture file (.h5)")
+    p.add_argument("-o", "--output", required=True, help="output capture file (.h5)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--jitter-fwhm-m", type=float, default=None,
+                   help="Gaussian time jitter FWHM in OPL metres (0.05 m = 167 ps)")
+    g.add_argument("--jitter-fwhm-ps", type=float, default=None,
+                   help="Gaussian time jitter FWHM in picoseconds")
+    p.add_argument("--photons", type=float, default=None,
+                   help="total photon budget M_p: counts = Poisson(M_p * H / sum H)")
+    p.add_argument("--dark-counts", type=float, default=0.0,
+                   help="mean dark/ambient counts per bin per SPAD (Poisson)")
+    p.add_argument("--pileup-cycles", type=float, default=None,
+                   help="laser cycles for the first-photon pile-up model (default: no pile-up)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+
+    p = sub.add_parser("show", help="draw a scene (geometry, wall, SPADs, devices) to a PNG")
+    p.add_argument("config", help="scene: .toml, Flatland .json or built-in name")
+    p.add_argument("-o", "--output", required=True, help="output .png")
+
+    p = sub.add_parser("info", help="describe a capture file (.h5) or a scene")
+    p.add_argument("file", help="capture .h5, scene .toml/.json or built-in name")
+
+    sub.add_parser("scenes", help="list the built-in scenes")
+
+    p = sub.add_parser("live", help="progressive render + reconstruction, refreshing an image",
+                       description="Render CONFIG in batches and rewrite OUTPUT (a .png) with the "
+                                   "reconstruction of the running estimate after each batch.")
+    p.add_argument("config", help="scene: .toml, Flatland .json or built-in name")
+    p.add_argument("-o", "--output", required=True, help="image refreshed after each batch (.png)")
+    _add_render_options(p)
+    _add_recon_options(p)
+
+    p = sub.add_parser("validate", help="run the validation suite and write its report")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--quick", action="store_true", help="the fast subset (default)")
+    g.add_argument("--full", action="store_true", help="every case at full sample counts")
+    p.add_argument("-o", "--output", default="validation/report", help="report folder")
+    p.add_argument("--case", action="append", default=None, help="run only this case (repeat)")
+
+    p = sub.add_parser("paper", help="reproduce the Flatland paper's figures")
+    p.add_argument("--figure", action="append", default=None,
+                   help="only this figure, e.g. fig6 (repeat)")
+    p.add_argument("-o", "--output", default="docs/paper", help="gallery folder")
+    p.add_argument("--samples-scale", type=float, default=1.0,
+                   help="multiply every configuration's sample count (e.g. 0.1 for a preview)")
+    return ap
+
+
+# ------------------------------------------------------------------------------------------------
+def _render_kwargs(args) -> dict:
+    kw = dict(samples=args.samples, seed=args.seed, estimator=args.estimator, mode=args.mode,
+              backend=args.backend, batch_size=args.batch_size, threads=args.threads,
+              progress=not args.no_progress)
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def _recon_kwargs(args, scene=None) -> dict:
+    from . import api
+
+    kw = api.reconstruction_kwargs(scene.reconstruction) if scene is not None else {}
+    if scene is None:
+        from .scene.model import ReconstructionSettings
+
+        kw = api.reconstruction_kwargs(ReconstructionSettings())
+    over = dict(camera=args.camera, filter=args.filter, wavelength_m=args.wavelength_m,
+                sigma_m=args.sigma_m, cycles=args.cycles, resolution=args.grid,
+                extent=tuple(args.extent) if args.extent else None,
+                gate_time_m=args.gate_time_m, interpolation=args.interpolation,
+                backend=getattr(args, "backend", None))
+    kw.update({k: v for k, v in over.items() if v is not None})
+    return kw
+
+
+def _scene_from_capture(capture):
+    """The scene embedded in a capture file's metadata, or None."""
+    text = capture.metadata.get("scene_text")
+    fmt = capture.metadata.get("scene_format")
+    if not text:
+        return None
+    try:
+        if fmt == "flatland-json":
+            from .scene.flatland_json import loads_flatland_json
+
+            return loads_flatland_json(text, source="<embedded scene>")
+        from .scene.toml_io import loads_toml
+
+        return loads_toml(text, source="<embedded scene>")
+    except Exception:  # an embedded scene we cannot read only loses the defaults
+        return None
+
+
+def _write_images(paths: List[str], rec, tone: str, overlay_scene=None) -> None:
+    from . import api
+
+    for out in paths:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        kw = {"tone": tone} if out.lower().endswith(".png") else {}
+        if overlay_scene is not None and out.lower().endswith(".png"):
+            kw["overlay"] = overlay_scene
+        api.save_image(out, rec, **kw)
+        print(f"wrote {out}")
+
+
+def cmd_render(args) -> int:
+    from . import api
+    from .checkpointing import render_to_file
+
+    scene = api.load_scene(args.config)
+    text, fmt = api.scene_source_text(args.config)
+    cap = render_to_file(scene, args.output, scene_text=text, scene_format=fmt,
+                         checkpoint_s=args.checkpoint_s, resume=args.resume,
+                         **_render_kwargs(args))
+    state = " (interrupted: partial result)" if cap.metadata.get("interrupted") else ""
+    print(f"wrote {args.output}: H {cap.H.shape}, {cap.samples} paths per laser spot{state}")
+    if args.fluence:
+        _write_fluence(scene, args)
+    return 130 if cap.metadata.get("interrupted") else 0
+
+
+def _write_fluence(scene, args) -> None:
+    from . import api
+
+    out = args.fluence
+    video = out.lower().endswith((".gif", ".mp4"))
+    fl = api.render_fluence(scene, samples=args.samples, seed=args.seed, backend=args.backend,
+                            time_gates=64 if video else None)
+    if video:
+        from .io.images import save_video
+
+        save_video(out, fl)
+    else:
+        api.save_image(out, fl, tone="log")
+    print(f"wrote {out}")
+
+
+def cmd_reconstruct(args) -> int:
+    from . import api
+
+    cap = api.load_capture(args.input)
+    scene = _scene_from_capture(cap)
+    rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
+    overlay = api.load_scene(args.overlay) if args.overlay else None
+    _write_images(args.output, rec, args.tone, overlay)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from . import api
+    from .plot.scene import save_scene_png
+
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = api.load_scene(args.config)
+    text, fmt = api.scene_source_text(args.config)
+    save_scene_png(scene, out / "scene.png")
+    print(f"wrote {out / 'scene.png'}")
+    cap = api.render(scene, **_render_kwargs(args))
+    cap.metadata.update(scene_text=text, scene_format=fmt)
+    api.save_capture(out / "capture.h5", cap)
+    print(f"wrote {out / 'capture.h5'}: H {cap.H.shape}, {cap.samples} paths per laser spot, "
+          f"{cap.metadata.get('elapsed_s', float('nan')):.2f} s")
+    rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
+    _write_images([str(out / "image.npz"), str(out / "image.png")], rec, args.tone,
+                  api.load_scene(args.overlay) if args.overlay else None)
+    return 0
+
+
+def cmd_live(args) -> int:
+    from . import api
+
+    scene = api.load_scene(args.config)
+    kw = _render_kwargs(args)
+    kw["progress"] = False
+    recon_kw = _recon_kwargs(args, scene)
+    from .imaging import progressive
+
+    n = 0
+    for rec in progressive(api.render_progressive(scene, **kw), **recon_kw):
+        api.save_image(args.output, rec, tone=args.tone)
+        n += 1
+        print(f"\rbatch {n}: {rec.params.get('samples', '?')} paths -> {args.output}", end="",
+              flush=True)
+    print()
+    return 0
+
+
+def cmd_noise(args) -> int:
+    from . import api
+
+    cap = api.load_capture(args.input)
+    noisy = api.add_noise(cap, jitter_fwhm_m=args.jitter_fwhm_m,
+                          jitter_fwhm_ps=args.jitter_fwhm_ps, photons=args.photons,
+                          dark_counts_per_bin=args.dark_counts,
+                          pileup_cycles=args.pileup_cycles, seed=args.seed)
+    api.save_capture(args.output, noisy)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_show(args) -> int:
+    from . import api
+    from .plot.scene import save_scene_png
+
+    scene = api.load_scene(args.config)
+    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    save_scene_png(scene, args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from . import api
+
+    path = Path(args.file)
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        cap = api.load_capture(path)
+        H = cap.H
+        info = {
+            "file": str(path), "mode": cap.mode, "H_shape": list(H.shape),
+            "n_spads": cap.n_spads, "n_lasers": cap.n_lasers, "n_bins": cap.n_bins,
+            "delta_t_m": cap.delta_t_m, "t_start_m": cap.t_start_m,
+            "t_end_m": cap.t_start_m + cap.n_bins * cap.delta_t_m,
+            "first_and_last": cap.first_and_last, "samples": cap.samples,
+            "H_sum": float(H.astype("float64").sum()), "H_max": float(H.max()) if H.size else 0.0,
+            "laser_origin": cap.laser_origin.tolist(), "sensor_origin": cap.sensor_origin.tolist(),
+        }
+        info.update({k: v for k, v in cap.metadata.items() if k != "scene_text"})
+    else:
+        scene = api.load_scene(args.file)
+        from .scene.geometry import flatten_scene
+
+        soup = flatten_scene(scene)
+        info = {"name": scene.name, "objects": len(scene.objects), "segments": len(soup),
+                "materials": [type(m).__name__ for m in soup.materials],
+                "nlos": scene.is_nlos, "n_spads": scene.spads.n_spads,
+                "capture": {k: v for k, v in scene.capture.__dict__.items()},
+                "reconstruction": scene.reconstruction.__dict__}
+    print(json.dumps(info, indent=2, default=str))
+    return 0
+
+
+def cmd_scenes(args) -> int:
+    from .scene.builtin import builtin_names
+
+    for name in builtin_names():
+        print(name)
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from validation.suite import main as validate_main  # validation/ is a top-level package
+
+    return validate_main(full=args.full, output=args.output, cases=args.case)
+
+
+def cmd_paper(args) -> int:
+    from validation.paper import main as paper_main
+
+    return paper_main(figures=args.figure, output=args.output, samples_scale=args.samples_scale)
+
+
+COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run,
+            "noise": cmd_noise, "show": cmd_show, "info": cmd_info, "scenes": cmd_scenes,
+            "live": cmd_live, "validate": cmd_validate, "paper": cmd_paper}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from . import __version__
+
+        print(f"refnlos {__version__}")
+        return 0
+    if not args.command:
+        parser.print_help()
+        return 2
+    from .scene.errors import SceneError
+    from .transport.backend import BackendError
+
+    known = [SceneError, BackendError, CLIError, FileNotFoundError]
+    try:
+        from .io.hdf5 import CaptureFileError
+
+        known.append(CaptureFileError)
+    except ImportError:
+        pass
+    try:
+        return COMMANDS[args.command](args)
+    except tuple(known) as e:
+        print(f"refnlos {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # parameter validation errors name the parameter
+        print(f"refnlos {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"refnlos {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
