@@ -1,0 +1,8 @@
+"""Make the repository root importable (``refnlos`` and ``validation``) when pytest runs from
+anywhere without the package being installed."""
+import os
+import sys
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if _ROOT not in sys.path:
+    sys.path.insert(0, _ROOT)
