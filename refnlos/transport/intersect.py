@@ -1,0 +1,82 @@
+"""Ray–segment intersection kernels (Dr.Jit, symbolic loops): brute force and a threaded BVH.
+
+The segment test solves o + t d = p0 + u e (e = p1 − p0) with 2D cross products,
+t = (w × e) / (d × e), u = (w × d) / (d × e), w = p0 − o, and accepts the *closed* interval
+u ∈ [−tol/|e|, 1 + tol/|e|] with an absolute tolerance ``SEGMENT_TOL_M``: adjacent segments of a
+closed polygon overlap by a micrometre at their shared vertex, so no ray slips between them.
+Self-intersection is avoided by excluding the segment the ray starts on (a flat segment cannot be
+hit twice in a row) and by spawning rays a little off the surface (see the tracer).
+"""
+from __future__ import annotations
+
+SEGMENT_TOL_M = 1e-6
+NO_HIT = 0xFFFFFFFF
+
+
+from .backend import drjit as _drjit
+
+dr = _drjit()
+
+
+def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
+    q = dr.gather(g.Array4f, g.seg_pe, i, active)
+    ex, ey = q[2], q[3]
+    wx, wy = q[0] - o[0], q[1] - o[1]
+    den = d[0] * ey - d[1] * ex
+    inv = dr.rcp(den)
+    t = (wx * ey - wy * ex) * inv
+    u = (wx * d[1] - wy * d[0]) * inv
+    tol = SEGMENT_TOL_M * dr.gather(type(t), g.seg_inv_len, i, active)
+    hit = (active & (den != 0) & (t > 0) & (t < t_best) & (u >= -tol) & (u <= 1 + tol)
+           & (i != exclude))
+    return (dr.select(hit, t, t_best), dr.select(hit, i, idx), dr.select(hit, u, u_best))
+
+
+@dr.syntax
+def intersect_brute_force(g, o, d, t_max, exclude, active):
+    """Closest hit by testing every segment."""
+    t_best = g.Float(t_max)
+    idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
+    u_best = dr.zeros(g.Float, dr.width(t_best))
+    i = g.UInt32(0)
+    while active & (i < g.n_seg):
+        t_best, idx, u_best = _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active)
+        i += 1
+    return t_best, idx, u_best
+
+
+@dr.syntax
+def intersect_bvh(g, o, d, t_max, exclude, active):
+    """Closest hit by stackless traversal of the threaded BVH."""
+    t_best = g.Float(t_max)
+    idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
+    u_best = dr.zeros(g.Float, dr.width(t_best))
+    tiny = 1e-12
+    dx = dr.select(dr.abs(d[0]) < tiny, dr.select(d[0] < 0, -tiny, tiny), d[0])
+    dy = dr.select(dr.abs(d[1]) < tiny, dr.select(d[1] < 0, -tiny, tiny), d[1])
+    ix, iy = dr.rcp(dx), dr.rcp(dy)
+    node = g.UInt32(0)
+    while active & (node < g.n_nodes):
+        b = dr.gather(g.Array4f, g.node_box, node)
+        tx0, tx1 = (b[0] - o[0]) * ix, (b[2] - o[0]) * ix
+        ty0, ty1 = (b[1] - o[1]) * iy, (b[3] - o[1]) * iy
+        tnear = dr.maximum(dr.maximum(dr.minimum(tx0, tx1), dr.minimum(ty0, ty1)), 0.0)
+        tfar = dr.minimum(dr.minimum(dr.maximum(tx0, tx1), dr.maximum(ty0, ty1)), t_best)
+        hitbox = tnear <= tfar
+        cnt = dr.gather(g.UInt32, g.node_count, node)
+        leaf = cnt > 0
+        j = dr.select(hitbox & leaf, dr.gather(g.UInt32, g.node_start, node), 0)
+        jend = dr.select(hitbox & leaf, j + cnt, 0)
+        while j < jend:
+            t_best, idx, u_best = _seg_test(g, o, d, j, t_best, idx, u_best, exclude, g.Bool(True))
+            j += 1
+        node = dr.select(hitbox & ~leaf, node + 1, dr.gather(g.UInt32, g.node_escape, node))
+    return t_best, idx, u_best
+
+
+def intersect(g, o, d, t_max, exclude, active):
+    """``(t, index, u)`` of the closest segment hit closer than ``t_max`` (index ``NO_HIT`` if
+    none), skipping segment ``exclude``. ``g`` is the uploaded geometry."""
+    if g.bvh is None:
+        return intersect_brute_force(g, o, d, t_max, exclude, active)
+    return intersect_bvh(g, o, d, t_max, exclude, active)

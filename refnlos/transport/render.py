@@ -1,0 +1,262 @@
+"""Public entry points of the engine: :func:`render` and :func:`render_progressive`.
+
+Normalisation (REFERENCE §2): every lane of a batch traces one light path of *unit* laser power;
+the deposits of all batches are summed in float64 and divided by the number of paths traced per
+laser spot, so H estimates ∫_bin L_o(x_s → x_s0, t) dt independently of the sample count and the
+batch size. Batch b uses the PCG32 stream (initstate, initseq) = splitmix64-derived from
+(seed, b), each lane its own sequence, so a render is reproducible for a given seed, backend and
+batch size.
+"""
+from __future__ import annotations
+
+import math
+import time
+from types import SimpleNamespace
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from ..capture import Capture, nbytes_for
+from ..scene.model import CAPTURE_MODES, Scene
+from . import backend as _backend
+from .scene_data import TransportError, prepare
+from .tracer import Kernel
+
+#: Default number of light paths per batch, summed over the laser spots of the batch.
+DEFAULT_LANES = 1 << 20
+_MASK64 = (1 << 64) - 1
+
+
+def _splitmix64(x: int) -> int:
+    x = (x + 0x9E3779B97F4A7C15) & _MASK64
+    z = x
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return z ^ (z >> 31)
+
+
+def batch_seed(seed: int, batch: int):
+    """(initstate, initseq) of batch ``batch`` of a render with ``seed`` (64-bit integers)."""
+    s = _splitmix64((int(seed) & _MASK64) ^ _splitmix64(int(batch) + 1))
+    q = _splitmix64(s ^ 0xDA3E39CB94B95BDB)
+    return s, q
+
+
+def _version() -> str:
+    try:
+        from .. import __version__
+        return __version__
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+class _Run:
+    """Validated parameters and the compiled kernel of one render."""
+
+    def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
+                 threads, specialise=True, bvh=None, max_bytes=4 << 30, tally=False):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
+        cap = scene.capture
+        self.scene = scene
+        self.mode = mode or cap.mode
+        if self.mode not in CAPTURE_MODES:
+            raise TransportError(f"mode: {self.mode!r} is not one of {CAPTURE_MODES}")
+        self.estimator = estimator or cap.estimator
+        if self.estimator == "deterministic":
+            raise TransportError(
+                "estimator: 'deterministic' (third-bounce quadrature) is not implemented by the "
+                "engine yet; use 'connect' (unbiased) or 'vicinity'")
+        if self.estimator not in ("vicinity", "connect"):
+            raise TransportError(
+                f"estimator: {self.estimator!r} is not one of 'vicinity', 'connect'")
+        self.samples = int(cap.samples if samples is None else samples)
+        if self.samples < 1:
+            raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
+        self.seed = int(cap.seed if seed is None else seed)
+        if not (cap.delta_t_m > 0 and math.isfinite(cap.delta_t_m)):
+            raise TransportError(f"capture.delta_t_m: {cap.delta_t_m} must be positive")
+        if cap.n_bins < 1:
+            raise TransportError(f"capture.n_bins: {cap.n_bins} must be >= 1")
+        if cap.bounce_min < 1 or cap.bounce_max < cap.bounce_min:
+            raise TransportError(
+                f"capture.bounce_min/bounce_max: [{cap.bounce_min}, {cap.bounce_max}] must satisfy "
+                "1 <= bounce_min <= bounce_max")
+        if self.estimator == "vicinity" or True:
+            if not cap.capture_radius_m > 0:
+                raise TransportError(
+                    f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
+        self.backend = _backend.resolve_backend(backend)
+        self.T = _backend.types(self.backend)
+        _backend.set_threads(threads)
+        self.threads = threads
+        self.sd = prepare(scene, self.mode, bvh=bvh)
+        n_spots = len(self.sd.laser_spots)
+        n_rows = n_spots if self.mode == "exhaustive" else 1
+        need = nbytes_for(self.mode, n_spots, len(self.sd.spads), cap.n_bins)
+        if need > max_bytes:
+            raise TransportError(
+                f"capture: H would need {need / 2**30:.1f} GiB ({self.mode}, {n_rows} x "
+                f"{len(self.sd.spads)} x {cap.n_bins}); reduce n_bins, the SPAD count or the "
+                "laser points")
+        if batch_size is None:
+            batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
+        self.batch_size = int(batch_size)
+        if self.batch_size < 1:
+            raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
+        self.n_spots = n_spots
+        self.kernel = Kernel(
+            self.T, self.sd, mode=self.mode, estimator=self.estimator,
+            bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
+            t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
+            capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally)
+        self.flux = None
+        self.n_batches = -(-self.samples // self.batch_size)
+
+    def batches(self):
+        """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
+        for b in range(self.n_batches):
+            n = min(self.batch_size, self.samples - b * self.batch_size)
+            s, q = batch_seed(self.seed, b)
+            H, nv = self.kernel.run(n, s, q)
+            if self.kernel.last_flux is not None:
+                self.flux = self.kernel.last_flux if self.flux is None else (
+                    self.flux + self.kernel.last_flux)
+            yield b, n, H, nv
+
+    def capture(self, H_sum, paths, vertices, elapsed, interrupted=False) -> Capture:
+        sd, cap = self.sd, self.scene.capture
+        H = H_sum / max(paths, 1)
+        if self.mode != "exhaustive":
+            H = H[0]
+        n_l = len(sd.laser_spots)
+        meta = dict(
+            estimator=self.estimator, seed=self.seed, samples=int(paths),
+            bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, backend=self.backend,
+            batch_size=self.batch_size, elapsed_s=float(elapsed), scene_name=self.scene.name,
+            paths_per_second=float(paths * n_l / elapsed) if elapsed > 0 else float("nan"),
+            vertices=int(vertices), version=_version(), mode=self.mode,
+            capture_radius_m=cap.capture_radius_m, interrupted=bool(interrupted),
+            threads=self.threads, bvh=sd.bvh is not None,
+        )
+        if self.flux is not None:
+            # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
+            meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
+        return Capture(
+            H=H.astype(np.float32), mode=self.mode, spad_points=sd.spads,
+            spad_normals=sd.spad_normals, laser_points=sd.laser_spots,
+            laser_normals=np.tile(sd.wall_n, (n_l, 1)), laser_origin=sd.laser_origin,
+            sensor_origin=sd.sensor_origin, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+            first_and_last=cap.first_and_last, samples=int(paths), metadata=meta)
+
+
+def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
+                       estimator: Optional[str] = None, mode: Optional[str] = None,
+                       backend: Optional[str] = None, batch_size: Optional[int] = None,
+                       threads: Optional[int] = None, progress: bool = False,
+                       callback: Optional[Callable] = None, **internal) -> Iterator[Capture]:
+    """Render batch by batch, yielding the running estimate after each batch.
+
+    Each yielded :class:`~refnlos.capture.Capture` is normalised by the paths traced so far
+    (``.samples``). Parameters are those of :func:`render`.
+    """
+    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads, **internal)
+    H_sum = None
+    paths = vertices = 0
+    t0 = time.perf_counter()
+    bar = _bar(progress, run)
+    try:
+        for b, n, H, nv in run.batches():
+            H_sum = H if H_sum is None else H_sum + H
+            paths += n
+            vertices += nv
+            if bar is not None:
+                bar.update(1)
+            elapsed = time.perf_counter() - t0
+            cap = run.capture(H_sum, paths, vertices, elapsed)
+            if callback is not None:
+                callback(_info(run, b, paths, vertices, elapsed))
+            yield cap
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _bar(progress, run):
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+    return tqdm(total=run.n_batches, unit="batch",
+                desc=f"render {run.scene.name} ({run.estimator}, {run.mode})")
+
+
+def _info(run, b, paths, vertices, elapsed):
+    return SimpleNamespace(batch=b, n_batches=run.n_batches, samples=paths, vertices=vertices,
+                           elapsed_s=elapsed, total_samples=run.samples)
+
+
+def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
+           estimator: Optional[str] = None, mode: Optional[str] = None,
+           backend: Optional[str] = None, batch_size: Optional[int] = None,
+           threads: Optional[int] = None, progress: bool = False,
+           callback: Optional[Callable] = None, **internal) -> Capture:
+    """Simulate the transient NLOS capture H of ``scene``.
+
+    Parameters
+    ----------
+    scene : Scene
+        An NLOS scene (with a relay wall). Capture settings come from ``scene.capture``; the
+        keyword arguments below override them.
+    samples : int, optional
+        Light paths per laser spot (default ``scene.capture.samples``).
+    seed : int, optional
+        Random seed (default ``scene.capture.seed``).
+    estimator : {"connect", "vicinity"}, optional
+        ``connect``: unbiased deterministic connection of every hidden vertex to every SPAD;
+        ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r)).
+    mode : {"single", "confocal", "exhaustive"}, optional
+    backend : {"llvm", "cuda"}, optional
+    batch_size : int, optional
+        Paths per laser spot in one kernel launch (default: about 2^20 lanes per launch).
+    threads : int, optional
+        CPU worker threads of the LLVM backend.
+    progress : bool
+        Show a tqdm progress bar over the batches.
+    callback : callable, optional
+        Called after every batch with a namespace (batch, n_batches, samples, vertices,
+        elapsed_s, total_samples). Raising ``KeyboardInterrupt`` in it stops the render like
+        Ctrl-C.
+
+    Returns
+    -------
+    Capture
+        H[s, t] (single, confocal) or H[l, s, t] (exhaustive), normalised per traced path. On
+        Ctrl-C the partial, correctly normalised result of the finished batches is returned with
+        ``metadata["interrupted"] = True``.
+    """
+    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads, **internal)
+    H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
+    paths = vertices = 0
+    interrupted = False
+    t0 = time.perf_counter()
+    bar = _bar(progress, run)
+    it = run.batches()
+    try:
+        while True:
+            try:
+                b, n, H, nv = next(it)
+            except StopIteration:
+                break
+            H_sum += H
+            paths += n
+            vertices += nv
+            if bar is not None:
+                bar.update(1)
+            if callback is not None:
+                callback(_info(run, b, paths, vertices, time.perf_counter() - t0))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    return run.capture(H_sum, paths, vertices, time.perf_counter() - t0, interrupted)

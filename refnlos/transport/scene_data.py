@@ -1,0 +1,228 @@
+"""Scene → flat NumPy arrays for the tracer (no drjit here).
+
+:func:`prepare` turns a :class:`~refnlos.scene.model.Scene` into a :class:`SceneData`: one segment
+array holding the hidden geometry *and* the relay wall (last entry), a material table, the
+microfacet tables of the rough materials, the SPAD / laser-spot geometry, and an optional threaded
+BVH (:mod:`refnlos.transport.bvh`). Everything is validated here, before any kernel is built, so
+bad input fails with a message that names the field.
+
+Material kinds (``KIND_*``) are small integers; the kernel dispatches on them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import numpy as np
+
+from ..scene.geometry import SegmentSoup, flatten_scene
+from ..scene.model import (Dielectric, Diffuse, Mirror, RoughDielectric, RoughMirror, Scene,
+                           material_kind)
+from . import bvh as _bvh
+from . import microfacet as _mf
+
+KIND_DIFFUSE, KIND_MIRROR, KIND_DIELECTRIC, KIND_ROUGH_MIRROR, KIND_ROUGH_DIELECTRIC = range(5)
+_KIND = {Diffuse: KIND_DIFFUSE, Mirror: KIND_MIRROR, Dielectric: KIND_DIELECTRIC,
+         RoughMirror: KIND_ROUGH_MIRROR, RoughDielectric: KIND_ROUGH_DIELECTRIC}
+
+#: Below this many segments (wall included) the tracer tests every segment; above, a BVH.
+BRUTE_FORCE_MAX_SEGMENTS = 24
+
+
+class TransportError(ValueError):
+    """Scene or render parameters the engine cannot trace (named field, bad value, fix)."""
+
+
+@dataclass
+class SceneData:
+    """Flat arrays of one scene, ready to upload (float64/int NumPy; the kernel uses float32)."""
+
+    p0: np.ndarray            # (N, 2) segment start, wall last
+    e: np.ndarray             # (N, 2) p1 - p0
+    n0: np.ndarray            # (N, 2) normals at p0 (outward for closed shapes)
+    n1: np.ndarray            # (N, 2) normals at p1
+    mat: np.ndarray           # (N,) uint32 material index
+    wall_id: int              # index of the relay-wall segment (N - 1), or -1 without wall
+    kinds: np.ndarray         # (M,) uint32 material kinds
+    albedo: np.ndarray        # (M,) albedo / reflectance
+    ior: np.ndarray           # (M,) index of refraction (1 for non-dielectrics)
+    mf_index: np.ndarray      # (M,) uint32 microfacet table index (0 if not rough)
+    mf: Optional[_mf.MicrofacetTables]
+    wall_material: int        # material index of the wall
+    spads: np.ndarray         # (S, 2)
+    spad_normals: np.ndarray  # (S, 2)
+    laser_spots: np.ndarray   # (L, 2)
+    laser_origin: np.ndarray  # (2,)
+    sensor_origin: np.ndarray  # (2,)
+    wall_p0: np.ndarray
+    wall_t: np.ndarray        # unit tangent
+    wall_n: np.ndarray        # unit normal (front, facing devices)
+    spad_uniform: bool        # SPADs evenly spaced along the wall (direct vicinity lookup)
+    spad_u0: float            # wall coordinate of SPAD 0 (metres from wall p0)
+    spad_du: float            # spacing (metres), signed
+    bounds_min: np.ndarray
+    bounds_max: np.ndarray
+    bvh: Optional[_bvh.ThreadedBVH] = None
+    features: dict = field(default_factory=dict)
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.p0)
+
+
+def _wall_hit(origin, target, wall) -> np.ndarray:
+    """Where the ray origin → target meets the relay-wall line (the laser spot x1)."""
+    o = np.asarray(origin, float)
+    d = np.asarray(target, float) - o
+    L = np.linalg.norm(d)
+    if not L > 0:
+        raise TransportError("laser.target: equals laser.origin; aim the laser at the relay wall")
+    d /= L
+    p0 = np.asarray(wall.p0, float)
+    e = np.asarray(wall.p1, float) - p0
+    den = d[0] * e[1] - d[1] * e[0]
+    if abs(den) < 1e-12:
+        raise TransportError("laser: the ray laser.origin → laser.target is parallel to the wall")
+    w = p0 - o
+    t = (w[0] * e[1] - w[1] * e[0]) / den
+    u = (w[0] * d[1] - w[1] * d[0]) / den
+    if t <= 0 or u < -1e-9 or u > 1 + 1e-9:
+        raise TransportError(
+            f"laser.target: the ray from {tuple(o)} toward {tuple(target)} does not hit the relay "
+            f"wall {wall.p0}–{wall.p1}; aim it at a wall point")
+    return o + t * d
+
+
+def _check_on_wall(points: np.ndarray, wall, what: str):
+    p0 = np.asarray(wall.p0, float)
+    t = np.asarray(wall.tangent, float)
+    n = np.asarray(wall.normal, float)
+    rel = points - p0
+    off = np.abs(rel @ n)
+    u = rel @ t
+    if np.any(off > 1e-6) or np.any(u < -1e-9) or np.any(u > wall.length_m + 1e-9):
+        i = int(np.argmax(off + np.maximum(0, -u) + np.maximum(0, u - wall.length_m)))
+        raise TransportError(
+            f"{what}: point {tuple(points[i])} is not on the relay wall {wall.p0}–{wall.p1}; "
+            "put the points on the wall segment")
+
+
+def laser_spots(scene: Scene, mode: str) -> np.ndarray:
+    """The laser spots x_l of a capture mode: the hit of the laser ray (single), the SPAD points
+    (confocal), ``capture.laser_points`` or the SPAD points (exhaustive)."""
+    if mode == "single":
+        return _wall_hit(scene.laser.origin, scene.laser.target, scene.wall)[None, :]
+    if mode == "confocal":
+        return np.asarray(scene.spads.positions(), float).reshape(-1, 2)
+    lp = scene.capture.laser_points
+    pts = scene.spads.positions() if lp is None else lp
+    return np.asarray(pts, float).reshape(-1, 2)
+
+
+def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
+            bvh: Optional[bool] = None) -> SceneData:
+    """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture."""
+    if need_nlos and scene.wall is None:
+        raise TransportError("scene.wall: render() needs a relay wall (an NLOS scene); for a "
+                             "scene with free emitters use render_fluence()")
+    soup: SegmentSoup = flatten_scene(scene)
+    mats = list(soup.materials)
+    wall = scene.wall
+    p0 = soup.p0
+    e = soup.p1 - soup.p0
+    n0, n1 = soup.n0, soup.n1
+    mat = soup.material_index.astype(np.uint32)
+    wall_id = -1
+    wall_material = 0
+    if wall is not None:
+        wm = wall.material
+        if not isinstance(wm, (Diffuse, RoughMirror)):
+            raise TransportError(
+                f"wall.material: {material_kind(wm)!r} is not supported for the relay wall; use "
+                "'diffuse' or 'rough_mirror' (the estimators need a non-delta wall BSDF)")
+        mats.append(wm)
+        wall_material = len(mats) - 1
+        wp0 = np.asarray(wall.p0, float)
+        we = np.asarray(wall.p1, float) - wp0
+        wn = np.asarray(wall.normal, float)
+        p0 = np.concatenate([p0, wp0[None]])
+        e = np.concatenate([e, we[None]])
+        n0 = np.concatenate([n0, wn[None]])
+        n1 = np.concatenate([n1, wn[None]])
+        mat = np.concatenate([mat, np.array([wall_material], np.uint32)])
+        wall_id = len(p0) - 1
+    if len(p0) == 0:
+        raise TransportError("scene.objects: the scene has no geometry")
+
+    kinds = np.array([_KIND[type(m)] for m in mats], np.uint32)
+    albedo = np.array([getattr(m, "albedo", getattr(m, "reflectance", 1.0)) for m in mats], float)
+    ior = np.array([getattr(m, "ior", 1.0) if isinstance(m, (Dielectric, RoughDielectric))
+                    else 1.0 for m in mats], float)
+    for i, m in enumerate(mats):
+        if not (0.0 <= albedo[i] <= 1.0):
+            raise TransportError(f"material {m!r}: albedo/reflectance {albedo[i]} must be in [0, 1]")
+        if isinstance(m, (Dielectric, RoughDielectric)) and not ior[i] >= 1.0:
+            raise TransportError(f"material {m!r}: ior {ior[i]} must be >= 1")
+        if isinstance(m, (RoughMirror, RoughDielectric)) and not m.roughness > 0:
+            raise TransportError(f"material {m!r}: roughness must be > 0 (use a smooth material "
+                                 "for roughness 0)")
+    rough = sorted({float(m.roughness) for m in mats if isinstance(m, (RoughMirror, RoughDielectric))})
+    mf_tables = _mf.build_tables(rough) if rough else None
+    mf_index = np.array([rough.index(float(m.roughness)) if isinstance(m, (RoughMirror, RoughDielectric))
+                         else 0 for m in mats], np.uint32)
+
+    b = scene.bounds
+    bmin = np.asarray(b.center, float) - np.asarray(b.half_size, float)
+    bmax = np.asarray(b.center, float) + np.asarray(b.half_size, float)
+    if not np.all(bmax > bmin):
+        raise TransportError(f"bounds.half_size: {b.half_size} must be positive")
+
+    features = dict(
+        has_mirror=bool(np.any(kinds[mat] == KIND_MIRROR)),
+        has_dielectric=bool(np.any(np.isin(kinds[mat], [KIND_DIELECTRIC, KIND_ROUGH_DIELECTRIC]))),
+        has_smooth_dielectric=bool(np.any(kinds[mat] == KIND_DIELECTRIC)),
+        has_rough_mirror=bool(np.any(kinds[mat] == KIND_ROUGH_MIRROR)),
+        has_rough_dielectric=bool(np.any(kinds[mat] == KIND_ROUGH_DIELECTRIC)),
+        has_diffuse=bool(np.any(kinds[mat] == KIND_DIFFUSE)),
+        wall_rough=bool(wall is not None and kinds[wall_material] == KIND_ROUGH_MIRROR),
+    )
+
+    use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bool(bvh)
+    tree = _bvh.build(p0, p0 + e) if use_bvh else None
+
+    if wall is not None:
+        spads = np.asarray(scene.spads.positions(), float).reshape(-1, 2)
+        if len(spads) == 0:
+            raise TransportError("spads: the SPAD array is empty; give spads.count >= 1")
+        _check_on_wall(spads, wall, "spads")
+        spots = laser_spots(scene, mode)
+        if mode != "single":
+            _check_on_wall(spots, wall, "capture.laser_points" if mode == "exhaustive" else "spads")
+        wall_p0 = np.asarray(wall.p0, float)
+        wall_t = np.asarray(wall.tangent, float)
+        wall_n = np.asarray(wall.normal, float)
+        u = (spads - wall_p0) @ wall_t
+        du = float(u[1] - u[0]) if len(u) > 1 else 1.0
+        uniform = len(u) == 1 or (abs(du) > 0 and np.allclose(np.diff(u), du, rtol=0, atol=1e-9))
+        laser_origin = np.asarray(scene.laser.origin, float)
+        sensor_origin = np.asarray(scene.sensor.origin, float)
+        for what, pt in (("laser.origin", laser_origin), ("sensor.origin", sensor_origin)):
+            if (pt - wall_p0) @ wall_n <= 0:
+                raise TransportError(f"{what}: {tuple(pt)} is behind the relay wall; place the "
+                                     "device on the side the wall normal points to")
+        spad_u0 = float(u[0])
+    else:
+        spads = np.zeros((0, 2))
+        spots = np.zeros((0, 2))
+        wall_p0 = wall_t = wall_n = np.zeros(2)
+        uniform, spad_u0, du = False, 0.0, 1.0
+        laser_origin = sensor_origin = np.zeros(2)
+
+    return SceneData(
+        p0=p0, e=e, n0=n0, n1=n1, mat=mat, wall_id=wall_id, kinds=kinds, albedo=albedo, ior=ior,
+        mf_index=mf_index, mf=mf_tables, wall_material=wall_material, spads=spads,
+        spad_normals=np.tile(wall_n, (len(spads), 1)), laser_spots=spots,
+        laser_origin=laser_origin, sensor_origin=sensor_origin, wall_p0=wall_p0, wall_t=wall_t,
+        wall_n=wall_n, spad_uniform=bool(uniform), spad_u0=spad_u0, spad_du=du,
+        bounds_min=bmin, bounds_max=bmax, bvh=tree, features=features)

@@ -1,0 +1,430 @@
+"""The transient light-tracing megakernel (one symbolic Dr.Jit kernel per batch).
+
+Each lane traces one light path. The path starts at the laser spot x1 (vertex 1) with unit flux,
+β = 1, and OPL τ = |x0 − x1| (when ``first_and_last``). One loop iteration *processes* the current
+vertex x_k (deposit into H, sample the continuation, multiply β by the BSDF weight) and then
+*traces* the next segment (nested loop over the segments or the threaded BVH), adding n·t to τ.
+
+Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2r):
+
+- vicinity: a wall vertex x_k (k in [bounce_min, bounce_max]) within r of SPAD s deposits
+  β_in · f_wall(−d → x_s0) / (2r) into the bin of τ + |x_k − x_s0|. β_in is the flux arriving at
+  x_k; no cosine: light tracing's hit density already carries the incident cosine, and H has no
+  sensor cosine.
+- connect: every non-delta hidden vertex y = x_j connects to each SPAD x_s,
+  β_in(y) · f_y(−d, y→x_s) · G2 · V · f_wall(x_s: from y → x_s0), G2 = cos θ_y cos θ_s / |y − x_s|,
+  recorded as bounce j + 1 at τ + n |y − x_s| + |x_s − x_s0|. A wall vertex whose predecessor was
+  delta (mirror, dielectric, rough dielectric, the laser itself) is recorded by the vicinity rule,
+  so every (path, bounce) is counted exactly once.
+
+Confocal: lane → spot l = SPAD l, deposits only into SPAD l. Exhaustive: lane → spot l, deposits
+into H[l, s, t]. Paths stop past ``bounce_max`` (or one earlier in connect mode once nothing more
+can be recorded), when β = 0, when they leave the scene box (absorbing) and when
+τ + dist(x, wall line) + min_s |x_s − x_s0| ≥ t_max (time-window culling).
+"""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+from .bsdf import make_bsdf
+from .backend import drjit as _drjit
+from .intersect import NO_HIT, intersect
+from .scene_data import (KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
+                         KIND_ROUGH_MIRROR, SceneData)
+
+#: Spawned rays start this far off the surface (metres) ...
+SPAWN_OFFSET_M = 1e-6
+#: ... and at least this far from a segment end point (metres, along the segment).
+SPAWN_END_MARGIN_M = 1e-5
+
+
+def _array_module(T):
+    dr = T.dr
+    return dr.cuda if T.name == "cuda" else dr.llvm
+
+
+def upload(T, sd: SceneData) -> SimpleNamespace:
+    """Upload the scene arrays as opaque Dr.Jit arrays (a new scene with the same feature set
+    reuses the compiled kernel)."""
+    dr = T.dr
+    mod = _array_module(T)
+    Float, UInt32 = T.Float, T.UInt32
+
+    p0, e, n0, n1, mat = sd.p0, sd.e, sd.n0, sd.n1, sd.mat
+    wall_id = sd.wall_id
+    if sd.bvh is not None:
+        order = sd.bvh.order
+        p0, e, n0, n1, mat = p0[order], e[order], n0[order], n1[order], mat[order]
+        if wall_id >= 0:
+            wall_id = int(np.nonzero(order == wall_id)[0][0])
+    L = np.linalg.norm(e, axis=1)
+    ng = np.stack([e[:, 1], -e[:, 0]], 1) / L[:, None]
+    ng *= np.where(np.sum(ng * (n0 + n1), 1) < 0, -1.0, 1.0)[:, None]
+
+    def F(a):
+        x = Float(np.ascontiguousarray(a, dtype=np.float32).ravel())
+        dr.make_opaque(x)
+        return x
+
+    def U(a):
+        x = UInt32(np.ascontiguousarray(a, dtype=np.uint32).ravel())
+        dr.make_opaque(x)
+        return x
+
+    g = SimpleNamespace(Array4f=mod.Array4f, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
+                        Bool=T.Bool)
+    g.seg_pe = F(np.concatenate([p0, e], 1))
+    g.seg_inv_len = F(1.0 / L)
+    g.seg_ng = F(ng)
+    g.seg_n0 = F(n0)
+    g.seg_n1 = F(n1)
+    g.seg_mat = U(mat)
+    g.n_seg = dr.opaque(UInt32, len(p0))
+    g.wall_id = dr.opaque(UInt32, wall_id if wall_id >= 0 else NO_HIT)
+    g.mat_kind = U(sd.kinds)
+    g.mat_albedo = F(sd.albedo)
+    g.mat_ior = F(sd.ior)
+    g.mat_mf = U(sd.mf_index)
+    if sd.mf is not None:
+        g.mf_g1 = F(sd.mf.g1)
+        g.mf_vndf = F(sd.mf.vndf)
+        g.mf_norm = F(sd.mf.norm)
+        g.mf_sigma = F(sd.mf.roughness)
+    else:
+        g.mf_g1 = g.mf_vndf = g.mf_norm = g.mf_sigma = F(np.zeros(4))
+    if sd.bvh is not None:
+        g.node_box = F(sd.bvh.box)
+        g.node_start = U(sd.bvh.start)
+        g.node_count = U(sd.bvh.count)
+        g.node_escape = U(sd.bvh.escape)
+        g.n_nodes = dr.opaque(UInt32, sd.bvh.n_nodes)
+    g.spads = F(sd.spads)
+    g.spots = F(sd.laser_spots)
+    g.n_spads = dr.opaque(UInt32, len(sd.spads))
+    sensor_dist = np.linalg.norm(sd.spads - sd.sensor_origin, axis=1)
+    g.spad_sensor_dist = F(sensor_dist)
+    g.min_sensor_dist = float(sensor_dist.min()) if len(sensor_dist) else 0.0
+    return g
+
+
+class Kernel:
+    """A compiled-on-demand tracer for one scene, capture mode and estimator.
+
+    Parameters
+    ----------
+    T : the backend's type namespace (:func:`refnlos.transport.backend.types`).
+    sd : the prepared scene.
+    mode : ``single``, ``confocal`` or ``exhaustive``.
+    estimator : ``vicinity`` or ``connect``.
+    bounce_min, bounce_max : recorded bounce window.
+    delta_t_m, t_start_m, n_bins : time bins (OPL metres).
+    first_and_last : include |x0 − x1| and |x_s − x_s0| in the recorded time.
+    capture_radius_m : vicinity radius r.
+    specialise : compile only the material code the scene uses (False: the general kernel).
+    """
+
+    def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
+                 t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
+                 tally=False):
+        self.T, self.sd = T, sd
+        self.tally = bool(tally)
+        self.bounce_max = int(bounce_max)
+        self.mode, self.estimator = mode, estimator
+        self.g = upload(T, sd)
+        dr = T.dr
+        Float, UInt32 = T.Float, T.UInt32
+        f = dict(sd.features)
+        if not specialise:
+            f = {k: True for k in f}
+        self.features = f
+        self.n_spads = len(sd.spads)
+        self.n_spots = len(sd.laser_spots)
+        self.n_rows = self.n_spots if mode == "exhaustive" else 1
+        self.n_bins = int(n_bins)
+        # Run-time constants as opaque scalars (no recompilation when they change).
+        fal = 1.0 if first_and_last else 0.0
+        t_max = t_start_m + n_bins * delta_t_m
+        self.c = SimpleNamespace(
+            bmin=dr.opaque(UInt32, bounce_min), bmax=dr.opaque(UInt32, bounce_max),
+            inv_dt=dr.opaque(Float, 1.0 / delta_t_m), t_start=dr.opaque(Float, t_start_m),
+            n_bins=dr.opaque(UInt32, n_bins), fal=dr.opaque(Float, fal),
+            t_cull=dr.opaque(Float, t_max - fal * self.g.min_sensor_dist),
+            radius=dr.opaque(Float, capture_radius_m),
+            inv_2r=dr.opaque(Float, 1.0 / (2.0 * capture_radius_m)),
+            laser_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.laser_origin]),
+            sensor_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.sensor_origin]),
+            wall_p0=T.Array2f(*[dr.opaque(Float, v) for v in sd.wall_p0]),
+            wall_t=T.Array2f(*[dr.opaque(Float, v) for v in sd.wall_t]),
+            wall_n=T.Array2f(*[dr.opaque(Float, v) for v in sd.wall_n]),
+            spad_u0=dr.opaque(Float, sd.spad_u0), spad_inv_du=dr.opaque(Float, 1.0 / sd.spad_du),
+            spad_span=dr.opaque(Float, capture_radius_m / abs(sd.spad_du)),
+            box_min=T.Array2f(*[dr.opaque(Float, v) for v in sd.bounds_min]),
+            box_max=T.Array2f(*[dr.opaque(Float, v) for v in sd.bounds_max]),
+            wall_mat=dr.opaque(UInt32, sd.wall_material),
+        )
+        self.b = make_bsdf(T, self.g)
+
+    # ------------------------------------------------------------------------------------
+    def run(self, paths_per_spot: int, initstate: int, initseq: int):
+        """Trace ``paths_per_spot`` paths from every laser spot; return (H float64 NumPy array
+        of shape (n_rows, n_spads, n_bins), un-normalised sum of deposits, vertices traced)."""
+        T = self.T
+        dr = T.dr
+        H, nv, flux = self._trace(int(paths_per_spot), initstate, initseq)
+        dr.eval(H, nv, flux)
+        Hn = H.numpy().astype(np.float64).reshape(self.n_rows, self.n_spads, self.n_bins)
+        self.last_flux = flux.numpy().astype(np.float64) if self.tally else None
+        return Hn, int(nv[0])
+
+    # ------------------------------------------------------------------------------------
+    def _trace(self, per_spot, initstate, initseq):
+        T, g, c, b = self.T, self.g, self.c, self.b
+        Float, UInt32 = T.Float, T.UInt32
+        n_lanes = per_spot * self.n_spots
+        K = SimpleNamespace(
+            T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
+            Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
+            spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
+            tally=self.tally)
+        K.flux = dr.zeros(Float, self.bounce_max + 2)
+        K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
+        lane = dr.arange(UInt32, n_lanes)
+        K.l = lane // dr.opaque(UInt32, per_spot)
+        rng = T.PCG32(n_lanes, dr.opaque(T.UInt64, initstate), dr.opaque(T.UInt64, initseq))
+        nverts = _trace_paths(K, rng)
+        return K.H, dr.sum(nverts), K.flux
+
+
+dr = _drjit()
+
+
+def _wall_eval(K, i, o):
+    """f_wall(i → o) on the wall's front (i: toward the light, o: outgoing direction)."""
+    g, c = K.g, K.c
+    alb = dr.gather(K.Float, g.mat_albedo, c.wall_mat)
+    if dr.hint(K.wall_rough, mode='scalar'):
+        tab = dr.gather(K.UInt32, g.mat_mf, c.wall_mat)
+        sig = dr.gather(K.Float, g.mf_sigma, tab)
+        return K.b["eval_rough_mirror"](i, o, c.wall_n, alb, tab, sig)
+    ok = (dr.dot(i, c.wall_n) > 0) & (dr.dot(o, c.wall_n) > 0)
+    return dr.select(ok, 0.5 * alb, 0.0)
+
+
+def _deposit(K, value, t_rec, row, s, active):
+    """Add ``value`` to H[row, s, bin(t_rec)] (dropped outside the time window)."""
+    c = K.c
+    fb = dr.floor((t_rec - c.t_start) * c.inv_dt)
+    ok = active & (fb >= 0) & (fb < K.Float(c.n_bins)) & (value != 0)
+    bi = K.UInt32(dr.maximum(fb, 0.0))
+    idx = (row * K.g.n_spads + s) * c.n_bins + bi
+    dr.scatter_reduce(dr.ReduceOp.Add, K.H, value, idx, ok)
+
+
+def _row(K, l):
+    return K.UInt32(l) if K.mode == "exhaustive" else K.UInt32(0) + 0 * l
+
+
+@dr.syntax
+def _vicinity(K, x, d, tau, beta, l, active):
+    """Vicinity deposit of the wall vertex x (flux beta arriving along d)."""
+    g, c = K.g, K.c
+    if dr.hint(K.mode == "confocal", mode='scalar'):
+        s = K.UInt32(l)
+        s_end = K.UInt32(l) + 1
+    elif dr.hint(K.spad_uniform, mode='scalar'):
+        uf = (dr.dot(x - c.wall_p0, c.wall_t) - c.spad_u0) * c.spad_inv_du
+        lo = dr.maximum(dr.ceil(uf - c.spad_span), 0.0)
+        hi = dr.minimum(dr.floor(uf + c.spad_span), K.Float(g.n_spads) - 1.0)
+        s = K.UInt32(lo)
+        s_end = dr.select(hi >= lo, K.UInt32(dr.maximum(hi, 0.0)) + 1, s)
+    else:
+        s = K.UInt32(0) + 0 * l
+        s_end = K.UInt32(g.n_spads) + 0 * l
+    to_sensor = c.sensor_origin - x
+    dist_sensor = dr.norm(to_sensor)
+    fw = _wall_eval(K, -d, to_sensor / dist_sensor)
+    val = beta * fw * c.inv_2r
+    t_rec = tau + c.fal * dist_sensor
+    row = _row(K, l)
+    s = dr.select(active, s, s_end)
+    while s < s_end:
+        xs = dr.gather(K.Array2f, g.spads, s)
+        near = dr.norm(x - xs) <= c.radius
+        _deposit(K, val, t_rec, row, s, near)
+        s += 1
+
+
+@dr.syntax
+def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active):
+    """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l)."""
+    g, c, b = K.g, K.c, K.b
+    if dr.hint(K.mode == "confocal", mode='scalar'):
+        s = K.UInt32(l)
+        s_end = K.UInt32(l) + 1
+    else:
+        s = K.UInt32(0) + 0 * l
+        s_end = K.UInt32(g.n_spads) + 0 * l
+    s = dr.select(active, s, s_end)
+    row = _row(K, l)
+    spawn = y + SPAWN_OFFSET_M * nf
+    while s < s_end:
+        xs = dr.gather(K.Array2f, g.spads, s)
+        v = xs - y
+        r = dr.norm(v)
+        w = v / r
+        cos_y = dr.dot(w, nf)
+        cos_s = -dr.dot(w, c.wall_n)
+        ok = (cos_y > 0) & (cos_s > 0)
+        fy = dr.select(ok, 0.5 * alb, 0.0)
+        if dr.hint(K.f["has_rough_mirror"], mode='scalar'):
+            fr = b["eval_rough_mirror"](-d, w, nf, alb, tab, sig)
+            fy = dr.select(kind == KIND_ROUGH_MIRROR, fr, fy)
+        ds = dr.gather(K.Float, g.spad_sensor_dist, s)
+        fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
+        val = beta * fy * cos_y * cos_s / r * fw
+        ok &= val > 0
+        t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok)
+        ok &= hit == NO_HIT
+        _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
+        s += 1
+
+
+@dr.syntax
+def _trace_paths(K, rng):
+    """The path loop of one batch; returns the per-lane vertex count."""
+    g, c, f, b = K.g, K.c, K.f, K.b
+    Float, UInt32, Bool, Array2f = K.Float, K.UInt32, K.Bool, K.Array2f
+    perp = b["perp"]
+    l = K.l
+    x = dr.gather(Array2f, g.spots, l)
+    to_x = x - c.laser_origin
+    dist0 = dr.norm(to_x)
+    d = to_x / dist0
+    tau = c.fal * dist0
+    beta = dr.full(Float, 1.0, dr.width(l))
+    k = UInt32(1) + 0 * l
+    seg = UInt32(g.wall_id) + 0 * l
+    hit_u = dr.full(Float, 0.5, dr.width(l))
+    n_cur = dr.full(Float, 1.0, dr.width(l))
+    prev_delta = dr.full(Bool, True, dr.width(l))
+    active = dr.full(Bool, True, dr.width(l))
+    nverts = UInt32(1) + 0 * l
+    while active:
+        # ---------------- process vertex x_k (segment `seg`, incoming direction d)
+        is_wall = seg == g.wall_id
+        m = dr.gather(UInt32, g.seg_mat, seg)
+        kind = dr.gather(UInt32, g.mat_kind, m)
+        alb = dr.gather(Float, g.mat_albedo, m)
+        ng = dr.gather(Array2f, g.seg_ng, seg)
+        cos_d = dr.dot(d, ng)
+        nf = dr.select(cos_d < 0, ng, -ng)
+        tab = UInt32(0) + 0 * m
+        sig = Float(1.0) + 0 * alb
+        if dr.hint(f["has_rough_mirror"] or f["has_rough_dielectric"] or K.wall_rough, mode='scalar'):
+            tab = dr.gather(UInt32, g.mat_mf, m)
+            sig = dr.gather(Float, g.mf_sigma, tab)
+        in_window = (k >= c.bmin) & (k <= c.bmax)
+        if dr.hint(K.connect, mode='scalar'):
+            do_vic = is_wall & prev_delta & in_window
+        else:
+            do_vic = is_wall & in_window
+        front = (cos_d < 0) & (dr.dot(c.sensor_origin - x, c.wall_n) > 0)
+        _vicinity(K, x, d, tau, beta, l, active & do_vic & front)
+        if dr.hint(K.tally, mode='scalar'):
+            dr.scatter_reduce(dr.ReduceOp.Add, K.flux, beta, dr.minimum(k, c.bmax + 1), active)
+        non_delta = kind == KIND_DIFFUSE
+        if dr.hint(f["has_rough_mirror"], mode='scalar'):
+            non_delta |= kind == KIND_ROUGH_MIRROR
+        if dr.hint(K.connect, mode='scalar'):
+            do_con = active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
+            _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con)
+
+        # ---------------- sample the continuation
+        u1 = rng.next_float32()
+        u2 = rng.next_float32()
+        wo, w = b["sample_diffuse"](nf, u1, alb)
+        delta = dr.full(Bool, False, dr.width(u1))
+        n_next = Float(n_cur)
+        if dr.hint(f["has_mirror"], mode='scalar'):
+            wm, wmw = b["sample_mirror"](d, ng, alb)
+            sel = kind == KIND_MIRROR
+            wo = dr.select(sel, wm, wo)
+            w = dr.select(sel, wmw, w)
+            delta |= sel
+        if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
+            wr, wrw = b["sample_rough_mirror"](d, nf, u1, alb, tab)
+            sel = kind == KIND_ROUGH_MIRROR
+            wo = dr.select(sel, wr, wo)
+            w = dr.select(sel, wrw, w)
+        if dr.hint(f["has_dielectric"], mode='scalar'):
+            sel_s = kind == KIND_DIELECTRIC
+            sel_r = kind == KIND_ROUGH_DIELECTRIC
+            sel = sel_s | sel_r
+            ior = dr.gather(Float, g.mat_ior, m)
+            entering = cos_d < 0
+            sn0 = dr.gather(Array2f, g.seg_n0, seg)
+            sn1 = dr.gather(Array2f, g.seg_n1, seg)
+            nsh = dr.normalize(dr.lerp(sn0, sn1, dr.clip(hit_u, 0.0, 1.0)))
+            nn = dr.select(entering, nsh, -nsh)
+            nn = dr.select(dr.dot(d, nn) < 0, nn, nf)
+            n_t = dr.select(entering, ior, 1.0)
+            eta = n_cur / n_t
+            mic = Array2f(nn)
+            wdw = Float(1.0) + 0 * eta
+            tn = perp(nn)
+            if dr.hint(f["has_rough_dielectric"], mode='scalar'):
+                ti = b["local_angle"](-d, nn, tn)
+                tm = b["sample_vndf"](ti, u1, tab)
+                sm, cm = dr.sincos(tm)
+                mic = dr.select(sel_r, cm * nn + sm * tn, nn)
+            wd, refr = b["fresnel_scatter"](d, mic, eta, u2)
+            side = dr.dot(wd, nf)
+            okd = dr.select(refr, side < 0, side > 0)
+            if dr.hint(f["has_rough_dielectric"], mode='scalar'):
+                to = b["local_angle"](wd, dr.select(refr, -nn, nn), tn)
+                wdw = dr.select(sel_r, b["g1"](to, tab), 1.0)
+            wo = dr.select(sel, wd, wo)
+            w = dr.select(sel, dr.select(okd, wdw, 0.0), w)
+            n_next = dr.select(sel & refr, n_t, n_next)
+            delta |= sel
+        beta *= w
+
+        # ---------------- termination
+        if dr.hint(K.connect, mode='scalar'):
+            stop = (k >= c.bmax) | (~delta & (k + 1 >= c.bmax))
+        else:
+            stop = k >= c.bmax
+        dist_wall = dr.abs(dr.dot(x - c.wall_p0, c.wall_n))
+        stop |= tau + dist_wall >= c.t_cull
+        stop |= beta <= 0
+        active &= ~stop
+
+        # ---------------- trace the next segment
+        q = dr.gather(g.Array4f, g.seg_pe, seg)
+        e = Array2f(q[2], q[3])
+        margin = SPAWN_END_MARGIN_M * dr.gather(Float, g.seg_inv_len, seg)
+        uc = dr.clip(hit_u, dr.minimum(margin, 0.5), dr.maximum(1.0 - margin, 0.5))
+        side_n = dr.select(dr.dot(wo, ng) >= 0, ng, -ng)
+        spawn = Array2f(q[0], q[1]) + uc * e + SPAWN_OFFSET_M * side_n
+        # Scene box exit (absorbing).
+        tx = dr.select(wo[0] > 0, c.box_max[0] - spawn[0], c.box_min[0] - spawn[0]) / wo[0]
+        ty = dr.select(wo[1] > 0, c.box_max[1] - spawn[1], c.box_min[1] - spawn[1]) / wo[1]
+        tx = dr.select(wo[0] == 0, dr.inf, tx)
+        ty = dr.select(wo[1] == 0, dr.inf, ty)
+        t_box = dr.maximum(dr.minimum(tx, ty), 0.0)
+        t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
+        found = active & (hit != NO_HIT)
+        x = dr.select(found, spawn + t * wo, x)
+        tau = dr.select(found, tau + n_next * t, tau)
+        d = dr.select(found, wo, d)
+        n_cur = dr.select(found, n_next, n_cur)
+        seg = dr.select(found, hit, seg)
+        hit_u = dr.select(found, u, hit_u)
+        prev_delta = delta
+        k += 1
+        nverts += dr.select(found, 1, 0)
+        active &= found
+    return nverts
