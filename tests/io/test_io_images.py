@@ -189,3 +189,23 @@ def test_failed_png_write_keeps_previous_file(tmp_path, monkeypatch):
 def test_image_data_extent():
     d = ImageData(image=np.zeros((2, 3)), x_m=np.array([0.0, 1.0, 2.0]), y_m=np.array([0.0, 2.0]))
     assert d.extent == (-0.5, 2.5, -1.0, 3.0)
+
+
+def test_real_reconstruction_classes(tmp_path):
+    rmod = pytest.importorskip("refnlos.imaging.reconstruction")
+    x_m, y_m = rmod.voxel_grid((12, 7), (-1.0, 1.0, -0.5, 0.5))
+    img = np.zeros((7, 12), np.float32)
+    img[5, 2] = 4.0
+    rec = rmod.Reconstruction(img, x_m, y_m, "time-gated", "laplacian",
+                              params={"gate_time_m": 1.5})
+    save_image(tmp_path / "r.h5", rec)
+    back = load_image(tmp_path / "r.h5")
+    assert np.array_equal(back.image, img) and back.camera == "time-gated"
+    assert back.extent == pytest.approx(rec.extent)
+    save_image(tmp_path / "r.png", rec)
+    pic = np.asarray(Image.open(tmp_path / "r.png").convert("RGB"))
+    assert np.array_equal(pic[7 - 1 - 5, 2], [255, 255, 255])
+    video = rmod.VideoReconstruction(np.stack([img, 2 * img, 3 * img]), [0.1, 0.2, 0.3], x_m,
+                                     y_m, "time-gated", "none")
+    save_video(tmp_path / "v.gif", video)
+    assert Image.open(tmp_path / "v.gif").n_frames == 3
