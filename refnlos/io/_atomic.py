@@ -14,7 +14,8 @@ PathLike = Union[str, os.PathLike]
 
 
 def tmp_path_for(path: PathLike) -> Path:
-    """The temporary name used while ``path`` is written (same folder, so ``os.replace`` is atomic)."""
+    """The temporary name used while ``path`` is written (same folder: ``os.replace`` is
+    atomic)."""
     p = Path(path)
     return p.with_name(p.name + ".tmp")
 

@@ -163,6 +163,11 @@ def write_capture(path: PathLike, capture: Capture, *, scene_text: Optional[str]
                          "integer 0..9")
     info_text = _meta.dumps(scene_info_for(capture, scene_text, scene_format))
     H = capture.H
+    n_bad = int(np.count_nonzero(~np.isfinite(H)))
+    if n_bad:
+        warnings.warn(f"write_capture: Capture.H has {n_bad} NaN or infinite values; the file is "
+                      f"written, but read it back with read_capture({os.fspath(path)!r}, "
+                      "allow_nonfinite=True)", CaptureFileWarning, stacklevel=2)
     from .. import __version__
 
     try:
@@ -328,7 +333,8 @@ def _to_2d(r: _Reader, xyz: np.ndarray, name: str, normals: bool, z_notes: list)
     return xy
 
 
-def _read_H(r: _Reader, h_format: str) -> Tuple[np.ndarray, Tuple[int, ...]]:
+def _read_H(r: _Reader, h_format: str,
+            allow_nonfinite: bool) -> Tuple[np.ndarray, Tuple[int, ...]]:
     """H with the time axis last: (S, T) or (L, S, T); also the file's shape."""
     import h5py
 
@@ -365,11 +371,15 @@ def _read_H(r: _Reader, h_format: str) -> Tuple[np.ndarray, Tuple[int, ...]]:
     except (OSError, RuntimeError) as e:
         raise r.error("H", f"cannot be read (damaged or truncated file?): {e}") from None
     bad = ~np.isfinite(H)
-    if bad.any():
+    if bad.any() and allow_nonfinite:
+        warnings.warn(f"{r.path}: dataset 'H': contains {int(bad.sum())} NaN or infinite values "
+                      "(read anyway: allow_nonfinite=True)", CaptureFileWarning, stacklevel=4)
+    elif bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         n = int(bad.sum())
         raise r.error("H", f"contains {n} NaN or infinite values (first at H{list(idx)} in "
-                      "refnlos order [..., spad, bin])")
+                      "refnlos order [..., spad, bin]); to inspect it anyway use "
+                      "read_capture(path, allow_nonfinite=True)")
     return H, tuple(ds.shape)
 
 
@@ -397,7 +407,7 @@ def _scene_info(r: _Reader) -> Tuple[Optional[dict], Optional[str]]:
     return (parsed if isinstance(parsed, dict) else None), text
 
 
-def read_capture(path: PathLike) -> Capture:
+def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
     """Read a capture from a tal-format HDF5 file (written by refnlos, tal or another tool).
 
     The result has H with the time axis last (``H[s, t]`` or ``H[l, s, t]``) and 2-D points. For
@@ -406,6 +416,9 @@ def read_capture(path: PathLike) -> Capture:
     laser points equal to the SPAD points: confocal; ``T_Li_Si`` / ``T_Lx_Ly_Sx_Sy``:
     exhaustive), grids are flattened in C order, z is dropped (a :class:`CaptureFileWarning`
     when it is not 0), and the parsed ``scene_info`` goes to ``metadata["scene_info"]``.
+
+    ``allow_nonfinite=True`` accepts NaN / infinite values in H (with a warning) instead of
+    raising, to inspect a damaged render.
 
     Raises
     ------
@@ -427,15 +440,15 @@ def read_capture(path: PathLike) -> Capture:
         raise CaptureFileError(p, None, f"is not a readable HDF5 file ({e})") from None
     try:
         with f:
-            return _read(_Reader(f, p))
+            return _read(_Reader(f, p), allow_nonfinite)
     except OSError as e:  # anything h5py raises that a dataset read did not catch
         raise CaptureFileError(p, None, f"cannot be read (damaged or truncated file?): {e}") \
             from None
 
 
-def _read(r: _Reader) -> Capture:
+def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
     h_format = r.enum("H_format", _H_NAMES, required=True)
-    H, file_shape = _read_H(r, h_format)
+    H, file_shape = _read_H(r, h_format, allow_nonfinite)
 
     s_fmt = _grid_format(r, "sensor_grid_format", "sensor_grid_xyz")
     l_fmt = _grid_format(r, "laser_grid_format", "laser_grid_xyz")

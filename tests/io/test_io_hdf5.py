@@ -270,3 +270,15 @@ def test_kill_mid_write_keeps_previous_file(tmp_path):
 def test_unwritable_folder_is_capture_file_error(tmp_path, make_capture):
     with pytest.raises(CaptureFileError, match="cannot write"):
         write_capture(tmp_path / "no" / "such" / "dir.h5", make_capture("single"))
+
+
+def test_nonfinite_H_is_written_with_a_warning_and_read_on_request(tmp_path, make_capture):
+    cap = make_capture("confocal")
+    cap.H[1, 4] = np.inf
+    with pytest.warns(hdf5.CaptureFileWarning, match="1 NaN or infinite"):
+        write_capture(tmp_path / "bad.h5", cap)
+    with pytest.raises(CaptureFileError, match="allow_nonfinite=True"):
+        read_capture(tmp_path / "bad.h5")
+    with pytest.warns(hdf5.CaptureFileWarning):
+        back = read_capture(tmp_path / "bad.h5", allow_nonfinite=True)
+    assert np.array_equal(back.H.view(np.uint32), cap.H.view(np.uint32))

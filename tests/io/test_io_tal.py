@@ -56,7 +56,8 @@ def _point_target_capture(mode: str, target, t_start_m: float, first_and_last: b
     for l, s in pairs:
         t = np.linalg.norm(lp[l] - x_v) + np.linalg.norm(x_v - sp[s])
         if first_and_last:
-            t += np.linalg.norm(lp[l] - ref.laser_origin) + np.linalg.norm(sp[s] - ref.sensor_origin)
+            t += (np.linalg.norm(lp[l] - ref.laser_origin)
+                  + np.linalg.norm(sp[s] - ref.sensor_origin))
         u = (t - t_start_m) / dt
         fracs.append(u - np.floor(u))
         idx = (l, s, int(u)) if mode == "exhaustive" else (s, int(u))
@@ -84,8 +85,8 @@ def test_tal_backprojection_focuses_a_point_target(tmp_path, mode, first_and_las
     xs = target[0] + np.array([0.0, -0.12, 0.12, 0.0, 0.0, 0.05])
     ys = target[1] + np.array([0.0, 0.0, 0.0, -0.15, 0.15, 0.05])
     volume = np.stack([xs, ys, np.zeros_like(xs)], axis=1)
-    image = tal.reconstruct.bp.solve(data, volume_xyz=volume, camera_system=CameraSystem.DIRECT_LIGHT,
-                                     progress=False)
+    image = tal.reconstruct.bp.solve(data, volume_xyz=volume,
+                                     camera_system=CameraSystem.DIRECT_LIGHT, progress=False)
     assert image.shape == (len(xs),)
     assert image[0] == n_pairs
     assert np.all(image[1:] < n_pairs)
