@@ -443,7 +443,7 @@ def _break_points(a, d, L, P, Q, t0, pieces, edges, kappa):
 
 
 def _line_integral(a, d, L, P, Q, t0, pieces, f1, f2, K, setup: Optional[_Setup],
-                   kappa, order, out=None):
+                   kappa, order, out=None, weight=None):
     """∫ K · f1(u) f2(u) / (|y − P|³ |y − Q|³) L du over ``pieces``, binned by
     t(u) = t0 + |y − P| + |y − Q| into ``out`` (n_bins,), or summed when ``setup`` is None.
 
@@ -467,6 +467,8 @@ def _line_integral(a, d, L, P, Q, t0, pieces, f1, f2, K, setup: Optional[_Setup]
     g1 = f1[0] + (f1[1] - f1[0]) * uf
     g2 = f2[0] + (f2[1] - f2[0]) * uf
     val = (K * L) * g1 * g2 / (rp ** 3 * rq ** 3)
+    if weight is not None:  # optional extra factor w(r_P, r_Q) (e.g. a finite-height 3D kernel)
+        val = val * weight(rp, rq)
     cell = (val.reshape(u.shape) * w[None, :]).sum(axis=1) * half
     if setup is not None:
         tm = _t_of_u(a, d, 0.5 * (clo + chi), P, Q, t0)
@@ -491,7 +493,7 @@ def _front_piece(n_w, x_w, a, b):
 
 
 def _third_bounce_one_laser(st: _Setup, x_l: np.ndarray, binned: bool, kappa: float,
-                            order: int, vis_s_cache=None) -> np.ndarray:
+                            order: int, vis_s_cache=None, weight=None) -> np.ndarray:
     seg = st.seg
     S = len(st.spads)
     H = np.zeros((S, st.n_bins if binned else 1))
@@ -530,7 +532,7 @@ def _third_bounce_one_laser(st: _Setup, x_l: np.ndarray, binned: bool, kappa: fl
                                H[s])
             else:
                 H[s, 0] += _line_integral(a, b - a, L, x_l, x_s, t0, pieces, f1, f2, K, None,
-                                          kappa, order)
+                                          kappa, order, weight=weight)
     return H if binned else H[:, 0]
 
 
