@@ -5,7 +5,10 @@ t = (w × e) / (d × e), u = (w × d) / (d × e), w = p0 − o, and accepts the 
 u ∈ [−tol/|e|, 1 + tol/|e|] with an absolute tolerance ``SEGMENT_TOL_M``: adjacent segments of a
 closed polygon overlap by a micrometre at their shared vertex, so no ray slips between them.
 Self-intersection is avoided by excluding the segment the ray starts on (a flat segment cannot be
-hit twice in a row) and by spawning rays a little off the surface (see the tracer).
+hit twice in a row) and by spawning rays a little off the surface (see the tracer). Closed opaque
+shapes are back-face culled: light cannot be inside them, so a hit on the inside of such a
+segment (a grazing ray in the tolerance zone past a convex corner, or a ray spawned across a
+sharp reflex corner) is ignored instead of reflecting light into the shape.
 """
 from __future__ import annotations
 
@@ -26,9 +29,10 @@ def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
     inv = dr.rcp(den)
     t = (wx * ey - wy * ex) * inv
     u = (wx * d[1] - wy * d[0]) * inv
-    tol = SEGMENT_TOL_M * dr.gather(type(t), g.seg_inv_len, i, active)
+    aux = dr.gather(g.Array2f, g.seg_aux, i, active)
+    tol = SEGMENT_TOL_M * aux[0]
     hit = (active & (den != 0) & (t > 0) & (t < t_best) & (u >= -tol) & (u <= 1 + tol)
-           & (i != exclude))
+           & (i != exclude) & (aux[1] * den <= 0))
     return (dr.select(hit, t, t_best), dr.select(hit, i, idx), dr.select(hit, u, u_best))
 
 

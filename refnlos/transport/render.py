@@ -111,6 +111,7 @@ class _Run:
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally)
         self.flux = None
+        self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)
 
     def batches(self):
@@ -119,6 +120,7 @@ class _Run:
             n = min(self.batch_size, self.samples - b * self.batch_size)
             s, q = batch_seed(self.seed, b)
             H, nv = self.kernel.run(n, s, q)
+            self.backhits += self.kernel.last_backhits
             if self.kernel.last_flux is not None:
                 self.flux = self.kernel.last_flux if self.flux is None else (
                     self.flux + self.kernel.last_flux)
@@ -142,6 +144,7 @@ class _Run:
         if self.flux is not None:
             # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
             meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
+            meta["inside_hits"] = int(self.backhits)
         return Capture(
             H=H.astype(np.float32), mode=self.mode, spad_points=sd.spads,
             spad_normals=sd.spad_normals, laser_points=sd.laser_spots,

@@ -43,6 +43,7 @@ class SceneData:
     n0: np.ndarray            # (N, 2) normals at p0 (outward for closed shapes)
     n1: np.ndarray            # (N, 2) normals at p1
     mat: np.ndarray           # (N,) uint32 material index
+    closed: np.ndarray        # (N,) bool, part of a closed shape with the light outside (culled)
     wall_id: int              # index of the relay-wall segment (N - 1), or -1 without wall
     kinds: np.ndarray         # (M,) uint32 material kinds
     albedo: np.ndarray        # (M,) albedo / reflectance
@@ -133,6 +134,7 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     e = soup.p1 - soup.p0
     n0, n1 = soup.n0, soup.n1
     mat = soup.material_index.astype(np.uint32)
+    closed = soup.closed.astype(bool)
     wall_id = -1
     wall_material = 0
     if wall is not None:
@@ -151,6 +153,7 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         n0 = np.concatenate([n0, wn[None]])
         n1 = np.concatenate([n1, wn[None]])
         mat = np.concatenate([mat, np.array([wall_material], np.uint32)])
+        closed = np.concatenate([closed, [False]])
         wall_id = len(p0) - 1
     if len(p0) == 0:
         raise TransportError("scene.objects: the scene has no geometry")
@@ -219,8 +222,18 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         uniform, spad_u0, du = False, 0.0, 1.0
         laser_origin = sensor_origin = np.zeros(2)
 
+    # Closed shapes that contain a light start (a room built as a Polygon) are not culled.
+    if len(soup) and np.any(soup.closed):
+        from matplotlib.path import Path
+
+        starts = spots if len(spots) else np.zeros((0, 2))
+        for si in np.unique(soup.shape_index[soup.closed]):
+            sel = np.nonzero(soup.shape_index == si)[0]
+            if len(starts) and np.any(Path(soup.p0[sel]).contains_points(starts)):
+                closed[sel] = False
+
     return SceneData(
-        p0=p0, e=e, n0=n0, n1=n1, mat=mat, wall_id=wall_id, kinds=kinds, albedo=albedo, ior=ior,
+        p0=p0, e=e, n0=n0, n1=n1, mat=mat, closed=closed, wall_id=wall_id, kinds=kinds, albedo=albedo, ior=ior,
         mf_index=mf_index, mf=mf_tables, wall_material=wall_material, spads=spads,
         spad_normals=np.tile(wall_n, (len(spads), 1)), laser_spots=spots,
         laser_origin=laser_origin, sensor_origin=sensor_origin, wall_p0=wall_p0, wall_t=wall_t,

@@ -53,11 +53,12 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
     mod = _array_module(T)
     Float, UInt32 = T.Float, T.UInt32
 
-    p0, e, n0, n1, mat = sd.p0, sd.e, sd.n0, sd.n1, sd.mat
+    p0, e, n0, n1, mat, closed = sd.p0, sd.e, sd.n0, sd.n1, sd.mat, sd.closed
     wall_id = sd.wall_id
     if sd.bvh is not None:
         order = sd.bvh.order
         p0, e, n0, n1, mat = p0[order], e[order], n0[order], n1[order], mat[order]
+        closed = closed[order]
         if wall_id >= 0:
             wall_id = int(np.nonzero(order == wall_id)[0][0])
     L = np.linalg.norm(e, axis=1)
@@ -74,14 +75,22 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
         dr.make_opaque(x)
         return x
 
-    g = SimpleNamespace(Array4f=mod.Array4f, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
+    g = SimpleNamespace(Array4f=mod.Array4f, Array2f=T.Array2f, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
                         Bool=T.Bool)
     g.seg_pe = F(np.concatenate([p0, e], 1))
     g.seg_inv_len = F(1.0 / L)
+    # Back-face culling for closed opaque shapes: den = d × e = d · right_normal · |e|; a hit
+    # with cull * den > 0 comes from inside and is ignored (light cannot be inside them).
+    right = np.stack([e[:, 1], -e[:, 0]], 1)
+    orient = np.where(np.sum(right * (n0 + n1), 1) >= 0, 1.0, -1.0)
+    opaque = ~np.isin(sd.kinds[mat], [KIND_DIELECTRIC, KIND_ROUGH_DIELECTRIC])
+    cull = np.where(closed & opaque, orient, 0.0)
+    g.seg_aux = F(np.stack([1.0 / L, cull], 1))
     g.seg_ng = F(ng)
     g.seg_n0 = F(n0)
     g.seg_n1 = F(n1)
     g.seg_mat = U(mat)
+    g.seg_closed = U(closed.astype(np.uint32))
     g.n_seg = dr.opaque(UInt32, len(p0))
     g.wall_id = dr.opaque(UInt32, wall_id if wall_id >= 0 else NO_HIT)
     g.mat_kind = U(sd.kinds)
@@ -176,7 +185,8 @@ class Kernel:
         H, nv, flux = self._trace(int(paths_per_spot), initstate, initseq)
         dr.eval(H, nv, flux)
         Hn = H.numpy().astype(np.float64).reshape(self.n_rows, self.n_spads, self.n_bins)
-        self.last_flux = flux.numpy().astype(np.float64) if self.tally else None
+        self.last_flux = flux[0].numpy().astype(np.float64) if self.tally else None
+        self.last_backhits = int(flux[1][0]) if self.tally else 0
         return Hn, int(nv[0])
 
     # ------------------------------------------------------------------------------------
@@ -190,12 +200,13 @@ class Kernel:
             spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
             tally=self.tally)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
+        K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
         lane = dr.arange(UInt32, n_lanes)
         K.l = lane // dr.opaque(UInt32, per_spot)
         rng = T.PCG32(n_lanes, dr.opaque(T.UInt64, initstate), dr.opaque(T.UInt64, initseq))
         nverts = _trace_paths(K, rng)
-        return K.H, dr.sum(nverts), K.flux
+        return K.H, dr.sum(nverts), (K.flux, K.back)
 
 
 dr = _drjit()
@@ -307,7 +318,9 @@ def _trace_paths(K, rng):
     beta = dr.full(Float, 1.0, dr.width(l))
     k = UInt32(1) + 0 * l
     seg = UInt32(g.wall_id) + 0 * l
-    hit_u = dr.full(Float, 0.5, dr.width(l))
+    q0 = dr.gather(g.Array4f, g.seg_pe, seg)
+    il0 = dr.gather(Float, g.seg_inv_len, seg)
+    hit_u = ((x[0] - q0[0]) * q0[2] + (x[1] - q0[1]) * q0[3]) * il0 * il0  # x1 on the wall
     n_cur = dr.full(Float, 1.0, dr.width(l))
     prev_delta = dr.full(Bool, True, dr.width(l))
     active = dr.full(Bool, True, dr.width(l))
@@ -335,6 +348,10 @@ def _trace_paths(K, rng):
         _vicinity(K, x, d, tau, beta, l, active & do_vic & front)
         if dr.hint(K.tally, mode='scalar'):
             dr.scatter_reduce(dr.ReduceOp.Add, K.flux, beta, dr.minimum(k, c.bmax + 1), active)
+            # Diagnostic: hits on the inside of a closed opaque shape (a leak).
+            opaque = (kind != KIND_DIELECTRIC) & (kind != KIND_ROUGH_DIELECTRIC)
+            back = active & (dr.gather(UInt32, g.seg_closed, seg) > 0) & opaque & (cos_d > 0)
+            dr.scatter_reduce(dr.ReduceOp.Add, K.back, UInt32(1), UInt32(0), back)
         non_delta = kind == KIND_DIFFUSE
         if dr.hint(f["has_rough_mirror"], mode='scalar'):
             non_delta |= kind == KIND_ROUGH_MIRROR
@@ -414,7 +431,7 @@ def _trace_paths(K, rng):
         ty = dr.select(wo[1] > 0, c.box_max[1] - spawn[1], c.box_min[1] - spawn[1]) / wo[1]
         tx = dr.select(wo[0] == 0, dr.inf, tx)
         ty = dr.select(wo[1] == 0, dr.inf, ty)
-        t_box = dr.maximum(dr.minimum(tx, ty), 0.0)
+        t_box = dr.maximum(dr.minimum(tx, ty), 0.0) + 1e-5  # geometry on the box edge counts
         t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
         found = active & (hit != NO_HIT)
         x = dr.select(found, spawn + t * wo, x)

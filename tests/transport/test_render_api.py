@@ -1,0 +1,68 @@
+"""Determinism, batch-size independence, progressive rendering and Ctrl-C."""
+import numpy as np
+import pytest
+
+from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
+from refnlos.transport import render, render_progressive
+from refnlos.transport.scene_data import TransportError
+
+SC = Scene(name="line", objects=(Segment((0.0, 0.2), (0.0, -0.2)),), spads=SpadArray(count=8),
+           capture=CaptureSettings(bounce_min=3, bounce_max=5, n_bins=3333))
+
+
+def test_same_seed_same_H():
+    a = render(SC, samples=100_000, seed=9, batch_size=25_000)
+    b = render(SC, samples=100_000, seed=9, batch_size=25_000)
+    # Identical up to the order of float32 atomic additions inside a batch.
+    np.testing.assert_allclose(a.H, b.H, rtol=1e-5, atol=1e-9)
+    c = render(SC, samples=100_000, seed=10, batch_size=25_000)
+    assert not np.allclose(a.H, c.H, rtol=1e-3)
+    md = a.metadata
+    for key in ("estimator", "seed", "samples", "bounce_min", "bounce_max", "backend",
+                "batch_size", "elapsed_s", "scene_name", "paths_per_second", "vertices",
+                "version"):
+        assert key in md
+    assert md["samples"] == a.samples == 100_000 and md["vertices"] > 100_000
+
+
+def test_batch_size_independence():
+    a = render(SC, samples=400_000, seed=1, batch_size=400_000).steady_state()
+    b = render(SC, samples=400_000, seed=2, batch_size=50_000).steady_state()
+    # Connect estimator, 4e5 paths: per-SPAD std error ~0.3% (measured); allow 5 sigma.
+    np.testing.assert_allclose(a, b, rtol=0.02)
+
+
+def test_progressive_normalisation():
+    caps = list(render_progressive(SC, samples=60_000, batch_size=20_000, seed=3))
+    assert [c.samples for c in caps] == [20_000, 40_000, 60_000]
+    full = render(SC, samples=60_000, batch_size=20_000, seed=3)
+    np.testing.assert_allclose(caps[-1].H, full.H, rtol=1e-5, atol=1e-9)
+    # The running estimate after one batch already has the right scale.
+    np.testing.assert_allclose(caps[0].steady_state(), full.steady_state(), rtol=0.1)
+
+
+def test_ctrl_c_returns_partial_normalised_capture():
+    calls = []
+
+    def cb(info):
+        calls.append(info.samples)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    part = render(SC, samples=100_000, batch_size=10_000, seed=4, callback=cb)
+    assert part.metadata["interrupted"] is True
+    assert part.samples == 20_000 == part.metadata["samples"]
+    full = render(SC, samples=20_000, batch_size=10_000, seed=4)
+    np.testing.assert_allclose(part.H, full.H, rtol=1e-5, atol=1e-9)
+
+
+def test_bad_input_is_named():
+    with pytest.raises(TransportError, match="samples"):
+        render(SC, samples=0)
+    with pytest.raises(TransportError, match="estimator"):
+        render(SC, estimator="magic")
+    with pytest.raises(TransportError, match="wall.material"):
+        from refnlos.scene.model import Mirror, RelayWall
+        render(SC.replace(wall=RelayWall(material=Mirror())), samples=10)
+    with pytest.raises(TransportError, match="scene.wall"):
+        render(SC.replace(wall=None), samples=10)

@@ -1,0 +1,94 @@
+"""Third bounce of one Lambertian segment vs. the analytic quadrature (validation.analytic),
+for both estimators, single and confocal; vicinity bias vs. r; exhaustive vs. singles."""
+import numpy as np
+import pytest
+
+from refnlos.scene.model import Scene, Segment, SpadArray, CaptureSettings
+from refnlos.transport import render
+from validation.analytic import (third_bounce, third_bounce_confocal, third_bounce_exhaustive,
+                                 third_bounce_steady)
+
+from _helpers import batch_estimates, mean_and_stderr
+
+PARALLEL = Segment((0.0, 0.2), (0.0, -0.2))
+TILTED = Segment((0.5355, 0.2349), (0.3645, -0.2349))
+
+
+def _scene(seg, n_spads=16, radius=0.0035, **cap):
+    kw = dict(bounce_min=3, bounce_max=3, n_bins=3333, capture_radius_m=radius)
+    kw.update(cap)
+    return Scene(name="one-segment", objects=(seg,), spads=SpadArray(count=n_spads),
+                 capture=CaptureSettings(**kw))
+
+
+def _check(est, cap_, ref_ss, ref_H, k_sigma=4.0, rel_l2=0.15):
+    mean, err = mean_and_stderr(est.sum(-1))
+    # Per-SPAD time-integrated values within k standard errors (plus float32 rounding).
+    z = np.abs(mean - ref_ss) / (err + 1e-6 * ref_ss)
+    assert np.all(z < k_sigma), (z.max(), mean / ref_ss)
+    # Binned shape: relative L2 of the full histogram.
+    H = cap_.H.astype(np.float64)
+    l2 = np.linalg.norm(H - ref_H) / np.linalg.norm(ref_H)
+    assert l2 < rel_l2, l2
+    return z.max(), l2
+
+
+@pytest.mark.parametrize("seg", [PARALLEL, TILTED], ids=["parallel", "tilted"])
+def test_connect_single_matches_analytic(seg):
+    sc = _scene(seg)
+    est, cap = batch_estimates(sc, 400_000, 8, estimator="connect", seed=11)
+    _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.05)
+
+
+@pytest.mark.parametrize("seg", [PARALLEL, TILTED], ids=["parallel", "tilted"])
+def test_vicinity_single_matches_analytic(seg):
+    # r = 3.5 mm: bias O(r^2) of the smooth profile is far below the MC error here.
+    sc = _scene(seg, n_spads=8, radius=0.01)
+    est, cap = batch_estimates(sc, 2_000_000, 8, estimator="vicinity", seed=12)
+    _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.5)
+
+
+@pytest.mark.parametrize("estimator", ["connect", "vicinity"])
+def test_confocal_matches_analytic(estimator):
+    sc = _scene(PARALLEL, n_spads=4, radius=0.01)
+    n = 200_000 if estimator == "connect" else 1_000_000
+    est, cap = batch_estimates(sc, n, 8, estimator=estimator, mode="confocal", seed=13)
+    ref = third_bounce_confocal(sc)
+    _check(est, cap, ref.sum(-1), ref, rel_l2=0.5 if estimator == "vicinity" else 0.1)
+    assert cap.mode == "confocal" and np.allclose(cap.laser_points, cap.spad_points)
+
+
+def test_vicinity_bias_shrinks_with_radius():
+    """A large capture disc averages E over the disc (bias ~ r^2 curvature); the error vs. the
+    exact value must drop when r shrinks, and the connect estimate is unbiased."""
+    spad = SpadArray(points=((1.2, -0.3),))
+    base = Scene(name="bias", objects=(PARALLEL,), spads=spad,
+                 capture=CaptureSettings(bounce_min=3, bounce_max=3, n_bins=3333))
+    ref = third_bounce_steady(base)[0]
+    errs = []
+    for r in (0.25, 0.05):
+        sc = base.with_capture(capture_radius_m=r)
+        est, _ = batch_estimates(sc, 2_000_000, 8, estimator="vicinity", seed=14)
+        m, e = mean_and_stderr(est.sum(-1))
+        errs.append((abs(m[0] - ref) / ref, e[0] / ref))
+    (b_big, s_big), (b_small, s_small) = errs
+    assert b_big > 4 * s_big            # the big disc is measurably biased
+    assert b_small < b_big / 4          # ... and the bias shrinks with r
+    assert b_small < 4 * s_small + 0.01
+
+
+def test_exhaustive_equals_stack_of_singles():
+    lp = ((1.2, -0.2), (1.2, 0.25))
+    sc = _scene(PARALLEL, n_spads=8).with_capture(laser_points=lp)
+    ex = render(sc, mode="exhaustive", estimator="connect", samples=200_000, seed=3)
+    assert ex.H.shape == (2, 8, 3333)
+    ref = third_bounce_exhaustive(sc)
+    for i, x in enumerate(lp):
+        single = sc.replace(laser=sc.laser.__class__(origin=sc.laser.origin, target=x))
+        one = render(single, estimator="connect", samples=200_000, seed=4)
+        assert np.allclose(one.laser_points[0], x, atol=1e-9)
+        a, b_ = ex.H[i].sum(-1), one.H.sum(-1)
+        r = ref[i].sum(-1)
+        # Both within a few % (MC, 2e5 paths) of the analytic value and of each other.
+        assert np.allclose(a, r, rtol=0.03), (a / r)
+        assert np.allclose(b_, r, rtol=0.03), (b_ / r)
