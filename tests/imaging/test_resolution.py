@@ -1,0 +1,87 @@
+"""Measured PSF widths vs the resolution limits of REFERENCE §9.
+
+- Axial (jitter γ, confocal, unfiltered): FWHM_z = γ/2 (c·γ/2 with γ as OPL).
+- Axial (phasor envelope): the envelope FWHM 2.3548σ plays the role of γ: FWHM_z = 2.3548σ/2.
+- Lateral (phasor wavelength λ, one-way aperture A of a single capture): the focused field is the
+  amplitude sinc of the aperture, FWHM = 1.207·λz/A paraxially (|sinc(x)| = ½ at x = 1.8955;
+  1.207 = 2·1.8955/π): the §9 λz/A law with its FWHM constant.
+- Lateral (jitter γ): O'Toole's Δx = √(w² + z²)·γ/(2w) is a *separation* criterion (the edge
+  SPAD's delay changes by γ); the FWHM of the unfiltered backprojection PSF follows the same
+  law with a constant ≈ 2 (averaging over all SPADs of the aperture): tested as a scaling law.
+"""
+import numpy as np
+import pytest
+
+from _imaging_synth import WALL_X, point_capture
+from refnlos.imaging import reconstruct
+
+W = 0.5  # half aperture: SPADs over y ∈ [−0.5, 0.5]
+
+
+def fwhm(profile, step):
+    p = np.asarray(profile, float)
+    p = p / p.max()
+    i = int(np.argmax(p))
+    lo = i
+    while lo > 0 and p[lo] > 0.5:
+        lo -= 1
+    hi = i
+    while hi < len(p) - 1 and p[hi] > 0.5:
+        hi += 1
+    assert p[lo] <= 0.5 and p[hi] <= 0.5, "profile does not fall to half maximum in the window"
+    xl = lo + (0.5 - p[lo]) / (p[lo + 1] - p[lo])
+    xr = hi - 1 + (p[hi - 1] - 0.5) / (p[hi - 1] - p[hi])
+    return (xr - xl) * step
+
+
+def _profiles(cap, half, n=121, **kw):
+    p0 = cap.metadata["p"]
+    rec = reconstruct(cap, resolution=(n, n),
+                      extent=(p0[0] - half, p0[0] + half, p0[1] - half, p0[1] + half), **kw)
+    iy, ix = np.unravel_index(np.argmax(rec.image), rec.image.shape)
+    step = 2 * half / n
+    return fwhm(rec.image[iy, :], step), fwhm(rec.image[:, ix], step)
+
+
+def _cap(z, mode="confocal", **kw):
+    p = (WALL_X - z, 0.0)
+    cap = point_capture([p], mode=mode, n_bins=3000, **kw)
+    cap.metadata["p"] = p
+    return cap
+
+
+@pytest.mark.parametrize("gamma_m", [0.03, 0.05, 0.08])
+def test_axial_resolution_jitter(gamma_m):
+    cap = _cap(1.0, sigma_m=gamma_m / 2.3548)
+    axial, _ = _profiles(cap, 0.15, filter="none")
+    assert axial == pytest.approx(gamma_m / 2, rel=0.25)
+    assert axial == pytest.approx(gamma_m / 2, rel=0.10)   # measured: within ~5%
+
+
+@pytest.mark.parametrize("sigma_m", [0.02, 0.03, 0.05])
+def test_axial_resolution_phasor_envelope(sigma_m):
+    cap = _cap(1.0)
+    axial, _ = _profiles(cap, 0.15, filter="phasor", wavelength_m=0.03, sigma_m=sigma_m)
+    assert axial == pytest.approx(2.3548 * sigma_m / 2, rel=0.25)
+
+
+@pytest.mark.parametrize("lam", [0.03, 0.05, 0.08])
+def test_lateral_resolution_phasor_wavelength(lam):
+    z = 1.5
+    cap = _cap(z, mode="single")
+    _, lateral = _profiles(cap, 0.25, n=161, filter="phasor", wavelength_m=lam, sigma_m=lam)
+    A = 2 * W
+    assert lateral == pytest.approx(1.207 * lam * z / A, rel=0.10)    # measured ≈ +3%
+    assert lateral == pytest.approx(lam * z / A, rel=0.30)            # the bare §9 law
+
+
+def test_lateral_resolution_jitter_scaling():
+    ratios = []
+    for z, gamma in [(1.0, 0.03), (1.0, 0.06), (1.5, 0.04), (0.7, 0.05)]:
+        cap = _cap(z, sigma_m=gamma / 2.3548)
+        _, lateral = _profiles(cap, 0.25, n=121, filter="none")
+        ratios.append(lateral / (np.sqrt(W ** 2 + z ** 2) * gamma / (2 * W)))
+    ratios = np.array(ratios)
+    # the §9 law up to one constant: all ratios equal within 10%
+    assert np.ptp(ratios) / ratios.mean() < 0.10, ratios
+    assert 1.6 < ratios.mean() < 2.4, ratios
