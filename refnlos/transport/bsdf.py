@@ -60,7 +60,9 @@ def make_bsdf(T, g):
         v11 = dr.gather(Float, g.mf_vndf, base + _mf.N_U + 1)
         v0 = dr.fma(wu, v01 - v00, v00)
         v1 = dr.fma(wu, v11 - v10, v10)
-        th = dr.fma(wi_, v1 - v0, v0)
+        v = dr.clip(dr.fma(wi_, v1 - v0, v0), -0.999999, 0.999999)
+        sigma = dr.gather(Float, g.mf_sigma, tab)
+        th = 2.0 * sigma * sigma * dr.atanh(v)
         return dr.select(theta_i >= 0, th, -th)
 
     # -- samplers ------------------------------------------------------------------------

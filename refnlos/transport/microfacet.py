@@ -19,8 +19,10 @@ builds a proper 2D microfacet BSDF around it:
   Rough dielectrics choose reflection/refraction about m with the Fresnel factor of i·m and carry
   the same weight G1(o) (flux-conserving particle transport).
 
-Tables (per distinct roughness): G1 on 1025 angles in [0, π/2], and the VNDF inverse CDF θm(θi, u)
-on 65 × 257 nodes (θi ≥ 0; negative θi by symmetry), interpolated linearly. The sampled density
+Tables (per distinct roughness): G1 on 1025 angles in [0, π/2], and the VNDF inverse CDF on
+65 × 257 nodes (θi ≥ 0; negative θi by symmetry) stored as v = tanh(θm / 2σ²) (Tantalum's
+sampling variable, in which the inverse CDF is nearly linear), interpolated bilinearly and mapped
+back with θm = 2σ² atanh(v). The sampled density
 therefore matches the analytic VNDF only up to the interpolation error (≈1e-4 relative on
 E[weight]); everything else is analytic.
 """
@@ -43,7 +45,7 @@ class MicrofacetTables:
     roughness: np.ndarray   # (K,)
     norm: np.ndarray        # (K,) c of D = c sech²(θ/2σ²)
     g1: np.ndarray          # (K, N_G1) G1 at θ = linspace(0, π/2, N_G1)
-    vndf: np.ndarray        # (K, N_THETA_I, N_U) θm at θi = linspace(0, π/2, N_THETA_I), u = linspace(0, 1, N_U)
+    vndf: np.ndarray        # (K, N_THETA_I, N_U) tanh(θm/2σ²) at θi = linspace(0, π/2, N_THETA_I), u = linspace(0, 1, N_U)
 
 
 def d_unnormalised(theta_m, roughness):
@@ -63,21 +65,20 @@ def ndf(theta_m, roughness: float):
 
 
 def smith_lambda(theta, roughness: float) -> np.ndarray:
-    """Λ(θ) of the 2D sech² distribution (by quadrature)."""
+    """Λ(θ) of the 2D sech² distribution (by quadrature, vectorised in chunks)."""
     c = norm_constant(roughness)
-    theta = np.abs(np.atleast_1d(np.asarray(theta, float)))
+    theta = np.abs(np.atleast_1d(np.asarray(theta, float))).ravel()
     out = np.zeros_like(theta)
-    for k, t in enumerate(theta):
-        if t <= 0:
-            continue
-        if t >= np.pi / 2:
-            out[k] = np.inf
-            continue
-        a = 1.0 / np.tan(t)
+    out[theta >= np.pi / 2] = np.inf
+    idx = np.nonzero((theta > 0) & (theta < np.pi / 2))[0]
+    s = np.linspace(0.0, 1.0, 2049)
+    for k in range(0, len(idx), 512):
+        ii = idx[k:k + 512]
+        a = 1.0 / np.tan(theta[ii])
         lo = np.arctan(a)
-        th = np.linspace(lo, np.pi / 2, 2049)
-        integ = (np.sin(th) - a * np.cos(th)) * c * d_unnormalised(th, roughness)
-        out[k] = _trapz(integ, th) / a
+        th = lo[:, None] + (np.pi / 2 - lo)[:, None] * s[None, :]
+        integ = (np.sin(th) - a[:, None] * np.cos(th)) * c * d_unnormalised(th, roughness)
+        out[ii] = _trapz(integ, th, axis=1) / a
     return out
 
 
@@ -107,12 +108,12 @@ def _vndf_rows(roughness: float) -> np.ndarray:
         pdf = np.maximum(np.cos(th - ti), 0.0) * c * d_unnormalised(th, roughness)
         cdf = np.concatenate([[0.0], np.cumsum(0.5 * (pdf[1:] + pdf[:-1]) * np.diff(th))])
         if cdf[-1] <= 0:
-            rows[k] = np.linspace(lo, hi, N_U)
+            rows[k] = np.tanh(np.linspace(lo, hi, N_U) / (2 * roughness ** 2))
             continue
         cdf /= cdf[-1]
         # Strictly increasing for interpolation.
         keep = np.concatenate([[True], np.diff(cdf) > 0])
-        rows[k] = np.interp(u, cdf[keep], th[keep])
+        rows[k] = np.interp(u, cdf[keep], np.tanh(th[keep] / (2 * roughness ** 2)))
     return rows
 
 
