@@ -50,8 +50,13 @@ def intersect_brute_force(g, o, d, t_max, exclude, active):
 
 
 @dr.syntax
-def intersect_bvh(g, o, d, t_max, exclude, active):
-    """Closest hit by stackless traversal of the threaded BVH."""
+def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
+    """Closest hit (or any hit) by stackless traversal of the threaded BVH.
+
+    One flat loop (a small state machine, no nested loop): an iteration tests one segment of
+    the current leaf while ``j < j_end``, else visits the node ``node``. SIMD lanes then stay in
+    step whatever mix of node visits and segment tests they need.
+    """
     t_best = g.Float(t_max)
     idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
     u_best = dr.zeros(g.Float, dr.width(t_best))
@@ -59,28 +64,47 @@ def intersect_bvh(g, o, d, t_max, exclude, active):
     dx = dr.select(dr.abs(d[0]) < tiny, dr.select(d[0] < 0, -tiny, tiny), d[0])
     dy = dr.select(dr.abs(d[1]) < tiny, dr.select(d[1] < 0, -tiny, tiny), d[1])
     ix, iy = dr.rcp(dx), dr.rcp(dy)
-    node = g.UInt32(0)
-    while active & (node < g.n_nodes):
-        b = dr.gather(g.Array4f, g.node_box, node)
+    # Direction quadrant -> near-first layout [base, end).
+    quad = dr.select(d[0] < 0, g.UInt32(1), g.UInt32(0)) + dr.select(d[1] < 0, g.UInt32(2),
+                                                                      g.UInt32(0))
+    base = quad * g.n_nodes
+    end = base + g.n_nodes
+    node = dr.select(active, base, end)
+    j = g.UInt32(0) + 0 * node
+    j_end = g.UInt32(0) + 0 * node
+    go = active & (node < end)
+    while go:
+        in_leaf = j < j_end
+        # -- a segment of the current leaf
+        t_seg, idx_seg, u_seg = _seg_test(g, o, d, j, t_best, idx, u_best, exclude, in_leaf)
+        t_best = dr.select(in_leaf, t_seg, t_best)
+        idx = dr.select(in_leaf, idx_seg, idx)
+        u_best = dr.select(in_leaf, u_seg, u_best)
+        # -- or a node
+        visit = ~in_leaf
+        b = dr.gather(g.Array4f, g.node_box, node, visit)
         tx0, tx1 = (b[0] - o[0]) * ix, (b[2] - o[0]) * ix
         ty0, ty1 = (b[1] - o[1]) * iy, (b[3] - o[1]) * iy
         tnear = dr.maximum(dr.maximum(dr.minimum(tx0, tx1), dr.minimum(ty0, ty1)), 0.0)
         tfar = dr.minimum(dr.minimum(dr.maximum(tx0, tx1), dr.maximum(ty0, ty1)), t_best)
-        hitbox = tnear <= tfar
-        cnt = dr.gather(g.UInt32, g.node_count, node)
-        leaf = cnt > 0
-        j = dr.select(hitbox & leaf, dr.gather(g.UInt32, g.node_start, node), 0)
-        jend = dr.select(hitbox & leaf, j + cnt, 0)
-        while j < jend:
-            t_best, idx, u_best = _seg_test(g, o, d, j, t_best, idx, u_best, exclude, g.Bool(True))
-            j += 1
-        node = dr.select(hitbox & ~leaf, node + 1, dr.gather(g.UInt32, g.node_escape, node))
+        hitbox = visit & (tnear <= tfar)
+        cnt = dr.gather(g.UInt32, g.node_count, node, visit)
+        leaf = hitbox & (cnt > 0)
+        start = dr.gather(g.UInt32, g.node_start, node, leaf)
+        esc = dr.gather(g.UInt32, g.node_escape, node, visit)
+        j = dr.select(in_leaf, j + 1, dr.select(leaf, start, j))
+        j_end = dr.select(leaf, start + cnt, j_end)
+        node = dr.select(visit, dr.select(hitbox & ~leaf, node + 1, esc), node)
+        go = (j < j_end) | (node < end)
+        if dr.hint(any_hit, mode='scalar'):
+            go &= idx == NO_HIT
     return t_best, idx, u_best
 
 
-def intersect(g, o, d, t_max, exclude, active):
+def intersect(g, o, d, t_max, exclude, active, any_hit=False):
     """``(t, index, u)`` of the closest segment hit closer than ``t_max`` (index ``NO_HIT`` if
-    none), skipping segment ``exclude``. ``g`` is the uploaded geometry."""
+    none), skipping segment ``exclude``. ``g`` is the uploaded geometry. ``any_hit``: stop at
+    the first hit found (shadow rays; t and u are then not the closest)."""
     if g.bvh is None:
         return intersect_brute_force(g, o, d, t_max, exclude, active)
-    return intersect_bvh(g, o, d, t_max, exclude, active)
+    return intersect_bvh(g, o, d, t_max, exclude, active, any_hit)

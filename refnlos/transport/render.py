@@ -54,7 +54,8 @@ class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
     def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
-                 threads, specialise=True, bvh=None, max_bytes=4 << 30, tally=False):
+                 threads, specialise=True, bvh=None, max_bytes=4 << 30, tally=False,
+                 lanes=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -109,7 +110,8 @@ class _Run:
             self.T, self.sd, mode=self.mode, estimator=self.estimator,
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
-            capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally)
+            capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
+            lanes=lanes)
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)

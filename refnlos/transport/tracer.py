@@ -137,9 +137,10 @@ class Kernel:
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
-                 tally=False):
+                 tally=False, lanes=None):
         self.T, self.sd = T, sd
         self.tally = bool(tally)
+        self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
         self.bounce_max = int(bounce_max)
         self.mode, self.estimator = mode, estimator
         self.g = upload(T, sd)
@@ -193,7 +194,8 @@ class Kernel:
     def _trace(self, per_spot, initstate, initseq):
         T, g, c, b = self.T, self.g, self.c, self.b
         Float, UInt32 = T.Float, T.UInt32
-        n_lanes = per_spot * self.n_spots
+        n_paths = per_spot * self.n_spots
+        n_lanes = min(n_paths, self.lanes)
         K = SimpleNamespace(
             T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
@@ -202,8 +204,14 @@ class Kernel:
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
+        # Path regeneration: lane i traces paths [first_i, first_i + count_i) one after the
+        # other, so SIMD lanes stay busy whatever the path lengths.
         lane = dr.arange(UInt32, n_lanes)
-        K.l = lane // dr.opaque(UInt32, per_spot)
+        q, r = divmod(n_paths, n_lanes)
+        q_o, r_o = dr.opaque(UInt32, q), dr.opaque(UInt32, r)
+        K.first = lane * q_o + dr.minimum(lane, r_o)
+        K.count = q_o + dr.select(lane < r_o, 1, 0)
+        K.per_spot = dr.opaque(UInt32, per_spot)
         rng = T.PCG32(n_lanes, dr.opaque(T.UInt64, initstate), dr.opaque(T.UInt64, initseq))
         nverts = _trace_paths(K, rng)
         return K.H, dr.sum(nverts), (K.flux, K.back)
@@ -297,7 +305,8 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
         fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
         val = beta * fy * cos_y * cos_s / r * fw
         ok &= val > 0
-        t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok)
+        t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok,
+                                     True)
         ok &= hit == NO_HIT
         _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
         s += 1
@@ -309,22 +318,14 @@ def _trace_paths(K, rng):
     g, c, f, b = K.g, K.c, K.f, K.b
     Float, UInt32, Bool, Array2f = K.Float, K.UInt32, K.Bool, K.Array2f
     perp = b["perp"]
-    l = K.l
-    x = dr.gather(Array2f, g.spots, l)
-    to_x = x - c.laser_origin
-    dist0 = dr.norm(to_x)
-    d = to_x / dist0
-    tau = c.fal * dist0
+    path = UInt32(0) + 0 * K.first       # index of the lane's current path (0 .. count-1)
+    l, x, d, tau, seg, hit_u = _start_path(K, K.first)
     beta = dr.full(Float, 1.0, dr.width(l))
     k = UInt32(1) + 0 * l
-    seg = UInt32(g.wall_id) + 0 * l
-    q0 = dr.gather(g.Array4f, g.seg_pe, seg)
-    il0 = dr.gather(Float, g.seg_inv_len, seg)
-    hit_u = ((x[0] - q0[0]) * q0[2] + (x[1] - q0[1]) * q0[3]) * il0 * il0  # x1 on the wall
     n_cur = dr.full(Float, 1.0, dr.width(l))
     prev_delta = dr.full(Bool, True, dr.width(l))
-    active = dr.full(Bool, True, dr.width(l))
-    nverts = UInt32(1) + 0 * l
+    active = K.count > 0
+    nverts = dr.select(active, UInt32(1), UInt32(0))
     while active:
         # ---------------- process vertex x_k (segment `seg`, incoming direction d)
         is_wall = seg == g.wall_id
@@ -443,5 +444,37 @@ def _trace_paths(K, rng):
         prev_delta = delta
         k += 1
         nverts += dr.select(found, 1, 0)
-        active &= found
+        # ---------------- regenerate: the lane starts its next path
+        regen = ~found & (path + 1 < K.count)
+        path = dr.select(regen, path + 1, path)
+        l2, x2, d2, tau2, seg2, u2_ = _start_path(K, K.first + path)
+        l = dr.select(regen, l2, l)
+        x = dr.select(regen, x2, x)
+        d = dr.select(regen, d2, d)
+        tau = dr.select(regen, tau2, tau)
+        seg = dr.select(regen, seg2, seg)
+        hit_u = dr.select(regen, u2_, hit_u)
+        beta = dr.select(regen, 1.0, beta)
+        k = dr.select(regen, 1, k)
+        n_cur = dr.select(regen, 1.0, n_cur)
+        prev_delta |= regen
+        nverts += dr.select(regen, 1, 0)
+        active = found | regen
     return nverts
+
+
+def _start_path(K, P):
+    """Initial state of path number P: laser spot l = P // paths_per_spot, x = x_l (vertex 1 on
+    the wall), d = the laser direction, τ = |x0 − x_l| (if first_and_last)."""
+    g, c = K.g, K.c
+    l = P // K.per_spot
+    x = dr.gather(K.Array2f, g.spots, l)
+    to_x = x - c.laser_origin
+    dist0 = dr.norm(to_x)
+    d = to_x / dist0
+    tau = c.fal * dist0
+    seg = K.UInt32(g.wall_id) + 0 * l
+    q0 = dr.gather(g.Array4f, g.seg_pe, seg)
+    il = dr.gather(K.Float, g.seg_aux, 2 * seg)
+    hit_u = ((x[0] - q0[0]) * q0[2] + (x[1] - q0[1]) * q0[3]) * il * il  # x1 on the wall
+    return l, x, d, tau, seg, hit_u

@@ -36,7 +36,7 @@ def _check(est, cap_, ref_ss, ref_H, k_sigma=4.0, rel_l2=0.15):
 @pytest.mark.parametrize("seg", [PARALLEL, TILTED], ids=["parallel", "tilted"])
 def test_connect_single_matches_analytic(seg):
     sc = _scene(seg)
-    est, cap = batch_estimates(sc, 400_000, 8, estimator="connect", seed=11)
+    est, cap = batch_estimates(sc, 400_000, 16, estimator="connect", seed=11)
     _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.05)
 
 
@@ -44,7 +44,7 @@ def test_connect_single_matches_analytic(seg):
 def test_vicinity_single_matches_analytic(seg):
     # r = 3.5 mm: bias O(r^2) of the smooth profile is far below the MC error here.
     sc = _scene(seg, n_spads=8, radius=0.01)
-    est, cap = batch_estimates(sc, 2_000_000, 8, estimator="vicinity", seed=12)
+    est, cap = batch_estimates(sc, 2_000_000, 16, estimator="vicinity", seed=12)
     _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.5)
 
 
@@ -52,29 +52,35 @@ def test_vicinity_single_matches_analytic(seg):
 def test_confocal_matches_analytic(estimator):
     sc = _scene(PARALLEL, n_spads=4, radius=0.01)
     n = 200_000 if estimator == "connect" else 1_000_000
-    est, cap = batch_estimates(sc, n, 8, estimator=estimator, mode="confocal", seed=13)
+    est, cap = batch_estimates(sc, n, 16, estimator=estimator, mode="confocal", seed=13)
     ref = third_bounce_confocal(sc)
     _check(est, cap, ref.sum(-1), ref, rel_l2=0.5 if estimator == "vicinity" else 0.1)
     assert cap.mode == "confocal" and np.allclose(cap.laser_points, cap.spad_points)
 
 
 def test_vicinity_bias_shrinks_with_radius():
-    """A large capture disc averages E over the disc (bias ~ r^2 curvature); the error vs. the
-    exact value must drop when r shrinks, and the connect estimate is unbiased."""
-    spad = SpadArray(points=((1.2, -0.3),))
-    base = Scene(name="bias", objects=(PARALLEL,), spads=spad,
+    """The vicinity estimator with radius r estimates the disc average (1/2r) ∫ H(x_s + u) du:
+    check that (independent quadrature of the analytic H over the disc), that this bias is
+    measurable at r = 0.4 m, and that at r = 0.05 m the estimate matches the point value."""
+    ys = -0.3
+    base = Scene(name="bias", objects=(PARALLEL,), spads=SpadArray(points=((1.2, ys),)),
                  capture=CaptureSettings(bounce_min=3, bounce_max=3, n_bins=3333))
-    ref = third_bounce_steady(base)[0]
-    errs = []
-    for r in (0.25, 0.05):
+    ref_point = third_bounce_steady(base)[0]
+    out = {}
+    for r in (0.4, 0.05):
         sc = base.with_capture(capture_radius_m=r)
-        est, _ = batch_estimates(sc, 2_000_000, 8, estimator="vicinity", seed=14)
+        est, _ = batch_estimates(sc, 2_000_000, 16, estimator="vicinity", seed=14)
         m, e = mean_and_stderr(est.sum(-1))
-        errs.append((abs(m[0] - ref) / ref, e[0] / ref))
-    (b_big, s_big), (b_small, s_small) = errs
-    assert b_big > 4 * s_big            # the big disc is measurably biased
-    assert b_small < b_big / 4          # ... and the bias shrinks with r
-    assert b_small < 4 * s_small + 0.01
+        u, w = np.polynomial.legendre.leggauss(24)
+        pts = np.stack([np.full(24, 1.2), ys + r * u], 1)
+        disc = 0.5 * np.sum(w * third_bounce_steady(base, spads=pts))
+        out[r] = (m[0], e[0], disc)
+    m, e, disc = out[0.4]
+    assert abs(m - disc) < 4 * e                         # estimates the disc average
+    assert abs(disc - ref_point) > 4 * e                 # ... which is measurably biased
+    m, e, disc = out[0.05]
+    assert abs(m - ref_point) < 4 * e                    # small r: bias below the MC error
+    assert abs(disc - ref_point) < 0.05 * abs(out[0.4][2] - ref_point)   # bias ~ r^2
 
 
 def test_exhaustive_equals_stack_of_singles():
