@@ -30,6 +30,8 @@ def format_value(value: Any, limit: int = 60) -> str:
     """A short, TOML-like rendering of ``value`` for error messages."""
     if isinstance(value, bool):
         text = "true" if value else "false"
+    elif isinstance(value, int) and value.bit_length() > 200:
+        text = f"<an integer of {value.bit_length()} bits>"
     elif isinstance(value, str):
         text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     elif isinstance(value, float):

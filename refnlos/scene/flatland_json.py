@@ -53,7 +53,7 @@ from .facets import (FLATLAND_GEOMETRY_LENGTH_M, FLATLAND_MODIFIABLE_SEGMENTS, f
 from .model import (CaptureSettings, Dielectric, Diffuse, LaserDevice, Material, Mirror,
                     ReconstructionSettings, RelayWall, RoughDielectric, RoughMirror, Scene,
                     SensorDevice, SpadArray)
-from .toml_io import _Table, _point, _type_name
+from .toml_io import _float, _Table, _type_name
 from .units import parse_length, parse_light_paths, parse_resolution
 from .validate import MAX_BINS, MAX_SPADS, validate_scene
 
@@ -134,10 +134,10 @@ def _pair(t: _Table, key: str, ints: bool, what: str) -> Tuple[Any, Any]:
         not isinstance(x, bool) and (isinstance(x, int) if ints else isinstance(x, (int, float)))
         for x in v)
     if ok and not ints:
-        ok = all(math.isfinite(float(x)) for x in v)
+        ok = all(math.isfinite(_float(x)) for x in v)
     if not ok:
         raise SceneError(f"must be {what}", field=t.p(key), value=v)
-    return (v[0], v[1]) if ints else (float(v[0]), float(v[1]))
+    return (v[0], v[1]) if ints else (_float(v[0]), _float(v[1]))
 
 
 def _hidden_material(st: _Table) -> Material:
@@ -336,9 +336,9 @@ def _scene(data: Any, source: str) -> Scene:
     gate = 0.0
     if rt.has("instant"):
         instant = rt.integer("instant", what="a time-bin index")
-        if instant < 0:
-            raise SceneError("must be a non-negative time-bin index", field="reconstruction.instant",
-                             value=instant)
+        if not 0 <= instant < n_bins:
+            raise SceneError(f"must be a time-bin index in [0, {n_bins - 1}]",
+                             field="reconstruction.instant", value=instant)
         gate = instant * dt
         if rt.has("time"):
             t_lbl = _length(rt, "time", False, '"0 m"')

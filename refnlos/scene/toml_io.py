@@ -53,6 +53,14 @@ _TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a 
                list: "an array", dict: "a table"}
 
 
+def _float(v) -> float:
+    """float(v), with ints too large for a float mapped to inf (rejected as non-finite)."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
+
+
 def _type_name(v: Any) -> str:
     for t, name in _TYPE_NAMES.items():
         if type(v) is t:
@@ -130,10 +138,10 @@ class _Table:
             extra = ' or a string with a unit like "3 mm"' if unit else ""
             raise SceneError(f"must be {what}{extra} (got {_type_name(v)})", field=self.p(key),
                              value=v)
-        v = float(v)
-        if not math.isfinite(v):
-            raise SceneError(f"must be a finite number", field=self.p(key), value=v)
-        return v
+        f = _float(v)
+        if not math.isfinite(f):
+            raise SceneError("must be a finite number", field=self.p(key), value=v)
+        return f
 
     def integer(self, key: str, default=MISSING, what: str = "an integer") -> int:
         v = self.data.get(key, MISSING)
@@ -143,6 +151,9 @@ class _Table:
             return default
         if isinstance(v, bool) or not isinstance(v, int):
             raise SceneError(f"must be {what} (got {_type_name(v)})", field=self.p(key), value=v)
+        if not -(1 << 63) <= v < (1 << 63):
+            raise SceneError(f"must be {what} within the 64-bit range", field=self.p(key),
+                             value=v)
         return v
 
     def boolean(self, key: str, default=MISSING) -> bool:
@@ -215,7 +226,7 @@ def _point(v, path: str) -> Tuple[float, float]:
     if (not isinstance(v, list) or len(v) != 2
             or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
         raise SceneError("must be a point [x, y] of 2 numbers (metres)", field=path, value=v)
-    x, y = float(v[0]), float(v[1])
+    x, y = _float(v[0]), _float(v[1])
     if not (math.isfinite(x) and math.isfinite(y)):
         raise SceneError("must be a point of 2 finite numbers (metres)", field=path, value=v)
     return (x, y)
@@ -236,7 +247,7 @@ def _number_list(v, path: str, n: int, what: str) -> Tuple[float, ...]:
     if (not isinstance(v, list) or len(v) != n
             or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
         raise SceneError(f"must be {what}", field=path, value=v)
-    out = tuple(float(c) for c in v)
+    out = tuple(_float(c) for c in v)
     if not all(math.isfinite(c) for c in out):
         raise SceneError(f"must be {what} (finite)", field=path, value=v)
     return out
@@ -263,7 +274,7 @@ def _material(v, path: str, named: Dict[str, Material]) -> Material:
         if kind is not None:
             return _MATERIAL_CLASSES[kind]()
         choices = sorted(named) + list(_MATERIAL_CLASSES)
-        guess = did_you_mean(v, choices)
+        guess = did_you_mean(v, choices + sorted(set(_MATERIAL_ALIASES) - set(choices)))
         raise SceneError("is neither a material type nor a name from [materials]", field=path,
                          value=v, allowed=choices,
                          fix=f"did you mean '{guess}'?" if guess else None)

@@ -11,12 +11,14 @@ from numbers import Integral, Real
 from typing import Any, Optional
 
 from .errors import MISSING, SceneError, did_you_mean
+import numpy as np
+
 from .geometry import GeometryError, shape_edges
 from .model import (CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS, FILTERS, LENS_SHAPES, AreaEmitter,
                     BeamEmitter, Box, CaptureSettings, Circle, ConeEmitter, Dielectric, Diffuse,
                     LaserDevice, LaserEmitter, Lens, Mirror, PointEmitter, Polygon, Polyline,
                     Prism, ReconstructionSettings, RelayWall, RoughDielectric, RoughMirror, Scene,
-                    SceneBounds, Segment, SensorDevice, SpadArray)
+                    SceneBounds, Segment, SensorDevice, SpadArray, shape_kind)
 
 __all__ = ["validate_scene", "validate_material", "validate_shape", "validate_emitter",
            "validate_capture", "validate_reconstruction", "MAX_SPADS", "MAX_BINS",
@@ -46,11 +48,19 @@ def _is_int(x) -> bool:
     return isinstance(x, Integral) and not isinstance(x, bool)
 
 
+def _finite(x) -> bool:
+    """A real that converts to a finite float (huge Python ints do not)."""
+    try:
+        return math.isfinite(float(x))
+    except (OverflowError, ValueError, TypeError):
+        return False
+
+
 def check_number(x, path: str, *, lo: Optional[float] = None, hi: Optional[float] = None,
                  lo_open: bool = False, what: str = "a number", example: str = "") -> float:
     """``x`` must be a finite real in [lo, hi] (or (lo, hi] with ``lo_open``)."""
     eg = f" (e.g. {example})" if example else ""
-    if not _is_number(x) or not math.isfinite(float(x)):
+    if not _is_number(x) or not _finite(x):
         raise _err(path, x, f"must be {what}{eg}")
     v = float(x)
     if lo is not None and (v < lo or (lo_open and v == lo)):
@@ -83,6 +93,11 @@ def check_bool(x, path: str) -> bool:
 def check_str(x, path: str) -> str:
     if not isinstance(x, str):
         raise _err(path, x, "must be a string")
+    try:
+        x.encode("utf-8")
+    except UnicodeEncodeError:
+        raise _err(path, x.encode("utf-8", "backslashreplace").decode("ascii", "replace"),
+                   "must be valid Unicode text (it holds a lone surrogate)") from None
     return x
 
 
@@ -94,10 +109,16 @@ def check_enum(x, path: str, allowed) -> str:
     return x
 
 
+#: Coordinates beyond this (metres) are taken for mistakes (and would lose float precision).
+MAX_COORDINATE_M = 1e6
+
+
 def check_point(p, path: str) -> tuple:
     if (not isinstance(p, (tuple, list)) or len(p) != 2
-            or not all(_is_number(c) and math.isfinite(float(c)) for c in p)):
+            or not all(_is_number(c) and _finite(c) for c in p)):
         raise _err(path, p, "must be a point [x, y] of 2 finite numbers (metres)")
+    if not all(abs(float(c)) <= MAX_COORDINATE_M for c in p):
+        raise _err(path, p, f"must have coordinates within ±{MAX_COORDINATE_M:g} m")
     return (float(p[0]), float(p[1]))
 
 
@@ -135,7 +156,7 @@ def validate_material(m, path: str = "material") -> None:
         if b is not None:
             for name, arr in (("sellmeier_b", b), ("sellmeier_c", c)):
                 if (not isinstance(arr, (tuple, list)) or len(arr) != 3
-                        or not all(_is_number(v) and math.isfinite(float(v)) for v in arr)):
+                        or not all(_is_number(v) and _finite(v) for v in arr)):
                     raise _err(f"{path}.{name}", arr, "must be 3 finite numbers")
             for lam in (0.38, 0.55, 0.78):
                 try:
@@ -208,7 +229,14 @@ def validate_shape(s, path: str = "object", check_geometry: bool = True) -> None
     validate_material(s.material, f"{path}.material")
     if check_geometry:
         try:
-            shape_edges(s)
+            with np.errstate(all="ignore"):
+                edges = shape_edges(s)
+            if not all(np.all(np.isfinite(a)) for a in edges[:4]):
+                raise GeometryError(f"{shape_kind(s)}: its outline or normals are not finite "
+                                    "(sizes too large or too small?)")
+            if np.any(np.linalg.norm(edges[1] - edges[0], axis=1) <= 0):
+                raise GeometryError(f"{shape_kind(s)}: its outline has zero-length edges "
+                                    "(sizes too small?)")
         except GeometryError as e:
             raise _err(path, MISSING, str(e)) from None
         except (ValueError, ArithmeticError, TypeError) as e:  # numpy oddities
@@ -352,7 +380,7 @@ def validate_reconstruction(r, path: str = "reconstruction") -> None:
                    "must be [width, height], two positive integers (e.g. [910, 512])")
     ext = r.extent
     if (not isinstance(ext, (tuple, list)) or len(ext) != 4
-            or not all(_is_number(v) and math.isfinite(float(v)) for v in ext)):
+            or not all(_is_number(v) and _finite(v) for v in ext)):
         raise _err(f"{path}.extent", ext,
                    "must be [x0, x1, y0, y1], 4 finite numbers (e.g. [-1.78, 1.78, -1.0, 1.0])")
     if not (ext[1] > ext[0] and ext[3] > ext[2]):
