@@ -122,8 +122,12 @@ def laser_spots(scene: Scene, mode: str) -> np.ndarray:
 
 
 def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
-            bvh: Optional[bool] = None) -> SceneData:
-    """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture."""
+            bvh: Optional[bool] = None, light_points=None) -> SceneData:
+    """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture.
+
+    ``light_points``: where light paths start (default: the laser spots); closed shapes that
+    contain one are not back-face culled.
+    """
     if need_nlos and scene.wall is None:
         raise TransportError("scene.wall: render() needs a relay wall (an NLOS scene); for a "
                              "scene with free emitters use render_fluence()")
@@ -156,7 +160,17 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         closed = np.concatenate([closed, [False]])
         wall_id = len(p0) - 1
     if len(p0) == 0:
-        raise TransportError("scene.objects: the scene has no geometry")
+        if need_nlos:
+            raise TransportError("scene.objects: the scene has no geometry")
+        # A free-space scene: one tiny absorbing dummy segment outside the scene box keeps the
+        # arrays non-empty (rays never reach it).
+        far = np.asarray(scene.bounds.center, float) + 10 * np.asarray(scene.bounds.half_size)
+        p0 = far[None].copy()
+        e = np.array([[1e-3, 0.0]])
+        n0 = n1 = np.array([[0.0, 1.0]])
+        mats = [Diffuse(0.0)]
+        mat = np.zeros(1, np.uint32)
+        closed = np.zeros(1, bool)
 
     kinds = np.array([_KIND[type(m)] for m in mats], np.uint32)
     albedo = np.array([getattr(m, "albedo", getattr(m, "reflectance", 1.0)) for m in mats], float)
@@ -226,7 +240,7 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     if len(soup) and np.any(soup.closed):
         from matplotlib.path import Path
 
-        starts = spots if len(spots) else np.zeros((0, 2))
+        starts = spots if light_points is None else np.asarray(light_points, float).reshape(-1, 2)
         for si in np.unique(soup.shape_index[soup.closed]):
             sel = np.nonzero(soup.shape_index == si)[0]
             if len(starts) and np.any(Path(soup.p0[sel]).contains_points(starts)):

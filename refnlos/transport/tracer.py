@@ -361,53 +361,8 @@ def _trace_paths(K, rng):
             _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con)
 
         # ---------------- sample the continuation
-        u1 = rng.next_float32()
-        u2 = rng.next_float32()
-        wo, w = b["sample_diffuse"](nf, u1, alb)
-        delta = dr.full(Bool, False, dr.width(u1))
-        n_next = Float(n_cur)
-        if dr.hint(f["has_mirror"], mode='scalar'):
-            wm, wmw = b["sample_mirror"](d, ng, alb)
-            sel = kind == KIND_MIRROR
-            wo = dr.select(sel, wm, wo)
-            w = dr.select(sel, wmw, w)
-            delta |= sel
-        if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
-            wr, wrw = b["sample_rough_mirror"](d, nf, u1, alb, tab)
-            sel = kind == KIND_ROUGH_MIRROR
-            wo = dr.select(sel, wr, wo)
-            w = dr.select(sel, wrw, w)
-        if dr.hint(f["has_dielectric"], mode='scalar'):
-            sel_s = kind == KIND_DIELECTRIC
-            sel_r = kind == KIND_ROUGH_DIELECTRIC
-            sel = sel_s | sel_r
-            ior = dr.gather(Float, g.mat_ior, m)
-            entering = cos_d < 0
-            sn0 = dr.gather(Array2f, g.seg_n0, seg)
-            sn1 = dr.gather(Array2f, g.seg_n1, seg)
-            nsh = dr.normalize(dr.lerp(sn0, sn1, dr.clip(hit_u, 0.0, 1.0)))
-            nn = dr.select(entering, nsh, -nsh)
-            nn = dr.select(dr.dot(d, nn) < 0, nn, nf)
-            n_t = dr.select(entering, ior, 1.0)
-            eta = n_cur / n_t
-            mic = Array2f(nn)
-            wdw = Float(1.0) + 0 * eta
-            tn = perp(nn)
-            if dr.hint(f["has_rough_dielectric"], mode='scalar'):
-                ti = b["local_angle"](-d, nn, tn)
-                tm = b["sample_vndf"](ti, u1, tab)
-                sm, cm = dr.sincos(tm)
-                mic = dr.select(sel_r, cm * nn + sm * tn, nn)
-            wd, refr = b["fresnel_scatter"](d, mic, eta, u2)
-            side = dr.dot(wd, nf)
-            okd = dr.select(refr, side < 0, side > 0)
-            if dr.hint(f["has_rough_dielectric"], mode='scalar'):
-                to = b["local_angle"](wd, dr.select(refr, -nn, nn), tn)
-                wdw = dr.select(sel_r, b["g1"](to, tab), 1.0)
-            wo = dr.select(sel, wd, wo)
-            w = dr.select(sel, dr.select(okd, wdw, 0.0), w)
-            n_next = dr.select(sel & refr, n_t, n_next)
-            delta |= sel
+        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab,
+                                           rng)
         beta *= w
 
         # ---------------- termination
@@ -461,6 +416,68 @@ def _trace_paths(K, rng):
         nverts += dr.select(regen, 1, 0)
         active = found | regen
     return nverts
+
+
+def sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab, rng):
+    """Sample the continuation at a vertex: (wo, weight, delta, n_next).
+
+    ``kind``/``m``/``alb``: material kind, index, albedo; ``d``: incoming travel direction;
+    ``ng``/``nf``: geometric normal and its copy facing the incoming side; ``hit_u``: position on
+    the segment (shading-normal interpolation); ``n_cur``: current medium index. Only the
+    material code enabled in ``K.f`` is generated.
+    """
+    g, f, b = K.g, K.f, K.b
+    Float, Bool, Array2f = K.Float, K.Bool, K.Array2f
+    perp = b["perp"]
+    cos_d = dr.dot(d, ng)
+    u1 = rng.next_float32()
+    u2 = rng.next_float32()
+    wo, w = b["sample_diffuse"](nf, u1, alb)
+    delta = dr.full(Bool, False, dr.width(u1))
+    n_next = Float(n_cur)
+    if dr.hint(f["has_mirror"], mode='scalar'):
+        wm, wmw = b["sample_mirror"](d, ng, alb)
+        sel = kind == KIND_MIRROR
+        wo = dr.select(sel, wm, wo)
+        w = dr.select(sel, wmw, w)
+        delta |= sel
+    if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
+        wr, wrw = b["sample_rough_mirror"](d, nf, u1, alb, tab)
+        sel = kind == KIND_ROUGH_MIRROR
+        wo = dr.select(sel, wr, wo)
+        w = dr.select(sel, wrw, w)
+    if dr.hint(f["has_dielectric"], mode='scalar'):
+        sel_s = kind == KIND_DIELECTRIC
+        sel_r = kind == KIND_ROUGH_DIELECTRIC
+        sel = sel_s | sel_r
+        ior = dr.gather(Float, g.mat_ior, m)
+        entering = cos_d < 0
+        sn0 = dr.gather(Array2f, g.seg_n0, seg)
+        sn1 = dr.gather(Array2f, g.seg_n1, seg)
+        nsh = dr.normalize(dr.lerp(sn0, sn1, dr.clip(hit_u, 0.0, 1.0)))
+        nn = dr.select(entering, nsh, -nsh)
+        nn = dr.select(dr.dot(d, nn) < 0, nn, nf)
+        n_t = dr.select(entering, ior, 1.0)
+        eta = n_cur / n_t
+        mic = Array2f(nn)
+        wdw = Float(1.0) + 0 * eta
+        tn = perp(nn)
+        if dr.hint(f["has_rough_dielectric"], mode='scalar'):
+            ti = b["local_angle"](-d, nn, tn)
+            tm = b["sample_vndf"](ti, u1, tab)
+            sm, cm = dr.sincos(tm)
+            mic = dr.select(sel_r, cm * nn + sm * tn, nn)
+        wd, refr = b["fresnel_scatter"](d, mic, eta, u2)
+        side = dr.dot(wd, nf)
+        okd = dr.select(refr, side < 0, side > 0)
+        if dr.hint(f["has_rough_dielectric"], mode='scalar'):
+            to = b["local_angle"](wd, dr.select(refr, -nn, nn), tn)
+            wdw = dr.select(sel_r, b["g1"](to, tab), 1.0)
+        wo = dr.select(sel, wd, wo)
+        w = dr.select(sel, dr.select(okd, wdw, 0.0), w)
+        n_next = dr.select(sel & refr, n_t, n_next)
+        delta |= sel
+    return wo, w, delta, n_next
 
 
 def _start_path(K, P):

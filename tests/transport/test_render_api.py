@@ -66,3 +66,16 @@ def test_bad_input_is_named():
         render(SC.replace(wall=RelayWall(material=Mirror())), samples=10)
     with pytest.raises(TransportError, match="scene.wall"):
         render(SC.replace(wall=None), samples=10)
+
+
+def test_general_kernel_equals_specialised():
+    """specialise=False compiles every material branch; on a diffuse scene it must trace the
+    same paths (same random numbers) and give the same H."""
+    a = render(SC, samples=50_000, seed=6, batch_size=50_000)
+    b = render(SC, samples=50_000, seed=6, batch_size=50_000, specialise=False)
+    np.testing.assert_allclose(a.H, b.H, rtol=1e-4, atol=1e-9)
+
+
+def test_progress_bar_runs(capsys):
+    cap = render(SC, samples=20_000, batch_size=10_000, seed=1, progress=True)
+    assert cap.samples == 20_000
