@@ -148,7 +148,7 @@ class Kernel:
         Float, UInt32 = T.Float, T.UInt32
         f = dict(sd.features)
         if not specialise:
-            f = {k: True for k in f}
+            f = {k: (v if k == "wall_rough" else True) for k, v in f.items()}
         self.features = f
         self.n_spads = len(sd.spads)
         self.n_spots = len(sd.laser_spots)
