@@ -64,13 +64,10 @@ class _Run:
         if self.mode not in CAPTURE_MODES:
             raise TransportError(f"mode: {self.mode!r} is not one of {CAPTURE_MODES}")
         self.estimator = estimator or cap.estimator
-        if self.estimator == "deterministic":
+        if self.estimator not in ("vicinity", "connect", "deterministic"):
             raise TransportError(
-                "estimator: 'deterministic' (third-bounce quadrature) is not implemented by the "
-                "engine yet; use 'connect' (unbiased) or 'vicinity'")
-        if self.estimator not in ("vicinity", "connect"):
-            raise TransportError(
-                f"estimator: {self.estimator!r} is not one of 'vicinity', 'connect'")
+                f"estimator: {self.estimator!r} is not one of 'vicinity', 'connect', "
+                "'deterministic'")
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
@@ -106,8 +103,11 @@ class _Run:
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
         self.n_spots = n_spots
+        det = self.estimator == "deterministic" and cap.bounce_min <= 3 <= cap.bounce_max
         self.kernel = Kernel(
-            self.T, self.sd, mode=self.mode, estimator=self.estimator,
+            self.T, self.sd, mode=self.mode,
+            estimator="connect" if self.estimator == "deterministic" else self.estimator,
+            skip_bounce=3 if det else 0,
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
@@ -115,6 +115,10 @@ class _Run:
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)
+        self.H_det = None
+        if det:
+            from .deterministic import third_bounce_quadrature
+            self.H_det = third_bounce_quadrature(self.kernel)
 
     def batches(self):
         """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
@@ -131,6 +135,8 @@ class _Run:
     def capture(self, H_sum, paths, vertices, elapsed, interrupted=False) -> Capture:
         sd, cap = self.sd, self.scene.capture
         H = H_sum / max(paths, 1)
+        if self.H_det is not None:
+            H = H + self.H_det
         if self.mode != "exhaustive":
             H = H[0]
         n_l = len(sd.laser_spots)
@@ -216,9 +222,11 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         Light paths per laser spot (default ``scene.capture.samples``).
     seed : int, optional
         Random seed (default ``scene.capture.seed``).
-    estimator : {"connect", "vicinity"}, optional
+    estimator : {"connect", "vicinity", "deterministic"}, optional
         ``connect``: unbiased deterministic connection of every hidden vertex to every SPAD;
-        ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r)).
+        ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r));
+        ``deterministic``: bounce 3 by quadrature over the hidden segments
+        (:mod:`refnlos.transport.deterministic`) plus ``connect`` for bounces >= 4.
     mode : {"single", "confocal", "exhaustive"}, optional
     backend : {"llvm", "cuda"}, optional
     batch_size : int, optional

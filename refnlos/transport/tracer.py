@@ -137,7 +137,7 @@ class Kernel:
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
-                 tally=False, lanes=None):
+                 tally=False, lanes=None, skip_bounce=0):
         self.T, self.sd = T, sd
         self.tally = bool(tally)
         self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
@@ -164,6 +164,7 @@ class Kernel:
             t_cull=dr.opaque(Float, t_max - fal * self.g.min_sensor_dist),
             radius=dr.opaque(Float, capture_radius_m),
             inv_2r=dr.opaque(Float, 1.0 / (2.0 * capture_radius_m)),
+            skip_bounce=dr.opaque(UInt32, int(skip_bounce)),
             laser_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.laser_origin]),
             sensor_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.sensor_origin]),
             wall_p0=T.Array2f(*[dr.opaque(Float, v) for v in sd.wall_p0]),
@@ -242,6 +243,18 @@ def _deposit(K, value, t_rec, row, s, active):
     dr.scatter_reduce(dr.ReduceOp.Add, K.H, value, idx, ok)
 
 
+def _deposit_spread(K, value, t_c, half, row, s, active):
+    """Deposit ``value`` spread uniformly over the OPL interval [t_c − half, t_c + half]
+    (half < Δt/2: at most two bins), the time-Jacobian binning of the quadrature nodes."""
+    c = K.c
+    t_lo = t_c - half
+    f_lo = dr.floor((t_lo - c.t_start) * c.inv_dt)
+    edge = c.t_start + (f_lo + 1.0) / c.inv_dt
+    frac = dr.select(half > 0, dr.clip((edge - t_lo) / (2.0 * half), 0.0, 1.0), 1.0)
+    _deposit(K, value * frac, t_lo, row, s, active & (frac > 0))
+    _deposit(K, value * (1.0 - frac), edge + 0.25 / c.inv_dt, row, s, active & (frac < 1))
+
+
 def _row(K, l):
     return K.UInt32(l) if K.mode == "exhaustive" else K.UInt32(0) + 0 * l
 
@@ -277,7 +290,8 @@ def _vicinity(K, x, d, tau, beta, l, active):
 
 
 @dr.syntax
-def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active):
+def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active,
+                 tangent=None, dl=None):
     """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l)."""
     g, c, b = K.g, K.c, K.b
     if dr.hint(K.mode == "confocal", mode='scalar'):
@@ -308,7 +322,11 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
         t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok,
                                      True)
         ok &= hit == NO_HIT
-        _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
+        if dr.hint(tangent is None, mode='scalar'):
+            _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
+        else:
+            half = 0.5 * dl * dr.abs(dr.dot(tangent, d - w))
+            _deposit_spread(K, val, tau + r + c.fal * ds, half, row, s, ok)
         s += 1
 
 
@@ -357,7 +375,8 @@ def _trace_paths(K, rng):
         if dr.hint(f["has_rough_mirror"], mode='scalar'):
             non_delta |= kind == KIND_ROUGH_MIRROR
         if dr.hint(K.connect, mode='scalar'):
-            do_con = active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
+            do_con = (active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
+                      & (k + 1 != c.skip_bounce))
             _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con)
 
         # ---------------- sample the continuation

@@ -1,0 +1,100 @@
+"""The deterministic third bounce (``estimator="deterministic"``).
+
+Bounce 3 (x1 → y → x_s) is an integral over the hidden curves. Instead of sampling it, the engine
+evaluates it by quadrature: every non-delta hidden segment (diffuse, rough mirror) is cut into
+cells of length h ≤ Δt/8 (midpoint nodes y, length dl), and for every laser spot x_l and SPAD x_s
+
+    H3 += I_l(x_l → y) · cos θ_y,l / r_ly · V(x_l, y) · dl            (flux arriving at the cell)
+          · f_y(x_l → y → x_s) · cos θ_y,s cos θ_s / r_ys · V(y, x_s)  (connection, as in "connect")
+          · f_wall(y → x_s → x_s0)
+
+with I_l(ω) = f_wall(laser → x_l → ω) cos θ_l the radiant intensity of the laser spot for unit
+power (REFERENCE §2). Visibility is tested with shadow rays at the nodes (exact up to the cell
+size at shadow boundaries). Each node's value is spread over the OPL interval its cell covers
+(time Jacobian |d(r_ly + r_ys)/dl| · dl), so the binned shape has no aliasing. Bounces ≥ 4 come
+from the Monte Carlo connect estimator, which skips its bounce-3 connections; bounce-3 paths
+through a delta vertex (mirror, glass) keep their vicinity deposits.
+"""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+from .backend import drjit as _drjit
+from .scene_data import KIND_DIFFUSE, KIND_ROUGH_MIRROR
+from .intersect import NO_HIT, intersect
+from . import tracer as _tr
+
+dr = _drjit()
+
+
+def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
+    """H of bounce 3 by quadrature, shape (n_rows, n_spads, n_bins), for a compiled
+    :class:`~refnlos.transport.tracer.Kernel` (same scene, mode and bins)."""
+    T, g, c, sd = kernel.T, kernel.g, kernel.c, kernel.sd
+    Float, UInt32, Array2f = T.Float, T.UInt32, T.Array2f
+    dt = 1.0 / float(c.inv_dt[0])
+    h = float(cell_m) if cell_m else dt / 8.0
+    # Nodes (in the kernel's segment order: BVH-reordered when there is a BVH).
+    order = sd.bvh.order if sd.bvh is not None else np.arange(sd.n_segments)
+    p0, e, mat = sd.p0[order], sd.e[order], sd.mat[order]
+    kinds = sd.kinds[mat]
+    ok = np.isin(kinds, [KIND_DIFFUSE, KIND_ROUGH_MIRROR]) & (order != sd.wall_id)
+    ys, segs, dls, tans = [], [], [], []
+    for i in np.nonzero(ok)[0]:
+        L = float(np.hypot(*e[i]))
+        n = max(1, int(math.ceil(L / h)))
+        u = (np.arange(n) + 0.5) / n
+        ys.append(p0[i] + u[:, None] * e[i])
+        segs.append(np.full(n, i))
+        dls.append(np.full(n, L / n))
+        tans.append(np.tile(e[i] / L, (n, 1)))
+    n_rows, n_spads, n_bins = kernel.n_rows, kernel.n_spads, kernel.n_bins
+    if not ys:
+        return np.zeros((n_rows, n_spads, n_bins))
+    Y, S, DL, TG = (np.concatenate(a) for a in (ys, segs, dls, tans))
+    n_nodes, n_spots = len(Y), kernel.n_spots
+    # Lanes: node-major × laser spot.
+    node = np.repeat(np.arange(n_nodes), n_spots)
+    spot = np.tile(np.arange(n_spots), n_nodes)
+    F32 = lambda a: Float(np.ascontiguousarray(a, np.float32))
+    K = SimpleNamespace(
+        T=T, g=g, c=c, b=kernel.b, f=kernel.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
+        Array2f=Array2f, connect=True, mode=kernel.mode, spad_uniform=sd.spad_uniform,
+        wall_rough=kernel.features["wall_rough"], tally=False)
+    K.H = dr.zeros(Float, n_rows * n_spads * n_bins)
+    y = Array2f(F32(Y[node, 0]), F32(Y[node, 1]))
+    seg = UInt32(S[node].astype(np.uint32))
+    dl = F32(DL[node])
+    tangent = Array2f(F32(TG[node, 0]), F32(TG[node, 1]))
+    l = UInt32(spot.astype(np.uint32))
+    x_l = dr.gather(Array2f, g.spots, l)
+    to_dev = x_l - c.laser_origin
+    d_laser = to_dev / dr.norm(to_dev)
+    v = y - x_l
+    r_ly = dr.norm(v)
+    d = v / r_ly
+    ng = dr.gather(Array2f, g.seg_ng, seg)
+    nf = dr.select(dr.dot(d, ng) < 0, ng, -ng)
+    cos_yl = -dr.dot(d, nf)
+    intensity = _tr._wall_eval(K, -d_laser, d) * dr.dot(d, c.wall_n)
+    active = (cos_yl > 0) & (dr.dot(d, c.wall_n) > 0) & (intensity > 0)
+    # Closed opaque shapes are lit from outside only (their shadow rays are back-face culled).
+    culled = dr.gather(g.Array2f, g.seg_aux, seg)[1] != 0
+    active &= ~culled | (dr.dot(d, ng) < 0)
+    spawn = y + _tr.SPAWN_OFFSET_M * nf
+    _, hit, _ = intersect(g, spawn, -d, r_ly - 2 * _tr.SPAWN_OFFSET_M - 1e-6, seg, active, True)
+    active &= hit == NO_HIT
+    beta = intensity * cos_yl / r_ly * dl
+    m = dr.gather(UInt32, g.seg_mat, seg)
+    kind = dr.gather(UInt32, g.mat_kind, m)
+    alb = dr.gather(Float, g.mat_albedo, m)
+    tab = dr.gather(UInt32, g.mat_mf, m)
+    sig = dr.gather(Float, g.mf_sigma, tab)
+    tau = c.fal * dr.norm(to_dev) + r_ly
+    _tr._connect_all(K, y, d, nf, tau, beta, Float(1.0), l, seg, kind, alb, tab, sig, active,
+                     tangent, dl)
+    dr.eval(K.H)
+    return K.H.numpy().astype(np.float64).reshape(n_rows, n_spads, n_bins)
