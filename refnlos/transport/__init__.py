@@ -1,10 +1,12 @@
 """Light transport: the Dr.Jit-vectorised 2D transient light tracer and NLOS capture.
 
+- :func:`render` / :func:`render_progressive`: the transient capture H (single, confocal,
+  exhaustive) with the ``connect``, ``vicinity`` or ``deterministic`` estimator.
+- :func:`render_fluence`: track-length fluence pictures of free-emitter scenes.
+
 Import drjit only through :mod:`refnlos.transport.backend`.
 """
 from .render import render, render_progressive  # noqa: F401
+from .fluence import render_fluence  # noqa: F401
 
-__all__ = ["render", "render_progressive"]
-from .fluence import render_fluence  # noqa: E402,F401
-
-__all__.append("render_fluence")
+__all__ = ["render", "render_progressive", "render_fluence"]
