@@ -45,7 +45,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Any, Optional, Tuple, Union
+from typing import Any, Tuple, Union
 
 from .errors import MISSING, SceneError, did_you_mean
 from .facets import (FLATLAND_GEOMETRY_LENGTH_M, FLATLAND_MODIFIABLE_SEGMENTS, facet_count,

@@ -1,5 +1,4 @@
 """Unit strings and the SceneError message format."""
-import math
 
 import pytest
 
