@@ -152,3 +152,19 @@ class SceneError(ValueError):
 
     def __str__(self) -> str:
         return self._render()
+
+
+def decode_scene_text(text, source: str, what: str = "scene text") -> str:
+    """``text`` as a ``str``: bytes are decoded as UTF-8 (a leading BOM is dropped either way).
+
+    Raises :class:`SceneError` naming ``source`` for non-UTF-8 bytes or a non-string.
+    """
+    if isinstance(text, (bytes, bytearray)):
+        try:
+            text = bytes(text).decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise SceneError(f"is not UTF-8 text ({e.reason} at byte {e.start})",
+                             file=source) from None
+    if not isinstance(text, str):
+        raise SceneError(f"{what} must be a string, not {type(text).__name__}", file=source)
+    return text[1:] if text.startswith("\ufeff") else text

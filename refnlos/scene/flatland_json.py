@@ -47,7 +47,7 @@ import math
 from pathlib import Path
 from typing import Any, Tuple, Union
 
-from .errors import MISSING, SceneError, did_you_mean
+from .errors import decode_scene_text, MISSING, SceneError, did_you_mean
 from .facets import (FLATLAND_GEOMETRY_LENGTH_M, FLATLAND_MODIFIABLE_SEGMENTS, facet_count,
                      flatland_custom_objects, flatland_modified_objects)
 from .model import (CaptureSettings, Dielectric, Diffuse, LaserDevice, Material, Mirror,
@@ -386,17 +386,7 @@ def loads_flatland_json(text: Union[str, bytes], source: str = "<string>") -> Sc
     ------
     SceneError : for any malformed input.
     """
-    if isinstance(text, (bytes, bytearray)):
-        try:
-            text = bytes(text).decode("utf-8-sig")
-        except UnicodeDecodeError as e:
-            raise SceneError(f"is not UTF-8 text ({e.reason} at byte {e.start})",
-                             file=source) from None
-    if not isinstance(text, str):
-        raise SceneError(f"configuration text must be a string, not {type(text).__name__}",
-                         file=source)
-    if text.startswith("\ufeff"):
-        text = text[1:]
+    text = decode_scene_text(text, source, "configuration text")
 
     def _no_constants(name):
         raise SceneError(f"JSON syntax error: {name} is not a number", file=source)

@@ -88,12 +88,16 @@ MATERIAL_TYPES = {
 }
 
 
+def _kind_of(obj, table: dict, what: str) -> str:
+    for name, cls in table.items():
+        if type(obj) is cls:
+            return name
+    raise TypeError(f"not a refnlos {what}: {obj!r}")
+
+
 def material_kind(material: Material) -> str:
     """The snake_case kind name of a material (``"diffuse"``, ``"rough_mirror"``, ...)."""
-    for name, cls in MATERIAL_TYPES.items():
-        if type(material) is cls:
-            return name
-    raise TypeError(f"not a refnlos material: {material!r}")
+    return _kind_of(material, MATERIAL_TYPES, "material")
 
 
 # --------------------------------------------------------------------------------------------
@@ -202,10 +206,7 @@ SHAPE_TYPES = {
 
 def shape_kind(shape: Shape) -> str:
     """The kind name of a shape (``"segment"``, ``"box"``, ...)."""
-    for name, cls in SHAPE_TYPES.items():
-        if type(shape) is cls:
-            return name
-    raise TypeError(f"not a refnlos shape: {shape!r}")
+    return _kind_of(shape, SHAPE_TYPES, "shape")
 
 
 # --------------------------------------------------------------------------------------------

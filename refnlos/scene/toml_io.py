@@ -32,7 +32,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-from .errors import MISSING, SceneError, did_you_mean, join_path
+from .errors import decode_scene_text, MISSING, SceneError, did_you_mean, join_path
 from .model import (BK7_SELLMEIER_B, BK7_SELLMEIER_C, CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS,
                     FILTERS, LENS_SHAPES, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
                     ConeEmitter, Dielectric, Diffuse, LaserDevice, LaserEmitter, Lens, Material,
@@ -718,16 +718,7 @@ def loads_toml(text: str, source: str = "<string>", *, base_dir: Optional[PathLi
     ------
     SceneError : for any malformed input (syntax, types, ranges, unknown keys, geometry).
     """
-    if isinstance(text, (bytes, bytearray)):
-        try:
-            text = bytes(text).decode("utf-8-sig")
-        except UnicodeDecodeError as e:
-            raise SceneError(f"is not UTF-8 text ({e.reason} at byte {e.start})",
-                             file=source) from None
-    if not isinstance(text, str):
-        raise SceneError(f"scene text must be a string, not {type(text).__name__}", file=source)
-    if text.startswith("\ufeff"):
-        text = text[1:]
+    text = decode_scene_text(text, source, "scene text")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
