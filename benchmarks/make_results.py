@@ -1,0 +1,731 @@
+#!/usr/bin/env python3
+"""Regenerate benchmarks/RESULTS.md (tables + PNG plots) from one run of the benchmark suites.
+
+Usage (serialised with the other heavy jobs on a shared machine)::
+
+    flock /tmp/refnlos-heavy.lock python3 benchmarks/make_results.py
+
+It runs ``pytest benchmarks --benchmark-json=benchmarks/results/benchmark.json`` with
+``REFNLOS_BENCH_RECORD=benchmarks/results/records.json`` (every suite records its medians and raw
+runs there, see ``benchmarks/conftest.py``), then writes ``RESULTS.md`` and the figures next to
+it. Options: ``--out DIR`` (default ``benchmarks/``), ``--smoke`` (tiny sizes,
+``--benchmark-disable``: a check that everything runs, numbers meaningless), ``--records FILE``
+(skip the run and rebuild the report from an existing records file), ``-k EXPR`` (pytest
+selection).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=5.0, specialise=1.3)
+
+
+# -- running ----------------------------------------------------------------------------------
+def run_suites(out: Path, smoke: bool, k: str | None) -> tuple[Path, float, str]:
+    res = out / "results"
+    res.mkdir(parents=True, exist_ok=True)
+    records = res / "records.json"
+    if records.exists():
+        records.unlink()
+    env = dict(os.environ, REFNLOS_BENCH_RECORD=str(records))
+    cmd = [sys.executable, "-m", "pytest", str(HERE), "-q", "-p", "no:cacheprovider",
+           "-W", "ignore::DeprecationWarning"]
+    if smoke:
+        env["REFNLOS_BENCH_SMOKE"] = "1"
+        cmd.append("--benchmark-disable")
+    else:
+        env.pop("REFNLOS_BENCH_SMOKE", None)
+        cmd += [f"--benchmark-json={res / 'benchmark.json'}", "--benchmark-sort=name",
+                "--benchmark-columns=median,rounds"]
+    if k:
+        cmd += ["-k", k]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    tail = (p.stdout + p.stderr)[-4000:]
+    print(tail)
+    if not records.exists():
+        raise SystemExit(f"benchmark run wrote no records (rc {p.returncode})")
+    return records, dt, tail if p.returncode != 0 else ""
+
+
+# -- environment ------------------------------------------------------------------------------
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    ram = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                ram = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return dict(cpu=cpu, logical_cpus=os.cpu_count(), usable_cpus=usable, ram_bytes=ram,
+                os=f"{platform.system()} {platform.release()}", python=platform.python_version())
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+    out = {}
+    for name in ("refnlos", "drjit", "mitsuba", "mitransient", "y-tal", "numpy", "scipy",
+                 "pytest-benchmark"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def backend_info() -> dict:
+    info = {}
+    try:
+        from refnlos.transport.backend import configure_llvm, drjit
+        info["libllvm"] = configure_llvm()
+        info["drjit_default_threads"] = int(drjit().thread_count())
+    except Exception as exc:   # pragma: no cover
+        info["error"] = repr(exc)
+    info["backend"] = os.environ.get("REFNLOS_BACKEND", "llvm")
+    return info
+
+
+def git_state() -> str:
+    try:
+        h = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        return h + (" (+ uncommitted changes)" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+# -- formatting -------------------------------------------------------------------------------
+def fmt(x, unit="", digits=3):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    if isinstance(x, str):
+        return x
+    a = abs(x)
+    if a != 0 and (a >= 1e5 or a < 1e-3):
+        s = f"{x:.{digits - 1}e}"
+    elif a >= 100:
+        s = f"{x:,.0f}"
+    else:
+        s = f"{x:.{digits}g}"
+    return s + unit
+
+
+def fmt_s(x):
+    if x is None:
+        return "—"
+    if x < 1e-3:
+        return f"{x * 1e6:.0f} µs"
+    if x < 1:
+        return f"{x * 1e3:.3g} ms"
+    return f"{x:.3g} s"
+
+
+def fmt_bytes(b):
+    if b is None:
+        return "—"
+    for unit, f in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if abs(b) >= f:
+            return f"{b / f:.3g} {unit}"
+    return f"{b:.0f} B"
+
+
+def ratio(x):
+    return "—" if x is None else f"{x:.3g}×"
+
+
+def table(header, rows):
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+# -- report -----------------------------------------------------------------------------------
+def by_kind(records):
+    d = {}
+    for r in records:
+        d.setdefault(r.get("kind", "?"), []).append(r)
+    return d
+
+
+def plot_accuracy(acc, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    anchor = None
+    for r in acc:
+        t = [p["time_s"] for p in r["points"]]
+        e = [p["error"] for p in r["points"]]
+        ax.loglog(t, e, "o-", label=r["label"], ms=4)
+        if r["estimator"] == "connect" and t:
+            anchor = (t[0], e[0])
+    if anchor:
+        tt = np.geomspace(anchor[0], anchor[0] * 1e4, 10)
+        ax.loglog(tt, anchor[1] * (tt / anchor[0]) ** -0.5, "k--", lw=1,
+                  label=r"$\propto t^{-1/2}$ ($N^{-1/2}$)")
+    for lvl in (0.05, 0.01):
+        ax.axhline(lvl, color="grey", lw=0.6, ls=":")
+    ax.set_xlabel("wall-clock time per render (s)")
+    ax.set_ylabel("relative L2 error of H")
+    ax.set_title("Line, bounce 3, 64 SPADs × 3333 bins vs analytic")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_throughput(thr, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    sel = [r for r in thr if r["threads"] == 2]
+    scenes = list(dict.fromkeys(r["scene"] for r in sel))
+    combos = [(e, m) for e in ("connect", "vicinity") for m in ("single", "confocal",
+                                                                "exhaustive")]
+    fig, ax = plt.subplots(figsize=(9, 4.4))
+    w = 0.8 / len(combos)
+    for i, (e, m) in enumerate(combos):
+        vals = []
+        for s in scenes:
+            r = [x for x in sel if x["scene"] == s and x["estimator"] == e and x["mode"] == m]
+            vals.append(r[0]["paths_per_s"] if r else np.nan)
+        ax.bar(np.arange(len(scenes)) + (i - len(combos) / 2 + 0.5) * w, vals, w,
+               label=f"{e}, {m}")
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(scenes)))
+    ax.set_xticklabels(scenes, fontsize=8, rotation=10)
+    ax.set_ylabel("light paths / s (2 threads)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(True, axis="y", which="both", alpha=0.2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_mitransient(m, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    quantities = ["steady"] + (["transient"] if m.get("extruded") else [])
+    fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 4.2),
+                             squeeze=False)
+    for ax, q in zip(axes[0], quantities):
+        for who, style in (("refnlos", "o-"), ("mitransient", "s-")):
+            pts = [p for p in m[who] if p.get(f"{q}_error") is not None]
+            ax.loglog([p["time_s"] for p in pts], [p[f"{q}_error"] for p in pts], style,
+                      label=who, ms=4)
+        for lvl in (0.05, 0.01):
+            ax.axhline(lvl, color="grey", lw=0.6, ls=":")
+        ax.set_xlabel("wall-clock time (s)")
+        ax.set_ylabel("relative L2 error")
+        ax.set_title(f"{q} H, extruded Line" + (" (refnlos extruded=True)" if m.get("extruded")
+                                                 else ""), fontsize=9)
+        ax.grid(True, which="both", alpha=0.2)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_imaging_memory(mi, rates, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    rows = mi["rows"] if mi else []
+    if rows:
+        v = np.array([r["voxels"] for r in rows], float)
+        m = np.array([r["peak_delta"] for r in rows], float) / 2**20
+        axes[0].plot(v, m, "o", label="measured")
+        vv = np.linspace(0, v.max(), 20)
+        axes[0].plot(vv, (mi["bytes_per_voxel"] * vv + mi["intercept_bytes"]) / 2**20, "--",
+                     label=f"fit: {mi['bytes_per_voxel']:.0f} B/voxel")
+        axes[0].set_xlabel("voxels")
+        axes[0].set_ylabel("peak RSS growth (MiB)")
+        axes[0].set_title("imaging memory (confocal + phasor)", fontsize=9)
+        axes[0].legend(fontsize=8)
+    if rates:
+        v = [r["voxels"] for r in rates]
+        axes[1].loglog(v, [r["per_second"] for r in rates], "o-", label="reconstructions/s")
+        axes[1].set_xlabel("voxels")
+        axes[1].set_ylabel("reconstructions / s")
+        axes[1].set_title("confocal camera + phasor, 64 SPADs × 3333 bins", fontsize=9)
+        axes[1].grid(True, which="both", alpha=0.2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def interp_time(points, key, target):
+    sys.path.insert(0, str(HERE))
+    from _common import interp_time_to
+    pts = [p for p in points if p.get(key) is not None]
+    return interp_time_to([p[key] for p in pts], [p["time_s"] for p in pts], target)
+
+
+def build_report(records, out: Path, runtime_s, command, failures, smoke):
+    K = by_kind(records)
+    md = []
+    mach, ver, be = machine(), versions(), backend_info()
+    now = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    md.append("# refnlos benchmarks: what accuracy costs in time\n")
+    if smoke:
+        md.append("> **SMOKE RUN** (REFNLOS_BENCH_SMOKE=1): tiny sizes, single runs; the numbers "
+                  "below only show that the suites execute.\n")
+    md.append(f"Generated {now} by `{command}` in {runtime_s / 60:.1f} min "
+              f"(git {git_state()}).\n")
+    md.append("Every figure is a median over repeated runs (the count is given per table); "
+              "every comparison is a ratio of two medians measured in the same run, on the same "
+              "machine, one after the other (A/B runs interleaved where noted). Raw per-run "
+              "values: `benchmarks/results/records.json` (and pytest-benchmark's "
+              "`benchmarks/results/benchmark.json`).\n")
+    md.append("## Machine\n")
+    md.append(table(["", ""], [
+        ["CPU", mach["cpu"]],
+        ["cores", f"{mach['usable_cpus']} usable ({mach['logical_cpus']} logical)"],
+        ["RAM", fmt_bytes(mach["ram_bytes"])],
+        ["OS / Python", f"{mach['os']} / {mach['python']}"],
+        ["backend", f"Dr.Jit LLVM (CPU), libLLVM `{be.get('libllvm', '?')}`"],
+        ["threads", f"render(threads=1 or 2) as stated; imaging and mitransient use Dr.Jit's "
+                    f"default pool ({be.get('drjit_default_threads', '?')} threads); tal runs "
+                    "in 1 process (its default)"],
+        ["versions", ", ".join(f"{k} {v}" for k, v in ver.items())],
+    ]))
+    md.append("\nThe machine is shared (other jobs may run at the same time, all heavy jobs are "
+              "serialised with a lock); ratios from the same run are more trustworthy than "
+              "absolute times.\n")
+
+    # ---- headline
+    head = []
+    acc = K.get("accuracy", [])
+    mt = (K.get("mitransient") or [None])[0]
+    rates = sorted(K.get("recon_rate", []), key=lambda r: r["voxels"])
+    spec = K.get("specialise", [])
+    tal_rows = sorted(K.get("tal", []), key=lambda r: r["resolution"][0])
+    if mt:
+        for q in ("transient", "steady"):
+            for tgt in (0.05, 0.01):
+                s = mt["summary"].get(f"{q}@{tgt:g}")
+                if not s:
+                    continue
+                rr = s["ratio"]
+                note = ""
+                if rr is None and s.get("mitransient_extrapolated_s") and s.get("refnlos_s"):
+                    rr = s["mitransient_extrapolated_s"] / s["refnlos_s"]
+                    note = " (mitransient extrapolated ∝ t^-1/2)"
+                head.append([f"refnlos vs mitransient, {q} H to {tgt:.0%}",
+                             f"≥ {TARGETS['mitransient']:.0f}×",
+                             ratio(rr) + note,
+                             _ok(rr, TARGETS["mitransient"])])
+    for r in rates:
+        tgt = TARGETS["recon_small"] if r["voxels"] <= 256 * 144 else TARGETS["recon_large"]
+        head.append([f"reconstructions/s, confocal + phasor, {r['resolution'][0]}×"
+                     f"{r['resolution'][1]}", f"≥ {tgt:g}/s", f"{r['per_second']:.3g}/s",
+                     _ok(r["per_second"], tgt)])
+    for r in tal_rows:
+        head.append([f"refnlos vs tal BP, {r['resolution'][0]}×{r['resolution'][1]}", "—",
+                     ratio(r["bp_ratio"]), ""])
+        head.append([f"refnlos vs tal phasor BP, {r['resolution'][0]}×{r['resolution'][1]}",
+                     "—", ratio(r["phasor_ratio"]), ""])
+    diff = [r for r in spec if r["key"] in ("line", "three", "bunny")]
+    if diff:
+        best = max(r["ratio"] for r in diff)
+        worst = min(r["ratio"] for r in diff)
+        head.append(["specialised vs general kernel (diffuse-only scenes)",
+                     f"≥ {TARGETS['specialise']}×", f"{worst:.3g}× … {best:.3g}×",
+                     _ok(worst, TARGETS["specialise"]) if worst >= TARGETS["specialise"]
+                     else ("partly" if best >= TARGETS["specialise"] else "missed")])
+    conn = [r for r in acc if r["estimator"] == "connect"]
+    vic = [r for r in acc if r["estimator"] == "vicinity" and abs((r["radius_m"] or 0) - 0.0035)
+           < 1e-9]
+    if conn and vic:
+        for tgt in (0.05, 0.01):
+            tc = interp_time(conn[0]["points"], "error", tgt)
+            tv = interp_time(vic[0]["points"], "error", tgt)
+            head.append([f"connect vs vicinity (r = 3.5 mm), time to {tgt:.0%}", "—",
+                         ratio(tv / tc) if (tc and tv) else
+                         (f"vicinity not reached ({fmt_s(tc)} for connect)" if tc else "—"),
+                         ""])
+    md.append("## Headline\n")
+    md.append(table(["measurement", "target", "measured", ""], head))
+    md.append("")
+
+    # ---- throughput
+    thr = K.get("throughput", [])
+    if thr:
+        md.append("## Throughput\n")
+        runs = max(r["runs"] for r in thr)
+        md.append(f"Median over {runs} renders after one warm-up render (which compiles the "
+                  "kernel). `paths/s` and `vertices/s` use the engine's own clock "
+                  "(`metadata['elapsed_s']`: kernel launches, H download and accumulation); "
+                  "`wall` is the whole `render()` call (scene preparation and kernel set-up "
+                  "included). Single/confocal: 64 SPADs × 3333 bins; exhaustive: 128 laser "
+                  "spots × 128 SPADs × 3333 bins (218 MB of H). `vertices` counts traced path "
+                  "vertices (connect additionally casts one shadow ray per vertex and SPAD).\n")
+        md.append("![throughput](throughput.png)\n")
+        rows = []
+        keyf = lambda r: (r["scene"], r["estimator"], r["mode"])  # noqa: E731
+        groups = {}
+        for r in thr:
+            groups.setdefault(keyf(r), {})[r["threads"]] = r
+        for (s, e, m), g in groups.items():
+            r1, r2 = g.get(1), g.get(2)
+            ref = r2 or r1
+            rows.append([s, e, m, f"{ref['paths']:,}",
+                         fmt(r1["paths_per_s"]) if r1 else "—",
+                         fmt(r2["paths_per_s"]) if r2 else "—",
+                         fmt(r1["vertices_per_s"]) if r1 else "—",
+                         fmt(r2["vertices_per_s"]) if r2 else "—",
+                         ratio(r2["paths_per_s"] / r1["paths_per_s"]) if (r1 and r2) else "—",
+                         fmt_s(ref["wall_s"])])
+        md.append(table(["scene", "estimator", "mode", "paths/render", "paths/s 1 thr",
+                         "paths/s 2 thr", "vertices/s 1 thr", "vertices/s 2 thr",
+                         "2 thr / 1 thr", "wall (2 thr)"], rows))
+        md.append("")
+
+    # ---- JIT
+    jit = K.get("jit", [])
+    if jit:
+        md.append("## JIT compile time versus steady state\n")
+        md.append(f"Fresh processes, median over {jit[0]['runs']} fresh HOME directories. "
+                  "*cold*: empty Dr.Jit kernel cache (`HOME` = new temp dir, so `~/.drjit` is "
+                  "empty); *warm disk*: a second fresh process with the same HOME; *warm "
+                  "in-process*: second/third render in the same process. JIT = first-render "
+                  "wall − warm-in-process wall.\n")
+        rows = [[r["key"], r["estimator"], r["mode"], f"{r['samples']:,}",
+                 fmt_s(r["cold_first_s"]), fmt_s(r["warm_disk_first_s"]),
+                 fmt_s(r["warm_inprocess_s"]), fmt_s(r["jit_cold_s"]), fmt_s(r["jit_disk_s"]),
+                 fmt_s(r["import_s"])] for r in jit]
+        md.append(table(["scene", "estimator", "mode", "paths/spot", "1st render cold",
+                         "1st render warm disk", "warm in-process", "JIT cold",
+                         "cache load (warm disk)", "import refnlos"], rows))
+        md.append("")
+
+    # ---- accuracy
+    if acc:
+        md.append("## Accuracy versus time\n")
+        md.append(f"Flatland's Line (one 40 cm diffuse segment), bounce window [3, 3], 64 SPADs "
+                  f"× 3333 bins, single laser spot; relative L2 error of H against "
+                  "`validation.analytic.third_bounce`, versus the wall-clock time of one "
+                  f"`render(threads=2)` call. Each point: median error and median time over "
+                  f"{acc[0]['runs']} seeds; samples ×4 per step until the error is < 0.5 % or a "
+                  "render takes > 8 s. Time to 1 % / 5 % is interpolated in log-log (*not "
+                  "reached*: not within the measured range).\n")
+        md.append("![accuracy vs time](accuracy_vs_time.png)\n")
+        rows = []
+        for r in acc:
+            pts = r["points"]
+            t5 = interp_time(pts, "error", 0.05)
+            t1 = interp_time(pts, "error", 0.01)
+            rows.append([r["label"], f"{pts[0]['samples']:,} … {pts[-1]['samples']:,}",
+                         f"{pts[-1]['error']:.3g}", fmt_s(pts[-1]["time_s"]),
+                         fmt_s(t5) if t5 else "not reached", fmt_s(t1) if t1 else "not reached"])
+        md.append(table(["estimator", "paths", "last error", "last time", "time to 5 %",
+                         "time to 1 %"], rows))
+        det = [r for r in acc if r["estimator"] == "deterministic"]
+        if det:
+            md.append(f"\n`deterministic` computes bounce 3 by quadrature, so its error "
+                      f"({det[0]['points'][-1]['error']:.2g}, the float32 H and bin-edge "
+                      "quadrature) does not depend on the number of paths.")
+        md.append("")
+
+    # ---- mitransient
+    if mt:
+        md.append("## Versus mitransient (3D, z-invariant extrusion)\n")
+        if mt["extruded"]:
+            md.append("refnlos renders the extruded scene itself (`render(..., extruded=True)`: "
+                      "per-segment line-source delays, REFERENCE §7), mitransient the 20 m tall "
+                      "extruded 3D scene (`validation.extruded_mitsuba.render_extruded`, "
+                      "`max_depth = 3`). **Transient**: reference = a long refnlos extruded "
+                      f"render ({mt['ref_paths']:,} paths; its own error, from two independent "
+                      f"halves, is {mt['ref_error']:.2g}). **Steady state** (time-integrated H "
+                      "per SPAD): reference = the analytic third bounce (finite-height version "
+                      "for mitransient).\n")
+        else:
+            md.append("**Fallback**: the engine had no extruded mode when this ran, so only the "
+                      "**steady-state (time-integrated) H** is compared, against the analytic "
+                      "third bounce (finite-height version for mitransient).\n")
+        md.append(f"Line, bounce 3, {mt['n_spads']} SPADs × {mt['n_bins']} bins; wall-clock "
+                  f"time per call after a warm-up call; median over {mt['runs']} seeds per "
+                  "point.\n")
+        md.append("![mitransient](mitransient.png)\n")
+        rows = []
+        for key, s in mt["summary"].items():
+            q, tgt = key.split("@")
+            rr = s["ratio"]
+            m_t = s["mitransient_s"]
+            m_txt = fmt_s(m_t) if m_t else (
+                f"not reached (≈ {fmt_s(s['mitransient_extrapolated_s'])} extrapolated)"
+                if s.get("mitransient_extrapolated_s") else "not reached")
+            r_txt = fmt_s(s["refnlos_s"]) if s["refnlos_s"] else "not reached"
+            if rr is None and s.get("mitransient_extrapolated_s") and s["refnlos_s"]:
+                rr_txt = f"≈ {ratio(s['mitransient_extrapolated_s'] / s['refnlos_s'])} (extrap.)"
+            else:
+                rr_txt = ratio(rr)
+            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt, rr_txt])
+        md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
+                         "mitransient / refnlos"], rows))
+        rows = []
+        for who in ("refnlos", "mitransient"):
+            for p in mt[who]:
+                rows.append([who, f"{p['samples']:,}", fmt_s(p["time_s"]),
+                             f"{p['steady_error']:.3g}",
+                             "—" if p["transient_error"] is None else f"{p['transient_error']:.3g}"])
+        md.append("\n<details><summary>all points</summary>\n")
+        md.append(table(["tool", "paths (refnlos) / spp per SPAD (mitransient)", "time",
+                         "steady error", "transient error"], rows))
+        md.append("\n</details>\n")
+
+    # ---- imaging
+    if tal_rows or rates:
+        md.append("## Imaging: versus tal, and reconstructions per second\n")
+    if tal_rows:
+        md.append(f"Same H (Line, single laser spot, {tal_rows[0]['n_spads']} SPADs × "
+                  f"{tal_rows[0]['n_bins']} bins), same voxel grid over Flatland's extent. BP: "
+                  "refnlos confocal camera, no filter, nearest bin vs "
+                  "`tal.reconstruct.bp.solve(camera_system=DIRECT_LIGHT)` (fraction of voxels "
+                  "agreeing to 1e-4 of the peak in the last column). Phasor: refnlos "
+                  "`filter='phasor'` vs tal `filter_H('pf')` + `bp.solve`. Medians over "
+                  f"{tal_rows[0]['refnlos_runs']} (refnlos) / {tal_rows[0]['tal_runs']} (tal) "
+                  "runs.\n")
+        rows = [[f"{r['resolution'][0]}×{r['resolution'][1]}", fmt_s(r["refnlos_bp_s"]),
+                 fmt_s(r["tal_bp_s"]), ratio(r["bp_ratio"]), fmt_s(r["refnlos_phasor_s"]),
+                 fmt_s(r["tal_phasor_s"]), ratio(r["phasor_ratio"]),
+                 f"{r['bp_agreement']:.4f}"] for r in tal_rows]
+        md.append(table(["grid", "refnlos BP", "tal BP", "tal / refnlos", "refnlos phasor",
+                         "tal pf + BP", "tal / refnlos", "BP agreement"], rows))
+        for r in K.get("tal_pf_dev", []):
+            md.append(f"\n`tal.reconstruct.pf_dev` at {r['resolution'][0]}×{r['resolution'][1]}: "
+                      f"{r['status']}; {fmt_s(r['tal_pf_dev_s'])} vs refnlos phasor "
+                      f"{fmt_s(r['refnlos_phasor_s'])} → {ratio(r['ratio'])}.")
+        md.append("")
+    if rates:
+        md.append(f"Confocal capture ({rates[0]['n_spads']} SPADs × {rates[0]['n_bins']} bins), "
+                  "confocal camera + phasor filter (λ = σ = 3 cm), median over "
+                  f"{rates[0]['runs']} calls of `refnlos.reconstruct` (the phasor filter timed "
+                  "alone in the same run).\n")
+        rows = [[f"{r['resolution'][0]}×{r['resolution'][1]}", f"{r['voxels']:,}",
+                 fmt_s(r["wall_s"]), f"{r['per_second']:.3g}", fmt_s(r["filter_s"]),
+                 fmt_s(r["backprojection_s"])] for r in rates]
+        md.append(table(["grid", "voxels", "time", "reconstructions/s", "of which phasor filter",
+                         "backprojection + rest"], rows))
+        md.append("")
+
+    # ---- specialisation
+    if spec or K.get("culling") or K.get("bounces"):
+        md.append("## Specialisation, time-window culling, bounce window\n")
+        runs = (spec or K.get("culling") or K.get("bounces"))[0]["runs"]
+        md.append(f"Interleaved A/B renders in one process (threads = 2), median over {runs} "
+                  "pairs, each variant compiled first. Bounces 3..11 unless stated.\n")
+    if spec:
+        md.append("**Material specialisation** (`specialise=False` compiles the general kernel "
+                  "with the mirror / dielectric / rough branches):\n")
+        rows = [[r["scene"], r["estimator"], f"{r['samples']:,}",
+                 fmt_s(r["times"]["specialised"]), fmt_s(r["times"]["general"]),
+                 ratio(r["ratio"])] for r in spec]
+        md.append(table(["scene", "estimator", "paths", "specialised", "general",
+                         "general / specialised"], rows))
+        md.append("")
+    cul = K.get("culling", [])
+    if cul:
+        md.append("**Time-window culling**: the engine has no on/off switch (a path stops "
+                  "once τ + dist(x, wall) + min_s |x_s − x_s0| ≥ t_max); emulated by keeping "
+                  "3333 bins and stretching Δt: t_max = 1000 m (culling never fires before "
+                  "bounce 11 or escape) vs Flatland's 10 m vs 3 m.\n")
+        rows = [[r["scene"], r["estimator"], f"{r['samples']:,}",
+                 fmt_s(r["times"]["t_max=3 m"]), fmt_s(r["times"]["t_max=10 m"]),
+                 fmt_s(r["times"]["t_max=1000 m"]), ratio(r["ratio_1000_vs_10"]),
+                 " / ".join(f"{r['vertices_per_path'][k]:.2f}" for k in
+                            ("t_max=3 m", "t_max=10 m", "t_max=1000 m"))] for r in cul]
+        md.append(table(["scene", "estimator", "paths", "t_max 3 m", "t_max 10 m",
+                         "t_max 1000 m (≈ no culling)", "no culling / 10 m",
+                         "vertices/path (3 / 10 / 1000 m)"], rows))
+        md.append("")
+    bnc = K.get("bounces", [])
+    if bnc:
+        md.append("**Bounce window** 3..3 versus 3..11:\n")
+        rows = [[r["scene"], r["estimator"], f"{r['samples']:,}", fmt_s(r["times"]["3..3"]),
+                 fmt_s(r["times"]["3..11"]), ratio(r["ratio"]),
+                 f"{r['vertices_per_path']['3..3']:.2f} / {r['vertices_per_path']['3..11']:.2f}"]
+                for r in bnc]
+        md.append(table(["scene", "estimator", "paths", "3..3", "3..11", "3..11 / 3..3",
+                         "vertices/path"], rows))
+        md.append("")
+
+    # ---- memory
+    mr, mimg, mo = K.get("memory_render", []), K.get("memory_imaging", []), K.get(
+        "memory_oversize", [])
+    if mr or mimg or mo:
+        md.append("## Memory\n")
+        md.append("Peak resident memory (`getrusage(RUSAGE_SELF).ru_maxrss`) of a fresh "
+                  "subprocess minus its baseline after a tiny warm-up of the same kind (Dr.Jit, "
+                  "LLVM and the kernel already loaded). tracemalloc cannot see Dr.Jit "
+                  "allocations. One run each.\n")
+    if mr:
+        rows = [[r["mode"], "×".join(str(v) for v in r["shape"]), f"{r['samples']:,}",
+                 fmt_bytes(r["H_bytes"]), fmt_bytes(r["peak_delta"]),
+                 f"{r['ratio']:.2f}×", fmt_s(r["time_s"])] for r in mr]
+        md.append(table(["render", "H shape", "paths/spot", "H (float32)", "peak growth",
+                         "peak / H", "time"], rows))
+        md.append("")
+    if mimg:
+        r = mimg[0]
+        md.append("![imaging memory and rate](imaging.png)\n")
+        rows = [[f"{x['resolution'][0]}×{x['resolution'][1]}", f"{x['voxels']:,}",
+                 fmt_bytes(x["peak_delta"]), fmt_s(x["time_s"])] for x in r["rows"]]
+        md.append(table(["imaging grid", "voxels", "peak growth", "time"], rows))
+        md.append(f"\nLinear fit: **{r['bytes_per_voxel']:.0f} bytes per voxel** "
+                  f"(+ {fmt_bytes(r['intercept_bytes'])}) for confocal + phasor on "
+                  f"{r['n_spads']} SPADs × {r['n_bins']} bins.\n")
+    for r in mo:
+        md.append(f"Over-large request, exhaustive {r['n_spads']} × {r['n_spads']} × "
+                  f"{r['n_bins']:,} ({fmt_bytes(r['requested_bytes'])} of float32 H): "
+                  f"{'refused' if r['error'] else '**accepted (bug)**'} after "
+                  f"{fmt_s(r['time_s'])} with peak growth {fmt_bytes(r['peak_delta'])}:\n\n"
+                  f"> {r['error']}\n")
+
+    # ---- gaps
+    md.append("## Targets missed, why, and what would close them\n")
+    md.append(analysis(K))
+    if failures:
+        md.append("\n## Failures in this run\n\n```\n" + failures[-3000:] + "\n```\n")
+    md.append("\n## Reproduce\n")
+    md.append("```\nflock /tmp/refnlos-heavy.lock python3 benchmarks/make_results.py\n"
+              "# one suite: python3 -m pytest benchmarks/bench_imaging.py --benchmark-json=x.json\n"
+              "# smoke (tiny, < 1 min): REFNLOS_BENCH_SMOKE=1 python3 -m pytest benchmarks "
+              "--benchmark-disable\n```\n")
+    return "\n".join(md)
+
+
+def _ok(x, tgt):
+    if x is None:
+        return ""
+    return "met" if x >= tgt else "**missed**"
+
+
+def analysis(K) -> str:
+    """Explain every missed target with the profile numbers measured in this run."""
+    out = []
+    rates = sorted(K.get("recon_rate", []), key=lambda r: r["voxels"])
+    for r in rates:
+        tgt = TARGETS["recon_small"] if r["voxels"] <= 256 * 144 else TARGETS["recon_large"]
+        if r["per_second"] < tgt:
+            out.append(
+                f"- **Reconstructions/s at {r['resolution'][0]}×{r['resolution'][1]}**: "
+                f"{r['per_second']:.3g}/s < {tgt:g}/s. Profile: phasor filter "
+                f"{fmt_s(r['filter_s'])}, backprojection and the rest "
+                f"{fmt_s(r['backprojection_s'])} per call. " + (
+                    "The filter dominates: it is a float64/complex128 FFT convolution per SPAD "
+                    "in NumPy; a float32 rfft-based filter (or filtering once per capture and "
+                    "caching H_f across reconstructions) would remove most of it."
+                    if r["filter_s"] > r["backprojection_s"] else
+                    "The backprojection dominates: it reads two float32 H_f planes per voxel "
+                    "and SPAD on 2 CPU threads; the CUDA backend, a per-SPAD distance table or "
+                    "a coarser-to-finer grid would close it."))
+    mt = (K.get("mitransient") or [None])[0]
+    if mt:
+        for key, s in mt["summary"].items():
+            rr = s["ratio"]
+            if rr is None and s.get("mitransient_extrapolated_s") and s["refnlos_s"]:
+                rr = s["mitransient_extrapolated_s"] / s["refnlos_s"]
+            if rr is not None and rr < TARGETS["mitransient"]:
+                q, tgt = key.split("@")
+                out.append(
+                    f"- **mitransient ratio, {q} H to {float(tgt):.0%}**: {rr:.3g}× < "
+                    f"{TARGETS['mitransient']:.0f}×. refnlos needs {fmt_s(s['refnlos_s'])}; at "
+                    "such short times a render is dominated by fixed per-call costs (scene "
+                    "preparation, kernel set-up, H download: see the wall vs elapsed columns "
+                    "of the throughput table), not by tracing; the ratio grows towards the "
+                    "per-path cost ratio for tighter targets. Reusing a prepared render "
+                    "(progressive rendering) would remove the fixed part.")
+    spec = K.get("specialise", [])
+    low = [r for r in spec if r["ratio"] < TARGETS["specialise"]]
+    if low:
+        rows = ", ".join(f"{r['scene']}/{r['estimator']} {r['ratio']:.2f}×" for r in low)
+        out.append(
+            f"- **Specialisation below {TARGETS['specialise']}×** for {rows}. The general "
+            "kernel's extra material branches are compiled but skipped at run time (the "
+            "material switch is uniform per vertex in a diffuse scene), so they cost "
+            "instruction-cache and register pressure rather than work; where the time is "
+            "dominated by shadow rays (connect: one per vertex and SPAD) or by the scatter "
+            "into H, the specialisation cannot help much. The gain is largest where BSDF "
+            "sampling is a large share of the work (vicinity).")
+    if not out:
+        out.append("All targets with a stated threshold were met in this run.")
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--records", type=Path)
+    ap.add_argument("-k")
+    a = ap.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    sys.path.insert(0, str(ROOT))
+    t0 = time.perf_counter()
+    failures = ""
+    if a.records:
+        records_path, runtime = a.records, 0.0
+        meta = a.records.with_name("run.json")
+        if meta.exists():
+            runtime = json.loads(meta.read_text()).get("runtime_s", 0.0)
+    else:
+        records_path, runtime, failures = run_suites(a.out, a.smoke, a.k)
+        (records_path.with_name("run.json")).write_text(json.dumps(
+            dict(runtime_s=runtime, smoke=a.smoke, k=a.k)))
+    records = json.loads(Path(records_path).read_text())
+    K = by_kind(records)
+    if K.get("accuracy"):
+        plot_accuracy(K["accuracy"], a.out / "accuracy_vs_time.png")
+    if K.get("throughput"):
+        plot_throughput(K["throughput"], a.out / "throughput.png")
+    if K.get("mitransient"):
+        plot_mitransient(K["mitransient"][0], a.out / "mitransient.png")
+    if K.get("memory_imaging") or K.get("recon_rate"):
+        plot_imaging_memory((K.get("memory_imaging") or [None])[0],
+                            sorted(K.get("recon_rate", []), key=lambda r: r["voxels"]),
+                            a.out / "imaging.png")
+    cmd = "python3 benchmarks/make_results.py" + (" --smoke" if a.smoke else "")
+    text = build_report(records, a.out, runtime or (time.perf_counter() - t0), cmd, failures,
+                        a.smoke)
+    (a.out / "RESULTS.md").write_text(text)
+    print(f"wrote {a.out / 'RESULTS.md'} ({len(records)} records, "
+          f"{(time.perf_counter() - t0) / 60:.1f} min)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

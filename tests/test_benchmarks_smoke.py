@@ -1,0 +1,65 @@
+"""Smoke test of the benchmark suites (benchmarks/): every suite runs at tiny sizes
+(REFNLOS_BENCH_SMOKE=1, --benchmark-disable) in a subprocess, records its figures, and
+benchmarks/make_results.py turns the records into a report with its plots.
+
+The numbers of a smoke run are meaningless (single runs of tiny renders); what is checked is
+that every measurement executes, records the fields the report reads, and that the figures are
+internally consistent (positive times, errors in range, ratios equal to the quotient of their
+medians, the over-large request refused before allocating).
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+KINDS = {"throughput", "jit", "accuracy", "mitransient", "tal", "tal_pf_dev", "recon_rate",
+         "specialise", "culling", "bounces", "memory_render", "memory_imaging",
+         "memory_oversize"}
+
+
+@pytest.fixture(scope="module")
+def smoke_records(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    rec = out / "records.json"
+    env = dict(os.environ, REFNLOS_BENCH_SMOKE="1", REFNLOS_BENCH_RECORD=str(rec))
+    p = subprocess.run([sys.executable, "-m", "pytest", str(ROOT / "benchmarks"), "-q",
+                        "-p", "no:cacheprovider", "--benchmark-disable", "-x"],
+                       cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, (p.stdout + p.stderr)[-4000:]
+    return out, json.loads(rec.read_text())
+
+
+def test_every_suite_runs_and_records(smoke_records):
+    _, records = smoke_records
+    kinds = {r["kind"] for r in records}
+    missing = KINDS - kinds
+    # mitransient / tal are optional extras: only they may be missing (skipped)
+    assert missing <= {"mitransient", "tal", "tal_pf_dev"}, missing
+    for r in records:
+        if r["kind"] == "throughput":
+            assert r["paths_per_s"] > 0 and r["vertices_per_s"] >= r["paths_per_s"]
+        if r["kind"] == "accuracy":
+            assert all(0 < p["error"] and p["time_s"] > 0 for p in r["points"])
+        if r["kind"] == "specialise":
+            t = r["times"]
+            assert r["ratio"] == pytest.approx(t["general"] / t["specialised"])
+        if r["kind"] == "memory_oversize":
+            assert r["error"] and "exhaustive" in r["error"]
+
+
+def test_report_is_generated(smoke_records):
+    out, records = smoke_records
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "make_results.py"),
+                        "--records", str(out / "records.json"), "--out", str(out)],
+                       cwd=str(ROOT), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    text = (out / "RESULTS.md").read_text()
+    for heading in ("## Machine", "## Headline", "## Throughput", "## Accuracy versus time",
+                    "## Memory", "## Targets missed"):
+        assert heading in text
+    for png in ("accuracy_vs_time.png", "throughput.png", "imaging.png"):
+        assert (out / png).stat().st_size > 1000
