@@ -1,0 +1,54 @@
+"""Hard cases at the fast sizes (the same functions run by ``refnlos validate`` as ``hard/*``
+with larger sizes). Each result compares the engine with an independent expectation (analytic
+quadrature, closed form, conservation law or a second estimator) and includes a NaN/inf check;
+see validation/cases_hard.py for the reference of every case."""
+import numpy as np
+import pytest
+
+from validation import cases_hard as ch
+
+# Known engine defects: result name -> reason (xfail strict, so a fix is noticed).
+KNOWN_BUGS = {
+    "hard/spad_wall_ends/vicinity": (
+        "engine bug: the vicinity estimator divides the disc deposit by 2r even when the capture "
+        "disc of a SPAD at a wall end point lies half off the wall, so H there is 1/2 of the "
+        "on-wall disc average (fix: divide by the wall length inside the disc, "
+        "min(r, u) + min(r, L - u))"),
+}
+
+
+def _run(name):
+    return ch.HARD_CASES[name](False)
+
+
+@pytest.mark.parametrize("name", sorted(ch.HARD_CASES))
+def test_hard_case(name):
+    results = _run(name)
+    assert results, name
+    failures = []
+    for r in results:
+        if r.name in KNOWN_BUGS:
+            continue
+        assert r.error is None, (r.name, r.error)
+        assert np.isfinite(r.measured), (r.name, r.measured)
+        if not r.passed:
+            failures.append(f"{r.name}: {r.metric} = {r.measured:.4g} > {r.tolerance:.4g} "
+                            f"({r.notes})")
+    assert not failures, "\n".join(failures)
+    # every case includes a NaN/inf check
+    assert any("finite" in r.name for r in results), name
+
+
+@pytest.mark.xfail(strict=True, reason=KNOWN_BUGS["hard/spad_wall_ends/vicinity"])
+def test_vicinity_at_wall_end_is_unbiased():
+    res = {r.name: r for r in ch.hard_spad_wall_ends(False)}
+    r = res["hard/spad_wall_ends/vicinity"]
+    assert r.passed, f"{r.measured:.3g} standard errors; {r.notes}"
+
+
+def test_registered_in_validation_suite():
+    from validation.suite import registered_cases
+
+    names = registered_cases()
+    for n in ch.HARD_CASES:
+        assert f"hard/{n}" in names
