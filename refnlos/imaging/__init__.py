@@ -14,6 +14,8 @@ and never imports the light-transport engine.
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from typing import Iterable, Iterator, Optional, Sequence
 
 import numpy as np
@@ -33,6 +35,7 @@ _FILTER_ALIASES = {"none": "none", "phasor": "phasor", "phasor-based": "phasor",
                    "laplacian": "laplacian", "log": "log"}
 
 __all__ = ["reconstruct", "reconstruct_video", "progressive", "Reconstruction",
+           "ReconstructionWarning", "check_memory",
            "VideoReconstruction", "voxel_grid", "filters", "CAMERAS", "FILTERS",
            "reconstruct_rsd", "reconstruct_fk", "reconstruct_lct"]
 
@@ -71,14 +74,78 @@ def check_capture(capture) -> None:
         raise ValueError(f"capture.t_start_m: {capture.t_start_m!r} must be finite")
 
 
+class ReconstructionWarning(UserWarning):
+    """A reconstruction runs, but its settings are probably not what was meant."""
+
+
+#: Bytes of working memory per voxel and frame (kernel outputs re/im, the complex field, the
+#: magnitude and the image copies) and per histogram entry of the filtered H (complex128 plus
+#: the float32 upload).
+BYTES_PER_VOXEL = 40
+BYTES_PER_H_ENTRY = 24
+#: Memory a reconstruction may use; None: half the physical memory.
+MAX_BYTES: Optional[int] = None
+
+
+def _memory_limit() -> int:
+    if MAX_BYTES is not None:
+        return int(MAX_BYTES)
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2)
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 8 << 30
+
+
+def check_memory(resolution, n_frames: int, capture) -> int:
+    """Estimated bytes of a reconstruction of ``capture`` on a ``resolution`` grid with
+    ``n_frames`` gate times; raises ValueError naming the grid before anything is allocated
+    when it exceeds the limit (:data:`MAX_BYTES`, default half the physical memory)."""
+    try:
+        nx, ny = (int(v) for v in resolution)
+    except (TypeError, ValueError):
+        raise ValueError(f"resolution: {resolution!r} must be a pair (nx, ny) of integers")
+    need = (BYTES_PER_VOXEL * max(nx, 0) * max(ny, 0) * max(int(n_frames), 1)
+            + BYTES_PER_H_ENTRY * int(np.asarray(capture.H).size))
+    limit = _memory_limit()
+    if need > limit:
+        raise ValueError(
+            f"resolution: a {nx}x{ny} grid x {n_frames} frame(s) on H {tuple(capture.H.shape)} "
+            f"needs about {need / 2**30:.1f} GiB ({BYTES_PER_VOXEL} bytes per voxel and frame), "
+            f"more than the {limit / 2**30:.1f} GiB allowed; use a coarser grid (e.g. 910x512) "
+            "or fewer gate times")
+    return need
+
+
+def _check_extent_side(capture, extent) -> None:
+    """Warn when the whole voxel grid lies behind the relay wall (the side away from the
+    hidden scene): the wall normal at the SPADs points to the hidden scene."""
+    n = np.asarray(capture.spad_normals, float).mean(axis=0) if len(capture.spad_normals) else \
+        np.zeros(2)
+    if not np.linalg.norm(n) > 1e-9 or len(capture.spad_points) == 0:
+        return
+    n = n / np.linalg.norm(n)
+    x0, x1, y0, y1 = (float(v) for v in extent)
+    corners = np.array([[x0, y0], [x0, y1], [x1, y0], [x1, y1]])
+    side = (corners[:, None, :] - capture.spad_points[None, :, :]) @ n
+    if np.all(side < -1e-9):
+        warnings.warn(
+            f"extent: the grid {tuple(extent)} lies entirely behind the relay wall (the hidden "
+            f"scene is on the side of the wall normal {tuple(np.round(n, 6))}); the image shows "
+            "only the mirror image of the hidden scene. Move the extent in front of the wall",
+            ReconstructionWarning, stacklevel=4)
+
+
 def _settings(capture, camera, filter, wavelength_m, sigma_m, cycles, resolution, extent,
-              interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method):
+              interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method,
+              n_frames=1):
     check_capture(capture)
     camera = _norm_choice(camera, _CAMERA_ALIASES, "camera", CAMERAS)
     filt = _norm_choice(filter, _FILTER_ALIASES, "filter", FILTERS)
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: {interpolation!r} is not one of {INTERPOLATIONS}")
+    check_memory(resolution, n_frames, capture)
     x_m, y_m = voxel_grid(resolution, extent)
+    _check_extent_side(capture, extent)
     sigma = None
     if filt == "phasor":
         if wavelength_m is None or not (np.isfinite(wavelength_m) and wavelength_m > 0):
@@ -195,13 +262,14 @@ def reconstruct_video(capture, gate_times_m: Sequence[float], *, camera: str = "
     """Frames of the time-gated (or confocal) camera at the gate times ``gate_times_m`` (OPL
     metres), in one kernel launch. Parameters as in :func:`reconstruct`; frames are magnitudes
     (image-space filters are applied per frame)."""
+    gates = np.asarray(gate_times_m, dtype=np.float64).reshape(-1)
     camera, filt, x_m, y_m, sigma, params = _settings(
         capture, camera, filter, wavelength_m, sigma_m, cycles, resolution, extent,
-        interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method)
+        interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method,
+        n_frames=max(len(gates), 1))
     if camera == "steady-state":
         raise ValueError("camera: the steady-state camera has no gate times; use "
                          "camera='time-gated' (or 'confocal') for a video")
-    gates = np.asarray(gate_times_m, dtype=np.float64).reshape(-1)
     if len(gates) == 0 or not np.all(np.isfinite(gates)):
         raise ValueError(f"gate_times_m: needs one or more finite OPLs in metres, got {gates!r}")
     Hf = _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas, phasor_method)
