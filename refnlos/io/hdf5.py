@@ -441,9 +441,17 @@ def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
     try:
         with f:
             return _read(_Reader(f, p), allow_nonfinite)
+    except CaptureFileError:
+        raise
     except OSError as e:  # anything h5py raises that a dataset read did not catch
         raise CaptureFileError(p, None, f"cannot be read (damaged or truncated file?): {e}") \
             from None
+    except (KeyError, ValueError, TypeError, IndexError, AttributeError, OverflowError,
+            RuntimeError, UnicodeError) as e:
+        # A damaged file makes h5py fail in many ways (a corrupted datatype message raises
+        # KeyError or ValueError when an object is opened): report it as a bad file.
+        raise CaptureFileError(p, None, "cannot be read (damaged file or unexpected content): "
+                               f"{type(e).__name__}: {e}") from None
 
 
 def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
@@ -475,7 +483,11 @@ def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
                       "assuming True", CaptureFileWarning, stacklevel=3)
         first_and_last = True
     else:
-        first_and_last = bool(np.asarray(fl).reshape(-1)[0])
+        arr = np.asarray(fl)
+        if arr.size != 1 or arr.dtype.kind not in "biuf" or not np.all(np.isfinite(arr)):
+            raise r.error("t_accounts_first_and_last_bounces",
+                          f"must be one boolean, got {arr.dtype} of shape {arr.shape}")
+        first_and_last = bool(arr.reshape(-1)[0])
 
     devices = {}
     for name in ("sensor_xyz", "laser_xyz"):
@@ -487,7 +499,10 @@ def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
             warnings.warn(f"{r.path}: dataset '{name}' is missing; using the origin",
                           CaptureFileWarning, stacklevel=3)
             v = np.zeros(3)
-        v = np.asarray(v, dtype=np.float64)
+        v = np.asarray(v)
+        if v.dtype.kind not in "biuf":
+            raise r.error(name, f"must be 3 finite coordinates, got {v.dtype} of shape {v.shape}")
+        v = v.astype(np.float64)
         if v.size != 3 or not np.all(np.isfinite(v)):
             raise r.error(name, f"must be 3 finite coordinates, got shape {v.shape}")
         devices[name] = v.reshape(1, 3)
