@@ -16,9 +16,10 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from ..capture import Capture, nbytes_for
+from ..capture import Capture
 from ..scene.model import CAPTURE_MODES, Scene
 from . import backend as _backend
+from .resources import check_memory
 from .scene_data import TransportError, prepare
 from .tracer import Kernel
 
@@ -42,6 +43,32 @@ def batch_seed(seed: int, batch: int):
     return s, q
 
 
+#: Bytes of per-lane kernel state counted by the memory check (loop state, RNG, ...).
+LANE_STATE_BYTES = 256
+
+
+def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
+                        deterministic: bool = False, available: Optional[int] = None) -> int:
+    """Check that a render's large allocations fit in the available memory (before any work).
+
+    Counted: the float64 H accumulator, the float32 result, the float32 H of one kernel launch
+    and its host copy, the bounce-3 quadrature H (``deterministic``, float64) and the per-lane
+    kernel state. Raises :class:`TransportError` naming the sizes and the fix. Returns the total.
+    """
+    n = int(n_rows) * int(n_spads) * int(n_bins)
+    shape = f"{mode} H {n_rows} x {n_spads} x {n_bins}" if mode == "exhaustive" else (
+        f"{mode} H {n_spads} x {n_bins}")
+    items = [("H accumulator (float64)", 8 * n), ("H result (float32)", 4 * n),
+             ("kernel H + host copy (float32)", 8 * n)]
+    if deterministic:
+        items.append(("bounce-3 quadrature H (float64)", 8 * n))
+    items.append((f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes)))
+    return check_memory(
+        items, what=f"capture ({shape})", available=available, error=TransportError,
+        fix="Reduce capture.n_bins, the SPAD count (spads.count) or the laser points "
+            "(capture.laser_points), or use a smaller batch_size / fewer lanes.")
+
+
 def _version() -> str:
     try:
         from .. import __version__
@@ -54,8 +81,8 @@ class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
     def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
-                 threads, specialise=True, bvh=None, max_bytes=4 << 30, tally=False,
-                 lanes=None):
+                 threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
+                 extruded=False, available_memory=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -91,12 +118,19 @@ class _Run:
         self.sd = prepare(scene, self.mode, bvh=bvh)
         n_spots = len(self.sd.laser_spots)
         n_rows = n_spots if self.mode == "exhaustive" else 1
-        need = nbytes_for(self.mode, n_spots, len(self.sd.spads), cap.n_bins)
-        if need > max_bytes:
+        self.first_batch = int(first_batch)
+        if self.first_batch < 0:
+            raise TransportError(f"first_batch: {first_batch} must be >= 0 (the index of the "
+                                 "first batch to trace)")
+        self.extruded = bool(extruded)
+        if self.extruded and self.estimator == "deterministic":
             raise TransportError(
-                f"capture: H would need {need / 2**30:.1f} GiB ({self.mode}, {n_rows} x "
-                f"{len(self.sd.spads)} x {cap.n_bins}); reduce n_bins, the SPAD count or the "
-                "laser points")
+                "estimator: 'deterministic' has no extruded (3D line-source) mode; use "
+                "estimator='connect' with extruded=True")
+        n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
+        check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
+                            deterministic=self.estimator == "deterministic",
+                            available=available_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
         self.batch_size = int(batch_size)
@@ -111,7 +145,7 @@ class _Run:
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
-            lanes=lanes)
+            lanes=lanes, extruded=self.extruded)
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)
@@ -122,8 +156,9 @@ class _Run:
 
     def batches(self):
         """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
-        for b in range(self.n_batches):
-            n = min(self.batch_size, self.samples - b * self.batch_size)
+        for i in range(self.n_batches):
+            b = self.first_batch + i
+            n = min(self.batch_size, self.samples - i * self.batch_size)
             s, q = batch_seed(self.seed, b)
             H, nv = self.kernel.run(n, s, q)
             self.backhits += self.kernel.last_backhits
@@ -132,11 +167,15 @@ class _Run:
                     self.flux + self.kernel.last_flux)
             yield b, n, H, nv
 
-    def capture(self, H_sum, paths, vertices, elapsed, interrupted=False) -> Capture:
+    def capture(self, H_sum, paths, vertices, elapsed, interrupted=False,
+                batches_done=0) -> Capture:
         sd, cap = self.sd, self.scene.capture
-        H = H_sum / max(paths, 1)
         if self.H_det is not None:
-            H = H + self.H_det
+            H = (H_sum / max(paths, 1) + self.H_det).astype(np.float32)
+        else:
+            # Divide in float64, round once to float32, without a float64 temporary.
+            H = np.empty(H_sum.shape, np.float32)
+            np.divide(H_sum, float(max(paths, 1)), out=H, casting="unsafe")
         if self.mode != "exhaustive":
             H = H[0]
         n_l = len(sd.laser_spots)
@@ -147,14 +186,15 @@ class _Run:
             paths_per_second=float(paths * n_l / elapsed) if elapsed > 0 else float("nan"),
             vertices=int(vertices), version=_version(), mode=self.mode,
             capture_radius_m=cap.capture_radius_m, interrupted=bool(interrupted),
-            threads=self.threads, bvh=sd.bvh is not None,
+            threads=self.threads, bvh=sd.bvh is not None, first_batch=self.first_batch,
+            batches_done=int(batches_done), extruded=self.extruded,
         )
         if self.flux is not None:
             # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
             meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
             meta["inside_hits"] = int(self.backhits)
         return Capture(
-            H=H.astype(np.float32), mode=self.mode, spad_points=sd.spads,
+            H=H, mode=self.mode, spad_points=sd.spads,
             spad_normals=sd.spad_normals, laser_points=sd.laser_spots,
             laser_normals=np.tile(sd.wall_n, (n_l, 1)), laser_origin=sd.laser_origin,
             sensor_origin=sd.sensor_origin, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
@@ -165,26 +205,30 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
                        estimator: Optional[str] = None, mode: Optional[str] = None,
                        backend: Optional[str] = None, batch_size: Optional[int] = None,
                        threads: Optional[int] = None, progress: bool = False,
-                       callback: Optional[Callable] = None, **internal) -> Iterator[Capture]:
+                       callback: Optional[Callable] = None, first_batch: int = 0,
+                       extruded: bool = False, **internal) -> Iterator[Capture]:
     """Render batch by batch, yielding the running estimate after each batch.
 
     Each yielded :class:`~refnlos.capture.Capture` is normalised by the paths traced so far
     (``.samples``). Parameters are those of :func:`render`.
     """
-    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads, **internal)
-    H_sum = None
-    paths = vertices = 0
+    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
+               first_batch=first_batch, extruded=extruded, **internal)
+    H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
+    paths = vertices = done = 0
     t0 = time.perf_counter()
     bar = _bar(progress, run)
     try:
         for b, n, H, nv in run.batches():
-            H_sum = H if H_sum is None else H_sum + H
+            H_sum += H
+            del H
             paths += n
             vertices += nv
+            done += 1
             if bar is not None:
                 bar.update(1)
             elapsed = time.perf_counter() - t0
-            cap = run.capture(H_sum, paths, vertices, elapsed)
+            cap = run.capture(H_sum, paths, vertices, elapsed, batches_done=done)
             if callback is not None:
                 callback(_info(run, b, paths, vertices, elapsed))
             yield cap
@@ -210,7 +254,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
            estimator: Optional[str] = None, mode: Optional[str] = None,
            backend: Optional[str] = None, batch_size: Optional[int] = None,
            threads: Optional[int] = None, progress: bool = False,
-           callback: Optional[Callable] = None, **internal) -> Capture:
+           callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
+           **internal) -> Capture:
     """Simulate the transient NLOS capture H of ``scene``.
 
     Parameters
@@ -239,6 +284,24 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         Called after every batch with a namespace (batch, n_batches, samples, vertices,
         elapsed_s, total_samples). Raising ``KeyboardInterrupt`` in it stops the render like
         Ctrl-C.
+    first_batch : int
+        Index of the first batch to trace (default 0). Batch b always uses the random stream
+        ``batch_seed(seed, b)``, so a render of ``samples`` paths from ``first_batch = k``
+        traces exactly batches k, k+1, ... of an uninterrupted run with the same
+        ``batch_size`` (what :mod:`refnlos.checkpointing` uses to resume).
+        ``metadata["first_batch"]`` and ``metadata["batches_done"]`` record them.
+    extruded : bool
+        Transient of the z-invariant 3D scene lit by a line source (REFERENCE §7): every path
+        segment of in-plane length r gets the 3D OPL r · sec φ, φ ~ (2/π) cos² φ independently
+        per segment, i.e. τ ~ p_r(τ) = 4r³ / (π τ³ √(τ² − r²)) (mean 4r/π;
+        :mod:`refnlos.transport.extrusion`). A specular chain (mirror / dielectric vertices
+        between two non-delta vertices) shares one φ over its unfolded length (in-plane OPL,
+        n·d inside media); each connection segment y → x_s draws its own φ. The device legs
+        |x0 − x1| and |x_s − x_s0| keep their in-plane length (the 3D source is a strip at the
+        laser spot, the sensor focuses on x_s at z = 0). Weights are unchanged, so the steady
+        state equals the flatland one. Exact for Lambertian surfaces and mirrors; for
+        dielectrics and rough materials it is the flatland BSDF with a 3D delay (an
+        approximation of the true 3D scene). Not available with ``estimator="deterministic"``.
 
     Returns
     -------
@@ -246,10 +309,16 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         H[s, t] (single, confocal) or H[l, s, t] (exhaustive), normalised per traced path. On
         Ctrl-C the partial, correctly normalised result of the finished batches is returned with
         ``metadata["interrupted"] = True``.
+
+    Notes
+    -----
+    Memory is checked before anything is allocated (:func:`check_render_memory`, against
+    ``MemAvailable``). Reproducibility: see ``docs/reproducibility.md``.
     """
-    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads, **internal)
+    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
+               first_batch=first_batch, extruded=extruded, **internal)
     H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
-    paths = vertices = 0
+    paths = vertices = done = 0
     interrupted = False
     t0 = time.perf_counter()
     bar = _bar(progress, run)
@@ -261,8 +330,10 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
             except StopIteration:
                 break
             H_sum += H
+            del H
             paths += n
             vertices += nv
+            done += 1
             if bar is not None:
                 bar.update(1)
             if callback is not None:
@@ -272,4 +343,5 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     finally:
         if bar is not None:
             bar.close()
-    return run.capture(H_sum, paths, vertices, time.perf_counter() - t0, interrupted)
+    return run.capture(H_sum, paths, vertices, time.perf_counter() - t0, interrupted,
+                       batches_done=done)

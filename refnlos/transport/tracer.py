@@ -21,6 +21,12 @@ Confocal: lane → spot l = SPAD l, deposits only into SPAD l. Exhaustive: lane 
 into H[l, s, t]. Paths stop past ``bounce_max`` (or one earlier in connect mode once nothing more
 can be recorded), when β = 0, when they leave the scene box (absorbing) and when
 τ + dist(x, wall line) + min_s |x_s − x_s0| ≥ t_max (time-window culling).
+
+Extruded mode (``extruded=True``, REFERENCE §7): the in-plane OPL of the segments traced since
+the last non-delta vertex accumulates in ``chain``; at the next non-delta vertex (diffuse, rough
+mirror, the wall) it is committed to τ multiplied by one sec φ (:mod:`.extrusion`), so a
+specular chain shares one elevation. Connection segments draw their own sec φ. Culling uses
+τ + chain (a lower bound of the 3D time).
 """
 from __future__ import annotations
 
@@ -30,6 +36,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from .bsdf import make_bsdf
+from .extrusion import sample_sec_phi
 from .backend import drjit as _drjit
 from .intersect import NO_HIT, intersect
 from .scene_data import (KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
@@ -137,8 +144,9 @@ class Kernel:
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
-                 tally=False, lanes=None, skip_bounce=0):
+                 tally=False, lanes=None, skip_bounce=0, extruded=False):
         self.T, self.sd = T, sd
+        self.extruded = bool(extruded)
         self.tally = bool(tally)
         self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
         self.bounce_max = int(bounce_max)
@@ -180,13 +188,13 @@ class Kernel:
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
-        """Trace ``paths_per_spot`` paths from every laser spot; return (H float64 NumPy array
+        """Trace ``paths_per_spot`` paths from every laser spot; return (H float32 NumPy array
         of shape (n_rows, n_spads, n_bins), un-normalised sum of deposits, vertices traced)."""
         T = self.T
         dr = T.dr
         H, nv, flux = self._trace(int(paths_per_spot), initstate, initseq)
         dr.eval(H, nv, flux)
-        Hn = H.numpy().astype(np.float64).reshape(self.n_rows, self.n_spads, self.n_bins)
+        Hn = H.numpy().reshape(self.n_rows, self.n_spads, self.n_bins)
         self.last_flux = flux[0].numpy().astype(np.float64) if self.tally else None
         self.last_backhits = int(flux[1][0]) if self.tally else 0
         return Hn, int(nv[0])
@@ -201,7 +209,7 @@ class Kernel:
             T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
             spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
-            tally=self.tally)
+            tally=self.tally, extruded=self.extruded)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
@@ -291,8 +299,11 @@ def _vicinity(K, x, d, tau, beta, l, active):
 
 @dr.syntax
 def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active,
-                 tangent=None, dl=None):
-    """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l)."""
+                 tangent=None, dl=None, rng=None):
+    """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l).
+
+    Extruded mode (``rng`` given): each connection segment gets its own 3D length
+    r · sec φ (:mod:`.extrusion`)."""
     g, c, b = K.g, K.c, K.b
     if dr.hint(K.mode == "confocal", mode='scalar'):
         s = K.UInt32(l)
@@ -322,7 +333,10 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
         t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok,
                                      True)
         ok &= hit == NO_HIT
-        if dr.hint(tangent is None, mode='scalar'):
+        if dr.hint(rng is not None, mode='scalar'):
+            sec = sample_sec_phi(rng)
+            _deposit(K, val, tau + n_cur * r * sec + c.fal * ds, row, s, ok)
+        elif dr.hint(tangent is None, mode='scalar'):
             _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
         else:
             half = 0.5 * dl * dr.abs(dr.dot(tangent, d - w))
@@ -342,6 +356,7 @@ def _trace_paths(K, rng):
     k = UInt32(1) + 0 * l
     n_cur = dr.full(Float, 1.0, dr.width(l))
     prev_delta = dr.full(Bool, True, dr.width(l))
+    chain = dr.zeros(Float, dr.width(l))  # extruded: in-plane OPL since the last non-delta vertex
     active = K.count > 0
     nverts = dr.select(active, UInt32(1), UInt32(0))
     while active:
@@ -358,6 +373,15 @@ def _trace_paths(K, rng):
         if dr.hint(f["has_rough_mirror"] or f["has_rough_dielectric"] or K.wall_rough, mode='scalar'):
             tab = dr.gather(UInt32, g.mat_mf, m)
             sig = dr.gather(Float, g.mf_sigma, tab)
+        non_delta = kind == KIND_DIFFUSE
+        if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
+            non_delta |= kind == KIND_ROUGH_MIRROR
+        if dr.hint(K.extruded, mode='scalar'):
+            # The specular chain that ends at this non-delta vertex gets one elevation φ.
+            sec = sample_sec_phi(rng)
+            commit = non_delta & (chain > 0)
+            tau = dr.select(commit, tau + chain * sec, tau)
+            chain = dr.select(commit, 0.0, chain)
         in_window = (k >= c.bmin) & (k <= c.bmax)
         if dr.hint(K.connect, mode='scalar'):
             do_vic = is_wall & prev_delta & in_window
@@ -371,13 +395,15 @@ def _trace_paths(K, rng):
             opaque = (kind != KIND_DIELECTRIC) & (kind != KIND_ROUGH_DIELECTRIC)
             back = active & (dr.gather(UInt32, g.seg_closed, seg) > 0) & opaque & (cos_d > 0)
             dr.scatter_reduce(dr.ReduceOp.Add, K.back, UInt32(1), UInt32(0), back)
-        non_delta = kind == KIND_DIFFUSE
-        if dr.hint(f["has_rough_mirror"], mode='scalar'):
-            non_delta |= kind == KIND_ROUGH_MIRROR
         if dr.hint(K.connect, mode='scalar'):
             do_con = (active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
                       & (k + 1 != c.skip_bounce))
-            _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con)
+            if dr.hint(K.extruded, mode='scalar'):
+                _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con,
+                             rng=rng)
+            else:
+                _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig,
+                             do_con)
 
         # ---------------- sample the continuation
         wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab,
@@ -390,7 +416,7 @@ def _trace_paths(K, rng):
         else:
             stop = k >= c.bmax
         dist_wall = dr.abs(dr.dot(x - c.wall_p0, c.wall_n))
-        stop |= tau + dist_wall >= c.t_cull
+        stop |= tau + chain + dist_wall >= c.t_cull
         stop |= beta <= 0
         active &= ~stop
 
@@ -410,7 +436,10 @@ def _trace_paths(K, rng):
         t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
         found = active & (hit != NO_HIT)
         x = dr.select(found, spawn + t * wo, x)
-        tau = dr.select(found, tau + n_next * t, tau)
+        if dr.hint(K.extruded, mode='scalar'):
+            chain = dr.select(found, chain + n_next * t, chain)
+        else:
+            tau = dr.select(found, tau + n_next * t, tau)
         d = dr.select(found, wo, d)
         n_cur = dr.select(found, n_next, n_cur)
         seg = dr.select(found, hit, seg)
@@ -426,6 +455,7 @@ def _trace_paths(K, rng):
         x = dr.select(regen, x2, x)
         d = dr.select(regen, d2, d)
         tau = dr.select(regen, tau2, tau)
+        chain = dr.select(regen, 0.0, chain)
         seg = dr.select(regen, seg2, seg)
         hit_u = dr.select(regen, u2_, hit_u)
         beta = dr.select(regen, 1.0, beta)
