@@ -17,14 +17,31 @@ class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): ``PROG: error: MESSAGE``, exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive length in metres")
+    return v
+
+
 def _grid(text: str):
     try:
         w, h = text.lower().split("x")
         w, h = int(w), int(h)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--grid: {text!r} is not WIDTHxHEIGHT, e.g. 910x512")
+        raise argparse.ArgumentTypeError(f"{text!r} is not WIDTHxHEIGHT, e.g. 910x512")
     if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"--grid: {text!r} needs positive width and height")
+        raise argparse.ArgumentTypeError(f"{text!r} needs positive width and height")
     return (w, h)
 
 
@@ -64,9 +81,9 @@ def _add_recon_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--filter", choices=["none", "laplacian", "log", "phasor"], default=None,
                    help="filter: none, laplacian (3x3 on the image), log (Laplacian of Gaussian on "
                         "the image), phasor (phasor-field virtual illumination on H)")
-    p.add_argument("--wavelength-m", type=float, default=None,
+    p.add_argument("--wavelength-m", type=_positive_float, default=None,
                    help="phasor virtual wavelength in metres (default 0.03)")
-    p.add_argument("--sigma-m", type=float, default=None,
+    p.add_argument("--sigma-m", type=_positive_float, default=None,
                    help="phasor Gaussian envelope sigma in metres (default 0.03)")
     p.add_argument("--cycles", type=float, default=None,
                    help="phasor envelope in cycles as tal defines it: sigma = cycles*wavelength/6 "
@@ -86,7 +103,7 @@ def _add_recon_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="refnlos",
         description="Reference 2D transient light transport and NLOS imaging. Lengths in metres; "
                     "time as optical path length (OPL) in metres.")
