@@ -1,0 +1,399 @@
+"""Validation group ``analytic/``: the engine against the exact quadrature of
+:mod:`validation.analytic` (third and fourth bounce of straight Lambertian segments).
+
+Statistics
+----------
+Every Monte Carlo estimate is rendered with ``N_SEEDS = 8`` independent seeds. Per SPAD the
+time-integrated value S_s = Σ_n H[s, n] of each seed gives the mean and its standard error
+SE_s = std_s / √8; the test statistic is z_s = (mean_s − ref_s) / SE_s and the case passes when
+max_s |z_s| ≤ k = 4 (for 64 Gaussian z's, P(max > 4) ≈ 0.4 %; the fraction within 3 SE is
+reported too). The binned shape is compared by the relative L2 of the seed-mean histogram,
+‖H̄ − H_ref‖ / ‖H_ref‖, against the 1 % target; the notes give the L2 that the seed-to-seed
+noise alone predicts, √(Σ SE²_bin) / ‖H_ref‖ (a measured L2 near it means no visible bias).
+
+Vicinity (Flatland's capture disc of radius r) estimates the disc average
+(1/2r) ∫_{−r}^{r} H(x_s + u t̂) du, not the point value: it is compared with that average of the
+analytic H, computed by the midpoint rule over ``DISC_NODES`` points of the disc (each point an
+exact analytic evaluation, its own first-and-last time |x − x_s0|). For the fourth bounce the
+disc average of the time-integrated H uses Simpson's rule on (x_s − r, x_s, x_s + r) (error
+O(r⁴)); its binned H is compared with the point value (the O(r) time smear is in the notes).
+
+The deterministic estimator has no seed noise at bounce 3; its tolerance is the quadrature's
+own error bound (one cell of length h = Δt/8 at each of two visibility or end boundaries,
+2h / L of a segment of length L), not statistical.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+from refnlos.scene import load_scene
+from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
+
+from . import analytic as A
+from . import plots
+from .report import CaseResult
+from .suite import case
+
+N_SEEDS = 8
+K_SIGMA = 4.0
+L2_TARGET = 0.01
+DISC_NODES = 24
+BASE_SEED = 1000
+
+# -- scenes ------------------------------------------------------------------------------------
+
+V_PAIR = (Segment((0.3, 0.05), (0.65, 0.45)), Segment((0.65, -0.45), (0.3, -0.05)))
+
+
+def third_bounce_scene(name: str, full: bool = True) -> Scene:
+    """Scenes of the third-bounce cases (bounce 3 only, Flatland's 64 SPADs; Flatland's native
+    3 mm bins when ``full``, 1 cm bins × 1000 in the quick subset)."""
+    cap = dict(bounce_min=3, bounce_max=3)
+    if not full:
+        cap.update(delta_t_m=0.01, n_bins=1000)
+    if name == "parallel":
+        return load_scene("Line").with_capture(**cap)
+    if name == "tilted":
+        return load_scene("Rotated segment").with_capture(**cap)
+    objs = {
+        # spans y ∈ [0.35, 0.85]: mostly beyond the SPAD aperture y ∈ [−0.5, 0.5]
+        "offaxis": (Segment((0.55, 0.35), (0.95, 0.85)),),
+        # almost perpendicular to the wall, 8 cm from it: grazing angles at the SPADs and the
+        # laser spot; its line passes between SPADs, which see one side or the other
+        "grazing": (Segment((0.3, -0.02), (1.12, 0.06)),),
+        # B in front of A shadows part of A from the laser spot and from the SPADs
+        "occlusion": (Segment((0.0, 0.3), (0.0, -0.3)), Segment((0.35, 0.2), (0.55, -0.1))),
+    }[name]
+    return Scene(name=f"analytic-{name}", objects=objs, capture=CaptureSettings(**cap))
+
+
+def v_pair_scene(n_spads: int, bounce_min=4, bounce_max=4) -> Scene:
+    """Two facing segments (a V opening toward the wall): the fourth bounce A → B and B → A."""
+    return Scene(name="analytic-v-pair", objects=V_PAIR, spads=SpadArray(count=n_spads),
+                 capture=CaptureSettings(bounce_min=bounce_min, bounce_max=bounce_max,
+                                         delta_t_m=0.01, n_bins=1000))
+
+
+# -- statistics helpers (shared with the other case modules) --------------------------------------
+
+
+def seed_runs(scene: Scene, *, estimator: str, samples: int, n_seeds: int = N_SEEDS,
+              base_seed: int = BASE_SEED, mode: Optional[str] = None, **kw):
+    """H of ``n_seeds`` independent renders, float64, shape (n_seeds, *H.shape), and the last
+    capture."""
+    from refnlos.transport import render
+
+    runs = []
+    for i in range(n_seeds):
+        cap = render(scene, samples=samples, seed=base_seed + i, estimator=estimator, mode=mode,
+                     **kw)
+        runs.append(cap.H.astype(np.float64))
+    return np.stack(runs), cap
+
+
+def seed_stats(runs: np.ndarray):
+    """(mean, standard error) over the first axis (independent seeds)."""
+    n = runs.shape[0]
+    return runs.mean(0), runs.std(0, ddof=1) / math.sqrt(n)
+
+
+def z_scores(mean, se, ref, rel_floor=1e-6):
+    """(mean − ref) / SE with a float32-rounding floor on SE; 0 where both sides are 0."""
+    den = np.sqrt(se ** 2 + (rel_floor * np.abs(ref)) ** 2)
+    diff = mean - ref
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(den > 0, diff / den, np.where(diff == 0, 0.0, np.inf))
+    return z
+
+
+def compare_runs(name: str, runs: np.ndarray, H_ref: np.ndarray, *, out: Path, delta_t_m: float,
+                 reference: str, notes: str, t_start_m: float = 0.0,
+                 steady_ref: Optional[np.ndarray] = None, H_ref_binned_note: str = "",
+                 k: float = K_SIGMA, l2_target: float = L2_TARGET, figure: bool = True,
+                 l2_ref: Optional[np.ndarray] = None) -> List[CaseResult]:
+    """Seed runs (n, ..., T) vs a reference H (..., T): the per-SPAD z test and the binned L2.
+
+    ``steady_ref`` (…,) overrides the time-integrated reference (default H_ref summed);
+    ``l2_ref`` overrides the reference of the binned L2 (default H_ref)."""
+    T = runs.shape[-1]
+    R = runs.reshape(runs.shape[0], -1, T)
+    H_ref = np.asarray(H_ref, float).reshape(-1, T)
+    l2_ref = H_ref if l2_ref is None else np.asarray(l2_ref, float).reshape(-1, T)
+    ss_ref = H_ref.sum(-1) if steady_ref is None else np.asarray(steady_ref, float).reshape(-1)
+    m_s, se_s = seed_stats(R.sum(-1))
+    z = z_scores(m_s, se_s, ss_ref)
+    zmax = float(np.max(np.abs(z)))
+    within3 = float(np.mean(np.abs(z) <= 3))
+    m_H, se_H = seed_stats(R)
+    norm = np.linalg.norm(l2_ref)
+    l2 = float(np.linalg.norm(m_H - l2_ref) / norm)
+    l2_noise = float(np.sqrt(np.sum(se_H ** 2)) / norm)
+    rel = m_s / np.where(ss_ref != 0, ss_ref, np.nan) - 1
+    figs = []
+    if figure:
+        figs.append(plots.compare_H(out, name, l2_ref, m_H, delta_t_m=delta_t_m,
+                                    t_start_m=t_start_m, steady_ref=ss_ref, steady_est=m_s,
+                                    steady_se=se_s))
+    stat = (f"{notes} {R.shape[1]} rows (SPADs). Time-integrated: fraction of |z| ≤ 3: "
+            f"{within3:.3f}; median |rel. diff| {np.nanmedian(np.abs(rel)):.2e}, median rel. SE "
+            f"{np.nanmedian(se_s / np.abs(ss_ref + 1e-300)):.2e}. Binned L2 {l2:.3e}, "
+            f"noise-predicted L2 {l2_noise:.3e}. {H_ref_binned_note}")
+    return [
+        CaseResult(name, reference, "max over SPADs of |z| (time-integrated H)", zmax, k, k=k,
+                   figures=figs, notes=stat.strip()),
+        CaseResult(f"{name}/l2", reference, f"rel. L2 of binned H (Δt = {delta_t_m * 1e3:g} mm)",
+                   l2, l2_target, notes=f"noise-predicted L2 {l2_noise:.3e} (seed SE)."),
+    ]
+
+
+def compare_deterministic(name: str, H: np.ndarray, H_ref: np.ndarray, *, tol_steady: float,
+                          out: Path, delta_t_m: float, reference: str, notes: str,
+                          l2_target: float = L2_TARGET) -> List[CaseResult]:
+    """A noise-free estimate vs the reference: max per-SPAD relative error of the time integral
+    (tolerance = the quadrature's error bound) and the binned relative L2."""
+    H = np.asarray(H, float).reshape(-1, H.shape[-1])
+    H_ref = np.asarray(H_ref, float).reshape(-1, H.shape[-1])
+    s, s_ref = H.sum(-1), H_ref.sum(-1)
+    scale = np.abs(s_ref).max()
+    err = float(np.max(np.abs(s - s_ref)) / scale)
+    l2 = float(np.linalg.norm(H - H_ref) / np.linalg.norm(H_ref))
+    fig = plots.compare_H(out, name, H_ref, H, delta_t_m=delta_t_m)
+    return [
+        CaseResult(name, reference, "max |ΔS_s| / max S_s (time-integrated H)", err, tol_steady,
+                   figures=[fig], notes=notes),
+        CaseResult(f"{name}/l2", reference, f"rel. L2 of binned H (Δt = {delta_t_m * 1e3:g} mm)",
+                   l2, l2_target, notes=notes),
+    ]
+
+
+def disc_points(scene: Scene, spads: np.ndarray, r: float, n: int) -> np.ndarray:
+    """Midpoint nodes of each SPAD's capture disc [x_s − r t̂, x_s + r t̂], shape (n, S, 2)."""
+    t = np.asarray(scene.wall.tangent, float)
+    u = -r + (np.arange(n) + 0.5) * (2 * r / n)
+    return spads[None, :, :] + u[:, None, None] * t[None, None, :]
+
+
+def disc_average_third(scene: Scene, r: float, n: int = DISC_NODES, *, confocal=False):
+    """(1/2r) ∫ H(x_s + u t̂) du of the analytic third bounce (midpoint rule, n nodes)."""
+    spads = np.asarray(scene.spads.positions(), float)
+    pts = disc_points(scene, spads, r, n)
+    if not confocal:
+        H = A.third_bounce(scene, spads=pts.reshape(-1, 2))
+        return H.reshape(n, len(spads), -1).mean(0)
+    out = []
+    for s in range(len(spads)):
+        out.append(A.third_bounce(scene, laser_spot=spads[s], spads=pts[:, s]).mean(0))
+    return np.stack(out)
+
+
+def _deterministic_tol(scene: Scene) -> float:
+    h = scene.capture.delta_t_m / 8
+    L = min(np.linalg.norm(np.subtract(o.p1, o.p0)) for o in scene.objects)
+    return 2 * h / L
+
+
+def _counts(full: bool, estimator: str) -> int:
+    return {("connect", False): 300_000, ("connect", True): 2_000_000,
+            ("vicinity", False): 15_000_000, ("vicinity", True): 100_000_000}[(estimator, full)]
+
+
+# -- cases --------------------------------------------------------------------------------------
+
+
+def _third_bounce_case(geom: str, full: bool, out: Path, estimators) -> List[CaseResult]:
+    sc = third_bounce_scene(geom, full)
+    cap = sc.capture
+    bins = f"{cap.delta_t_m * 1e3:g} mm bins × {cap.n_bins}"
+    t0 = time.perf_counter()
+    H_ref = A.third_bounce(sc)
+    t_ref = time.perf_counter() - t0
+    res = []
+    for est in estimators:
+        name = f"analytic/{geom}/{est}"
+        t0 = time.perf_counter()
+        if est == "deterministic":
+            from refnlos.transport import render
+
+            H = render(sc, samples=1, seed=BASE_SEED, estimator="deterministic").H
+            tol = _deterministic_tol(sc)
+            rs = compare_deterministic(
+                name, H, H_ref, tol_steady=tol, out=out, delta_t_m=cap.delta_t_m,
+                reference="analytic quadrature",
+                notes=(f"Deterministic bounce-3 quadrature (cells Δt/8); tolerance 2h/L = "
+                       f"{tol:.2e} (h = {cap.delta_t_m / 8 * 1e3:.3g} mm), not statistical. "
+                       f"{bins}, {sc.spads.count} SPADs."))
+        else:
+            n = _counts(full, est)
+            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            notes = (f"{sc.spads.count} SPADs, {bins}, bounce 3, "
+                     f"{N_SEEDS} seeds × {n:.2g} paths; analytic reference {t_ref:.1f} s.")
+            if est == "vicinity":
+                r = cap.capture_radius_m
+                ref = disc_average_third(sc, r)
+                notes += (f" Reference: disc average over r = {r * 1e3:g} mm "
+                          f"({DISC_NODES}-node midpoint rule); point-value L2 difference of "
+                          f"that average {np.linalg.norm(ref - H_ref) / np.linalg.norm(H_ref):.3f}"
+                          " (the O(r) bias the disc average accounts for).")
+            else:
+                ref = H_ref
+            rs = compare_runs(name, runs, ref, out=out, delta_t_m=cap.delta_t_m,
+                              reference="analytic quadrature" + (
+                                  " (disc average)" if est == "vicinity" else ""), notes=notes)
+        dt = time.perf_counter() - t0
+        for r_ in rs:
+            r_.seconds = dt / len(rs)
+        res += rs
+    return res
+
+
+@case("analytic/parallel")
+def parallel(full: bool, out: Path):
+    """Flatland's Line scene: one segment parallel to the wall."""
+    return _third_bounce_case("parallel", full, out, ("connect", "vicinity", "deterministic"))
+
+
+@case("analytic/tilted")
+def tilted(full: bool, out: Path):
+    """Flatland's Rotated segment."""
+    if not full:
+        return []
+    return _third_bounce_case("tilted", full, out, ("connect", "vicinity", "deterministic"))
+
+
+@case("analytic/offaxis")
+def offaxis(full: bool, out: Path):
+    """A segment mostly outside the SPAD aperture."""
+    if not full:
+        return []
+    return _third_bounce_case("offaxis", full, out, ("connect", "vicinity", "deterministic"))
+
+
+@case("analytic/grazing")
+def grazing(full: bool, out: Path):
+    """A segment seen at grazing angles (nearly perpendicular to the wall)."""
+    if not full:
+        return []
+    return _third_bounce_case("grazing", full, out, ("connect", "vicinity", "deterministic"))
+
+
+@case("analytic/occlusion")
+def occlusion(full: bool, out: Path):
+    """Two segments, one shadowing the other (exact visibility in the reference)."""
+    ests = ("connect", "vicinity", "deterministic") if full else ("connect", "deterministic")
+    return _third_bounce_case("occlusion", full, out, ests)
+
+
+@case("analytic/confocal")
+def confocal(full: bool, out: Path):
+    """Confocal capture of the Line (laser spot = each SPAD in turn), 16 SPADs."""
+    sc = load_scene("Line").replace(spads=SpadArray(count=16)).with_capture(
+        bounce_min=3, bounce_max=3, **({} if full else dict(delta_t_m=0.01, n_bins=1000)))
+    H_ref = A.third_bounce_confocal(sc)
+    bins = f"{sc.capture.delta_t_m * 1e3:g} mm bins"
+    res = []
+    for est in (("connect", "vicinity") if full else ("connect",)):
+        n = _counts(full, est) // 2
+        t0 = time.perf_counter()
+        runs, _ = seed_runs(sc, estimator=est, samples=n, mode="confocal")
+        notes = (f"16 SPADs confocal, {bins}, bounce 3, {N_SEEDS} seeds × {n:.2g} paths "
+                 "per laser spot.")
+        ref = H_ref
+        if est == "vicinity":
+            ref = disc_average_third(sc, sc.capture.capture_radius_m, confocal=True)
+            notes += f" Reference: disc average (r = {sc.capture.capture_radius_m * 1e3:g} mm)."
+        rs = compare_runs(f"analytic/confocal/{est}", runs, ref, out=out,
+                          delta_t_m=sc.capture.delta_t_m, reference="analytic quadrature",
+                          notes=notes)
+        for r_ in rs:
+            r_.seconds = (time.perf_counter() - t0) / len(rs)
+        res += rs
+    return res
+
+
+@case("analytic/exhaustive")
+def exhaustive(full: bool, out: Path):
+    """Exhaustive 16 × 16 capture of the Rotated segment: H[l, s, t]."""
+    if not full:
+        return []
+    sc = load_scene("Rotated segment").replace(spads=SpadArray(count=16)).with_capture(
+        bounce_min=3, bounce_max=3, delta_t_m=0.01, n_bins=1000)
+    t0 = time.perf_counter()
+    H_ref = A.third_bounce_exhaustive(sc)
+    n = 400_000
+    runs, _ = seed_runs(sc, estimator="connect", samples=n, mode="exhaustive")
+    rs = compare_runs("analytic/exhaustive/connect", runs, H_ref, out=out, delta_t_m=0.01,
+                      reference="analytic quadrature",
+                      notes=(f"16 laser spots × 16 SPADs (256 rows in the z test), 1 cm bins, "
+                             f"bounce 3, {N_SEEDS} seeds × {n:.2g} paths per laser spot."),
+                      figure=False)
+    rs[0].figures = [plots.compare_H(out, "analytic/exhaustive/connect", H_ref[5], runs.mean(0)[5],
+                                     delta_t_m=0.01)]
+    rs[0].notes += " Figure: laser spot 5."
+    for r_ in rs:
+        r_.seconds = (time.perf_counter() - t0) / len(rs)
+    return rs
+
+
+@case("analytic/fourth_bounce")
+def fourth_bounce(full: bool, out: Path):
+    """Fourth bounce between two facing segments (a V), against validation.analytic's
+    fourth_bounce; connect, vicinity (bounce 4 only) and deterministic (bounces 3-4: quadrature
+    for 3 plus its Monte Carlo connect part for 4)."""
+    n_spads = 16 if full else 4
+    cells = 32 if full else 16
+    sc = v_pair_scene(n_spads)
+    t0 = time.perf_counter()
+    H4 = A.fourth_bounce(sc, outer_cells=cells)
+    t_ref = time.perf_counter() - t0
+    res = []
+    ests = ("connect", "vicinity", "deterministic") if full else ("connect", "deterministic")
+    for est in ests:
+        t0 = time.perf_counter()
+        name = f"analytic/fourth_bounce/{est}"
+        notes = (f"V pair, {n_spads} SPADs, 1 cm bins × 1000; analytic fourth bounce with "
+                 f"{cells} outer cells per unit u ({t_ref:.1f} s, bins ~1e-3 of the peak bin).")
+        if est == "connect":
+            n = 4_000_000 if full else 1_000_000
+            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            rs = compare_runs(name, runs, H4, out=out, delta_t_m=0.01,
+                              reference="analytic 4th bounce",
+                              notes=notes + f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths.")
+        elif est == "vicinity":
+            n = 100_000_000
+            r = sc.capture.capture_radius_m
+            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            spads = np.asarray(sc.spads.positions(), float)
+            t = np.asarray(sc.wall.tangent, float)
+            pts = np.concatenate([spads - r * t, spads, spads + r * t])
+            S3 = A.fourth_bounce_steady(sc, spads=pts, outer_cells=cells).reshape(3, -1)
+            simpson = (S3[0] + 4 * S3[1] + S3[2]) / 6
+            rs = compare_runs(
+                name, runs, H4, steady_ref=simpson, out=out, delta_t_m=0.01,
+                reference="analytic 4th bounce (disc average)",
+                notes=notes + (f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths, r = "
+                               f"{r * 1e3:g} mm. z test against the Simpson disc average of "
+                               f"the time-integrated H (differs from the point value by "
+                               f"{np.max(np.abs(simpson / S3[1] - 1)):.1e} relative); binned L2 "
+                               "against the point value (O(r) time smear not removed)."))
+        else:
+            sc34 = v_pair_scene(n_spads, 3, 4)
+            H3 = A.third_bounce(sc34)
+            n = 4_000_000 if full else 1_000_000
+            runs, _ = seed_runs(sc34, estimator="deterministic", samples=n)
+            rs = compare_runs(name, runs, H3 + H4, out=out, delta_t_m=0.01,
+                              reference="analytic 3rd + 4th bounce",
+                              notes=notes + (f" Bounces 3-4 (bounce 3 by the engine's "
+                                             f"quadrature, its 4th-bounce Monte Carlo part "
+                                             f"gives the SE), {N_SEEDS} seeds × {n:.2g} paths."))
+        for r_ in rs:
+            r_.seconds = (time.perf_counter() - t0) / len(rs)
+        res += rs
+    return res
+
+
+from . import convergence  # noqa: E402,F401  (registers the convergence/ cases)

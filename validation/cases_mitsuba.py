@@ -1,0 +1,164 @@
+"""Validation group ``mitsuba/``: refnlos against mitransient's render of the z-invariant
+(extruded) 3D scene (:mod:`validation.extruded_mitsuba`, REFERENCE §7).
+
+(a) Steady state, absolute value, no fitted scale. Per SPAD the time-integrated refnlos H
+    (connect, 8 seeds, SE from the seeds) times the finite-height factor κ_s = H_Z / H_∞ of the
+    analytic third bounce (the extruded scene is ±Z = 10 m tall; κ from
+    :func:`validation.extruded_mitsuba.third_bounce_steady_finite_height`) is compared with
+    (π/2) × mitransient's steady measurement (SE from its independent passes):
+    z_s = (m_mi − κ m_rn) / √(SE_mi² + κ² SE_rn²), pass max |z| ≤ 4; and the median per-SPAD
+    relative difference against the 1 % target.
+(b) Transient: refnlos's ``extruded=True`` mode (3D line-source delays, REFERENCE §7) vs the
+    mitransient transient on 1 cm bins, relative L2 against the 3 % target, with the L2 that the
+    two renders' seed noise predicts in the notes. Skipped with a clear error when the installed
+    refnlos has no extruded mode.
+
+Mitsuba is optional: without mitsuba/mitransient every case returns an error saying so.
+"""
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from refnlos.scene import load_scene
+from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
+
+from . import analytic as A
+from . import plots
+from .cases_analytic import K_SIGMA, N_SEEDS, seed_runs, seed_stats
+from .report import CaseResult
+from .suite import case
+
+HALF_HEIGHT_M = 10.0
+MEDIAN_TARGET = 0.01
+L2_TARGET_TRANSIENT = 0.03
+
+
+def _missing():
+    if importlib.util.find_spec("mitsuba") is None or importlib.util.find_spec(
+            "mitransient") is None:
+        return "mitsuba/mitransient not installed (pip install refnlos[validation])"
+    return None
+
+
+def _scenes():
+    cap = CaptureSettings(bounce_min=3, bounce_max=3, delta_t_m=0.01, n_bins=1000)
+    spads = SpadArray(count=16)
+    return {
+        "segment": load_scene("Line").replace(spads=spads, capture=cap),
+        "occlusion": Scene(name="mitsuba-occlusion",
+                           objects=(Segment((0.0, 0.3), (0.0, -0.3)),
+                                    Segment((0.35, 0.2), (0.55, -0.1))),
+                           spads=spads, capture=cap),
+        "bunny": load_scene("Bunny").replace(spads=spads, capture=cap),
+    }
+
+
+def _steady(name: str, sc: Scene, full: bool, out: Path):
+    from . import extruded_mitsuba as X
+
+    t0 = time.perf_counter()
+    spp = (1 << 22) if full else (1 << 20)
+    m_mi, se_mi = X.steady_state_2d_equivalent(sc, spp=spp, seeds=(0, 1),
+                                               half_height_m=HALF_HEIGHT_M)
+    t_mi = time.perf_counter() - t0
+    n = 2_000_000 if full else 300_000
+    runs, _ = seed_runs(sc, estimator="connect", samples=n)
+    m_rn, se_rn = seed_stats(runs.sum(-1))
+    a_inf = A.third_bounce_steady(sc)
+    kappa = X.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M) / a_inf
+    ref, ref_se = kappa * m_rn, kappa * se_rn
+    z = (m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2)
+    rel = m_mi / ref - 1
+    fig = plots.steady_compare(out, f"mitsuba/steady/{name}", ref, ref_se, m_mi, se_mi,
+                               ref_label="refnlos × κ", est_label="mitransient × π/2")
+    notes = (f"{sc.spads.count} SPADs, extruded height ±{HALF_HEIGHT_M:g} m, mitransient "
+             f"transient_path (llvm_ad_mono) {spp} spp per SPAD × 2 seeds ({t_mi:.0f} s); refnlos "
+             f"connect {N_SEEDS} seeds × {n:.2g} paths; bounce 3. Finite-height factor κ "
+             f"{kappa.min():.5f} … {kappa.max():.5f}. Median rel. SE: mitransient "
+             f"{np.median(se_mi / m_mi):.1e}, refnlos {np.median(se_rn / m_rn):.1e}; fraction "
+             f"|z| ≤ 3: {np.mean(np.abs(z) <= 3):.2f}; max |rel. diff| {np.max(np.abs(rel)):.2e}.")
+    dt = time.perf_counter() - t0
+    return [
+        CaseResult(f"mitsuba/steady/{name}", "mitransient (extruded, ×π/2)",
+                   "max over SPADs of |z| (time-integrated H, absolute)", float(np.max(np.abs(z))),
+                   K_SIGMA, k=K_SIGMA, seconds=dt / 2, figures=[fig], notes=notes),
+        CaseResult(f"mitsuba/steady/{name}/median", "mitransient (extruded, ×π/2)",
+                   "median per-SPAD |relative difference|", float(np.median(np.abs(rel))),
+                   MEDIAN_TARGET, seconds=dt / 2,
+                   notes="Absolute value, no fitted scale factor (target 1 %)."),
+    ]
+
+
+@case("mitsuba/steady")
+def steady(full: bool, out: Path):
+    """Absolute steady-state agreement with mitransient: a segment, occlusion, the Bunny."""
+    err = _missing()
+    if err:
+        return [CaseResult("mitsuba/steady", "mitransient", "-", float("nan"), 0.0, error=err)]
+    res = []
+    for name, sc in _scenes().items():
+        if name != "segment" and not full:
+            continue
+        res += _steady(name, sc, full, out)
+    return res
+
+
+def extruded_available() -> bool:
+    """Whether refnlos.transport.render accepts ``extruded=True``."""
+    from refnlos.transport import render
+
+    return "extruded" in inspect.signature(render).parameters
+
+
+@case("mitsuba/transient")
+def transient(full: bool, out: Path):
+    """refnlos extruded=True vs mitransient, bin by bin (1 cm bins)."""
+    err = _missing()
+    name = "mitsuba/transient/segment"
+    if err:
+        return [CaseResult(name, "mitransient", "-", float("nan"), 0.0, error=err)]
+    if not extruded_available():
+        return [CaseResult(name, "mitransient (extruded)", "rel. L2 of binned H (1 cm)",
+                           float("nan"), L2_TARGET_TRANSIENT,
+                           error="extruded mode not available",
+                           notes="refnlos.transport.render has no extruded= parameter in this "
+                                 "checkout; the case runs once it exists.")]
+    from . import extruded_mitsuba as X
+
+    names = ("segment", "occlusion") if full else ("segment",)
+    res = []
+    for nm in names:
+        sc = _scenes()[nm]
+        if not full:
+            sc = sc.replace(spads=SpadArray(count=2))
+        t0 = time.perf_counter()
+        spp = (1 << 23) if full else (1 << 22)
+        n_mi_seeds = 2
+        Hs = [X.render_extruded(sc, spp=spp, seed=s, half_height_m=HALF_HEIGHT_M)
+              for s in range(n_mi_seeds)]
+        H_mi = np.mean(Hs, axis=0)
+        se_mi = np.std(Hs, axis=0, ddof=1) / math.sqrt(n_mi_seeds)
+        n = 4_000_000 if full else 1_000_000
+        runs, _ = seed_runs(sc, estimator="connect", samples=n, extruded=True)
+        m_rn, se_rn = seed_stats(runs)
+        norm = np.linalg.norm(H_mi)
+        l2 = float(np.linalg.norm(m_rn - H_mi) / norm)
+        l2_noise = float(np.sqrt(np.sum(se_rn ** 2 + se_mi ** 2)) / norm)
+        fig = plots.compare_H(out, f"mitsuba/transient/{nm}", H_mi, m_rn, delta_t_m=0.01,
+                              ref_label="mitransient", est_label="refnlos extruded")
+        res.append(CaseResult(
+            f"mitsuba/transient/{nm}", "mitransient (extruded, ×π/2)",
+            "rel. L2 of binned H (Δt = 1 cm)", l2, L2_TARGET_TRANSIENT,
+            seconds=time.perf_counter() - t0, figures=[fig],
+            notes=(f"{sc.spads.count} SPADs, bounce 3, 1 cm bins; mitransient {spp} spp × "
+                   f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m: late-time tails "
+                   f"~1e-3), refnlos extruded connect {N_SEEDS} seeds × {n:.2g} paths. "
+                   f"Noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} (mitransient "
+                   f"alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}).")))
+    return res

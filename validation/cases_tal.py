@@ -1,0 +1,149 @@
+"""Validation group ``tal/``: refnlos captures through tal (y-tal) and back.
+
+A refnlos capture (connect estimator) is written with :func:`refnlos.io.hdf5.write_capture`,
+read with ``tal.io.read_capture`` and reconstructed with ``tal.reconstruct.bp`` (unfiltered),
+``fbp`` (tal's ``pf`` filter, then bp) and ``pf_dev`` (tal's phasor-field RSD), and with
+:func:`refnlos.imaging.reconstruct` on the same voxels (z = 0 plane), the confocal camera
+(tal's CONFOCAL_TIME_GATED), ``nearest`` time interpolation (tal's bin lookup).
+
+Metric: the Pearson correlation of the two magnitude images over all voxels, which is invariant
+to each image's scale and offset (tal normalises its phasor kernel by the envelope sum, refnlos
+does not; pf_dev's propagator has its own amplitude), pass ≥ 0.99. This is a deterministic
+comparison of two imaging codes on the same data (not statistical): k is not applicable.
+"""
+from __future__ import annotations
+
+import importlib.util
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
+
+from . import plots
+from .report import CaseResult
+from .suite import case
+
+CORR_MIN = 0.99
+EXTENT = (-0.3, 0.9, -0.6, 0.6)
+WAVELENGTH_M = 0.06
+SIGMA_M = 0.06
+
+
+def _scene(n_spads):
+    return Scene(name="tal-two-segments",
+                 objects=(Segment((0.2, 0.35), (0.35, 0.05)), Segment((0.55, -0.1),
+                                                                     (0.5, -0.4))),
+                 spads=SpadArray(count=n_spads),
+                 capture=CaptureSettings(bounce_min=3, bounce_max=3, delta_t_m=0.003,
+                                         n_bins=1500))
+
+
+def _tal_volume(rec):
+    X, Y = np.meshgrid(rec.x_m, rec.y_m, indexing="xy")
+    return np.stack([X, Y, np.zeros_like(X)], -1).reshape(-1, 3).astype(np.float32)
+
+
+def _as_image(out, shape):
+    out = np.abs(np.asarray(out))
+    n = shape[0] * shape[1]
+    if out.size != n:  # all gates: take t_g = 0
+        out = out.reshape(-1, n)[0]
+    return out.reshape(shape)
+
+
+def _corr(a, b):
+    return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
+
+
+@case("tal/reconstruct")
+def tal_reconstruct(full: bool, out: Path):
+    if importlib.util.find_spec("tal") is None:
+        return [CaseResult("tal/reconstruct", "tal", "-", float("nan"), 0.0,
+                           error="tal (y-tal) not installed")]
+    import tal
+    import tal.reconstruct.bp as bp
+    import tal.reconstruct.fbp as fbp
+    import tal.reconstruct.pf_dev as pf_dev
+    from tal.enums import CameraSystem, VolumeFormat
+
+    from refnlos.imaging import reconstruct
+    from refnlos.io.hdf5 import write_capture
+    from refnlos.transport import render
+
+    try:  # tal logs at INFO by default
+        tal.set_log_level(tal.LogLevel.WARNING)
+    except Exception:  # pragma: no cover - older tal
+        pass
+    res_xy = (48, 48) if full else (32, 32)
+    results = []
+    for mode in (("single", "confocal") if full else ("single",)):
+        t0 = time.perf_counter()
+        sc = _scene(64 if mode == "single" else 32)
+        n = (1_000_000 if mode == "single" else 100_000) if full else 200_000
+        cap = render(sc, samples=n, seed=7, estimator="connect", mode=mode)
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "capture.hdf5"
+            write_capture(path, cap)
+            data = tal.io.read_capture(str(path))
+        t_render = time.perf_counter() - t0
+        kw = dict(resolution=res_xy, extent=EXTENT, camera="confocal", interpolation="nearest")
+        pairs = {}
+        rec = reconstruct(cap, filter="none", **kw)
+        vol = _tal_volume(rec)
+        shape = rec.image.shape
+        common = dict(volume_xyz=vol, volume_format=VolumeFormat.N_3,
+                      camera_system=CameraSystem.CONFOCAL_TIME_GATED, progress=False)
+        pairs["bp"] = (rec.image, lambda: bp.solve(data, **common),
+                       "filter none")
+        rec_pf = reconstruct(cap, filter="phasor", wavelength_m=WAVELENGTH_M, sigma_m=SIGMA_M,
+                             **kw)
+        pairs["fbp"] = (rec_pf.image,
+                        lambda: fbp.solve(data, wl_mean=WAVELENGTH_M, wl_sigma=SIGMA_M, **common),
+                        f"phasor λ = σ = {WAVELENGTH_M} m")
+        # tal 0.20 pf_dev fails on captures with t_accounts_first_and_last_bounces = True and
+        # several SPADs (np.isclose on the per-SPAD offset array in fft_and_compensate_014):
+        # give it the same scene rendered without the first and last legs.
+        sc0 = sc.with_capture(first_and_last=False)
+        cap0 = render(sc0, samples=n, seed=7, estimator="connect", mode=mode)
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "capture0.hdf5"
+            write_capture(path, cap0)
+            data0 = tal.io.read_capture(str(path))
+        rec_pf0 = reconstruct(cap0, filter="phasor", wavelength_m=WAVELENGTH_M,
+                              sigma_m=SIGMA_M, **kw)
+        pf_kw = dict(common)
+        pf_kw.update(nt=int(data0.H.shape[0]),
+                     compensate_invsq=bool(float(data0.t_start) != 0.0))
+        pairs["pf_dev"] = (rec_pf0.image,
+                           lambda: pf_dev.solve(data0, wl_mean=WAVELENGTH_M, wl_sigma=SIGMA_M,
+                                                **pf_kw),
+                           f"phasor λ = σ = {WAVELENGTH_M} m, capture without first/last legs (tal "
+                           "pf_dev defect, see the module docs); tal RSD vs refnlos phasor BP")
+        for algo, (img, run, what) in pairs.items():
+            name = f"tal/{mode}/{algo}"
+            t1 = time.perf_counter()
+            try:
+                ref = _as_image(run(), shape)
+            except Exception as e:  # a tal failure is reported, not hidden
+                results.append(CaseResult(name, f"tal.reconstruct.{algo}", "Pearson corr.",
+                                          float("nan"), CORR_MIN, higher_is_better=True,
+                                          error=f"{type(e).__name__}: {e}"))
+                continue
+            c = _corr(img, ref)
+            fig = plots.images(out, name, [img, ref], [f"refnlos ({what})",
+                                                       f"tal.reconstruct.{algo}"],
+                               extent=EXTENT)
+            results.append(CaseResult(
+                name, f"tal.reconstruct.{algo}", "Pearson correlation of |I| (scale-free)", c,
+                CORR_MIN, higher_is_better=True,
+                seconds=time.perf_counter() - t1 + t_render / len(pairs), figures=[fig],
+                notes=(f"{mode} capture of two segments, {len(cap.spad_points)} SPADs, 3 mm "
+                       f"bins × {cap.H.shape[-1]}, connect {n:.2g} paths; HDF5 round trip "
+                       f"refnlos → tal; {res_xy[0]}×{res_xy[1]} voxels over {EXTENT}; refnlos "
+                       f"confocal camera, {what}, nearest interpolation. Max-normalised images "
+                       f"differ by at most "
+                       f"{np.max(np.abs(img / img.max() - ref / ref.max())):.2e}.")))
+    return results
