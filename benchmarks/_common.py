@@ -63,6 +63,21 @@ def rough_scene():
     return dataclasses.replace(base, name="Mid roughness (TOML)", objects=(obj,))
 
 
+def closed_scene():
+    """Flatland's Line inside a diffuse enclosure (ρ = 0.5 ceiling, floor and back wall, the relay
+    wall closing it): paths rarely escape, so the time window decides when they stop."""
+    import refnlos
+    from refnlos.scene.model import Diffuse, Segment
+
+    base = refnlos.load_scene("Line")
+    d = Diffuse(albedo=0.5)
+    walls = (Segment(p0=(-1.5, 0.95), p1=(1.19, 0.95), material=d),
+             Segment(p0=(1.19, -0.95), p1=(-1.5, -0.95), material=d),
+             Segment(p0=(-1.5, -0.95), p1=(-1.5, 0.95), material=d))
+    return dataclasses.replace(base, name="Line in a diffuse enclosure",
+                               objects=base.objects + walls)
+
+
 def scene(key: str):
     """A benchmark scene by key, with the Flatland capture defaults (bounces 3..11,
     Δt = 3 mm, 3333 bins, 64 SPADs)."""
@@ -72,7 +87,7 @@ def scene(key: str):
                 "three": lambda: refnlos.load_scene("Three segments"),
                 "infinity": lambda: refnlos.load_scene("Infinity mirror"),
                 "bunny": lambda: refnlos.load_scene("Bunny"),
-                "lens": lens_scene, "rough": rough_scene}
+                "lens": lens_scene, "rough": rough_scene, "closed": closed_scene}
     return builders[key]()
 
 
@@ -117,6 +132,14 @@ def rel_l2(a, ref) -> float:
 
 def median(xs):
     return float(statistics.median(xs))
+
+
+def reps_for(last_time_s) -> int:
+    """Repeats for the next point of a curve: 5 while one call is short (< 0.5 s, where the
+    scheduler noise of a shared machine matters most), else REPEATS."""
+    if SMOKE:
+        return 1
+    return max(REPEATS, 5) if (last_time_s is None or last_time_s < 0.5) else REPEATS
 
 
 def timed(fn, repeats=None, warmup=0):

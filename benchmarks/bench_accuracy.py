@@ -2,18 +2,21 @@
 (validation.analytic.third_bounce, Flatland's Line, bounce window [3, 3], 64 SPADs × 3333 bins,
 single laser spot) versus the wall-clock time of ``render()`` (kernel compiled by a warm-up run),
 for ``connect``, ``vicinity`` at several capture radii (≤ half the SPAD spacing, 7.8 mm) and
-``deterministic``. Each point: the median error and the median time over REPEATS seeds.
+``deterministic``. Each point: the median error and the median time over REPEATS seeds (5 while a
+render takes < 0.5 s).
 The sample count grows ×4 until the error is below 0.5 % or one render takes longer than
 ``TIME_CAP_S``.
 """
 import pytest
 
 import refnlos
-from _common import REPEATS, SMOKE, median, rel_l2, scene, shrink, size, with_capture
+import time
+
+from _common import REPEATS, SMOKE, median, reps_for, rel_l2, scene, shrink, size, with_capture
 
 TIME_CAP_S = size(8.0, 0.05)
 N0 = size(10_000, 500)
-N_MAX = size(40_000_000, 2_000)
+N_MAX = size(10_000 * 4**7, 2_000)     # 164 M paths
 TARGET_STOP = 0.005
 
 CONFIGS = [("connect", None), ("vicinity", 0.001), ("vicinity", 0.0035), ("vicinity", 0.007),
@@ -47,8 +50,7 @@ def test_accuracy_vs_time(record, estimator, radius_m):
     n = N0
     while n <= N_MAX:
         errs, times = [], []
-        for rep in range(REPEATS):
-            import time
+        for rep in range(reps_for(points[-1]["time_s"] if points else None)):
             t0 = time.perf_counter()
             cap = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=1000 + rep)
             times.append(time.perf_counter() - t0)
@@ -63,7 +65,7 @@ def test_accuracy_vs_time(record, estimator, radius_m):
     label = estimator if radius_m is None else f"vicinity r={radius_m * 1e3:g} mm"
     record.update(kind="accuracy", estimator=estimator, radius_m=radius_m, label=label,
                   scene=sc.name, n_spads=sc.spads.count, n_bins=sc.capture.n_bins,
-                  runs=REPEATS, points=points)
+                  runs=REPEATS, runs_short=reps_for(None), points=points)
     assert all(p["error"] > 0 for p in points)
     if estimator == "connect" and not SMOKE:
         # unbiased: the error falls like N^-1/2 (factor 2 per ×4 samples, ± MC scatter)

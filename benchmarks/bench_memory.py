@@ -1,7 +1,12 @@
-"""Peak memory, measured as resource.getrusage(RUSAGE_SELF).ru_maxrss in a fresh subprocess minus
-its own baseline (the peak after importing refnlos and running a tiny warm-up of the same kind,
-so Dr.Jit's LLVM, thread pool and kernel are already counted in the baseline). tracemalloc cannot
-see Dr.Jit's allocations, hence the subprocesses.
+"""Peak memory of a fresh subprocess minus its own baseline (after importing refnlos and running a
+tiny warm-up of the same kind, so Dr.Jit's LLVM, thread pool and kernel are in the baseline).
+tracemalloc cannot see Dr.Jit's allocations, hence the subprocesses.
+
+How the peak is read: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` is useless in a child of a
+big process on Linux — the kernel carries the parent's high-water mark across fork + exec (the
+pytest process that ran the exhaustive renders made every child report 1.2 GB). So the child
+resets its own high-water mark after the warm-up (``echo 5 > /proc/self/clear_refs``) and reads
+``VmHWM − VmRSS(baseline)`` from /proc/self/status; ru_maxrss is recorded as well.
 
 - render: exhaustive 128 × 128 × 3333 (H = 218 MB of float32) and single 256 SPADs × 10⁴ bins;
 - imaging: confocal camera + phasor filter at several resolutions → bytes per voxel (fit);
@@ -14,7 +19,22 @@ from _common import ROOT, SMOKE, run_python, size
 
 _PRE = r"""
 import json, resource, time
+def _status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) * 1024
+    return None
+def rss_reset():
+    # baseline: reset the high-water mark to the current RSS (Linux >= 4.0), return current RSS
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+    return _status("VmRSS")
 def rss():
+    return _status("VmHWM")
+def maxrss():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 import refnlos
 from _common import scene, with_spads, with_capture
@@ -25,13 +45,13 @@ def make(n_spads, n_bins):
     return with_spads(scene("line"), n_spads, n_bins)
 refnlos.render(make({n_spads_small}, 50), samples=20, mode="{mode}", estimator="connect",
                threads=2)
-base = rss()
+base = rss_reset()
 sc = make({n_spads}, {n_bins})
 t0 = time.perf_counter()
 cap = refnlos.render(sc, samples={samples}, mode="{mode}", estimator="connect", threads=2)
 dt = time.perf_counter() - t0
 print(json.dumps(dict(base=base, peak=rss(), H_bytes=int(cap.H.nbytes), shape=list(cap.H.shape),
-                      time_s=dt)))
+                      time_s=dt, ru_maxrss=maxrss())))
 """
 
 IMAGING = _PRE + r"""
@@ -40,7 +60,7 @@ cap = refnlos.render(sc, samples=200, mode="confocal", estimator="connect", thre
 kw = dict(camera="confocal", filter="phasor", wavelength_m=0.03, sigma_m=0.03,
           extent=(-1.78, 1.78, -1.0, 1.0))
 refnlos.reconstruct(cap, resolution=(8, 8), **kw)
-base = rss()
+base = rss_reset()
 t0 = time.perf_counter()
 rec = refnlos.reconstruct(cap, resolution=({nx}, {ny}), **kw)
 print(json.dumps(dict(base=base, peak=rss(), time_s=time.perf_counter() - t0,
@@ -49,7 +69,7 @@ print(json.dumps(dict(base=base, peak=rss(), time_s=time.perf_counter() - t0,
 
 OVERSIZE = _PRE + r"""
 sc = with_spads(scene("line"), {n_spads}, {n_bins})
-base = rss()
+base = rss_reset()
 t0 = time.perf_counter()
 try:
     refnlos.render(sc, samples=1, mode="exhaustive", estimator="connect", threads=2)
@@ -76,7 +96,8 @@ def test_render_peak_memory(record, mode, n_spads, n_bins, samples):
     delta = r["peak"] - r["base"]
     record.update(kind="memory_render", mode=mode, n_spads=n_spads, n_bins=n_bins,
                   samples=samples, shape=r["shape"], H_bytes=r["H_bytes"], peak_delta=delta,
-                  baseline=r["base"], ratio=delta / r["H_bytes"], time_s=r["time_s"])
+                  baseline=r["base"], ratio=delta / r["H_bytes"], time_s=r["time_s"],
+                  ru_maxrss=r["ru_maxrss"])
     assert r["peak"] >= r["base"]
 
 

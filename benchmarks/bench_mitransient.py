@@ -9,12 +9,15 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
 
 - **Steady state** (time-integrated H per SPAD): reference = the analytic third bounce
   (``third_bounce_steady``; for mitransient the finite-height version
-  ``third_bounce_steady_finite_height``, so neither curve carries a bias).
+  ``third_bounce_steady_finite_height``, so neither curve carries a bias). refnlos's curve is
+  the flatland render, whose time integral is the z-invariant 3D steady state exactly (the
+  extruded transient has a heavy delay tail, ∝ τ⁻⁴, part of which leaves the 10 m window).
 - **Transient** H[s, t] (only with the extruded mode): reference = one long refnlos extruded
-  render (its own error, from two independent halves, is recorded as ``ref_error``).
+  render; its own error, from two independent halves, is recorded as ``ref_error`` and removed
+  in quadrature from the measured errors (``transient_error``; raw values are kept).
 
 Times are wall-clock per call (after a warm-up call that compiles the kernels); each point is the
-median over REPEATS seeds. "time to 1 % / 5 %" interpolates the curves (log-log).
+median over REPEATS seeds (5 while a call takes < 0.5 s). "time to 1 % / 5 %" interpolates the curves (log-log).
 """
 import time
 
@@ -22,14 +25,15 @@ import numpy as np
 import pytest
 
 import refnlos
-from _common import (REPEATS, SMOKE, interp_time_to, median, rel_l2, scene, shrink, size,
-                     with_capture)
+from _common import (REPEATS, SMOKE, interp_time_to, median, rel_l2, reps_for, scene, shrink,
+                     size, with_capture)
 
 HALF_HEIGHT_M = 10.0
-TIME_CAP_S = size(20.0, 0.05)       # stop a curve once one call takes longer than this
-R_N0, R_NMAX = size(1_000, 200), size(10_000_000, 800)
-M_SPP0, M_SPPMAX = size(1024, 16), size(1 << 20, 32)
+TIME_CAP_S = size(8.0, 0.05)        # stop a curve once one call takes longer than this
+R_N0, R_NMAX = size(250, 200), size(250 * 4**9, 800)
+M_SPP0, M_SPPMAX = size(256, 16), size(1 << 20, 32)
 REF_PATHS = size(20_000_000, 2_000)
+STOP = size(0.003, 10.0)
 
 
 def _scene():
@@ -45,23 +49,25 @@ def _has_extruded(sc) -> bool:
         return False
 
 
-def _curve(fn, n0, nmax, stop_error, key="steady"):
+def _curve(fn, n0, nmax, key):
+    """Error/time points of ``fn(n, seed) -> {error name: value}`` for n = n0·4^k, until the
+    ``key`` error is below STOP or one call takes longer than TIME_CAP_S."""
     pts = []
     n = n0
     while n <= nmax:
-        errs, trans, times = [], [], []
-        for rep in range(REPEATS):
+        errs, times = {}, []
+        for rep in range(reps_for(pts[-1]["time_s"] if pts else None)):
             t0 = time.perf_counter()
-            e_s, e_t = fn(n, 2000 + rep)
+            e = fn(n, 2000 + rep)
             times.append(time.perf_counter() - t0)
-            errs.append(e_s)
-            trans.append(e_t)
-        p = dict(samples=n, time_s=median(times), steady_error=median(errs),
-                 transient_error=None if trans[0] is None else median(trans), times=times,
-                 steady_errors=errs)
+            for k, v in e.items():
+                errs.setdefault(k, []).append(v)
+        p = dict(samples=n, time_s=median(times), times=times)
+        for k, v in errs.items():
+            p[k] = median(v)
+            p[k + "_runs"] = v
         pts.append(p)
-        last = p["transient_error"] if key == "transient" else p["steady_error"]
-        if last < stop_error or p["time_s"] > TIME_CAP_S:
+        if p[key] < STOP or p["time_s"] > TIME_CAP_S:
             break
         n *= 4
     return pts
@@ -76,56 +82,80 @@ def test_refnlos_vs_mitransient(record):
     ref_steady = analytic.third_bounce_steady(sc)
     ref_steady_fh = em.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M)
     extruded = _has_extruded(sc)
-    kw = dict(extruded=True) if extruded else {}
 
     ref_H, ref_err = None, None
     if extruded:
         half = REF_PATHS // 2
-        a = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=77, **kw).H
-        b = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=78, **kw).H
-        ref_H = 0.5 * (a.astype(np.float64) + b)
+        a = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=77,
+                           extruded=True).H.astype(np.float64)
+        b = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=78,
+                           extruded=True).H.astype(np.float64)
+        ref_H = 0.5 * (a + b)
         ref_err = float(np.linalg.norm(a - b) / (2 * np.linalg.norm(ref_H)))
 
-    def refnlos_fn(n, seed):
-        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed, **kw).H
-        return (rel_l2(H.sum(-1), ref_steady),
-                None if ref_H is None else rel_l2(H, ref_H))
+    def corrected(e):
+        """Error against the true H: the reference's own (independent) error removed in
+        quadrature, E|H − ref|² = |H − H*|² + |ref − H*|²."""
+        return float(np.sqrt(max(e * e - ref_err * ref_err, 0.0)))
+
+    # steady state: the flatland render (its time integral is the 3D steady state exactly,
+    # REFERENCE §7; the extruded transient's heavy delay tail leaves the 10 m window)
+    def refnlos_steady(n, seed):
+        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed).H
+        return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
+
+    def refnlos_transient(n, seed):
+        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed,
+                           extruded=True).H
+        e = rel_l2(H, ref_H)
+        return {"transient_error_raw": e, "transient_error": corrected(e)}
 
     def mitsuba_fn(spp, seed):
         tr, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True, max_depth=3,
                                     half_height_m=HALF_HEIGHT_M)
-        return (rel_l2(st, ref_steady_fh), None if ref_H is None else rel_l2(tr, ref_H))
+        out = {"steady_error": rel_l2(st, ref_steady_fh)}
+        if ref_H is not None:
+            e = rel_l2(tr, ref_H)
+            out.update(transient_error_raw=e, transient_error=corrected(e))
+        return out
 
-    refnlos_fn(R_N0, 1)       # compile
-    mitsuba_fn(M_SPP0, 1)     # compile / load plugins
-    stop = 0.003 if not SMOKE else 10.0
-    key = "transient" if extruded else "steady"
-    r_pts = _curve(refnlos_fn, R_N0, R_NMAX, stop, key)
-    m_pts = _curve(mitsuba_fn, M_SPP0, M_SPPMAX, stop, "steady")
+    refnlos_steady(R_N0, 1)       # compile
+    mitsuba_fn(M_SPP0, 1)         # compile / load plugins
+    curves = {"refnlos_steady": _curve(refnlos_steady, R_N0, R_NMAX, "steady_error")}
+    if extruded:
+        refnlos_transient(R_N0, 1)
+        curves["refnlos_transient"] = _curve(refnlos_transient, 4 * R_N0, R_NMAX,
+                                             "transient_error")
+    curves["mitransient"] = _curve(mitsuba_fn, M_SPP0, M_SPPMAX, "steady_error")
 
     summary = {}
     for quantity in ("steady", "transient"):
-        if quantity == "transient" and ref_H is None:
+        rc = curves.get(f"refnlos_{quantity}")
+        if rc is None:
             continue
+        ek = f"{quantity}_error"
+        mc = [p for p in curves["mitransient"] if p.get(ek) is not None]
         for target in (0.05, 0.01):
-            ek = f"{quantity}_error"
-            tr = interp_time_to([p[ek] for p in r_pts], [p["time_s"] for p in r_pts], target)
-            tm = interp_time_to([p[ek] for p in m_pts], [p["time_s"] for p in m_pts], target)
+            tr = interp_time_to([p[ek] for p in rc], [p["time_s"] for p in rc], target)
+            tm = interp_time_to([p[ek] for p in mc], [p["time_s"] for p in mc], target)
             summary[f"{quantity}@{target:g}"] = dict(
                 refnlos_s=tr, mitransient_s=tm,
                 ratio=(tm / tr) if (tr and tm) else None,
-                mitransient_extrapolated_s=_extrapolate([p[ek] for p in m_pts],
-                                                        [p["time_s"] for p in m_pts], target),
-                refnlos_extrapolated_s=_extrapolate([p[ek] for p in r_pts],
-                                                    [p["time_s"] for p in r_pts], target))
+                mitransient_extrapolated_s=_extrapolate([p[ek] for p in mc],
+                                                        [p["time_s"] for p in mc], target),
+                refnlos_extrapolated_s=_extrapolate([p[ek] for p in rc],
+                                                    [p["time_s"] for p in rc], target))
     record.update(kind="mitransient", scene=sc.name, extruded=extruded, runs=REPEATS,
-                  half_height_m=HALF_HEIGHT_M, ref_paths=REF_PATHS if extruded else None,
-                  ref_error=ref_err, refnlos=r_pts, mitransient=m_pts, summary=summary,
-                  n_spads=sc.spads.count, n_bins=sc.capture.n_bins)
-    assert r_pts and m_pts
+                  runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
+                  ref_paths=REF_PATHS if extruded else None, ref_error=ref_err,
+                  curves=curves, summary=summary, n_spads=sc.spads.count,
+                  n_bins=sc.capture.n_bins)
+    assert all(curves.values())
     if not SMOKE:
-        assert r_pts[-1]["steady_error"] < r_pts[0]["steady_error"]
-        assert m_pts[-1]["steady_error"] < m_pts[0]["steady_error"]
+        for c in curves.values():
+            k = "transient_error" if "transient_error" in c[0] and "steady_error" not in c[0] \
+                else "steady_error"
+            assert c[-1][k] < c[0][k]
 
 
 def _extrapolate(errors, times, target):

@@ -7,7 +7,9 @@ runs in one process (kernels compiled by a warm-up render of each variant first)
 - **time-window culling**: the engine has no switch for it (paths stop once
   τ + dist(x, wall) + min_s |x_s − x_s0| ≥ t_max); it is emulated by keeping the 3333 bins and
   stretching Δt so that t_max = 1000 m (culling never fires before bounce 11 or escape) versus
-  the Flatland window t_max = 10 m and a short one, t_max = 3 m;
+  the Flatland window t_max = 10 m and a short one, t_max = 3 m — on open scenes (paths leave
+  the absorbing scene box) and on Line inside a diffuse enclosure (paths only stop at bounce 11
+  or by the window);
 - **bounce window** 3..3 versus 3..11.
 """
 import time
@@ -18,8 +20,10 @@ import refnlos
 from _common import REPEATS, SMOKE, median, scene, shrink, size, with_capture
 
 AB_REPEATS = size(max(REPEATS, 5), 1)
-PATHS = dict(connect=dict(line=150_000, three=150_000, infinity=300_000, bunny=5_000),
-             vicinity=dict(line=2_000_000, three=2_000_000, infinity=2_000_000, bunny=100_000))
+PATHS = dict(connect=dict(line=150_000, three=150_000, infinity=300_000, bunny=5_000,
+                          closed=20_000),
+             vicinity=dict(line=2_000_000, three=2_000_000, infinity=2_000_000, bunny=100_000,
+                           closed=200_000))
 
 
 def _sc(key):
@@ -56,7 +60,7 @@ def test_material_specialisation(record, key, estimator):
 
 
 @pytest.mark.parametrize("estimator", ("connect", "vicinity"))
-@pytest.mark.parametrize("key", ("infinity", "three") if not SMOKE else ("infinity",))
+@pytest.mark.parametrize("key", ("infinity", "three", "closed") if not SMOKE else ("closed",))
 def test_time_window_culling(record, key, estimator):
     sc = _sc(key)
     nb = sc.capture.n_bins

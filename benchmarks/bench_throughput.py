@@ -1,6 +1,6 @@
 """Throughput of the light tracer: path vertices/s and paths/s per scene, estimator, capture mode
-and thread count (Capture.metadata["vertices"], ["elapsed_s"]; medians over REPEATS renders after
-one warm-up render that compiles the kernel).
+and thread count (Capture.metadata["vertices"], ["elapsed_s"]; medians over 5 renders after one
+warm-up render that compiles the kernel).
 
 ``elapsed_s`` is the engine's own clock (batches: kernel launch, H download and accumulation);
 ``wall_s`` is the whole ``render()`` call (scene preparation and kernel set-up included).
@@ -9,7 +9,7 @@ Exhaustive captures use 128 SPADs × 128 laser spots × 3333 bins (218 MB of flo
 import pytest
 
 import refnlos
-from _common import SCENES, SMOKE, median, run_bench, scene, shrink, size, with_spads
+from _common import REPEATS, SCENES, SMOKE, median, run_bench, scene, shrink, size, with_spads
 
 #: paths per render (summed over laser spots) with 2 threads, ≈ 0.3 s of kernel time each.
 PATHS = {
@@ -19,6 +19,7 @@ PATHS = {
                      lens=100_000, rough=1_000_000),
 }
 MODES = ("single", "confocal", "exhaustive")
+ROUNDS = size(max(REPEATS, 5), 1)
 EXHAUSTIVE_SPADS = size(128, 6)
 THREADS = (1, 2)
 SCENE_KEYS = SCENES if not SMOKE else ("line", "lens")
@@ -42,7 +43,8 @@ def test_throughput(benchmark, record, key, estimator, mode, threads):
     per_spot = max(1, total // n_spots)
     benchmark.group = f"throughput {mode}"
     caps, walls = run_bench(benchmark, lambda: refnlos.render(sc, samples=per_spot, estimator=estimator,
-                                                       mode=mode, threads=threads, seed=7))
+                                                       mode=mode, threads=threads, seed=7),
+                             rounds=ROUNDS)
     paths = per_spot * n_spots
     vps = [c.metadata["vertices"] / c.metadata["elapsed_s"] for c in caps]
     pps = [paths / c.metadata["elapsed_s"] for c in caps]

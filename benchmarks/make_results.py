@@ -51,14 +51,28 @@ def run_suites(out: Path, smoke: bool, k: str | None) -> tuple[Path, float, str]
                 "--benchmark-columns=median,rounds"]
     if k:
         cmd += ["-k", k]
+    import threading
+    loads, stop = [], threading.Event()
+
+    def sample_load():
+        while not stop.wait(5.0):
+            loads.append(os.getloadavg()[0])
+
+    th = threading.Thread(target=sample_load, daemon=True)
+    th.start()
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True)
+    log = res / "pytest.log"
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, cwd=str(ROOT), env=env, stdout=f, stderr=subprocess.STDOUT).returncode
     dt = time.perf_counter() - t0
-    tail = (p.stdout + p.stderr)[-4000:]
+    stop.set()
+    text = log.read_text()
+    tail = text[-4000:]
     print(tail)
     if not records.exists():
-        raise SystemExit(f"benchmark run wrote no records (rc {p.returncode})")
-    return records, dt, tail if p.returncode != 0 else ""
+        raise SystemExit(f"benchmark run wrote no records (rc {rc})")
+    (res / "load.json").write_text(json.dumps(loads))
+    return records, dt, tail if rc != 0 else ""
 
 
 # -- environment ------------------------------------------------------------------------------
@@ -236,20 +250,22 @@ def plot_mitransient(m, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    quantities = ["steady"] + (["transient"] if m.get("extruded") else [])
+    c = m["curves"]
+    quantities = ["steady"] + (["transient"] if "refnlos_transient" in c else [])
     fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 4.2),
                              squeeze=False)
     for ax, q in zip(axes[0], quantities):
-        for who, style in (("refnlos", "o-"), ("mitransient", "s-")):
-            pts = [p for p in m[who] if p.get(f"{q}_error") is not None]
-            ax.loglog([p["time_s"] for p in pts], [p[f"{q}_error"] for p in pts], style,
-                      label=who, ms=4)
+        for who, pts, style in (("refnlos" + (" (extruded=True)" if q == "transient" else
+                                              " (flatland)"), c[f"refnlos_{q}"], "o-"),
+                                ("mitransient", c["mitransient"], "s-")):
+            pts = [p for p in pts if p.get(f"{q}_error") is not None]
+            ax.loglog([p["time_s"] for p in pts], [max(p[f"{q}_error"], 1e-5) for p in pts],
+                      style, label=who, ms=4)
         for lvl in (0.05, 0.01):
             ax.axhline(lvl, color="grey", lw=0.6, ls=":")
-        ax.set_xlabel("wall-clock time (s)")
+        ax.set_xlabel("wall-clock time per call (s)")
         ax.set_ylabel("relative L2 error")
-        ax.set_title(f"{q} H, extruded Line" + (" (refnlos extruded=True)" if m.get("extruded")
-                                                 else ""), fontsize=9)
+        ax.set_title(f"{q} H, Line extruded to 3D", fontsize=9)
         ax.grid(True, which="both", alpha=0.2)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -294,6 +310,15 @@ def interp_time(points, key, target):
     return interp_time_to([p[key] for p in pts], [p["time_s"] for p in pts], target)
 
 
+def _loads(out: Path):
+    f = out / "results" / "load.json"
+    try:
+        v = sorted(json.loads(f.read_text()))
+    except (OSError, ValueError):
+        return None
+    return (v[len(v) // 2], v[-1]) if v else None
+
+
 def build_report(records, out: Path, runtime_s, command, failures, smoke):
     K = by_kind(records)
     md = []
@@ -322,9 +347,13 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                     "in 1 process (its default)"],
         ["versions", ", ".join(f"{k} {v}" for k, v in ver.items())],
     ]))
-    md.append("\nThe machine is shared (other jobs may run at the same time, all heavy jobs are "
-              "serialised with a lock); ratios from the same run are more trustworthy than "
-              "absolute times.\n")
+    loads = _loads(out)
+    md.append("\nThe machine is shared: other sessions' tests may run at the same time (heavy "
+              "jobs are serialised with a lock, ordinary test runs are not)" + (
+                  f"; the 1-minute load average during this run was median {loads[0]:.2f}, "
+                  f"max {loads[1]:.2f} on {mach['usable_cpus']} cores" if loads else "") +
+              ". Ratios from the same run are more trustworthy than absolute times; a load "
+              "above the core count means another process competed for the CPUs.\n")
 
     # ---- headline
     head = []
@@ -334,20 +363,13 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     spec = K.get("specialise", [])
     tal_rows = sorted(K.get("tal", []), key=lambda r: r["resolution"][0])
     if mt:
-        for q in ("transient", "steady"):
-            for tgt in (0.05, 0.01):
-                s = mt["summary"].get(f"{q}@{tgt:g}")
-                if not s:
-                    continue
-                rr = s["ratio"]
-                note = ""
-                if rr is None and s.get("mitransient_extrapolated_s") and s.get("refnlos_s"):
-                    rr = s["mitransient_extrapolated_s"] / s["refnlos_s"]
-                    note = " (mitransient extrapolated ∝ t^-1/2)"
-                head.append([f"refnlos vs mitransient, {q} H to {tgt:.0%}",
-                             f"≥ {TARGETS['mitransient']:.0f}×",
-                             ratio(rr) + note,
-                             _ok(rr, TARGETS["mitransient"])])
+        for key, s in mt["summary"].items():
+            q, tgt = key.split("@")
+            rr, ex = _mt_ratio(s)
+            head.append([f"refnlos vs mitransient, {q} H to {float(tgt):.0%}",
+                         f"≥ {TARGETS['mitransient']:.0f}×",
+                         ratio(rr) + (" (extrapolated)" if ex else ""),
+                         _ok(rr, TARGETS["mitransient"])])
     for r in rates:
         tgt = TARGETS["recon_small"] if r["voxels"] <= 256 * 144 else TARGETS["recon_large"]
         head.append([f"reconstructions/s, confocal + phasor, {r['resolution'][0]}×"
@@ -453,6 +475,17 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                          fmt_s(t5) if t5 else "not reached", fmt_s(t1) if t1 else "not reached"])
         md.append(table(["estimator", "paths", "last error", "last time", "time to 5 %",
                          "time to 1 %"], rows))
+        for r in acc:
+            pts = r["points"]
+            if r["estimator"] == "vicinity" and len(pts) >= 2 and pts[-1]["error"] > 0.01:
+                f = pts[-1]["error"] / pts[-2]["error"]
+                md.append(f"- {r['label']}: the last ×4 in paths changed the error by ×{f:.2f} "
+                          "(×0.5 for pure variance): " + (
+                              "the curve has reached its **bias floor** — the capture disc of "
+                              "width 2r blurs the arrival time at each SPAD by up to "
+                              "2r·|sin θ|, a large part of a 3 mm bin, so the transient H "
+                              "never converges to the analytic one." if f > 0.75 else
+                              "still variance-dominated."))
         det = [r for r in acc if r["estimator"] == "deterministic"]
         if det:
             md.append(f"\n`deterministic` computes bounce 3 by quadrature, so its error "
@@ -463,48 +496,50 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     # ---- mitransient
     if mt:
         md.append("## Versus mitransient (3D, z-invariant extrusion)\n")
+        md.append("Flatland's Line (one diffuse segment) extruded to a 20 m tall z-invariant 3D "
+                  "scene lit by a line source (REFERENCE §7); mitransient renders it with "
+                  "`validation.extruded_mitsuba.render_extruded` (`transient_path`, "
+                  "`max_depth = 3`) at increasing samples per SPAD.\n")
+        md.append("- **Steady state** (time-integrated H per SPAD) against the analytic third "
+                  "bounce (for mitransient its finite-height version, so neither carries a "
+                  "bias). refnlos: the flatland render, whose time integral *is* the 3D steady "
+                  "state (REFERENCE §7).")
         if mt["extruded"]:
-            md.append("refnlos renders the extruded scene itself (`render(..., extruded=True)`: "
-                      "per-segment line-source delays, REFERENCE §7), mitransient the 20 m tall "
-                      "extruded 3D scene (`validation.extruded_mitsuba.render_extruded`, "
-                      "`max_depth = 3`). **Transient**: reference = a long refnlos extruded "
-                      f"render ({mt['ref_paths']:,} paths; its own error, from two independent "
-                      f"halves, is {mt['ref_error']:.2g}). **Steady state** (time-integrated H "
-                      "per SPAD): reference = the analytic third bounce (finite-height version "
-                      "for mitransient).\n")
+            md.append("- **Transient** H[s, t]: refnlos `render(..., extruded=True)` (per-segment "
+                      "line-source delays). Reference = a long refnlos extruded render "
+                      f"({mt['ref_paths']:,} paths); its own error, {mt['ref_error']:.2g} (from "
+                      "two independent halves), is removed in quadrature from every measured "
+                      "error (raw values in the records).\n")
         else:
-            md.append("**Fallback**: the engine had no extruded mode when this ran, so only the "
-                      "**steady-state (time-integrated) H** is compared, against the analytic "
-                      "third bounce (finite-height version for mitransient).\n")
-        md.append(f"Line, bounce 3, {mt['n_spads']} SPADs × {mt['n_bins']} bins; wall-clock "
-                  f"time per call after a warm-up call; median over {mt['runs']} seeds per "
-                  "point.\n")
+            md.append("- **Transient**: not compared — the engine had no extruded mode when this "
+                      "ran (fallback: steady state only).\n")
+        md.append(f"{mt['n_spads']} SPADs × {mt['n_bins']} bins; wall-clock time per call after "
+                  f"a warm-up call; each point the median over {mt['runs_short']} seeds while a "
+                  f"call takes < 0.5 s, else {mt['runs']}. Where a curve does not reach a "
+                  "target, the time is extrapolated from its last point with error ∝ t^-1/2 "
+                  "and marked.\n")
         md.append("![mitransient](mitransient.png)\n")
         rows = []
         for key, s in mt["summary"].items():
             q, tgt = key.split("@")
-            rr = s["ratio"]
-            m_t = s["mitransient_s"]
-            m_txt = fmt_s(m_t) if m_t else (
-                f"not reached (≈ {fmt_s(s['mitransient_extrapolated_s'])} extrapolated)"
-                if s.get("mitransient_extrapolated_s") else "not reached")
-            r_txt = fmt_s(s["refnlos_s"]) if s["refnlos_s"] else "not reached"
-            if rr is None and s.get("mitransient_extrapolated_s") and s["refnlos_s"]:
-                rr_txt = f"≈ {ratio(s['mitransient_extrapolated_s'] / s['refnlos_s'])} (extrap.)"
-            else:
-                rr_txt = ratio(rr)
-            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt, rr_txt])
+            r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
+            m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
+            r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
+            m_txt = fmt_s(m_t) if m_t else (f"≈ {fmt_s(m_x)} (extrap.)" if m_x else "—")
+            rr = _mt_ratio(s)
+            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
+                         ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
         md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
                          "mitransient / refnlos"], rows))
         rows = []
-        for who in ("refnlos", "mitransient"):
-            for p in mt[who]:
-                rows.append([who, f"{p['samples']:,}", fmt_s(p["time_s"]),
-                             f"{p['steady_error']:.3g}",
-                             "—" if p["transient_error"] is None else f"{p['transient_error']:.3g}"])
+        for name, pts in mt["curves"].items():
+            for p in pts:
+                rows.append([name, f"{p['samples']:,}", fmt_s(p["time_s"]),
+                             fmt(p.get("steady_error")), fmt(p.get("transient_error")),
+                             fmt(p.get("transient_error_raw"))])
         md.append("\n<details><summary>all points</summary>\n")
-        md.append(table(["tool", "paths (refnlos) / spp per SPAD (mitransient)", "time",
-                         "steady error", "transient error"], rows))
+        md.append(table(["curve", "paths (refnlos) / spp per SPAD (mitransient)", "time",
+                         "steady error", "transient error", "transient error (raw)"], rows))
         md.append("\n</details>\n")
 
     # ---- imaging
@@ -572,6 +607,13 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                          "t_max 1000 m (≈ no culling)", "no culling / 10 m",
                          "vertices/path (3 / 10 / 1000 m)"], rows))
         md.append("")
+    for r in cul:
+        if r["key"] == "closed":
+            md.append(f"In the enclosure ({r['estimator']}) switching culling off "
+                      f"(t_max = 1000 m) costs {r['ratio_1000_vs_10']:.3g}× the time of the 10 m "
+                      "window; in the open scenes paths leave the absorbing scene box long "
+                      "before 10 m of path length, so the window rarely decides.")
+    md.append("")
     bnc = K.get("bounces", [])
     if bnc:
         md.append("**Bounce window** 3..3 versus 3..11:\n")
@@ -628,6 +670,15 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     return "\n".join(md)
 
 
+def _mt_ratio(s):
+    """(mitransient / refnlos time ratio, whether any side was extrapolated)."""
+    r = s["refnlos_s"] or s.get("refnlos_extrapolated_s")
+    m = s["mitransient_s"] or s.get("mitransient_extrapolated_s")
+    if not (r and m):
+        return None, False
+    return m / r, not (s["refnlos_s"] and s["mitransient_s"])
+
+
 def _ok(x, tgt):
     if x is None:
         return ""
@@ -656,19 +707,27 @@ def analysis(K) -> str:
     mt = (K.get("mitransient") or [None])[0]
     if mt:
         for key, s in mt["summary"].items():
-            rr = s["ratio"]
-            if rr is None and s.get("mitransient_extrapolated_s") and s["refnlos_s"]:
-                rr = s["mitransient_extrapolated_s"] / s["refnlos_s"]
+            rr, ex = _mt_ratio(s)
             if rr is not None and rr < TARGETS["mitransient"]:
                 q, tgt = key.split("@")
+                r_t = s["refnlos_s"] or s.get("refnlos_extrapolated_s")
                 out.append(
                     f"- **mitransient ratio, {q} H to {float(tgt):.0%}**: {rr:.3g}× < "
-                    f"{TARGETS['mitransient']:.0f}×. refnlos needs {fmt_s(s['refnlos_s'])}; at "
-                    "such short times a render is dominated by fixed per-call costs (scene "
-                    "preparation, kernel set-up, H download: see the wall vs elapsed columns "
-                    "of the throughput table), not by tracing; the ratio grows towards the "
-                    "per-path cost ratio for tighter targets. Reusing a prepared render "
-                    "(progressive rendering) would remove the fixed part.")
+                    f"{TARGETS['mitransient']:.0f}×{' (extrapolated)' if ex else ''}; refnlos "
+                    f"needs {fmt_s(r_t)}. " + (
+                        "At a few milliseconds a refnlos call is dominated by fixed costs "
+                        "(scene preparation, kernel set-up, H download, thread wake-up; a "
+                        "1000-path render takes 4-9 ms, with 60-90 ms scheduler spikes on this "
+                        "shared machine), so the ratio at loose targets measures overheads, not "
+                        "tracing; it grows towards the per-path ratio for tighter targets."
+                        if (r_t or 1) < 0.05 else
+                        "The extruded transient spreads each path's energy over many bins (the "
+                        "random per-segment delays), so refnlos needs ~10× more paths for the "
+                        "same transient error than in flatland; refnlos's own cost per path "
+                        "(connect: one shadow ray per vertex and SPAD) is what remains. A "
+                        "bounce-3 quadrature of the extruded transient (like `deterministic` "
+                        "in flatland: convolve the two delay densities per hidden point) would "
+                        "remove the noise entirely."))
     spec = K.get("specialise", [])
     low = [r for r in spec if r["ratio"] < TARGETS["specialise"]]
     if low:
