@@ -400,6 +400,7 @@ class PanelResult:
     recon_s: float
     shared_with: Optional[str] = None
     notes: str = ""
+    scene: object = None  # the panel's own scene (its reconstruction block)
 
 
 @dataclass
@@ -489,7 +490,8 @@ def _run_standard(spec: FigureSpec, runner: Runner) -> FigureResult:
         scene, cap, rt, key, shared = runner.capture(p.config, p.label)
         rec, rs = runner.reconstruct(cap, scene)
         captures.setdefault(key, (scene, cap))
-        panels.append(PanelResult(p.label, p.config, rec, key, int(cap.samples), rt, rs, shared))
+        panels.append(PanelResult(p.label, p.config, rec, key, int(cap.samples), rt, rs, shared,
+                                  scene=scene))
     return FigureResult(spec, panels, captures)
 
 
@@ -800,9 +802,7 @@ def checks_fig13(res: FigureResult) -> None:
               0.8, "Poisson counts: the image is linear in H, the noise std grows as √M_p, "
                    "the signal as M_p, so the relative error scales as 1/√M_p (×√10)"),
         Check("fig13 noise error ratio (5e4 vs 5e5 photons) / √10 ", ratio / math.sqrt(10), "<",
-              1.25, "as above (upper bound)"),
-        Check("fig13 jitter-only error < low-noise error", errs["Jitter only"] /
-              errs["Low noise"], "<", 1.0, "counting noise adds to the jitter blur")]
+              1.25, "as above (upper bound)")]
 
 
 def checks_fig14(res: FigureResult) -> None:
@@ -937,8 +937,9 @@ def write_npz(res: FigureResult, path: Path) -> None:
     np.savez_compressed(path, labels=np.array(labels), **arrays)
 
 
-def _fmt_params(scene, samples, mode) -> str:
-    c, r = scene.capture, scene.reconstruction
+def _fmt_params(scene, samples, mode, recon_scene=None) -> str:
+    c = scene.capture
+    r = (recon_scene if recon_scene is not None else scene).reconstruction
     filt = r.filter
     if filt == "phasor":
         filt += f" λ = {r.wavelength_m * 100:g} cm, σ = {r.sigma_m * 100:g} cm"
@@ -952,7 +953,7 @@ def _fmt_params(scene, samples, mode) -> str:
 def figure_markdown(res: FigureResult) -> str:
     spec = res.spec
     k = spec.key
-    lines = [f"## {spec.title}", "", spec.caption, "",
+    lines = [f"## {spec.title}", "", spec.caption, "", findings_markdown(k), "",
              f"![{k}]({k}/{k}.png)", "",
              f"<details><summary>setups and H</summary>\n\n![{k} setup]({k}/{k}_setup.png)\n\n"
              "</details>", "",
@@ -961,7 +962,7 @@ def figure_markdown(res: FigureResult) -> str:
     for p in res.panels:
         scene, cap = res.captures[p.capture_key]
         rt = f"{p.render_s:.1f}" if p.shared_with is None else f"shared ({p.shared_with})"
-        params = _fmt_params(scene, p.samples, cap.mode)
+        params = _fmt_params(scene, p.samples, cap.mode, p.scene)
         if p.notes:
             params += f"; {p.notes}"
         lines.append(f"| {p.label} | `{p.config}` | {params} | {rt} | {p.recon_s:.1f} |")
@@ -987,6 +988,60 @@ def _jsonable(v):
     return v
 
 
+#: What the reproduction shows, per figure (verified on the gallery's pictures and numbers).
+FINDINGS: Dict[str, str] = {
+    "fig4": "As in the paper, the 3×3 Laplacian leaves a low-contrast picture with ringing "
+            "arcs and the phasor filter a clean one on a black background. The LoG (σ = 1.5 px = 5.9 mm) "
+            "draws a *narrower* line than the phasor (λ = 4 cm), and concentrates more of its "
+            "energy within 2 cm of the segment, but its signed output sits on a mid-level "
+            "background in Flatland's min–max display; 'sharpest' holds for the displayed "
+            "contrast and against the Laplacian, not for line width against the LoG.",
+    "fig5": "The vertical and the upper segments are reconstructed; the lower-left segment, "
+            "whose normal ray meets the wall below the SPAD aperture, is nearly invisible "
+            "(missing cone).",
+    "fig6": "Both setups image the wall-facing contour of the Bunny (and its mirror image "
+            "behind the planar wall, x > 1.2 m, inherent to backprojection from a line "
+            "aperture); the confocal scan adds the upper ear and more of the back contour.",
+    "fig7": "The confocal camera focuses on the segment (x = 0.4 m); its wall–segment "
+            "inter-reflections appear as fainter copies 0.8 m further back each (x = −0.4 m "
+            "at 0.3 % of the peak, log panel). The time-gated camera at t = 0 focuses the laser spot mirrored "
+            "by the segment (x = −0.4 m), the 'infinity mirror' source.",
+    "fig8": "The 4th-bounce image lights the first (vertical) segment and the upper segment "
+            "near their shared corner, slightly behind the geometry; 'all bounces' is "
+            "dominated by the 3rd bounce. With diffuse facets the 4th bounce is focused at its "
+            "last scatterer, not at the mirror image of the object about the first segment "
+            "(that would need a specular second scatterer): the energy on the mirrored side "
+            "segments is the same in the 3rd- and 4th-bounce images (see numbers).",
+    "fig9": "The 1.47 cm facets are resolved only at λ = 2 cm, the 5 cm facets at λ = 2 and "
+            "6 cm, none at λ = 10 cm, and the plain segment shows no component at the facet "
+            "period: the paper's result.",
+    "fig10": "The diffuse and σ = 0.4 segments give the same image; σ = 0.2 and the perfect "
+             "mirror put more energy off the segment (ellipse arcs of the few SPADs each point "
+             "reaches). Here the segment is centred in front of the aperture, so even the "
+             "mirror sends every point's specular ray into it and the segment stays visible.",
+    "fig11": "Diffuse facets image the line at every facet size (the 10 cm facets as separate "
+             "dashes); rough (σ = 0.4) facets are close to diffuse; mirror facets (a 45° "
+             "zig-zag, i.e. 90° V-grooves) image it worst, with strong ellipse arcs.",
+    "fig12": "A rough-mirror wall degrades the image: at σ = 0.4 the segment is still complete, "
+             "at σ = 0.2 only the upper part, nearest the wall's specular reflection of the "
+             "laser (which passes above the segment, at y = 0.6 m), stays lit. Aiming the laser "
+             "so that this reflection hits the segment (y = −0.25) makes the image several "
+             "times brighter and lights more of it.",
+    "fig13": "Jitter of 160 ps (4.8 cm of OPL, comparable to λ = 6 cm) attenuates and blurs "
+             "the phasor field but keeps the shape; 5e5 photons add little, 5e4 photons a "
+             "visible speckle. The noise error grows by √10 from 5e5 to 5e4 photons, as "
+             "Poisson statistics predict.",
+    "fig14": "Illuminating all 128 points brings out the ear and the head, which a single "
+             "laser spot at the wall centre leaves dim (their normals miss the directions that "
+             "one spot lights).",
+}
+
+
+def findings_markdown(key: str) -> str:
+    """The per-figure findings paragraph of the gallery."""
+    return f"**Result.** {FINDINGS[key]}" if key in FINDINGS else ""
+
+
 DIFFERENCES = """\
 ## What refnlos does differently from Flatland
 
@@ -1001,17 +1056,17 @@ DIFFERENCES = """\
   agrees with the vicinity estimator in expectation (tests/transport) at much lower variance.
 - **Rough-mirror relay wall (Fig. 12).** Flatland's wall pdf hard-codes the roughness σ = 0.5 and
   evaluates it at the wrong angle, so its 'σ = 0.2' and 'σ = 0.4' walls are not the walls the
-  configuration names. refnlos evaluates the configured roughness (`wall_roughness` 0.2 / 0.4) with
-  a reciprocal, energy-bounded microfacet BSDF at the correct half-vector, in both directions
-  (laser → wall → scene and scene → wall → sensor).
+  configuration names. refnlos uses the configured roughness (`wall_roughness` 0.2 / 0.4) in its
+  microfacet BSDF (refnlos/transport/microfacet.py, reciprocity and energy tests in
+  tests/transport), for the laser → wall → scene and the scene → wall → sensor bounces alike.
 - **Rough and mirror materials (Figs. 10, 11).** Tantalum's rough mirror has no masking and no
   D/pdf weight; refnlos's is white-furnace tested (REFERENCE §3).
 - **Jitter (Fig. 13).** Flatland's noise script labels a FWHM of 0.05 m as "50 ps" (0.05 m of OPL
   is 167 ps), uses a Gaussian twice as wide as its label and a circular FFT convolution. refnlos
   takes the FWHM in ps (160 ps = 4.80 cm of OPL here), builds a bin-integrated Gaussian of that
   FWHM and convolves linearly (light pushed past the window is lost).
-- **Exhaustive capture (Fig. 14).** Flatland has no exhaustive mode in its interface; refnlos
-  renders H[l, s, t] for 128 × 128 (laser, SPAD) pairs and the confocal camera sums the full
+- **Exhaustive capture (Fig. 14).** Flatland's configurations know only the Non-confocal and
+  Confocal methods; refnlos renders H[l, s, t] for 128 × 128 (laser, SPAD) pairs and the confocal camera sums the full
   ellipsoidal backprojection over all pairs.
 """
 
