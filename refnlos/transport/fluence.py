@@ -25,7 +25,7 @@ from . import backend as _backend
 from .intersect import NO_HIT, intersect
 from .render import batch_seed
 from .scene_data import TransportError, prepare
-from .tracer import make_bsdf, sample_bsdf, upload
+from .tracer import make_bsdf, sample_bsdf, sample_wavelength, upload
 
 EMITTER_POINT, EMITTER_CONE, EMITTER_BEAM, EMITTER_AREA = range(4)
 
@@ -70,7 +70,8 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
                    samples: int = 1_000_000, seed: int = 0, max_bounces: int = 16,
                    time_gates: Optional[Sequence[float]] = None,
                    backend: Optional[str] = None, batch_size: int = 1 << 20,
-                   threads: Optional[int] = None) -> np.ndarray:
+                   threads: Optional[int] = None,
+                   wavelength_nm: Optional[float] = None) -> np.ndarray:
     """Fluence-rate picture of ``scene``.
 
     Parameters
@@ -84,6 +85,8 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     max_bounces : scattering events per path.
     time_gates : OPL times t_g (metres) for transient snapshots; None for steady state.
     backend, batch_size, threads : as for :func:`refnlos.transport.render`.
+    wavelength_nm : fixed wavelength of every path for dispersive (Sellmeier) dielectrics;
+        default: uniform in [380, 780] nm per path (a white source).
 
     Returns
     -------
@@ -128,6 +131,7 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     K.box_min = T.Array2f(Fo(sd.bounds_min[0]), Fo(sd.bounds_min[1]))
     K.box_max = T.Array2f(Fo(sd.bounds_max[0]), Fo(sd.bounds_max[1]))
     K.max_bounces = dr.opaque(T.UInt32, int(max_bounces))
+    K.wavelength_um = None if wavelength_nm is None else Fo(float(wavelength_nm) * 1e-3)
     power = em[:, 7]
     cdf = np.cumsum(power) / power.sum()
     K.em = T.Float(em.astype(np.float32).ravel())
@@ -247,6 +251,7 @@ def _fluence_paths(K, rng):
     seg = dr.full(UInt32, NO_HIT, width)
     k = dr.zeros(UInt32, width)
     active = dr.full(K.Bool, True, width)
+    lam = sample_wavelength(K, rng) if K.f.get("has_dispersion") else None
     while active:
         tx = dr.select(d[0] > 0, K.box_max[0] - o[0], K.box_min[0] - o[0]) / d[0]
         ty = dr.select(d[1] > 0, K.box_max[1] - o[1], K.box_min[1] - o[1]) / d[1]
@@ -269,7 +274,8 @@ def _fluence_paths(K, rng):
         ng = dr.gather(Array2f, g.seg_ng, hs)
         nf = dr.select(dr.dot(d, ng) < 0, ng, -ng)
         tab = dr.gather(UInt32, g.mat_mf, m)
-        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, hs, u, n_cur, tab, rng)
+        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, hs, u, n_cur, tab, rng,
+                                           lam)
         beta *= w
         active &= beta > 0
         q = dr.gather(g.Array4f, g.seg_pe, hs)

@@ -82,7 +82,8 @@ class _Run:
 
     def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
-                 extruded=False, available_memory=None):
+                 extruded=False, available_memory=None, occluder_lists=True,
+                 wavelength_nm=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -145,7 +146,8 @@ class _Run:
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
-            lanes=lanes, extruded=self.extruded)
+            lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
+            wavelength_nm=wavelength_nm)
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)

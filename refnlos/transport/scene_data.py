@@ -26,6 +26,9 @@ KIND_DIFFUSE, KIND_MIRROR, KIND_DIELECTRIC, KIND_ROUGH_MIRROR, KIND_ROUGH_DIELEC
 _KIND = {Diffuse: KIND_DIFFUSE, Mirror: KIND_MIRROR, Dielectric: KIND_DIELECTRIC,
          RoughMirror: KIND_ROUGH_MIRROR, RoughDielectric: KIND_ROUGH_DIELECTRIC}
 
+#: Wavelength range of dispersive renders (nm): λ is sampled uniformly in it per path.
+WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM = 380.0, 780.0
+
 #: Below this many segments (wall included) the tracer tests every segment; above, a BVH.
 BRUTE_FORCE_MAX_SEGMENTS = 24
 
@@ -50,6 +53,7 @@ class SceneData:
     ior: np.ndarray           # (M,) index of refraction (1 for non-dielectrics)
     mf_index: np.ndarray      # (M,) uint32 microfacet table index (0 if not rough)
     mf: Optional[_mf.MicrofacetTables]
+    sellmeier: np.ndarray     # (M, 6) Sellmeier B1..3, C1..3 (zeros: not dispersive)
     wall_material: int        # material index of the wall
     spads: np.ndarray         # (S, 2)
     spad_normals: np.ndarray  # (S, 2)
@@ -184,6 +188,22 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         if isinstance(m, (RoughMirror, RoughDielectric)) and not m.roughness > 0:
             raise TransportError(f"material {m!r}: roughness must be > 0 (use a smooth material "
                                  "for roughness 0)")
+    # Sellmeier dispersion (REFERENCE §3): n²(λ) = 1 + Σ B_i λ² / (λ² − C_i), λ in µm.
+    sellmeier = np.zeros((len(mats), 6))
+    lam = np.linspace(WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM, 401) * 1e-3
+    for i, m in enumerate(mats):
+        if isinstance(m, Dielectric) and m.sellmeier_b is not None:
+            Bc, Cc = tuple(m.sellmeier_b), tuple(m.sellmeier_c or ())
+            if len(Bc) != 3 or len(Cc) != 3:
+                raise TransportError(f"material {m!r}: sellmeier_b and sellmeier_c need three "
+                                     "coefficients each (λ in µm)")
+            n2 = 1.0 + sum(b * lam ** 2 / (lam ** 2 - c) for b, c in zip(Bc, Cc))
+            if not np.all(np.isfinite(n2)) or np.any(n2 < 1.0):
+                raise TransportError(
+                    f"material {m!r}: the Sellmeier n²(λ) is not >= 1 over "
+                    f"[{WAVELENGTH_MIN_NM:.0f}, {WAVELENGTH_MAX_NM:.0f}] nm (a pole C_i = λ² in "
+                    "range?); check sellmeier_c (µm²)")
+            sellmeier[i] = Bc + Cc
     rough = sorted({float(m.roughness) for m in mats if isinstance(m, (RoughMirror, RoughDielectric))})
     mf_tables = _mf.build_tables(rough) if rough else None
     mf_index = np.array([rough.index(float(m.roughness)) if isinstance(m, (RoughMirror, RoughDielectric))
@@ -203,6 +223,7 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         has_rough_dielectric=bool(np.any(kinds[mat] == KIND_ROUGH_DIELECTRIC)),
         has_diffuse=bool(np.any(kinds[mat] == KIND_DIFFUSE)),
         wall_rough=bool(wall is not None and kinds[wall_material] == KIND_ROUGH_MIRROR),
+        has_dispersion=bool(np.any(sellmeier[mat, :3].sum(1) > 0)),
     )
 
     use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bool(bvh)
@@ -248,7 +269,7 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
 
     return SceneData(
         p0=p0, e=e, n0=n0, n1=n1, mat=mat, closed=closed, wall_id=wall_id, kinds=kinds, albedo=albedo, ior=ior,
-        mf_index=mf_index, mf=mf_tables, wall_material=wall_material, spads=spads,
+        mf_index=mf_index, mf=mf_tables, sellmeier=sellmeier, wall_material=wall_material, spads=spads,
         spad_normals=np.tile(wall_n, (len(spads), 1)), laser_spots=spots,
         laser_origin=laser_origin, sensor_origin=sensor_origin, wall_p0=wall_p0, wall_t=wall_t,
         wall_n=wall_n, spad_uniform=bool(uniform), spad_u0=spad_u0, spad_du=du,

@@ -38,8 +38,8 @@ import numpy as np
 from .bsdf import make_bsdf
 from .extrusion import sample_sec_phi
 from .backend import drjit as _drjit
-from .intersect import NO_HIT, intersect
-from .scene_data import (KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
+from .intersect import NO_HIT, _seg_test, intersect
+from .scene_data import (WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
                          KIND_ROUGH_MIRROR, SceneData)
 
 #: Spawned rays start this far off the surface (metres) ...
@@ -48,9 +48,75 @@ SPAWN_OFFSET_M = 1e-6
 SPAWN_END_MARGIN_M = 1e-5
 
 
+def dr_opaque_float(T, v):
+    return T.dr.opaque(T.Float, v)
+
+
 def _array_module(T):
     dr = T.dr
     return dr.cuda if T.name == "cuda" else dr.llvm
+
+
+#: Occluder candidates stored per (segment, SPAD) pair; pairs with more use the BVH.
+OCCLUDER_LIST = 8
+#: Largest (segments × SPADs × segments) work of the candidate-list build (else BVH only).
+OCCLUDER_BUILD_MAX = 1 << 28
+#: The triangle is grown by this much (metres): covers the spawn offset and the segment tolerance.
+OCCLUDER_PAD_M = 1e-5
+
+
+def build_occluder_lists(T, g, n_seg, n_spads):
+    """Shadow-ray candidate lists of the connect estimator (exact visibility, less work).
+
+    Every shadow ray y → x_s from a point y of segment i lies in the triangle (p0_i, p1_i, x_s).
+    A segment that stays out of that triangle (grown by ``OCCLUDER_PAD_M``) cannot block it. For
+    every pair (i, s) this lists the other segments that reach into the triangle; the kernel
+    then tests only those (none: no shadow ray at all) instead of traversing the BVH, and uses
+    the BVH for pairs with more than ``OCCLUDER_LIST`` candidates. The relay wall is excluded
+    (rays stop before it). Returns (count per pair, candidate list) as Dr.Jit arrays, or None.
+    """
+    dr = T.dr
+    Float, UInt32 = T.Float, T.UInt32
+    n_pairs = n_seg * n_spads
+    if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
+        return None
+    K = OCCLUDER_LIST
+    lane = dr.arange(UInt32, n_pairs * n_seg)
+    pair = lane // n_seg
+    j = lane - pair * n_seg
+    i = pair // n_spads
+    s = pair - i * n_spads
+    qi = dr.gather(g.Array4f, g.seg_pe, i)
+    qj = dr.gather(g.Array4f, g.seg_pe, j)
+    xs = dr.gather(T.Array2f, g.spads, s)
+    A = T.Array2f(qi[0], qi[1])
+    B = A + T.Array2f(qi[2], qi[3])
+    P0 = T.Array2f(qj[0], qj[1])
+    D = T.Array2f(qj[2], qj[3])
+
+    def cross(u, v):
+        return u[0] * v[1] - u[1] * v[0]
+
+    sg = dr.sign(cross(B - A, xs - A))
+    t_lo = dr.zeros(Float, dr.width(lane))
+    t_hi = dr.full(Float, 1.0, dr.width(lane))
+    for P, Q in ((A, B), (B, xs), (xs, A)):
+        dd = Q - P
+        L = dr.maximum(dr.norm(dd), 1e-30)
+        f0 = sg * cross(dd, P0 - P) / L + OCCLUDER_PAD_M
+        f1 = f0 + sg * cross(dd, D) / L
+        tc = f0 / (f0 - f1)
+        t_lo = dr.select((f0 <= 0) & (f1 > 0), dr.maximum(t_lo, tc), t_lo)
+        t_hi = dr.select((f0 > 0) & (f1 <= 0), dr.minimum(t_hi, tc), t_hi)
+        t_hi = dr.select((f0 <= 0) & (f1 <= 0), -1.0, t_hi)
+    inside = ((t_hi >= t_lo) | (sg == 0)) & (j != i) & (j != g.wall_id) & (i != g.wall_id)
+    count = dr.zeros(UInt32, n_pairs)
+    slot = dr.scatter_inc(count, pair, inside)
+    lst = dr.zeros(UInt32, n_pairs * K)
+    dr.scatter(lst, j, pair * K + slot, inside & (slot < K))
+    dr.eval(count, lst)
+    dr.make_opaque(count, lst)
+    return count, lst
 
 
 def upload(T, sd: SceneData) -> SimpleNamespace:
@@ -103,6 +169,7 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
     g.mat_kind = U(sd.kinds)
     g.mat_albedo = F(sd.albedo)
     g.mat_ior = F(sd.ior)
+    g.mat_sell = F(sd.sellmeier if len(sd.sellmeier) else np.zeros((1, 6)))
     g.mat_mf = U(sd.mf_index)
     if sd.mf is not None:
         g.mf_g1 = F(sd.mf.g1)
@@ -117,6 +184,7 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
         g.node_count = U(sd.bvh.count)
         g.node_escape = U(sd.bvh.escape)
         g.n_nodes = dr.opaque(UInt32, sd.bvh.n_nodes)
+    g.occ = None          # connect-estimator occluder lists (Kernel: build_occluder_lists)
     g.spads = F(sd.spads)
     g.spots = F(sd.laser_spots)
     g.n_spads = dr.opaque(UInt32, len(sd.spads))
@@ -144,9 +212,12 @@ class Kernel:
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
-                 tally=False, lanes=None, skip_bounce=0, extruded=False):
+                 tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
+                 wavelength_nm=None):
         self.T, self.sd = T, sd
         self.extruded = bool(extruded)
+        self.wavelength_um = (None if wavelength_nm is None else
+                              dr_opaque_float(T, float(wavelength_nm) * 1e-3))
         self.tally = bool(tally)
         self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
         self.bounce_max = int(bounce_max)
@@ -156,7 +227,8 @@ class Kernel:
         Float, UInt32 = T.Float, T.UInt32
         f = dict(sd.features)
         if not specialise:
-            f = {k: (v if k == "wall_rough" else True) for k, v in f.items()}
+            f = {k: (v if k in ("wall_rough", "has_dispersion") else True)
+                 for k, v in f.items()}
         self.features = f
         self.n_spads = len(sd.spads)
         self.n_spots = len(sd.laser_spots)
@@ -185,6 +257,9 @@ class Kernel:
             wall_mat=dr.opaque(UInt32, sd.wall_material),
         )
         self.b = make_bsdf(T, self.g)
+        self.g.occ = None
+        if estimator == "connect" and occluder_lists:
+            self.g.occ = build_occluder_lists(T, self.g, sd.n_segments, self.n_spads)
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
@@ -209,7 +284,7 @@ class Kernel:
             T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
             spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
-            tally=self.tally, extruded=self.extruded)
+            tally=self.tally, extruded=self.extruded, wavelength_um=self.wavelength_um)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
@@ -314,6 +389,9 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
     s = dr.select(active, s, s_end)
     row = _row(K, l)
     spawn = y + SPAWN_OFFSET_M * nf
+    use_list = dr.full(K.Bool, False, dr.width(y))
+    if dr.hint(g.occ is not None, mode='scalar'):
+        pair0 = seg * g.n_spads
     while s < s_end:
         xs = dr.gather(K.Array2f, g.spads, s)
         v = xs - y
@@ -330,8 +408,14 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
         fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
         val = beta * fy * cos_y * cos_s / r * fw
         ok &= val > 0
-        t_hit, hit, u_hit = intersect(g, spawn, w, r - 2 * SPAWN_OFFSET_M - 1e-6, seg, ok,
-                                     True)
+        t_ray = r - 2 * SPAWN_OFFSET_M - 1e-6
+        if dr.hint(g.occ is not None, mode='scalar'):
+            # Exact visibility from the pair's candidate occluders (build_occluder_lists).
+            pair = pair0 + s
+            cnt = dr.gather(K.UInt32, g.occ[0], pair, ok)
+            use_list = cnt <= OCCLUDER_LIST
+            ok &= ~_blocked_by_list(K, spawn, w, t_ray, seg, pair, cnt, ok & use_list)
+        t_hit, hit, u_hit = intersect(g, spawn, w, t_ray, seg, ok & ~use_list, True)
         ok &= hit == NO_HIT
         if dr.hint(rng is not None, mode='scalar'):
             sec = sample_sec_phi(rng)
@@ -342,6 +426,23 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
             half = 0.5 * dl * dr.abs(dr.dot(tangent, d - w))
             _deposit_spread(K, val, tau + r + c.fal * ds, half, row, s, ok)
         s += 1
+
+
+@dr.syntax
+def _blocked_by_list(K, o, d, t_max, exclude, pair, cnt, active):
+    """Any hit among the candidate occluders of ``pair`` (at most OCCLUDER_LIST)."""
+    g = K.g
+    blocked = dr.full(K.Bool, False, dr.width(pair))
+    i = K.UInt32(0) + 0 * pair
+    t0 = K.Float(t_max)
+    none = dr.full(K.UInt32, NO_HIT, dr.width(pair))
+    u0 = dr.zeros(K.Float, dr.width(pair))
+    while active & (i < cnt) & ~blocked:
+        jseg = dr.gather(K.UInt32, g.occ[1], pair * OCCLUDER_LIST + i)
+        _, idx, _ = _seg_test(g, o, d, jseg, t0, none, u0, exclude, True)
+        blocked |= idx != NO_HIT
+        i += 1
+    return blocked
 
 
 @dr.syntax
@@ -357,6 +458,7 @@ def _trace_paths(K, rng):
     n_cur = dr.full(Float, 1.0, dr.width(l))
     prev_delta = dr.full(Bool, True, dr.width(l))
     chain = dr.zeros(Float, dr.width(l))  # extruded: in-plane OPL since the last non-delta vertex
+    lam = sample_wavelength(K, rng) if f.get("has_dispersion") else None
     active = K.count > 0
     nverts = dr.select(active, UInt32(1), UInt32(0))
     while active:
@@ -407,7 +509,7 @@ def _trace_paths(K, rng):
 
         # ---------------- sample the continuation
         wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab,
-                                           rng)
+                                           rng, lam)
         beta *= w
 
         # ---------------- termination
@@ -456,6 +558,8 @@ def _trace_paths(K, rng):
         d = dr.select(regen, d2, d)
         tau = dr.select(regen, tau2, tau)
         chain = dr.select(regen, 0.0, chain)
+        if dr.hint(f.get("has_dispersion", False), mode='scalar'):
+            lam = dr.select(regen, sample_wavelength(K, rng), lam)
         seg = dr.select(regen, seg2, seg)
         hit_u = dr.select(regen, u2_, hit_u)
         beta = dr.select(regen, 1.0, beta)
@@ -467,10 +571,37 @@ def _trace_paths(K, rng):
     return nverts
 
 
-def sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab, rng):
+def sample_wavelength(K, rng):
+    """λ in µm of a new path: ``K.wavelength_um`` when fixed, else uniform in
+    [WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM] (one draw)."""
+    fixed = getattr(K, "wavelength_um", None)
+    u = rng.next_float32()
+    if fixed is not None:
+        return K.Float(fixed) + 0.0 * u
+    lo, hi = WAVELENGTH_MIN_NM * 1e-3, WAVELENGTH_MAX_NM * 1e-3
+    return lo + (hi - lo) * u
+
+
+def sellmeier_ior(K, m, lam, ior):
+    """n(λ) = √(1 + Σ B_i λ² / (λ² − C_i)) of material m (λ in µm) where it has Sellmeier
+    coefficients (Tantalum's function returns n²; this is its square root), else ``ior``."""
+    g = K.g
+    l2 = lam * lam
+    n2 = K.Float(1.0) + 0.0 * lam
+    bsum = K.Float(0.0) + 0.0 * lam
+    for i in range(3):
+        b = dr.gather(K.Float, g.mat_sell, m * 6 + i)
+        c = dr.gather(K.Float, g.mat_sell, m * 6 + 3 + i)
+        n2 += b * l2 / (l2 - c)
+        bsum += b
+    return dr.select(bsum > 0, dr.sqrt(dr.maximum(n2, 1.0)), ior)
+
+
+def sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab, rng, lam=None):
     """Sample the continuation at a vertex: (wo, weight, delta, n_next).
 
     ``kind``/``m``/``alb``: material kind, index, albedo; ``d``: incoming travel direction;
+    ``lam``: the path's wavelength (µm) for Sellmeier dielectrics (None: the fixed ``ior``);
     ``ng``/``nf``: geometric normal and its copy facing the incoming side; ``hit_u``: position on
     the segment (shading-normal interpolation); ``n_cur``: current medium index. Only the
     material code enabled in ``K.f`` is generated.
@@ -500,6 +631,8 @@ def sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab, rng):
         sel_r = kind == KIND_ROUGH_DIELECTRIC
         sel = sel_s | sel_r
         ior = dr.gather(Float, g.mat_ior, m)
+        if dr.hint(lam is not None and f.get("has_dispersion", False), mode='scalar'):
+            ior = sellmeier_ior(K, m, lam, ior)
         entering = cos_d < 0
         sn0 = dr.gather(Array2f, g.seg_n0, seg)
         sn1 = dr.gather(Array2f, g.seg_n1, seg)
