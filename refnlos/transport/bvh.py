@@ -36,6 +36,7 @@ class ThreadedBVH:
     escape: np.ndarray   # (4 n_nodes,) uint32 escape link (layout end = done)
     order: np.ndarray    # (n_segments,) original index of each reordered segment
     n_nodes: int         # nodes per layout
+    separate_wall: bool = False   # the last segment (the relay wall) is not in the tree
 
     @property
     def n_layouts(self) -> int:

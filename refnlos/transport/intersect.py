@@ -64,11 +64,15 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
     dx = dr.select(dr.abs(d[0]) < tiny, dr.select(d[0] < 0, -tiny, tiny), d[0])
     dy = dr.select(dr.abs(d[1]) < tiny, dr.select(d[1] < 0, -tiny, tiny), d[1])
     ix, iy = dr.rcp(dx), dr.rcp(dy)
+    ox, oy = o[0] * ix, o[1] * iy
     # Direction quadrant -> near-first layout [base, end).
     quad = dr.select(d[0] < 0, g.UInt32(1), g.UInt32(0)) + dr.select(d[1] < 0, g.UInt32(2),
                                                                       g.UInt32(0))
     base = quad * g.n_nodes
     end = base + g.n_nodes
+    if dr.hint(g.bvh.separate_wall, mode='scalar'):
+        t_best, idx, u_best = _seg_test(g, o, d, g.wall_id, t_best, idx, u_best, exclude,
+                                        active)
     node = dr.select(active, base, end)
     j = g.UInt32(0) + 0 * node
     j_end = g.UInt32(0) + 0 * node
@@ -83,8 +87,8 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
         # -- or a node
         visit = ~in_leaf
         b = dr.gather(g.Array4f, g.node_box, node, visit)
-        tx0, tx1 = (b[0] - o[0]) * ix, (b[2] - o[0]) * ix
-        ty0, ty1 = (b[1] - o[1]) * iy, (b[3] - o[1]) * iy
+        tx0, tx1 = dr.fma(b[0], ix, -ox), dr.fma(b[2], ix, -ox)
+        ty0, ty1 = dr.fma(b[1], iy, -oy), dr.fma(b[3], iy, -oy)
         tnear = dr.maximum(dr.maximum(dr.minimum(tx0, tx1), dr.minimum(ty0, ty1)), 0.0)
         tfar = dr.minimum(dr.minimum(dr.maximum(tx0, tx1), dr.maximum(ty0, ty1)), t_best)
         hitbox = visit & (tnear <= tfar)

@@ -227,7 +227,18 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     )
 
     use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bool(bvh)
-    tree = _bvh.build(p0, p0 + e) if use_bvh else None
+    tree = None
+    if use_bvh:
+        if wall_id >= 0 and len(p0) > 1:
+            # The relay wall (one long segment, its box spans the scene) stays out of the
+            # tree; the kernel tests it on its own before the traversal. ``order`` still
+            # covers every segment, the wall last.
+            hidden = np.arange(len(p0)) != wall_id
+            tree = _bvh.build(p0[hidden], p0[hidden] + e[hidden])
+            tree.order = np.concatenate([np.nonzero(hidden)[0][tree.order], [wall_id]])
+            tree.separate_wall = True
+        else:
+            tree = _bvh.build(p0, p0 + e)
 
     if wall is not None:
         spads = np.asarray(scene.spads.positions(), float).reshape(-1, 2)

@@ -184,6 +184,7 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
         g.node_count = U(sd.bvh.count)
         g.node_escape = U(sd.bvh.escape)
         g.n_nodes = dr.opaque(UInt32, sd.bvh.n_nodes)
+        g.leaf_size = int(sd.bvh.count.max())
     g.occ = None          # connect-estimator occluder lists (Kernel: build_occluder_lists)
     g.spads = F(sd.spads)
     g.spots = F(sd.laser_spots)
