@@ -48,18 +48,20 @@ LANE_STATE_BYTES = 256
 
 
 def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
-                        deterministic: bool = False, available: Optional[int] = None) -> int:
+                        deterministic: bool = False, kernel_float64: bool = False,
+                        available: Optional[int] = None) -> int:
     """Check that a render's large allocations fit in the available memory (before any work).
 
-    Counted: the float64 H accumulator, the float32 result, the float32 H of one kernel launch
-    and its host copy, the bounce-3 quadrature H (``deterministic``, float64) and the per-lane
+    Counted: the float64 H accumulator, the float32 result, the H of one kernel launch (float32,
+    float64 with ``kernel_float64``) and its host copy, the bounce-3 quadrature H (``deterministic``, float64) and the per-lane
     kernel state. Raises :class:`TransportError` naming the sizes and the fix. Returns the total.
     """
     n = int(n_rows) * int(n_spads) * int(n_bins)
     shape = f"{mode} H {n_rows} x {n_spads} x {n_bins}" if mode == "exhaustive" else (
         f"{mode} H {n_spads} x {n_bins}")
+    kb = 8 if kernel_float64 else 4
     items = [("H accumulator (float64)", 8 * n), ("H result (float32)", 4 * n),
-             ("kernel H + host copy (float32)", 8 * n)]
+             (f"kernel H + host copy (float{8 * kb})", 2 * kb * n)]
     if deterministic:
         items.append(("bounce-3 quadrature H (float64)", 8 * n))
     items.append((f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes)))
@@ -83,7 +85,7 @@ class _Run:
     def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
-                 wavelength_nm=None):
+                 wavelength_nm=None, reproducible=False):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -124,6 +126,7 @@ class _Run:
             raise TransportError(f"first_batch: {first_batch} must be >= 0 (the index of the "
                                  "first batch to trace)")
         self.extruded = bool(extruded)
+        self.reproducible = bool(reproducible)
         if self.extruded and self.estimator == "deterministic":
             raise TransportError(
                 "estimator: 'deterministic' has no extruded (3D line-source) mode; use "
@@ -131,7 +134,7 @@ class _Run:
         n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.estimator == "deterministic",
-                            available=available_memory)
+                            kernel_float64=bool(reproducible), available=available_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
         self.batch_size = int(batch_size)
@@ -147,7 +150,7 @@ class _Run:
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
-            wavelength_nm=wavelength_nm)
+            wavelength_nm=wavelength_nm, accumulate64=bool(reproducible))
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)
@@ -189,6 +192,7 @@ class _Run:
             vertices=int(vertices), version=_version(), mode=self.mode,
             capture_radius_m=cap.capture_radius_m, interrupted=bool(interrupted),
             threads=self.threads, bvh=sd.bvh is not None, first_batch=self.first_batch,
+            reproducible=self.reproducible, lanes=self.kernel.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
         )
         if self.flux is not None:
@@ -208,14 +212,16 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
                        backend: Optional[str] = None, batch_size: Optional[int] = None,
                        threads: Optional[int] = None, progress: bool = False,
                        callback: Optional[Callable] = None, first_batch: int = 0,
-                       extruded: bool = False, **internal) -> Iterator[Capture]:
+                       extruded: bool = False, reproducible: bool = False,
+                       **internal) -> Iterator[Capture]:
     """Render batch by batch, yielding the running estimate after each batch.
 
     Each yielded :class:`~refnlos.capture.Capture` is normalised by the paths traced so far
     (``.samples``). Parameters are those of :func:`render`.
     """
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
-               first_batch=first_batch, extruded=extruded, **internal)
+               first_batch=first_batch, extruded=extruded, reproducible=reproducible,
+               **internal)
     H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
     paths = vertices = done = 0
     t0 = time.perf_counter()
@@ -257,7 +263,7 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
            backend: Optional[str] = None, batch_size: Optional[int] = None,
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
-           **internal) -> Capture:
+           reproducible: bool = False, **internal) -> Capture:
     """Simulate the transient NLOS capture H of ``scene``.
 
     Parameters
@@ -304,6 +310,12 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         state equals the flatland one. Exact for Lambertian surfaces and mirrors; for
         dielectrics and rough materials it is the flatland BSDF with a 3D delay (an
         approximation of the true 3D scene). Not available with ``estimator="deterministic"``.
+    reproducible : bool
+        Accumulate H in float64 inside each kernel launch (default: float32 atomic adds). The
+        float32 result is then bitwise identical between runs with the same seed, batch_size
+        and backend, whatever the thread count (measured: 0 differing bins, vs. ~25 % of the
+        non-zero bins with float32 atomics and 2 threads), at up to ~2x the kernel time on
+        cheap scenes. See ``docs/reproducibility.md`` for exactly what changes the result.
 
     Returns
     -------
@@ -318,7 +330,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     ``MemAvailable``). Reproducibility: see ``docs/reproducibility.md``.
     """
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
-               first_batch=first_batch, extruded=extruded, **internal)
+               first_batch=first_batch, extruded=extruded, reproducible=reproducible,
+               **internal)
     H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
     paths = vertices = done = 0
     interrupted = False

@@ -214,9 +214,10 @@ class Kernel:
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
                  tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
-                 wavelength_nm=None):
+                 wavelength_nm=None, accumulate64=False):
         self.T, self.sd = T, sd
         self.extruded = bool(extruded)
+        self.accumulate64 = bool(accumulate64)
         self.wavelength_um = (None if wavelength_nm is None else
                               dr_opaque_float(T, float(wavelength_nm) * 1e-3))
         self.tally = bool(tally)
@@ -288,7 +289,9 @@ class Kernel:
             tally=self.tally, extruded=self.extruded, wavelength_um=self.wavelength_um)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
-        K.H = dr.zeros(Float, self.n_rows * self.n_spads * self.n_bins)
+        K.H = dr.zeros(T.Float64 if self.accumulate64 else Float,
+                       self.n_rows * self.n_spads * self.n_bins)
+        K.acc64 = self.accumulate64
         # Path regeneration: lane i traces paths [first_i, first_i + count_i) one after the
         # other, so SIMD lanes stay busy whatever the path lengths.
         lane = dr.arange(UInt32, n_lanes)
@@ -324,7 +327,10 @@ def _deposit(K, value, t_rec, row, s, active):
     ok = active & (fb >= 0) & (fb < K.Float(c.n_bins)) & (value != 0)
     bi = K.UInt32(dr.maximum(fb, 0.0))
     idx = (row * K.g.n_spads + s) * c.n_bins + bi
-    dr.scatter_reduce(dr.ReduceOp.Add, K.H, value, idx, ok)
+    if dr.hint(getattr(K, "acc64", False), mode='scalar'):
+        dr.scatter_reduce(dr.ReduceOp.Add, K.H, K.T.Float64(value), idx, ok)
+    else:
+        dr.scatter_reduce(dr.ReduceOp.Add, K.H, value, idx, ok)
 
 
 def _deposit_spread(K, value, t_c, half, row, s, active):

@@ -61,3 +61,15 @@ def test_memory_check_names_sizes_and_fix():
         render(SC, samples=10, available_memory=10_000)
     with pytest.raises(InsufficientMemoryError, match="x 2.0 KiB"):
         check_memory([("x", 2048)], available=1000)
+
+
+def test_reproducible_is_bitwise_identical_across_runs_and_threads():
+    kw = dict(samples=100_000, seed=9, batch_size=50_000, reproducible=True)
+    a = render(SC, threads=2, **kw)
+    b = render(SC, threads=2, **kw)
+    c = render(SC, threads=1, **kw)
+    assert a.metadata["reproducible"] is True
+    assert np.array_equal(a.H, b.H) and np.array_equal(a.H, c.H)
+    # Same paths as the float32-atomic default (only the summation differs).
+    d = render(SC, threads=2, **{**kw, "reproducible": False})
+    np.testing.assert_allclose(d.H, a.H, rtol=1e-5, atol=1e-6 * a.H.max())
