@@ -10,6 +10,9 @@ Metric: the Pearson correlation of the two magnitude images over all voxels, whi
 to each image's scale and offset (tal normalises its phasor kernel by the envelope sum, refnlos
 does not; pf_dev's propagator has its own amplitude), pass ≥ 0.99. This is a deterministic
 comparison of two imaging codes on the same data (not statistical): k is not applicable.
+tal 0.20's pf_dev refuses confocal captures ("does not support confocal or custom captures")
+and fails on captures with t_accounts_first_and_last_bounces = True and several SPADs, so it is
+run on the single capture rendered without the first and last legs.
 """
 from __future__ import annotations
 
@@ -122,6 +125,8 @@ def tal_reconstruct(full: bool, out: Path):
                                                 **pf_kw),
                            f"phasor λ = σ = {WAVELENGTH_M} m, capture without first/last legs (tal "
                            "pf_dev defect, see the module docs); tal RSD vs refnlos phasor BP")
+        if mode == "confocal":  # tal 0.20: "pf_dev does not support confocal captures"
+            del pairs["pf_dev"]
         for algo, (img, run, what) in pairs.items():
             name = f"tal/{mode}/{algo}"
             t1 = time.perf_counter()

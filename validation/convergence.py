@@ -7,7 +7,10 @@ paths are independent). The standard error of each log(RMS) follows from the see
 err² (delta method: SE(log RMS) = SE(mean err²) / (2 mean err²)); a weighted least-squares
 line through (log N, log err) gives the slope and its standard error from those point errors;
 the case passes when |slope + 1/2| ≤ k · SE with k = 3 (SE floored at 0.01 so a very precise
-fit does not demand a slope exact to rounding).
+fit does not demand a slope exact to rounding). A second check is the goodness of fit: the
+reduced χ² of the weighted fit must not exceed the 99.9 % quantile of χ²(dof)/dof — an error
+curve that is not a power law (e.g. non-independent paths) fails it even when the slope is
+close to −1/2.
 
 - connect: the Line scene (16 SPADs, bounce 3), reference the analytic third bounce.
 - vicinity: the same, reference the disc average of the analytic H (r = 3.5 mm), since vicinity
@@ -99,5 +102,12 @@ def estimators(full: bool, out: Path):
                    + ", ".join(f"{n:.3g}" for n in Ns) + "; RMS rel. L2 over "
                    f"{SEEDS} seeds = " + ", ".join(f"{e:.3e}" for e in err)
                    + f"; scene {sc.name}, 1 cm bins.")))
+        from scipy.stats import chi2 as _chi2
+
+        dof = len(Ns) - 2
+        res.append(CaseResult(
+            f"convergence/{est}/chi2", "power law N^-1/2", "reduced χ² of the log-log fit",
+            chi2, float(_chi2.ppf(0.999, dof) / dof), notes=f"{dof} degrees of freedom; "
+            "threshold = 99.9 % quantile of χ²(dof)/dof."))
     res[0].figures = [plots.convergence(out, "convergence/estimators", curves)]
     return res

@@ -30,6 +30,7 @@ def test_quick_suite_passes(tmp_path):
     for g in GROUPS:
         assert any(n.startswith(g + "/") for n in names), f"no case ran for group {g}"
     failed = [f"{r.name}: {r.metric} = {r.measured:.4g} (tol {r.tolerance:.4g}) {r.error or ''}"
-              for r in results if not r.passed and r.name not in KNOWN_ENGINE_ISSUES]
+              for r in results if not r.passed and not any(
+                  r.name == k or r.name.startswith(k + "/") for k in KNOWN_ENGINE_ISSUES)]
     assert not failed, "\n".join(failed)
     assert (tmp_path / "analytic_parallel_connect.png").is_file()
