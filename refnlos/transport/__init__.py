@@ -2,6 +2,9 @@
 
 - :func:`render` / :func:`render_progressive`: the transient capture H (single, confocal,
   exhaustive) with the ``connect``, ``vicinity`` or ``deterministic`` estimator.
+  Options: ``extruded=True`` (z-invariant 3D line-source transient, :mod:`.extrusion`),
+  ``first_batch`` (resume), ``reproducible=True`` (bitwise-identical H); Sellmeier
+  dielectrics get a wavelength per path (``wavelength_nm`` fixes it).
 - :func:`render_fluence`: track-length fluence pictures of free-emitter scenes.
 
 Import drjit only through :mod:`refnlos.transport.backend`.

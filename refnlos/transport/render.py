@@ -317,6 +317,12 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         non-zero bins with float32 atomics and 2 threads), at up to ~2x the kernel time on
         cheap scenes. See ``docs/reproducibility.md`` for exactly what changes the result.
 
+    wavelength_nm : float, optional (keyword)
+        Dielectrics with Sellmeier coefficients (REFERENCE §3) are dispersive: each path gets a
+        wavelength λ uniform in [380, 780] nm (a white source) and n(λ) = √(n²(λ)) (Tantalum's
+        function returns n²). ``wavelength_nm`` fixes λ. The OPL inside uses this (phase)
+        index n(λ)·d, not the group index.
+
     Returns
     -------
     Capture

@@ -15,7 +15,9 @@ Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2
   β_in(y) · f_y(−d, y→x_s) · G2 · V · f_wall(x_s: from y → x_s0), G2 = cos θ_y cos θ_s / |y − x_s|,
   recorded as bounce j + 1 at τ + n |y − x_s| + |x_s − x_s0|. A wall vertex whose predecessor was
   delta (mirror, dielectric, rough dielectric, the laser itself) is recorded by the vicinity rule,
-  so every (path, bounce) is counted exactly once.
+  so every (path, bounce) is counted exactly once. Shadow rays test only the candidate
+  occluders of their (segment, SPAD) pair (:func:`build_occluder_lists`; exact), the BVH only
+  for pairs with many candidates.
 
 Confocal: lane → spot l = SPAD l, deposits only into SPAD l. Exhaustive: lane → spot l, deposits
 into H[l, s, t]. Paths stop past ``bounce_max`` (or one earlier in connect mode once nothing more
