@@ -324,12 +324,18 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     md = []
     mach, ver, be = machine(), versions(), backend_info()
     now = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    git = git_state()
+    try:
+        run = json.loads((out / "results" / "run.json").read_text())
+        now, git = run.get("date", now), run.get("git", git)
+    except (OSError, ValueError):
+        pass
     md.append("# refnlos benchmarks: what accuracy costs in time\n")
     if smoke:
         md.append("> **SMOKE RUN** (REFNLOS_BENCH_SMOKE=1): tiny sizes, single runs; the numbers "
                   "below only show that the suites execute.\n")
     md.append(f"Generated {now} by `{command}` in {runtime_s / 60:.1f} min "
-              f"(git {git_state()}).\n")
+              f"(git {git}).\n")
     md.append("Every figure is a median over repeated runs (the count is given per table); "
               "every comparison is a ratio of two medians measured in the same run, on the same "
               "machine, one after the other (A/B runs interleaved where noted). Raw per-run "
@@ -414,7 +420,10 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "`wall` is the whole `render()` call (scene preparation and kernel set-up "
                   "included). Single/confocal: 64 SPADs × 3333 bins; exhaustive: 128 laser "
                   "spots × 128 SPADs × 3333 bins (218 MB of H). `vertices` counts traced path "
-                  "vertices (connect additionally casts one shadow ray per vertex and SPAD).\n")
+                  "vertices (connect additionally casts one shadow ray per vertex and SPAD). "
+                  "2 thr / 1 thr below 1 happens for renders of ≲ 0.1 s, where thread "
+                  "start-up and the other processes on this 2-core machine dominate; the "
+                  "heavier scenes show the scaling.\n")
         md.append("![throughput](throughput.png)\n")
         rows = []
         keyf = lambda r: (r["scene"], r["estimator"], r["mode"])  # noqa: E731
@@ -630,10 +639,14 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         "memory_oversize", [])
     if mr or mimg or mo:
         md.append("## Memory\n")
-        md.append("Peak resident memory (`getrusage(RUSAGE_SELF).ru_maxrss`) of a fresh "
-                  "subprocess minus its baseline after a tiny warm-up of the same kind (Dr.Jit, "
-                  "LLVM and the kernel already loaded). tracemalloc cannot see Dr.Jit "
-                  "allocations. One run each.\n")
+        md.append("Peak resident memory of a fresh subprocess minus its baseline after a tiny "
+                  "warm-up of the same kind (Dr.Jit, LLVM and the kernel already loaded); "
+                  "tracemalloc cannot see Dr.Jit allocations. `getrusage().ru_maxrss` cannot be "
+                  "used in a child of the benchmark process: Linux carries the parent's "
+                  "high-water mark across fork + exec (every child reported the parent's 1.2 GB "
+                  "in a first run), so the child resets its own mark after the warm-up "
+                  "(`/proc/self/clear_refs` ← 5) and reports VmHWM − VmRSS(baseline) from "
+                  "/proc/self/status. One run each.\n")
     if mr:
         rows = [[r["mode"], "×".join(str(v) for v in r["shape"]), f"{r['samples']:,}",
                  fmt_bytes(r["H_bytes"]), fmt_bytes(r["peak_delta"]),
@@ -734,12 +747,13 @@ def analysis(K) -> str:
         rows = ", ".join(f"{r['scene']}/{r['estimator']} {r['ratio']:.2f}×" for r in low)
         out.append(
             f"- **Specialisation below {TARGETS['specialise']}×** for {rows}. The general "
-            "kernel's extra material branches are compiled but skipped at run time (the "
-            "material switch is uniform per vertex in a diffuse scene), so they cost "
-            "instruction-cache and register pressure rather than work; where the time is "
-            "dominated by shadow rays (connect: one per vertex and SPAD) or by the scatter "
-            "into H, the specialisation cannot help much. The gain is largest where BSDF "
-            "sampling is a large share of the work (vicinity).")
+            "kernel's extra material branches are evaluated per vertex (masked), which costs "
+            "work and register pressure in proportion to the BSDF's share of the time; in "
+            "the Bunny that share is small, because each vertex's ray traversal of the "
+            "779-segment BVH (identical in both kernels) dominates, so the general kernel is "
+            "only ~1.1-1.3× slower there, against 1.5-3.3× on the few-segment diffuse scenes. "
+            "Closing it is not a matter of specialisation but of traversal cost (wider BVH "
+            "nodes, or packet traversal).")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
@@ -764,7 +778,8 @@ def main(argv=None):
     else:
         records_path, runtime, failures = run_suites(a.out, a.smoke, a.k)
         (records_path.with_name("run.json")).write_text(json.dumps(
-            dict(runtime_s=runtime, smoke=a.smoke, k=a.k)))
+            dict(runtime_s=runtime, smoke=a.smoke, k=a.k, git=git_state(),
+                 date=_dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"))))
     records = json.loads(Path(records_path).read_text())
     K = by_kind(records)
     if K.get("accuracy"):
