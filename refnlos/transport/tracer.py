@@ -527,7 +527,10 @@ def _trace_paths(K, rng):
         else:
             stop = k >= c.bmax
         dist_wall = dr.abs(dr.dot(x - c.wall_p0, c.wall_n))
-        stop |= tau + chain + dist_wall >= c.t_cull
+        if dr.hint(K.extruded, mode='scalar'):
+            stop |= tau + chain + dist_wall >= c.t_cull
+        else:
+            stop |= tau + dist_wall >= c.t_cull
         stop |= beta <= 0
         active &= ~stop
 
@@ -566,7 +569,8 @@ def _trace_paths(K, rng):
         x = dr.select(regen, x2, x)
         d = dr.select(regen, d2, d)
         tau = dr.select(regen, tau2, tau)
-        chain = dr.select(regen, 0.0, chain)
+        if dr.hint(K.extruded, mode='scalar'):
+            chain = dr.select(regen, 0.0, chain)
         if dr.hint(f.get("has_dispersion", False), mode='scalar'):
             lam = dr.select(regen, sample_wavelength(K, rng), lam)
         seg = dr.select(regen, seg2, seg)
