@@ -21,7 +21,7 @@ from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
 from refnlos.transport import render, render_progressive
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLES = 6_000_000
+SAMPLES = 30_000_000  # long enough (several seconds) to be interrupted mid-run
 BATCH = 50_000
 HAS_FIRST_BATCH = "first_batch" in inspect.signature(render_progressive).parameters
 

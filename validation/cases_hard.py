@@ -653,7 +653,10 @@ def hard_exhaustive_128(full: bool) -> List[CaseResult]:
     sp = SpadArray(count=128)
     ex = _scene((SEGMENT,), "exhaustive", spads=sp, mode="exhaustive", n_bins=200,
                 t_start_m=4.8, delta_t_m=0.01)
-    n = _n(full, 1_600, 20_000)
+    # 8 batches of n/8 paths: below ~1000 paths per batch the per-batch steady-state values are
+    # too heavy-tailed for the Student-t statistic (measured: mean z² 2.2 at n = 1600, 1.25 at
+    # n = 8000).
+    n = _n(full, 8_000, 20_000)
     est, cap = batches(ex, n, 8, estimator="connect", seed=42)
     mE, eE = steady_stats(est)              # (128, 128)
     rows = range(0, n_l, 8) if not full else range(n_l)

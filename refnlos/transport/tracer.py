@@ -54,6 +54,22 @@ def dr_opaque_float(T, v):
     return T.dr.opaque(T.Float, v)
 
 
+def disc_lengths(sd: SceneData, radius_m: float) -> np.ndarray:
+    """Wall length (metres) inside the capture disc of radius ``radius_m`` of each SPAD:
+    min(r, u) + min(r, L − u) for a SPAD at arc length u on a wall of length L."""
+    if sd.wall_id < 0 or len(sd.spads) == 0:
+        return np.full(max(len(sd.spads), 1), 2.0 * radius_m)
+    L = float(np.linalg.norm(sd.e[sd.wall_id]))
+    u = np.clip((sd.spads - sd.wall_p0) @ sd.wall_t, 0.0, L)
+    return np.maximum(np.minimum(radius_m, u) + np.minimum(radius_m, L - u), 1e-12)
+
+
+def _opaque_floats(T, a):
+    x = T.Float(np.ascontiguousarray(a, dtype=np.float32).ravel())
+    T.dr.make_opaque(x)
+    return x
+
+
 def _array_module(T):
     dr = T.dr
     return dr.cuda if T.name == "cuda" else dr.llvm
@@ -247,7 +263,6 @@ class Kernel:
             n_bins=dr.opaque(UInt32, n_bins), fal=dr.opaque(Float, fal),
             t_cull=dr.opaque(Float, t_max - fal * self.g.min_sensor_dist),
             radius=dr.opaque(Float, capture_radius_m),
-            inv_2r=dr.opaque(Float, 1.0 / (2.0 * capture_radius_m)),
             skip_bounce=dr.opaque(UInt32, int(skip_bounce)),
             laser_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.laser_origin]),
             sensor_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.sensor_origin]),
@@ -261,6 +276,9 @@ class Kernel:
             wall_mat=dr.opaque(UInt32, sd.wall_material),
         )
         self.b = make_bsdf(T, self.g)
+        # Vicinity: the wall length inside each SPAD's capture disc, 2r except within r of a
+        # wall end (REFERENCE §4: divide by the wall length inside the disc).
+        self.g.spad_inv_disc = _opaque_floats(T, 1.0 / disc_lengths(sd, capture_radius_m))
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
             self.g.occ = build_occluder_lists(T, self.g, sd.n_segments, self.n_spads)
@@ -302,12 +320,38 @@ class Kernel:
         K.first = lane * q_o + dr.minimum(lane, r_o)
         K.count = q_o + dr.select(lane < r_o, 1, 0)
         K.per_spot = dr.opaque(UInt32, per_spot)
-        rng = T.PCG32(n_lanes, dr.opaque(T.UInt64, initstate), dr.opaque(T.UInt64, initseq))
+        rng = lane_rng(T, n_lanes, initstate, initseq)
         nverts = _trace_paths(K, rng)
         return K.H, dr.sum(nverts), (K.flux, K.back)
 
 
 dr = _drjit()
+
+
+def _splitmix64(T, x):
+    """splitmix64 finaliser on a UInt64 array (wrapping arithmetic)."""
+    U = T.UInt64
+    x = x + U(0x9E3779B97F4A7C15)
+    z = (x ^ (x >> 30)) * U(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> 27)) * U(0x94D049BB133111EB)
+    return z ^ (z >> 31)
+
+
+def lane_rng(T, n_lanes: int, initstate: int, initseq: int):
+    """One PCG32 generator per lane with *hashed* per-lane state and stream.
+
+    Dr.Jit's ``PCG32(n, initstate, initseq)`` gives lane i the state and increment
+    ``initstate + i`` and ``initseq + i``; PCG streams that close together are correlated
+    (measured: the per-seed spread of a 10^6-path render was 1.8x the i.i.d. value). As in
+    Mitsuba's independent sampler, each lane's state and increment are hashed from
+    (lane, batch seed) instead.
+    """
+    lane = dr.arange(T.UInt64, n_lanes)
+    s = _splitmix64(T, lane ^ dr.opaque(T.UInt64, initstate))
+    q = _splitmix64(T, (lane * T.UInt64(0xD1B54A32D192ED03)) ^ dr.opaque(T.UInt64, initseq))
+    rng = T.PCG32(1)
+    rng.seed(s, q)
+    return rng
 
 
 def _wall_eval(K, i, o):
@@ -370,14 +414,14 @@ def _vicinity(K, x, d, tau, beta, l, active):
     to_sensor = c.sensor_origin - x
     dist_sensor = dr.norm(to_sensor)
     fw = _wall_eval(K, -d, to_sensor / dist_sensor)
-    val = beta * fw * c.inv_2r
+    val = beta * fw
     t_rec = tau + c.fal * dist_sensor
     row = _row(K, l)
     s = dr.select(active, s, s_end)
     while s < s_end:
         xs = dr.gather(K.Array2f, g.spads, s)
         near = dr.norm(x - xs) <= c.radius
-        _deposit(K, val, t_rec, row, s, near)
+        _deposit(K, val * dr.gather(K.Float, g.spad_inv_disc, s, near), t_rec, row, s, near)
         s += 1
 
 
@@ -549,11 +593,16 @@ def _trace_paths(K, rng):
         t_box = dr.maximum(dr.minimum(tx, ty), 0.0) + 1e-5  # geometry on the box edge counts
         t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
         found = active & (hit != NO_HIT)
-        x = dr.select(found, spawn + t * wo, x)
+        x_next = spawn + t * wo
+        # OPL of the segment from the vertex itself, not from the offset spawn point (the
+        # spawn offsets would shorten every segment by up to ~1 µm, a bias that matters at a
+        # window edge: measured 4 % in the onset bin of a mirror corridor).
+        r_seg = dr.norm(x_next - x)
+        x = dr.select(found, x_next, x)
         if dr.hint(K.extruded, mode='scalar'):
-            chain = dr.select(found, chain + n_next * t, chain)
+            chain = dr.select(found, chain + n_next * r_seg, chain)
         else:
-            tau = dr.select(found, tau + n_next * t, tau)
+            tau = dr.select(found, tau + n_next * r_seg, tau)
         d = dr.select(found, wo, d)
         n_cur = dr.select(found, n_next, n_cur)
         seg = dr.select(found, hit, seg)

@@ -8,13 +8,7 @@ import pytest
 from validation import cases_hard as ch
 
 # Known engine defects: result name -> reason (xfail strict, so a fix is noticed).
-KNOWN_BUGS = {
-    "hard/spad_wall_ends/vicinity": (
-        "engine bug: the vicinity estimator divides the disc deposit by 2r even when the capture "
-        "disc of a SPAD at a wall end point lies half off the wall, so H there is 1/2 of the "
-        "on-wall disc average (fix: divide by the wall length inside the disc, "
-        "min(r, u) + min(r, L - u))"),
-}
+KNOWN_BUGS = {}
 
 
 def _run(name):
@@ -39,8 +33,8 @@ def test_hard_case(name):
     assert any("finite" in r.name for r in results), name
 
 
-@pytest.mark.xfail(strict=True, reason=KNOWN_BUGS["hard/spad_wall_ends/vicinity"])
 def test_vicinity_at_wall_end_is_unbiased():
+    """The vicinity deposit divides by the wall length inside the disc (half at a wall end)."""
     res = {r.name: r for r in ch.hard_spad_wall_ends(False)}
     r = res["hard/spad_wall_ends/vicinity"]
     assert r.passed, f"{r.measured:.3g} standard errors; {r.notes}"
