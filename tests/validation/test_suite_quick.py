@@ -15,11 +15,7 @@ from validation.suite import run_cases
 GROUPS = ["analytic", "mitsuba", "tal", "resolution", "convergence"]
 
 #: case name -> reason (an engine defect found by the suite, reported; remove when fixed)
-KNOWN_ENGINE_ISSUES = {
-    "convergence/connect": "PCG32 lanes seeded with consecutive (initstate, initseq) + lane "
-                           "are not independent: connect's error falls faster than N^-1/2 "
-                           "below 2^17 paths and regenerated paths in a lane are correlated",
-}
+KNOWN_ENGINE_ISSUES: dict = {}
 
 
 def test_quick_suite_passes(tmp_path):
