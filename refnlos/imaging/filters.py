@@ -99,6 +99,18 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.
     if method == "fft":
         L = scipy.fft.next_fast_len(n + 2 * m, real=False)
         complex_out = np.iscomplexobj(kernel) or np.iscomplexobj(H)
+        if complex_out and not np.iscomplexobj(H):
+            # Real data, complex kernel: one real FFT of H, two real inverse FFTs (half the
+            # work of complex transforms of H), threaded over rows.
+            Fh = scipy.fft.rfft(H.astype(np.float64, copy=False), L, axis=-1, workers=-1)
+            kr = np.ascontiguousarray(kernel.real, dtype=np.float64)
+            ki = np.ascontiguousarray(kernel.imag, dtype=np.float64)
+            re = scipy.fft.irfft(Fh * scipy.fft.rfft(kr, L), L, axis=-1, workers=-1)
+            im = scipy.fft.irfft(Fh * scipy.fft.rfft(ki, L), L, axis=-1, workers=-1)
+            out = np.empty(H.shape, dtype=out_dtype)
+            out.real = re[..., m:m + n]
+            out.imag = im[..., m:m + n]
+            return out
         if complex_out:
             Fh = scipy.fft.fft(H.astype(np.complex128, copy=False), L, axis=-1)
             Fk = scipy.fft.fft(kernel.astype(np.complex128), L)

@@ -139,7 +139,7 @@ def types(backend: Optional[str] = None) -> SimpleNamespace:
     ns = SimpleNamespace(
         name=name, dr=dr, Float=m.Float, Float64=m.Float64, UInt32=m.UInt32, Int32=m.Int32,
         UInt64=m.UInt64, Bool=m.Bool, Array2f=m.Array2f, Array2i=m.Array2i, Array2u=m.Array2u,
-        Array3f=m.Array3f, PCG32=m.PCG32, TensorXf=m.TensorXf, TensorXf64=m.TensorXf64,
+        Array3f=m.Array3f, Array4f=m.Array4f, PCG32=m.PCG32, TensorXf=m.TensorXf, TensorXf64=m.TensorXf64,
         Complex2f=getattr(m, "Complex2f", None), Loop=getattr(m, "Loop", None),
     )
     _TYPES[name] = ns
