@@ -5,16 +5,23 @@ Statistics
 ----------
 Every Monte Carlo estimate is rendered with ``N_SEEDS = 8`` independent seeds. Per SPAD the
 time-integrated value S_s = Σ_n H[s, n] of each seed gives the mean and its standard error
-SE_s = std_s / √8; the test statistic is z_s = (mean_s − ref_s) / SE_s and the case passes when
-max_s |z_s| ≤ k = 4 (for 64 Gaussian z's, P(max > 4) ≈ 0.4 %; the fraction within 3 SE is
-reported too). The binned shape is compared by the relative L2 of the seed-mean histogram,
-‖H̄ − H_ref‖ / ‖H_ref‖, against the 1 % target; the notes give the L2 that the seed-to-seed
-noise alone predicts, √(Σ SE²_bin) / ‖H_ref‖ (a measured L2 near it means no visible bias).
+SE_s = std_s / √8. t_s = (mean_s − ref_s) / SE_s is Student-t with 7 degrees of freedom (the SE
+is estimated from 8 values), so it is mapped to the normal score with the same tail probability,
+z_s = Φ⁻¹(F_t(t_s; 7)) (:func:`t_to_z`); the case passes when max_s |z_s| ≤ k = 4 (for 64
+independent SPADs P(max > 4) ≈ 0.4 %; comparing raw t with 4 would fail 28 % of unbiased
+vicinity runs, which is what the first full run showed). The fraction within 3 is reported too.
+The binned shape is compared by the relative L2 of the seed-mean histogram beyond the seed
+noise, √(L2² − L2_noise²) with L2 = ‖H̄ − H_ref‖ / ‖H_ref‖ and L2_noise = √(Σ SE²_bin) / ‖H_ref‖
+(E L2² = bias² + noise²), against the 1 % target; both raw values are in the notes.
 
 Vicinity (Flatland's capture disc of radius r) estimates the disc average
 (1/2r) ∫_{−r}^{r} H(x_s + u t̂) du, not the point value: it is compared with that average of the
-analytic H, computed by the midpoint rule over ``DISC_NODES`` points of the disc (each point an
-exact analytic evaluation, its own first-and-last time |x − x_s0|). For the fourth bounce the
+analytic H, computed by the midpoint rule over about ``DISC_NODES`` points of the disc (each
+point an exact analytic evaluation, its own first-and-last time |x − x_s0|), on pieces split at
+the wall points where H(x) has a kink (:func:`disc_breaks`: where a hidden segment's line, or a
+line through two hidden end points, crosses the wall). Without the split a SPAD whose disc
+holds the crossing of a segment's line (H ∝ distance to it on one side, 0 on the other) had a
+1.4 % error (analytic/grazing, SPAD 36). For the fourth bounce the
 disc average of the time-integrated H uses Simpson's rule on (x_s − r, x_s, x_s + r) (error
 O(r⁴)); its binned H is compared with the point value (the O(r) time smear is in the notes).
 
@@ -102,13 +109,52 @@ def seed_stats(runs: np.ndarray):
     return runs.mean(0), runs.std(0, ddof=1) / math.sqrt(n)
 
 
-def z_scores(mean, se, ref, rel_floor=1e-6):
-    """(mean − ref) / SE with a float32-rounding floor on SE; 0 where both sides are 0."""
+def t_to_z(t, dof):
+    """The standard-normal score with the same two-sided tail probability as Student's t.
+
+    A mean over n seeds divided by its *estimated* standard error is t-distributed with
+    n − 1 degrees of freedom, not normal: with 8 seeds P(|t| > 4) = 5.2e-3 (normal: 6.3e-5),
+    so the maximum over 64 independent SPADs exceeds 4 in 28 % of unbiased runs. Mapping each t
+    to z = sign(t) Φ⁻¹(1 − F_t(−|t|; dof)) restores the normal tail the k-SE threshold assumes.
+    ``dof`` may be an array (Welch–Satterthwaite) or ``inf`` (no change).
+    """
+    from scipy import stats
+
+    t = np.asarray(t, float)
+    dof = np.broadcast_to(np.asarray(dof, float), t.shape)
+    with np.errstate(invalid="ignore"):
+        sf = stats.t.sf(np.abs(t), np.where(np.isfinite(dof), dof, 1e12))
+        z = np.sign(t) * stats.norm.isf(sf)
+    # where the tail probability underflows (|t| huge) keep |t|: it is already far past k
+    return np.where(np.isfinite(z) & (np.abs(z) <= np.abs(t) + 1e-12), z, t)
+
+
+def welch_dof(se_a, n_a, se_b, n_b):
+    """Welch–Satterthwaite degrees of freedom of √(SE_a² + SE_b²) from n_a and n_b samples."""
+    a, b = np.asarray(se_a, float) ** 2, np.asarray(se_b, float) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nu = (a + b) ** 2 / (a ** 2 / (n_a - 1) + b ** 2 / (n_b - 1))
+    return np.where(np.isfinite(nu), nu, min(n_a, n_b) - 1.0)
+
+
+def z_scores(mean, se, ref, rel_floor=1e-6, dof=None):
+    """(mean − ref) / SE with a float32-rounding floor on SE; 0 where both sides are 0.
+
+    ``dof``: degrees of freedom of the SE estimate (n_seeds − 1); the t statistic is then
+    mapped to its normal-equivalent score (:func:`t_to_z`). None: returned as is."""
     den = np.sqrt(se ** 2 + (rel_floor * np.abs(ref)) ** 2)
     diff = mean - ref
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(den > 0, diff / den, np.where(diff == 0, 0.0, np.inf))
-    return z
+    return z if dof is None else t_to_z(z, dof)
+
+
+def excess_l2(l2: float, l2_noise: float) -> float:
+    """The relative L2 that is not seed noise: √(max(L2² − L2_noise², 0)).
+
+    E‖H̄ − H_ref‖² = ‖bias‖² + Σ SE², so this estimates ‖bias‖ / ‖H_ref‖ (its own spread is
+    ≈ √(2 / n_bins) L2_noise², small for thousands of bins)."""
+    return math.sqrt(max(l2 * l2 - l2_noise * l2_noise, 0.0))
 
 
 def compare_runs(name: str, runs: np.ndarray, H_ref: np.ndarray, *, out: Path, delta_t_m: float,
@@ -126,28 +172,35 @@ def compare_runs(name: str, runs: np.ndarray, H_ref: np.ndarray, *, out: Path, d
     l2_ref = H_ref if l2_ref is None else np.asarray(l2_ref, float).reshape(-1, T)
     ss_ref = H_ref.sum(-1) if steady_ref is None else np.asarray(steady_ref, float).reshape(-1)
     m_s, se_s = seed_stats(R.sum(-1))
-    z = z_scores(m_s, se_s, ss_ref)
+    t_raw = z_scores(m_s, se_s, ss_ref)
+    z = t_to_z(t_raw, R.shape[0] - 1)
     zmax = float(np.max(np.abs(z)))
     within3 = float(np.mean(np.abs(z) <= 3))
     m_H, se_H = seed_stats(R)
     norm = np.linalg.norm(l2_ref)
     l2 = float(np.linalg.norm(m_H - l2_ref) / norm)
     l2_noise = float(np.sqrt(np.sum(se_H ** 2)) / norm)
+    l2_bias = excess_l2(l2, l2_noise)
     rel = m_s / np.where(ss_ref != 0, ss_ref, np.nan) - 1
     figs = []
     if figure:
         figs.append(plots.compare_H(out, name, l2_ref, m_H, delta_t_m=delta_t_m,
                                     t_start_m=t_start_m, steady_ref=ss_ref, steady_est=m_s,
                                     steady_se=se_s))
-    stat = (f"{notes} {R.shape[1]} rows (SPADs). Time-integrated: fraction of |z| ≤ 3: "
+    stat = (f"{notes} {R.shape[1]} rows (SPADs). z = normal-equivalent score of the t "
+            f"statistic with {R.shape[0] - 1} dof (max |t| {float(np.max(np.abs(t_raw))):.2f})."
+            f" Time-integrated: fraction of |z| ≤ 3: "
             f"{within3:.3f}; median |rel. diff| {np.nanmedian(np.abs(rel)):.2e}, median rel. SE "
             f"{np.nanmedian(se_s / np.abs(ss_ref + 1e-300)):.2e}. Binned L2 {l2:.3e}, "
             f"noise-predicted L2 {l2_noise:.3e}. {H_ref_binned_note}")
     return [
         CaseResult(name, reference, "max over SPADs of |z| (time-integrated H)", zmax, k, k=k,
                    figures=figs, notes=stat.strip()),
-        CaseResult(f"{name}/l2", reference, f"rel. L2 of binned H (Δt = {delta_t_m * 1e3:g} mm)",
-                   l2, l2_target, notes=f"noise-predicted L2 {l2_noise:.3e} (seed SE)."),
+        CaseResult(f"{name}/l2", reference,
+                   f"rel. L2 of binned H beyond seed noise (Δt = {delta_t_m * 1e3:g} mm)",
+                   l2_bias, l2_target,
+                   notes=(f"√(L2² − L2_noise²): measured L2 {l2:.3e}, noise-predicted L2 "
+                          f"{l2_noise:.3e} (seed SE).")),
     ]
 
 
@@ -178,16 +231,61 @@ def disc_points(scene: Scene, spads: np.ndarray, r: float, n: int) -> np.ndarray
     return spads[None, :, :] + u[:, None, None] * t[None, None, :]
 
 
+def disc_breaks(scene: Scene) -> np.ndarray:
+    """Arc lengths along the wall tangent (from wall.p0) where the third-bounce H(x) can have a
+    kink: the wall crossings of every hidden segment's line (the same-side rule switches the
+    segment off there) and of every line through two hidden end points (visibility events)."""
+    seg = A.hidden_segments(scene)
+    P = np.unique(np.concatenate([seg.p0, seg.p1]), axis=0)
+    w0 = np.asarray(scene.wall.p0, float)
+    t = np.asarray(scene.wall.tangent, float)
+    n = np.asarray(scene.wall.normal, float)
+    i, j = np.triu_indices(len(P), 1)
+    a, b = P[i], P[j]
+    ha, hb = (a - w0) @ n, (b - w0) @ n
+    ok = np.abs(ha - hb) > 1e-12 * (1 + np.abs(ha) + np.abs(hb))
+    lam = ha[ok] / (ha[ok] - hb[ok])
+    x = a[ok] + lam[:, None] * (b[ok] - a[ok])
+    return np.unique((x - w0) @ t)
+
+
+def _disc_nodes(scene: Scene, spads: np.ndarray, r: float, n: int):
+    """Midpoint nodes and weights (summing to 1 per SPAD) of each SPAD's disc, split at
+    :func:`disc_breaks`. Returns (points (m, 2), weights (m,), SPAD index (m,))."""
+    t = np.asarray(scene.wall.tangent, float)
+    w0 = np.asarray(scene.wall.p0, float)
+    brk = disc_breaks(scene)
+    pts, wts, idx = [], [], []
+    for s, xs in enumerate(spads):
+        u_s = float((xs - w0) @ t)
+        inner = brk[(brk > u_s - r) & (brk < u_s + r)] - u_s
+        edges = np.concatenate([[-r], inner, [r]])
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            if hi - lo <= 0:
+                continue
+            m = max(1, int(math.ceil(n * (hi - lo) / (2 * r) - 1e-9)))
+            u = lo + (np.arange(m) + 0.5) * ((hi - lo) / m)
+            pts.append(xs[None, :] + u[:, None] * t[None, :])
+            wts.append(np.full(m, (hi - lo) / m / (2 * r)))
+            idx.append(np.full(m, s))
+    return np.concatenate(pts), np.concatenate(wts), np.concatenate(idx)
+
+
 def disc_average_third(scene: Scene, r: float, n: int = DISC_NODES, *, confocal=False):
-    """(1/2r) ∫ H(x_s + u t̂) du of the analytic third bounce (midpoint rule, n nodes)."""
+    """(1/2r) ∫ H(x_s + u t̂) du of the analytic third bounce: midpoint rule with about n
+    nodes per disc, on pieces split at the kinks of H (:func:`disc_breaks`)."""
     spads = np.asarray(scene.spads.positions(), float)
-    pts = disc_points(scene, spads, r, n)
+    pts, w, idx = _disc_nodes(scene, spads, r, n)
     if not confocal:
-        H = A.third_bounce(scene, spads=pts.reshape(-1, 2))
-        return H.reshape(n, len(spads), -1).mean(0)
+        H = A.third_bounce(scene, spads=pts)
+        out = np.zeros((len(spads), H.shape[-1]))
+        np.add.at(out, idx, w[:, None] * H)
+        return out
     out = []
     for s in range(len(spads)):
-        out.append(A.third_bounce(scene, laser_spot=spads[s], spads=pts[:, s]).mean(0))
+        k = idx == s
+        H = A.third_bounce(scene, laser_spot=spads[s], spads=pts[k])
+        out.append((w[k, None] * H).sum(0))
     return np.stack(out)
 
 
@@ -199,7 +297,7 @@ def _deterministic_tol(scene: Scene) -> float:
 
 def _counts(full: bool, estimator: str) -> int:
     return {("connect", False): 300_000, ("connect", True): 2_000_000,
-            ("vicinity", False): 15_000_000, ("vicinity", True): 100_000_000}[(estimator, full)]
+            ("vicinity", False): 15_000_000, ("vicinity", True): 250_000_000}[(estimator, full)]
 
 
 # -- cases --------------------------------------------------------------------------------------
@@ -364,7 +462,7 @@ def fourth_bounce(full: bool, out: Path):
                               reference="analytic 4th bounce",
                               notes=notes + f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths.")
         elif est == "vicinity":
-            n = 100_000_000
+            n = 250_000_000
             r = sc.capture.capture_radius_m
             runs, _ = seed_runs(sc, estimator=est, samples=n)
             spads = np.asarray(sc.spads.positions(), float)
