@@ -21,6 +21,7 @@ from ..scene.model import CAPTURE_MODES, Scene
 from . import backend as _backend
 from .resources import check_memory
 from .scene_data import TransportError, prepare
+from .temporal import build_temporal
 from .tracer import Kernel
 
 #: Default number of light paths per batch, summed over the laser spots of the batch.
@@ -85,7 +86,8 @@ class _Run:
     def __init__(self, scene: Scene, samples, seed, estimator, mode, backend, batch_size,
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
-                 wavelength_nm=None, reproducible=False):
+                 wavelength_nm=None, reproducible=False, emitter_profile=None,
+                 sensor_profile=None, scattering_delays=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -141,6 +143,14 @@ class _Run:
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
         self.n_spots = n_spots
+        self.temporal = build_temporal(
+            scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
+            scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
+        if self.temporal is not None and self.estimator == "deterministic":
+            raise TransportError(
+                "estimator: 'deterministic' (bounce-3 quadrature) cannot sample the temporal "
+                "profiles (emitter_profile / sensor_profile / scattering_delays); use "
+                "estimator='connect'")
         det = self.estimator == "deterministic" and cap.bounce_min <= 3 <= cap.bounce_max
         self.kernel = Kernel(
             self.T, self.sd, mode=self.mode,
@@ -150,7 +160,8 @@ class _Run:
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
-            wavelength_nm=wavelength_nm, accumulate64=bool(reproducible))
+            wavelength_nm=wavelength_nm, accumulate64=bool(reproducible),
+            temporal=self.temporal)
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)
@@ -195,6 +206,8 @@ class _Run:
             reproducible=self.reproducible, lanes=self.kernel.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
         )
+        if self.temporal is not None:
+            meta.update(self.temporal.metadata)   # reprs of the given profiles
         if self.flux is not None:
             # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
             meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
@@ -213,6 +226,7 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
                        threads: Optional[int] = None, progress: bool = False,
                        callback: Optional[Callable] = None, first_batch: int = 0,
                        extruded: bool = False, reproducible: bool = False,
+                       emitter_profile=None, sensor_profile=None, scattering_delays=None,
                        **internal) -> Iterator[Capture]:
     """Render batch by batch, yielding the running estimate after each batch.
 
@@ -221,7 +235,8 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
     """
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
-               **internal)
+               emitter_profile=emitter_profile, sensor_profile=sensor_profile,
+               scattering_delays=scattering_delays, **internal)
     H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
     paths = vertices = done = 0
     t0 = time.perf_counter()
@@ -263,7 +278,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
            backend: Optional[str] = None, batch_size: Optional[int] = None,
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
-           reproducible: bool = False, **internal) -> Capture:
+           reproducible: bool = False, emitter_profile=None, sensor_profile=None,
+           scattering_delays=None, **internal) -> Capture:
     """Simulate the transient NLOS capture H of ``scene``.
 
     Parameters
@@ -316,6 +332,33 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         and backend, whatever the thread count (measured: 0 differing bins, vs. ~25 % of the
         non-zero bins with float32 atomics and 2 threads), at up to ~2x the kernel time on
         cheap scenes. See ``docs/reproducibility.md`` for exactly what changes the result.
+    emitter_profile : TimeProfile, optional
+        The laser's time profile L_e(Δt0) (:mod:`refnlos.transport.temporal`:
+        ``DeltaProfile(delay_m=0)``, ``GaussianProfile(fwhm_m, mean_m=0)``,
+        ``ExponentialDelay(lifetime_m)``, ``GateResponse(t_open_m, t_close_m)``,
+        ``TabulatedProfile(times_m, weights)``; OPL metres). One delay per light path is
+        sampled at emission and added to its time. Default: a delta pulse at t = 0.
+    sensor_profile : TimeProfile, optional
+        The sensor's temporal importance W_e as an impulse response (jitter, IRF, a box
+        ``GateResponse``): one delay per deposit (connect: per connection, vicinity: per
+        deposit). Default: an ideal sensor.
+    scattering_delays : mapping, optional
+        ``{material: TimeProfile}``: a delay is sampled at every scattering event on a segment
+        whose material equals (dataclass equality) the key, e.g.
+        ``{Diffuse(0.8): ExponentialDelay(lifetime_m=0.05)}`` for a fluorescent-like surface.
+        The relay wall's material counts too (its vertices x1, x_s and, in connect mode, the
+        x_s of every connection) when it is equal to a key. A key that is no material of the
+        scene is an error.
+
+        The profiles are normalised delay densities, so they only move energy in time: with
+        emitter and sensor profiles, H = H_δ ⊗ L_e ⊗ W_e (H_δ: the delta-pulse result), and a
+        path with j delayed scattering events is convolved j times. They are sampled inside
+        the path integral (not convolved afterwards): each draws from a separate random
+        stream, so the spatial paths equal those of the render without profiles (same seed).
+        Energy moved past the time window is lost as for any late path. Their code is compiled
+        only when given; ``metadata`` records their ``repr`` (``emitter_profile``,
+        ``sensor_profile``, ``scattering_delays``). Not available with
+        ``estimator="deterministic"``.
 
     wavelength_nm : float, optional (keyword)
         Dielectrics with Sellmeier coefficients (REFERENCE §3) are dispersive: each path gets a
@@ -337,7 +380,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     """
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
-               **internal)
+               emitter_profile=emitter_profile, sensor_profile=sensor_profile,
+               scattering_delays=scattering_delays, **internal)
     H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
     paths = vertices = done = 0
     interrupted = False

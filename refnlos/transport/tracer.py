@@ -29,6 +29,13 @@ the last non-delta vertex accumulates in ``chain``; at the next non-delta vertex
 mirror, the wall) it is committed to τ multiplied by one sec φ (:mod:`.extrusion`), so a
 specular chain shares one elevation. Connection segments draw their own sec φ. Culling uses
 τ + chain (a lower bound of the 3D time).
+
+Temporal terms (``temporal``, :mod:`.temporal`): an emitter delay is added to τ when a path
+starts, a scattering delay at every vertex whose material has a profile (before its deposits,
+so the deposit and the continuation share it), and a sensor delay (plus the wall's scattering
+delay at x_s) per deposit; they draw from a second per-lane PCG32 stream, so the spatial paths
+do not change. The culling bound is lowered by ``TemporalSpec.cull_slack_m`` for delays that
+can be negative.
 """
 from __future__ import annotations
 
@@ -227,13 +234,16 @@ class Kernel:
     first_and_last : include |x0 − x1| and |x_s − x_s0| in the recorded time.
     capture_radius_m : vicinity radius r.
     specialise : compile only the material code the scene uses (False: the general kernel).
+    temporal : a :class:`~refnlos.transport.temporal.TemporalSpec` (emitter / sensor profiles,
+        scattering delays) or None; its code is compiled only when given.
     """
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
                  tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
-                 wavelength_nm=None, accumulate64=False):
+                 wavelength_nm=None, accumulate64=False, temporal=None):
         self.T, self.sd = T, sd
+        self.temporal = None if temporal is None else temporal.upload(T)
         self.extruded = bool(extruded)
         self.accumulate64 = bool(accumulate64)
         self.wavelength_um = (None if wavelength_nm is None else
@@ -261,7 +271,8 @@ class Kernel:
             bmin=dr.opaque(UInt32, bounce_min), bmax=dr.opaque(UInt32, bounce_max),
             inv_dt=dr.opaque(Float, 1.0 / delta_t_m), t_start=dr.opaque(Float, t_start_m),
             n_bins=dr.opaque(UInt32, n_bins), fal=dr.opaque(Float, fal),
-            t_cull=dr.opaque(Float, t_max - fal * self.g.min_sensor_dist),
+            t_cull=dr.opaque(Float, t_max - fal * self.g.min_sensor_dist + (
+                0.0 if temporal is None else temporal.cull_slack_m)),
             radius=dr.opaque(Float, capture_radius_m),
             skip_bounce=dr.opaque(UInt32, int(skip_bounce)),
             laser_origin=T.Array2f(*[dr.opaque(Float, v) for v in sd.laser_origin]),
@@ -306,7 +317,8 @@ class Kernel:
             T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
             spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
-            tally=self.tally, extruded=self.extruded, wavelength_um=self.wavelength_um)
+            tally=self.tally, extruded=self.extruded, wavelength_um=self.wavelength_um,
+            tp=self.temporal)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(T.Float64 if self.accumulate64 else Float,
@@ -321,11 +333,19 @@ class Kernel:
         K.count = q_o + dr.select(lane < r_o, 1, 0)
         K.per_spot = dr.opaque(UInt32, per_spot)
         rng = lane_rng(T, n_lanes, initstate, initseq)
-        nverts = _trace_paths(K, rng)
+        # Temporal delays draw from their own streams: the spatial paths stay those of the
+        # render without profiles (same seed).
+        trng = None if self.temporal is None else lane_rng(
+            T, n_lanes, initstate ^ TEMPORAL_STATE_XOR, initseq ^ TEMPORAL_SEQ_XOR)
+        nverts = _trace_paths(K, rng, trng)
         return K.H, dr.sum(nverts), (K.flux, K.back)
 
 
 dr = _drjit()
+
+#: The temporal-delay PCG32 streams of a batch use the batch seeds XOR-ed with these.
+TEMPORAL_STATE_XOR = 0x5851F42D4C957F2D
+TEMPORAL_SEQ_XOR = 0x14057B7EF767814F
 
 
 def _splitmix64(T, x):
@@ -395,9 +415,21 @@ def _row(K, l):
     return K.UInt32(l) if K.mode == "exhaustive" else K.UInt32(0) + 0 * l
 
 
+def _temporal(K, what=None):
+    """The render's TemporalSpec if it has ``what`` (``"emitter"``, ``"sensor"``,
+    ``"scattering"``, ``"wall"``; None: any), else None (Python-level: code specialisation)."""
+    tp = getattr(K, "tp", None)
+    if tp is None or what is None:
+        return tp
+    ok = {"emitter": tp.emitter is not None, "sensor": tp.sensor is not None,
+          "scattering": bool(tp.scattering), "wall": tp.wall_delay}[what]
+    return tp if ok else None
+
+
 @dr.syntax
-def _vicinity(K, x, d, tau, beta, l, active):
-    """Vicinity deposit of the wall vertex x (flux beta arriving along d)."""
+def _vicinity(K, x, d, tau, beta, l, active, trng=None):
+    """Vicinity deposit of the wall vertex x (flux beta arriving along d); a sensor profile
+    adds one delay per deposit (from ``trng``)."""
     g, c = K.g, K.c
     if dr.hint(K.mode == "confocal", mode='scalar'):
         s = K.UInt32(l)
@@ -421,17 +453,22 @@ def _vicinity(K, x, d, tau, beta, l, active):
     while s < s_end:
         xs = dr.gather(K.Array2f, g.spads, s)
         near = dr.norm(x - xs) <= c.radius
-        _deposit(K, val * dr.gather(K.Float, g.spad_inv_disc, s, near), t_rec, row, s, near)
+        t_dep = t_rec
+        if dr.hint(_temporal(K, "sensor") is not None, mode='scalar'):
+            t_dep = t_rec + K.tp.sensor_delay(trng)
+        _deposit(K, val * dr.gather(K.Float, g.spad_inv_disc, s, near), t_dep, row, s, near)
         s += 1
 
 
 @dr.syntax
 def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active,
-                 tangent=None, dl=None, rng=None):
+                 tangent=None, dl=None, rng=None, trng=None):
     """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l).
 
     Extruded mode (``rng`` given): each connection segment gets its own 3D length
-    r · sec φ (:mod:`.extrusion`)."""
+    r · sec φ (:mod:`.extrusion`). Temporal terms (``trng``, :mod:`.temporal`): each
+    connection draws the wall's scattering delay at x_s (if the wall material has one) and a
+    sensor delay."""
     g, c, b = K.g, K.c, K.b
     if dr.hint(K.mode == "confocal", mode='scalar'):
         s = K.UInt32(l)
@@ -470,11 +507,16 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
             ok &= ~_blocked_by_list(K, spawn, w, t_ray, seg, pair, cnt, ok & use_list)
         t_hit, hit, u_hit = intersect(g, spawn, w, t_ray, seg, ok & ~use_list, True)
         ok &= hit == NO_HIT
+        t_dl = c.fal * ds
+        if dr.hint(_temporal(K, "wall") is not None, mode='scalar'):
+            t_dl = t_dl + K.tp.wall_scatter_delay(trng)
+        if dr.hint(_temporal(K, "sensor") is not None, mode='scalar'):
+            t_dl = t_dl + K.tp.sensor_delay(trng)
         if dr.hint(rng is not None, mode='scalar'):
             sec = sample_sec_phi(rng)
-            _deposit(K, val, tau + n_cur * r * sec + c.fal * ds, row, s, ok)
+            _deposit(K, val, tau + n_cur * r * sec + t_dl, row, s, ok)
         elif dr.hint(tangent is None, mode='scalar'):
-            _deposit(K, val, tau + n_cur * r + c.fal * ds, row, s, ok)
+            _deposit(K, val, tau + n_cur * r + t_dl, row, s, ok)
         else:
             half = 0.5 * dl * dr.abs(dr.dot(tangent, d - w))
             _deposit_spread(K, val, tau + r + c.fal * ds, half, row, s, ok)
@@ -499,13 +541,18 @@ def _blocked_by_list(K, o, d, t_max, exclude, pair, cnt, active):
 
 
 @dr.syntax
-def _trace_paths(K, rng):
-    """The path loop of one batch; returns the per-lane vertex count."""
+def _trace_paths(K, rng, trng=None):
+    """The path loop of one batch; returns the per-lane vertex count.
+
+    ``trng``: the temporal-delay stream (:mod:`.temporal`; emitter delay at the start of a
+    path, scattering delay at every vertex on a delayed material, sensor delay per deposit)."""
     g, c, f, b = K.g, K.c, K.f, K.b
     Float, UInt32, Bool, Array2f = K.Float, K.UInt32, K.Bool, K.Array2f
     perp = b["perp"]
     path = UInt32(0) + 0 * K.first       # index of the lane's current path (0 .. count-1)
     l, x, d, tau, seg, hit_u = _start_path(K, K.first)
+    if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
+        tau = tau + K.tp.emitter_delay(trng)
     beta = dr.full(Float, 1.0, dr.width(l))
     k = UInt32(1) + 0 * l
     n_cur = dr.full(Float, 1.0, dr.width(l))
@@ -537,13 +584,16 @@ def _trace_paths(K, rng):
             commit = non_delta & (chain > 0)
             tau = dr.select(commit, tau + chain * sec, tau)
             chain = dr.select(commit, 0.0, chain)
+        if dr.hint(_temporal(K, "scattering") is not None, mode='scalar'):
+            # Scattering delay of this vertex: shared by its deposits and its continuation.
+            tau = tau + K.tp.scatter_delay(m, trng)
         in_window = (k >= c.bmin) & (k <= c.bmax)
         if dr.hint(K.connect, mode='scalar'):
             do_vic = is_wall & prev_delta & in_window
         else:
             do_vic = is_wall & in_window
         front = (cos_d < 0) & (dr.dot(c.sensor_origin - x, c.wall_n) > 0)
-        _vicinity(K, x, d, tau, beta, l, active & do_vic & front)
+        _vicinity(K, x, d, tau, beta, l, active & do_vic & front, trng)
         if dr.hint(K.tally, mode='scalar'):
             dr.scatter_reduce(dr.ReduceOp.Add, K.flux, beta, dr.minimum(k, c.bmax + 1), active)
             # Diagnostic: hits on the inside of a closed opaque shape (a leak).
@@ -555,10 +605,10 @@ def _trace_paths(K, rng):
                       & (k + 1 != c.skip_bounce))
             if dr.hint(K.extruded, mode='scalar'):
                 _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con,
-                             rng=rng)
+                             rng=rng, trng=trng)
             else:
                 _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig,
-                             do_con)
+                             do_con, trng=trng)
 
         # ---------------- sample the continuation
         wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab,
@@ -614,6 +664,8 @@ def _trace_paths(K, rng):
         regen = ~found & (path + 1 < K.count)
         path = dr.select(regen, path + 1, path)
         l2, x2, d2, tau2, seg2, u2_ = _start_path(K, K.first + path)
+        if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
+            tau2 = tau2 + K.tp.emitter_delay(trng)
         l = dr.select(regen, l2, l)
         x = dr.select(regen, x2, x)
         d = dr.select(regen, d2, d)
