@@ -6,8 +6,16 @@
     analytic third bounce (the extruded scene is ±Z = 10 m tall; κ from
     :func:`validation.extruded_mitsuba.third_bounce_steady_finite_height`) is compared with
     (π/2) × mitransient's steady measurement (SE from its independent passes):
-    z_s = (m_mi − κ m_rn) / √(SE_mi² + κ² SE_rn²), pass max |z| ≤ 4; and the median per-SPAD
+    z_s = (m_mi − κ m_rn) / √(SE_mi² + κ² SE_rn²) (a t statistic with Welch–Satterthwaite
+    degrees of freedom, mapped to its normal score), pass max |z| ≤ 4; and the median per-SPAD
     relative difference against the 1 % target.
+(a') Steady state with a mirror (``mitsuba/steady_mirror``): a Lambertian segment and a perfect
+    mirror (refnlos ``Mirror``, Mitsuba two-sided ``conductor`` with ``material = none``) placed
+    so that the laser spot lights the segment directly and through the mirror; bounces 3–4
+    (Mitsuba ``max_depth = 4``). κ_s is the image-method finite-height factor of
+    :func:`validation.extruded_mitsuba.steady_with_mirrors` (unfolded mirror legs); the emitter
+    strip is 2 cm wide (its O(w²) error is below 1e-4 here, see the notes) to make the
+    strip-through-mirror paths, which Mitsuba finds only by BSDF sampling, less noisy.
 (b) Transient: refnlos's ``extruded=True`` mode (3D line-source delays, REFERENCE §7) vs the
     mitransient transient on 1 cm bins, relative L2 against the 3 % target, with the L2 that the
     two renders' seed noise predicts in the notes. Skipped with a clear error when the installed
@@ -26,11 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from refnlos.scene import load_scene
-from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
+from refnlos.scene.model import CaptureSettings, LaserDevice, Mirror, Scene, Segment, SpadArray
 
 from . import analytic as A
 from . import plots
-from .cases_analytic import K_SIGMA, N_SEEDS, seed_runs, seed_stats
+from .cases_analytic import K_SIGMA, N_SEEDS, seed_runs, seed_stats, t_to_z, welch_dof
 from .report import CaseResult
 from .suite import case
 
@@ -64,8 +72,9 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
 
     t0 = time.perf_counter()
     spp = (1 << 22) if full else (1 << 20)
-    m_mi, se_mi = X.steady_state_2d_equivalent(sc, spp=spp, seeds=(0, 1),
-                                               half_height_m=HALF_HEIGHT_M)
+    m_mi, se_mi, n_pass = X.steady_state_2d_equivalent(sc, spp=spp, seeds=(0, 1),
+                                                       half_height_m=HALF_HEIGHT_M,
+                                                       return_passes=True)
     t_mi = time.perf_counter() - t0
     n = 2_000_000 if full else 300_000
     runs, _ = seed_runs(sc, estimator="connect", samples=n)
@@ -73,7 +82,8 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
     a_inf = A.third_bounce_steady(sc)
     kappa = X.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M) / a_inf
     ref, ref_se = kappa * m_rn, kappa * se_rn
-    z = (m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2)
+    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2),
+               welch_dof(se_mi, n_pass, ref_se, N_SEEDS))
     rel = m_mi / ref - 1
     fig = plots.steady_compare(out, f"mitsuba/steady/{name}", ref, ref_se, m_mi, se_mi,
                                ref_label="refnlos × κ", est_label="mitransient × π/2")
@@ -107,6 +117,85 @@ def steady(full: bool, out: Path):
             continue
         res += _steady(name, sc, full, out)
     return res
+
+
+def mirror_scene(n_spads: int = 8) -> Scene:
+    """A Lambertian segment facing the wall and a short mirror perpendicular to the wall above
+    the laser spot (y = 0.8, outside the SPAD span): x_l → mirror → segment → x_s exists, the
+    segment → mirror → x_s paths miss the SPAD span (so both tools sample every path type
+    without a point-to-point connection through the mirror). Bounces 3–4, 1 cm bins."""
+    return Scene(name="mitsuba-mirror",
+                 objects=(Segment((0.3, 0.3), (0.3, -0.3)),
+                          Segment((1.0, 0.95), (1.15, 0.95), material=Mirror())),
+                 laser=LaserDevice(origin=(0.9, 0.0), target=(1.2, 0.8)),
+                 spads=SpadArray(count=n_spads),
+                 capture=CaptureSettings(bounce_min=3, bounce_max=4, delta_t_m=0.01,
+                                         n_bins=1000))
+
+
+MIRROR_STRIP_M = 0.02
+
+
+@case("mitsuba/steady_mirror")
+def steady_mirror(full: bool, out: Path):
+    """Absolute steady state of a diffuse + mirror scene, bounces 3-4 (mitransient max_depth 4)."""
+    err = _missing()
+    name = "mitsuba/steady_mirror"
+    if err:
+        return [CaseResult(name, "mitransient", "-", float("nan"), 0.0, error=err)]
+    from . import extruded_mitsuba as X
+
+    sc = mirror_scene(16 if full else 8)
+    t0 = time.perf_counter()
+    spp = (1 << 23) if full else (1 << 21)
+    m_mi, se_mi, n_pass = X.steady_state_2d_equivalent(
+        sc, spp=spp, seeds=(0, 1), half_height_m=HALF_HEIGHT_M, max_depth=4,
+        strip_width_m=MIRROR_STRIP_M, return_passes=True)
+    t_mi = time.perf_counter() - t0
+    n = 2_000_000 if full else 300_000
+    runs, _ = seed_runs(sc, estimator="connect", samples=n)
+    m_rn, se_rn = seed_stats(runs.sum(-1))
+    h_inf = X.steady_with_mirrors(sc)
+    h3 = X.steady_with_mirrors(sc, bounce_max=3)
+    kappa = X.steady_with_mirrors(sc, HALF_HEIGHT_M) / h_inf
+    # strip width: the Lambertian strip is the average of laser spots across it (Gauss, 3 nodes)
+    t = np.asarray(sc.wall.tangent, float)
+    x_l = A.laser_spot(sc)
+    g = np.sqrt(3 / 5) * MIRROR_STRIP_M / 2
+    h_strip = (5 * X.steady_with_mirrors(sc, laser_spot=x_l - g * t, n_nodes=4000)
+               + 8 * X.steady_with_mirrors(sc, laser_spot=x_l, n_nodes=4000)
+               + 5 * X.steady_with_mirrors(sc, laser_spot=x_l + g * t, n_nodes=4000)) / 18
+    strip_err = float(np.max(np.abs(
+        h_strip / X.steady_with_mirrors(sc, laser_spot=x_l, n_nodes=4000) - 1)))
+    ref, ref_se = kappa * m_rn, kappa * se_rn
+    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2),
+               welch_dof(se_mi, n_pass, ref_se, N_SEEDS))
+    rel = m_mi / ref - 1
+    z_img = (m_rn - h_inf) / se_rn
+    fig = plots.steady_compare(out, name, ref, ref_se, m_mi, se_mi,
+                               ref_label="refnlos × κ", est_label="mitransient × π/2")
+    notes = (f"{sc.spads.count} SPADs, Lambertian segment + perfect mirror, bounces 3-4 "
+             f"(mirror paths {np.mean(1 - h3 / h_inf):.0%} of H), extruded height "
+             f"±{HALF_HEIGHT_M:g} m, emitter strip {MIRROR_STRIP_M * 100:g} cm wide (its "
+             f"error vs a line source, 3-node Gauss over the strip of the image-method H: "
+             f"{strip_err:.1e}); mitransient transient_path max_depth 4, {spp} spp per SPAD × 2 "
+             f"seeds ({t_mi:.0f} s, {n_pass} passes); refnlos connect {N_SEEDS} seeds × "
+             f"{n:.2g} paths. Image-method finite-height factor κ {kappa.min():.5f} … "
+             f"{kappa.max():.5f}. Median rel. SE: mitransient {np.median(se_mi / m_mi):.1e}, "
+             f"refnlos {np.median(se_rn / m_rn):.1e}; max |rel. diff| "
+             f"{np.max(np.abs(rel)):.2e}. refnlos vs the image-method quadrature (infinite "
+             f"height): max |rel. diff| {np.max(np.abs(m_rn / h_inf - 1)):.1e}, max |t| "
+             f"{np.max(np.abs(z_img)):.2f} (7 dof).")
+    dt = time.perf_counter() - t0
+    return [
+        CaseResult(name, "mitransient (extruded, ×π/2)",
+                   "max over SPADs of |z| (time-integrated H, absolute)", float(np.max(np.abs(z))),
+                   K_SIGMA, k=K_SIGMA, seconds=dt / 2, figures=[fig], notes=notes),
+        CaseResult(f"{name}/median", "mitransient (extruded, ×π/2)",
+                   "median per-SPAD |relative difference|", float(np.median(np.abs(rel))),
+                   MEDIAN_TARGET, seconds=dt / 2,
+                   notes="Absolute value, no fitted scale factor (target 1 %)."),
+    ]
 
 
 def extruded_available() -> bool:

@@ -1,7 +1,8 @@
 """The z-invariant 3D Mitsuba/mitransient scene of a 2D refnlos scene (REFERENCE §7).
 
 Every hidden segment becomes a rectangle extruded along z over ``[-half_height_m, half_height_m]``
-(two-sided Lambertian, 3D BRDF ρ/π), the relay wall becomes rectangles with the wall's Lambertian
+(two-sided Lambertian, 3D BRDF ρ/π; a refnlos ``Mirror`` becomes a two-sided perfect specular
+``conductor`` with ``material = none`` scaled by its reflectance), the relay wall becomes rectangles with the wall's Lambertian
 albedo, the laser spot becomes a thin Lambertian emitter strip along z on the wall, and the SPADs
 are the pixel centres (z = 0) of a sensor attached to the wall. Rendered with mitransient's
 ``transient_path`` (``transient_nlos_path`` over-counts area emitters, REFERENCE §7), CPU variant
@@ -20,6 +21,11 @@ irradiance equals the 2D one, E₃ = E₂; and a Lambertian reflection keeps the
 L₃ = (ρ/π) E₃ = (2/π)(ρ/2) E₂ = (2/π) L₂. By induction over the bounces, the radiance leaving the
 relay wall at a SPAD point in 3D is (2/π) times the flatland H. **render_extruded returns
 (π/2) × the mitransient measurement**, which is then directly comparable with the 2D H.
+
+A planar mirror extruded along z has its normal in the (x, y) plane, so it keeps the z component
+of a ray: a chain Lambertian → mirror → Lambertian is, unfolded, one straight z-invariant leg of
+the unfolded 2D length r₁ + r₂, and the same z integral gives (π/2) L₃ cos cos / (r₁ + r₂) —
+the flatland mirror transport. The (π/2) rule holds for scenes with mirrors too.
 
 Emitter strip normalisation (derivation)
 ----------------------------------------
@@ -51,7 +57,9 @@ accumulates sample_value / spp), like refnlos.
 The transient 3D response is *not* the 2D one (each segment's delay is smeared by the
 z-offsets, REFERENCE §7); only the steady state is compared in absolute value. Finite height
 (±Z) truncates the z-integrals: the relative bias is ≈ (4/3π)(r/Z)³ per leg (≈ 1e-3 for
-r = 1.3 m, Z = 10 m).
+r = 1.3 m, Z = 10 m). :func:`third_bounce_steady_finite_height` corrects it for diffuse scenes;
+:func:`steady_with_mirrors` computes the steady state of one diffuse bounce with at most one
+mirror reflection on each leg (image method, unfolded lengths), infinite or finite height.
 """
 from __future__ import annotations
 
@@ -61,7 +69,8 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from refnlos.scene.model import Diffuse, Scene
+from refnlos.scene.geometry import flatten_scene
+from refnlos.scene.model import Diffuse, Mirror, Scene
 
 from . import analytic
 
@@ -74,6 +83,8 @@ __all__ = [
     "RADIANCE_3D_TO_2D",
     "finite_height_factor",
     "third_bounce_steady_finite_height",
+    "extruded_segments",
+    "steady_with_mirrors",
 ]
 
 #: 2D H = RADIANCE_3D_TO_2D × (3D radiance leaving the wall), for a z-invariant scene.
@@ -194,6 +205,165 @@ def third_bounce_steady_finite_height(scene: Scene, half_height_m: float, laser_
 
 
 # --------------------------------------------------------------------------------------------
+# Hidden geometry with mirrors, and the image-method steady state (NumPy only)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ExtrudableSegments:
+    """Straight hidden segments for the extruded scene: end points (N, 2), a unit normal (N, 2)
+    (two-sided), ``mirror`` (N,) bool and ``value`` (N,): the Lambertian albedo, or the mirror
+    reflectance."""
+
+    p0: np.ndarray
+    p1: np.ndarray
+    normal: np.ndarray
+    mirror: np.ndarray
+    value: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.p0)
+
+
+def extruded_segments(scene: Scene) -> ExtrudableSegments:
+    """The hidden geometry as straight Diffuse or Mirror segments (``ValueError`` naming the
+    object otherwise: curved shapes, dielectrics and rough materials are not extruded here)."""
+    from refnlos.scene.model import Box, Polygon, Polyline, Segment
+
+    for k, obj in enumerate(scene.objects):
+        if not isinstance(obj, (Segment, Polyline, Polygon, Box)):
+            raise ValueError(
+                f"scene.objects[{k}]: {type(obj).__name__} is not supported by the extruded "
+                "Mitsuba scene (only Segment, Polyline, Polygon, Box); tessellate it")
+        if not isinstance(obj.material, (Diffuse, Mirror)):
+            raise ValueError(
+                f"scene.objects[{k}].material: {type(obj.material).__name__} is not supported by "
+                "the extruded Mitsuba scene (only Diffuse and Mirror)")
+    soup = flatten_scene(scene)
+    mats = [soup.materials[m] for m in soup.material_index]
+    mirror = np.array([isinstance(m, Mirror) for m in mats], dtype=bool)
+    value = np.array([m.reflectance if isinstance(m, Mirror) else m.albedo for m in mats],
+                     dtype=np.float64)
+    d = soup.p1 - soup.p0
+    L = np.linalg.norm(d, axis=1)
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.where(L > 0, L, 1.0)[:, None]
+    return ExtrudableSegments(soup.p0.astype(np.float64), soup.p1.astype(np.float64), normal,
+                              mirror, value)
+
+
+def _blocked(p, Y, segs: ExtrudableSegments, skip):
+    """(len(Y),) bool: the open segments p–Y[k] cross a segment other than those in ``skip``
+    (closed end intervals)."""
+    out = np.zeros(len(Y), bool)
+    D = Y - p
+    for k in range(len(segs)):
+        if k in skip:
+            continue
+        q0, e = segs.p0[k], segs.p1[k] - segs.p0[k]
+        den = D[:, 0] * e[1] - D[:, 1] * e[0]
+        w = q0 - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[0] * e[1] - w[1] * e[0]) / den
+            u = (w[0] * D[:, 1] - w[1] * D[:, 0]) / den
+        out |= (den != 0) & (t > 1e-12) & (t < 1 - 1e-12) & (u >= 0) & (u <= 1)
+    return out
+
+
+def _legs(p, Y, i, segs: ExtrudableSegments, n_w):
+    """The ways light travels between the wall point ``p`` and the points Y of diffuse segment i
+    with no or one mirror reflection: a list of (weight (len(Y),), unfolded length (len(Y),),
+    side (len(Y),) sign of the arrival at Y w.r.t. segment i's normal, number of mirrors), weight =
+    cos at p (wall normal) · |cos| at Y · reflectance, 0 where invalid or occluded."""
+    n_i = segs.normal[i]
+    out = []
+    # direct
+    v = p - Y
+    r = np.linalg.norm(v, axis=1)
+    cos_p = -(v @ n_w) / r
+    side = np.sign(v @ n_i)
+    ok = (cos_p > 0) & ~_blocked(p, Y, segs, {i})
+    out.append((np.where(ok, cos_p * np.abs(v @ n_i) / r, 0.0), r, side, 0))
+    for m in np.nonzero(segs.mirror)[0]:
+        q0, q1, nm = segs.p0[m], segs.p1[m], segs.normal[m]
+        hp = float((p - q0) @ nm)
+        hy = (Y - q0) @ nm
+        pi = p - 2 * hp * nm                          # image of p in the mirror's line
+        same = (hy * hp > 0)
+        lam = np.where(same, hy / np.where(same, hy - (pi - q0) @ nm, 1.0), 0.0)
+        Q = Y + lam[:, None] * (pi - Y)               # where Y → image crosses the mirror line
+        e = q1 - q0
+        uq = ((Q - q0) @ e) / (e @ e)
+        ok = same & (uq >= 0) & (uq <= 1)
+        v = Q - Y                                     # from Y toward the mirror point
+        rv = np.linalg.norm(v, axis=1)
+        vq = Q - p
+        rq = np.linalg.norm(vq, axis=1)
+        cos_p = (vq @ n_w) / np.where(rq > 0, rq, 1.0)
+        ok &= cos_p > 0
+        ok &= ~_blocked(p, Q, segs, {i, m})          # leg p → Q
+        # leg Q → Y (per node, its own start point): vectorised over nodes by segment tests
+        D = Y - Q
+        blk = np.zeros(len(Y), bool)
+        for k in range(len(segs)):
+            if k in (i, m):
+                continue
+            c0, ce = segs.p0[k], segs.p1[k] - segs.p0[k]
+            den = D[:, 0] * ce[1] - D[:, 1] * ce[0]
+            w = c0 - Q
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (w[:, 0] * ce[1] - w[:, 1] * ce[0]) / den
+                u = (w[:, 0] * D[:, 1] - w[:, 1] * D[:, 0]) / den
+            blk |= (den != 0) & (t > 1e-12) & (t < 1 - 1e-12) & (u >= 0) & (u <= 1)
+        ok &= ~blk
+        R = rv + rq
+        wgt = np.where(ok, segs.value[m] * cos_p * np.abs(v @ n_i) / np.where(rv > 0, rv, 1.0),
+                       0.0)
+        out.append((wgt, R, np.sign(v @ n_i), 1))
+    return out
+
+
+def steady_with_mirrors(scene: Scene, half_height_m: Optional[float] = None, laser_spot=None,
+                        spads=None, *, bounce_max: int = 4, n_nodes: int = 20000) -> np.ndarray:
+    """Steady state H (2D units, all times) of paths x_l → [mirror] → y → [mirror] → x_s with one
+    Lambertian vertex y and at most one mirror reflection on each leg, bounce ≤ ``bounce_max``
+    (3 + number of mirrors), by the image method and a midpoint rule of ``n_nodes`` nodes per
+    diffuse segment with exact per-node visibility (float64). Each leg has the unfolded length R
+    and the flatland kernel cos · cos / R; with ``half_height_m`` the integrand is weighted by
+    :func:`finite_height_factor` (R_l, R_s) (the extruded scene of height ±Z: an unfolded mirror
+    leg is one straight z-invariant leg). Accuracy: the midpoint rule, O(1/n_nodes) at
+    visibility edges. Paths with two Lambertian hidden vertices are not included.
+    """
+    segs = extruded_segments(scene)
+    rho_w = analytic._wall_albedo(scene)
+    n_w = np.asarray(scene.wall.normal, float)
+    x_l = analytic._resolve_laser(scene, laser_spot)
+    spads = np.asarray(scene.spads.positions() if spads is None else spads,
+                       np.float64).reshape(-1, 2)
+    analytic._check_on_wall(scene, spads, "spads")
+    H = np.zeros(len(spads))
+    u = (np.arange(n_nodes) + 0.5) / n_nodes
+    for i in np.nonzero(~segs.mirror)[0]:
+        a, b = segs.p0[i], segs.p1[i]
+        L = float(np.linalg.norm(b - a))
+        Y = a + u[:, None] * (b - a)
+        legs_l = _legs(x_l, Y, i, segs, n_w)
+        K = (rho_w / 2) * (segs.value[i] / 2) * (rho_w / 2) * L / n_nodes
+        for s, x_s in enumerate(spads):
+            for wl, Rl, sl, ml in legs_l:
+                for ws, Rs, ss, ms in _legs(x_s, Y, i, segs, n_w):
+                    if 3 + ml + ms > bounce_max:
+                        continue
+                    f = wl * ws / (Rl * Rs) * (sl * ss > 0)
+                    if half_height_m is not None:
+                        nz = f > 0
+                        if np.any(nz):
+                            f = f.copy()
+                            f[nz] *= finite_height_factor(Rl[nz], Rs[nz], half_height_m)
+                    H[s] += K * f.sum()
+    return H
+
+
+# --------------------------------------------------------------------------------------------
 # Scene construction (pure NumPy / dicts; the dict is turned into a Mitsuba scene at render)
 # --------------------------------------------------------------------------------------------
 
@@ -250,11 +420,12 @@ def build_extruded(scene: Scene, laser_spot=None, spads=None, delta_t_m=None, n_
                    strip_width_m: float = 1e-3, strip_offset_m: float = 1e-4,
                    sensor_offset_m: float = 1e-3, max_depth: int = 3,
                    spp: int = 1024) -> ExtrudedScene:
-    """Build the z-invariant 3D scene dict of a 2D scene of straight diffuse geometry.
+    """Build the z-invariant 3D scene dict of a 2D scene of straight diffuse or mirror geometry.
 
     Parameters
     ----------
-    scene : refnlos Scene (Diffuse Segment/Polyline/Polygon/Box objects, Diffuse wall).
+    scene : refnlos Scene (Diffuse or Mirror Segment/Polyline/Polygon/Box objects, Diffuse
+        wall).
     laser_spot : (2,) laser spot on the wall; default the laser ray / wall intersection.
     spads : (n, 2) equally spaced SPAD points on the wall; default ``scene.spads.positions()``.
     delta_t_m, n_bins, t_start_m, first_and_last : time bins (OPL metres), defaults from
@@ -263,10 +434,10 @@ def build_extruded(scene: Scene, laser_spot=None, spads=None, delta_t_m=None, n_
     strip_width_m, strip_offset_m : emitter strip width w and its distance in front of the wall.
     sensor_offset_m : distance in front of each SPAD point where its sensing ray starts.
     max_depth : Mitsuba path depth; 3 = third bounce only (sensor → x_s → y → strip), 4 adds the
-        fourth bounce, -1 all.
+        fourth bounce (refnlos bounce 4, e.g. x_l → mirror → y → x_s), -1 all.
     spp : samples per SPAD for the sampler in the dict (``render`` may override it).
     """
-    hid = analytic.hidden_segments(scene)  # validates shapes and materials
+    hid = extruded_segments(scene)  # validates shapes and materials
     rho_w = analytic._wall_albedo(scene)
     cap = scene.capture
     spads = np.asarray(scene.spads.positions() if spads is None else spads,
@@ -297,12 +468,19 @@ def build_extruded(scene: Scene, laser_spot=None, spads=None, delta_t_m=None, n_
         b = {"type": "diffuse", "reflectance": {"type": "uniform", "value": float(rho)}}
         return {"type": "twosided", "material": b} if two_sided else b
 
+    def mirror(refl):
+        # material "none": a perfect conductor (reflectance 1), scaled by the reflectance
+        b = {"type": "conductor", "material": "none",
+             "specular_reflectance": {"type": "uniform", "value": float(refl)}}
+        return {"type": "twosided", "material": b}
+
     d = {"type": "scene"}
-    # hidden segments: two-sided Lambertian rectangles
+    # hidden segments: two-sided Lambertian or mirror rectangles
     for k in range(len(hid)):
         d[f"hidden_{k}"] = {"type": "rectangle",
                             "to_world": ("rect", hid.p0[k], hid.p1[k], hid.normal[k]),
-                            "bsdf": diffuse(hid.albedo[k], two_sided=True)}
+                            "bsdf": (mirror(hid.value[k]) if hid.mirror[k]
+                                     else diffuse(hid.value[k], two_sided=True))}
     # relay wall: the SPAD span (with the sensor) and the rest
     a, b = sorted((s_lo, s_hi))
     if a > 1e-9:
@@ -401,14 +579,15 @@ def render_extruded(scene: Scene, spp: int = 1 << 16, delta_t_m=None, n_bins=Non
 
 
 def steady_state_2d_equivalent(scene: Scene, spp: int = 1 << 20, seeds: Sequence[int] = (0, 1),
-                               *, laser_spot=None, spads=None, **build_kw
-                               ) -> Tuple[np.ndarray, np.ndarray]:
+                               *, laser_spot=None, spads=None, return_passes: bool = False,
+                               **build_kw):
     """Time-integrated extruded-scene H per SPAD in 2D units, and its Monte Carlo standard error.
 
     Renders ``spp`` samples per SPAD for each seed (in passes); the standard error is the spread
     of all independent passes over all seeds (≥ 2 passes needed). Returns (mean, stderr), both
     (n_spads,), already multiplied by π/2 so ``mean`` is comparable with
-    :func:`validation.analytic.third_bounce_steady` in absolute value.
+    :func:`validation.analytic.third_bounce_steady` in absolute value. With ``return_passes``
+    also the number of independent passes (the SE has that many minus one degrees of freedom).
     """
     ext = build_extruded(scene, laser_spot, spads, n_bins=1, spp=spp, **build_kw)
     n = len(ext.spads)
@@ -424,4 +603,6 @@ def steady_state_2d_equivalent(scene: Scene, spp: int = 1 << 20, seeds: Sequence
                          "2+ seeds")
     mean = P.mean(axis=0)
     se = P.std(axis=0, ddof=1) / math.sqrt(len(P))
+    if return_passes:
+        return RADIANCE_3D_TO_2D * mean, RADIANCE_3D_TO_2D * se, len(P)
     return RADIANCE_3D_TO_2D * mean, RADIANCE_3D_TO_2D * se

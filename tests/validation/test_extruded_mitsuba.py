@@ -101,3 +101,76 @@ def test_steady_state_absolute_1e7():
     assert np.all(se / m < 3e-3)
     print("rel diff (inf height):", m / a_inf - 1, "rel diff (finite):", m / a_fin - 1,
           "rel se:", se / m)
+
+
+# -- mirrors ----------------------------------------------------------------------------------
+
+
+def test_steady_with_mirrors_reduces_to_the_analytic_third_bounce():
+    """No mirror: the image-method midpoint rule (own visibility tests) equals the exact
+    quadrature of validation.analytic on the two-segment occlusion scene (O(1/n) at the
+    shadow edges: 2e-5 with 20000 nodes)."""
+    from validation.cases_analytic import third_bounce_scene
+
+    sc = third_bounce_scene("occlusion", full=False).replace(spads=SpadArray(count=8))
+    h = X.steady_with_mirrors(sc, n_nodes=20000)
+    ref = A.third_bounce_steady(sc)
+    assert np.max(np.abs(h / ref - 1)) < 1e-4
+    hz = X.steady_with_mirrors(sc, 10.0, n_nodes=20000)
+    ref_z = X.third_bounce_steady_finite_height(sc, 10.0)
+    assert np.max(np.abs(hz / ref_z - 1)) < 1e-4
+
+
+def test_mirror_scene_paths_and_engine():
+    """The mitsuba/steady_mirror scene: bounce 3 of the image method is the analytic third
+    bounce of the segment alone (the mirror blocks nothing); the mirror adds 38 % at bounce 4;
+    and refnlos's connect estimator (bounces 3-4) agrees with the image-method value within
+    4 SE (8 seeds, t → z)."""
+    from refnlos.transport import render
+    from validation.cases_analytic import t_to_z
+    from validation.cases_mitsuba import mirror_scene
+
+    sc = mirror_scene(4)
+    h3 = X.steady_with_mirrors(sc, bounce_max=3, n_nodes=4000)
+    a3 = A.third_bounce_steady(sc.replace(objects=sc.objects[:1]))
+    assert np.max(np.abs(h3 / a3 - 1)) < 1e-6
+    h4 = X.steady_with_mirrors(sc, n_nodes=4000)
+    assert np.all((h4 / h3 - 1 > 0.55) & (h4 / h3 - 1 < 0.70))  # 38 % of H4 = 61 % of H3
+    S = np.array([render(sc, samples=100_000, seed=300 + i, estimator="connect").H.sum(-1)
+                  for i in range(8)], dtype=np.float64)
+    z = t_to_z((S.mean(0) - h4) / (S.std(0, ddof=1) / math.sqrt(8)), 7)
+    assert np.max(np.abs(z)) < 4, z
+    # the engine without the mirror path (bounce 3 only) is far off h4: the test can fail
+    S3 = render(sc.with_capture(bounce_max=3), samples=100_000, seed=300,
+                estimator="connect").H.sum(-1)
+    assert np.all(S3 / h4 < 0.7)
+
+
+def test_build_dict_mirror_and_bad_material():
+    from refnlos.scene.model import Dielectric, Mirror
+    from validation.cases_mitsuba import mirror_scene
+
+    ext = X.build_extruded(mirror_scene(4), n_bins=4, max_depth=4)
+    bsdfs = [v["bsdf"] for k, v in ext.scene_dict.items() if k.startswith("hidden_")]
+    assert bsdfs[0]["material"]["type"] == "diffuse"
+    mir = bsdfs[1]
+    assert mir["type"] == "twosided" and mir["material"]["type"] == "conductor"
+    assert mir["material"]["material"] == "none"
+    assert mir["material"]["specular_reflectance"]["value"] == 1.0
+    assert ext.integrator_dict["max_depth"] == 4
+    sc = Scene(objects=(Segment((0.3, 0.3), (0.3, -0.3), material=Mirror(0.5)),))
+    assert X.extruded_segments(sc).value[0] == 0.5
+    bad = Scene(objects=(Segment((0.3, 0.3), (0.3, -0.3), material=Dielectric()),))
+    with pytest.raises(ValueError, match=r"objects\[0\]\.material: Dielectric"):
+        X.build_extruded(bad, n_bins=4)
+
+
+@pytest.mark.slow
+def test_mirror_steady_state_absolute_quick(tmp_path):
+    """mitransient with a two-sided perfect conductor vs refnlos (the suite case, quick; also
+    run by tests/validation/test_suite_quick.py, hence slow here)."""
+    _need_mitransient()
+    from validation.cases_mitsuba import steady_mirror
+
+    res = steady_mirror(False, tmp_path)
+    assert all(r.passed for r in res), [(r.name, r.measured, r.tolerance) for r in res]
