@@ -75,12 +75,14 @@ def _predict(est_ref, kernel, t_start, n_bins):
     return out.reshape(B, S, n_bins, FINE).sum(-1)
 
 
-def _compare(objects, bounce, kernel, t_start, n_bins, samples=400_000, seed=5, **kw):
+def _compare(objects, bounce, kernel, t_start, n_bins, samples=400_000, seed=5, capture=None,
+             **kw):
     """Per-batch estimates of the profile render and of the convolved reference."""
     nb = 16
-    sc = _scene(objects, bounce, t_start, n_bins)
+    capture = capture or {}
+    sc = _scene(objects, bounce, t_start, n_bins, **capture)
     ref = _scene(objects, bounce, REF_T0, int(round((REF_T1 - REF_T0) / DT)) * FINE,
-                 dt=DT / FINE)
+                 dt=DT / FINE, **capture)
     est, cap = batch_estimates(sc, samples, nb, seed=seed, **kw)
     ref_kw = {k: v for k, v in kw.items() if k in ("estimator",)}
     est_ref, _ = batch_estimates(ref, samples, nb, seed=seed, **ref_kw)
@@ -245,7 +247,8 @@ def test_exponential_scattering_delay_fourth_bounce_two_segments():
     kern = _fine_kernel(stats.gamma(2, scale=ell).cdf, 0.0, 40 * ell, DT / FINE)
     est, pred, est_ref, _ = _compare((A, C), 4, kern, 5.0, 650, samples=400_000,
                                      scattering_delays={HIDDEN: ExponentialDelay(ell)})
-    # Noisy (26 % per bin): 2 cm groups (measured χ² 0.89; a single Exp kernel: 3.9).
+    # Noisy (26 % per bin): 2 cm groups (measured χ² 0.83-1.17 over seeds 1-6; a single Exp
+    # kernel: 3.2-4.2).
     _check_convolution(est, pred, group=10)
     m, se = mean_and_stderr(_mean_shift(est, 5.0, est_ref))
     assert np.all(np.abs(m - 2 * ell) < 4 * se + 2e-5), (m, se)
@@ -269,12 +272,13 @@ def test_sensor_gate_irf(estimator):
     kern = _fine_kernel(stats.uniform(-0.01, 0.04).cdf, -0.01, 0.03, DT / FINE)
     extra = {}
     if estimator == "vicinity":
-        extra = dict(samples=1_000_000)
+        # A wide capture disc (its O(r) bias is in the reference too) for enough deposits.
+        extra = dict(samples=1_000_000, capture=dict(capture_radius_m=0.1))
     est, pred, est_ref, cap = _compare((A,), 3, kern, 4.9, 400, estimator=estimator,
                                        sensor_profile=GateResponse(-0.01, 0.03), **extra)
-    # vicinity is noisy (30 % per bin): 2 cm groups there (measured χ² 1.07; the gate 2 mm
-    # late: 3.0).
-    _check_convolution(est, pred, group=1 if estimator == "connect" else 10)
+    # vicinity (7 % noise per bin): 1 cm groups; measured χ² 0.78-1.14 over seeds 1-8, the
+    # gate 2 mm late 3.4-4.0.
+    _check_convolution(est, pred, group=1 if estimator == "connect" else 5)
     m, se = mean_and_stderr(_mean_shift(est, 4.9, est_ref))
     assert np.all(np.abs(m - 0.01) < 4 * se + 2e-5), (m, se)
     assert cap.metadata["sensor_profile"] == "GateResponse(t_open_m=-0.01, t_close_m=0.03)"
@@ -299,9 +303,11 @@ def test_zero_delay_compiles_nothing_and_same_paths():
     """DeltaProfile() everywhere is the plain render, bitwise; the geometric paths of a render
     with a spread profile are the same (its time integral per SPAD equals the delta one)."""
     sc = _scene((A,), 3, 4.5, 1000)
-    a = render(sc, samples=50_000, seed=3)
+    # reproducible=True: float32 atomics are not bitwise repeatable with 2 threads.
+    a = render(sc, samples=50_000, seed=3, reproducible=True)
     b = render(sc, samples=50_000, seed=3, emitter_profile=DeltaProfile(),
-               sensor_profile=DeltaProfile(), scattering_delays={HIDDEN: DeltaProfile()})
+               sensor_profile=DeltaProfile(), scattering_delays={HIDDEN: DeltaProfile()},
+               reproducible=True)
     assert np.array_equal(a.H, b.H)
     assert b.metadata["emitter_profile"] == "DeltaProfile(delay_m=0.0)"
     c = render(sc, samples=50_000, seed=3, emitter_profile=ExponentialDelay(0.01))
@@ -351,3 +357,17 @@ def test_bad_render_arguments():
         render(sc, samples=10, scattering_delays={"diffuse": ExponentialDelay(0.01)})
     with pytest.raises(TransportError, match="deterministic"):
         render(sc, samples=10, estimator="deterministic", sensor_profile=GateResponse(0, 0.01))
+
+
+def test_table_edge_cases():
+    """One bin, and empty bins at the ends and inside: samples stay in the bins with mass."""
+    T = types("llvm")
+    u = T.dr.arange(T.Float, 1 << 16) * (2.0 ** -16)
+    one = TabulatedProfile((0.1, 0.3), (2.0,))
+    x = one.sample(u, one.params(T)).numpy()
+    assert x.min() >= 0.1 and x.max() <= 0.3 and abs(x.mean() - 0.2) < 1e-5
+    gaps = TabulatedProfile((0.0, 1.0, 2.0, 3.0, 4.0, 5.0), (0.0, 1.0, 0.0, 3.0, 0.0))
+    x = gaps.sample(u, gaps.params(T)).numpy()
+    assert np.all(((x >= 1) & (x <= 2)) | ((x >= 3) & (x <= 4)))
+    assert abs(np.mean(x < 2.5) - 0.25) < 1e-4
+    assert abs(gaps.mean_m - (1.5 * 1 + 3.5 * 3) / 4) < 1e-12
