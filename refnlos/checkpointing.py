@@ -69,6 +69,17 @@ def render_to_file(scene, path, *, scene_text: Optional[str] = None,
             if key in meta and want is not None and str(meta[key]) != str(want):
                 raise ResumeError(f"--resume: {path} was rendered with {key}={meta[key]!r}, "
                                   f"this run has {want!r}")
+        for key in ("emitter_profile", "sensor_profile", "scattering_delays", "extruded"):
+            want = render_kwargs.get(key)
+            have = meta.get(key)
+            if key == "extruded":
+                want, have = bool(want), bool(have)
+            elif want is not None:
+                want = repr(want) if key != "scattering_delays" else {
+                    repr(k): repr(v) for k, v in want.items()}
+            if (want or None) != (have or None) and str(want) != str(have):
+                raise ResumeError(f"--resume: {path} was rendered with {key}={have!r}, this run "
+                                  f"has {want!r}")
         if previous.samples >= samples:
             return previous
         render_kwargs["batch_size"] = int(meta.get("batch_size") or

@@ -162,3 +162,19 @@ def test_merge_weights_by_samples():
     assert m.samples == 400_000
     want = (a.H.astype(np.float64) * 1 + b.H.astype(np.float64) * 3) / 4
     assert np.allclose(m.H, want, rtol=1e-6, atol=1e-12)
+
+
+def test_resume_rejects_other_temporal_profile(tmp_path):
+    from refnlos.transport import GaussianProfile
+
+    out = tmp_path / "cap.h5"
+    render_to_file(_scene(100_000), out, checkpoint_s=0, batch_size=50_000,
+                   emitter_profile=GaussianProfile(0.03))
+    with pytest.raises(ResumeError, match="emitter_profile"):
+        render_to_file(_scene(200_000), out, resume=True, batch_size=50_000)
+    with pytest.raises(ResumeError, match="emitter_profile"):
+        render_to_file(_scene(200_000), out, resume=True, batch_size=50_000,
+                       emitter_profile=GaussianProfile(0.05))
+    done = render_to_file(_scene(200_000), out, resume=True, batch_size=50_000,
+                          emitter_profile=GaussianProfile(0.03))
+    assert done.samples == 200_000

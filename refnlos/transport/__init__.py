@@ -4,12 +4,17 @@
   exhaustive) with the ``connect``, ``vicinity`` or ``deterministic`` estimator.
   Options: ``extruded=True`` (z-invariant 3D line-source transient, :mod:`.extrusion`),
   ``first_batch`` (resume), ``reproducible=True`` (bitwise-identical H); Sellmeier
-  dielectrics get a wavelength per path (``wavelength_nm`` fixes it).
+  dielectrics get a wavelength per path (``wavelength_nm`` fixes it); temporal terms sampled
+  inside the path integral: ``emitter_profile``, ``sensor_profile``, ``scattering_delays``
+  (profiles of :mod:`.temporal`).
 - :func:`render_fluence`: track-length fluence pictures of free-emitter scenes.
 
 Import drjit only through :mod:`refnlos.transport.backend`.
 """
 from .render import render, render_progressive  # noqa: F401
 from .fluence import render_fluence  # noqa: F401
+from .temporal import (DeltaProfile, ExponentialDelay, GateResponse,  # noqa: F401
+                       GaussianProfile, TabulatedProfile)
 
-__all__ = ["render", "render_progressive", "render_fluence"]
+__all__ = ["render", "render_progressive", "render_fluence", "DeltaProfile", "GaussianProfile",
+           "ExponentialDelay", "GateResponse", "TabulatedProfile"]

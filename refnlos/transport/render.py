@@ -72,6 +72,17 @@ def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lan
             "(capture.laser_points), or use a smaller batch_size / fewer lanes.")
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused (directly or through its chain) by a KeyboardInterrupt."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def _version() -> str:
     try:
         from .. import __version__
@@ -176,7 +187,14 @@ class _Run:
             b = self.first_batch + i
             n = min(self.batch_size, self.samples - i * self.batch_size)
             s, q = batch_seed(self.seed, b)
-            H, nv = self.kernel.run(n, s, q)
+            try:
+                H, nv = self.kernel.run(n, s, q)
+            except RuntimeError as e:
+                # Ctrl-C while Dr.Jit traces the loop body arrives wrapped in a RuntimeError
+                # ("dr.while_loop(): encountered an exception"): hand it on as what it is.
+                if _interrupted(e):
+                    raise KeyboardInterrupt from None
+                raise
             self.backhits += self.kernel.last_backhits
             if self.kernel.last_flux is not None:
                 self.flux = self.kernel.last_flux if self.flux is None else (
