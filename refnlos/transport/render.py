@@ -255,24 +255,33 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                scattering_delays=scattering_delays, **internal)
-    H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
-    paths = vertices = done = 0
+    for acc in _accumulate(run, progress, callback):
+        yield run.capture(acc.H_sum, acc.paths, acc.vertices, acc.elapsed,
+                          batches_done=acc.done)
+
+
+def _accumulate(run, progress, callback):
+    """Run the batches of ``run``, yielding the running sums after each one (one namespace,
+    updated in place: H_sum, paths, vertices, done, elapsed). Shared by :func:`render` and
+    :func:`render_progressive`; a KeyboardInterrupt propagates to the caller."""
+    acc = SimpleNamespace(
+        H_sum=np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins)),
+        paths=0, vertices=0, done=0, elapsed=0.0)
     t0 = time.perf_counter()
     bar = _bar(progress, run)
     try:
         for b, n, H, nv in run.batches():
-            H_sum += H
+            acc.H_sum += H
             del H
-            paths += n
-            vertices += nv
-            done += 1
+            acc.paths += n
+            acc.vertices += nv
+            acc.done += 1
             if bar is not None:
                 bar.update(1)
-            elapsed = time.perf_counter() - t0
-            cap = run.capture(H_sum, paths, vertices, elapsed, batches_done=done)
+            acc.elapsed = time.perf_counter() - t0
             if callback is not None:
-                callback(_info(run, b, paths, vertices, elapsed))
-            yield cap
+                callback(_info(run, b, acc.paths, acc.vertices, acc.elapsed))
+            yield acc
     finally:
         if bar is not None:
             bar.close()
@@ -400,31 +409,15 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                scattering_delays=scattering_delays, **internal)
-    H_sum = np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins))
-    paths = vertices = done = 0
+    acc = SimpleNamespace(H_sum=np.zeros((run.kernel.n_rows, len(run.sd.spads),
+                                          run.kernel.n_bins)),
+                          paths=0, vertices=0, done=0, elapsed=0.0)
     interrupted = False
     t0 = time.perf_counter()
-    bar = _bar(progress, run)
-    it = run.batches()
     try:
-        while True:
-            try:
-                b, n, H, nv = next(it)
-            except StopIteration:
-                break
-            H_sum += H
-            del H
-            paths += n
-            vertices += nv
-            done += 1
-            if bar is not None:
-                bar.update(1)
-            if callback is not None:
-                callback(_info(run, b, paths, vertices, time.perf_counter() - t0))
+        for acc in _accumulate(run, progress, callback):
+            pass
     except KeyboardInterrupt:
         interrupted = True
-    finally:
-        if bar is not None:
-            bar.close()
-    return run.capture(H_sum, paths, vertices, time.perf_counter() - t0, interrupted,
-                       batches_done=done)
+    return run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
+                       interrupted, batches_done=acc.done)
