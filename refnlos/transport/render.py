@@ -123,10 +123,11 @@ class _Run:
             raise TransportError(
                 f"capture.bounce_min/bounce_max: [{cap.bounce_min}, {cap.bounce_max}] must satisfy "
                 "1 <= bounce_min <= bounce_max")
-        if self.estimator == "vicinity" or True:
-            if not cap.capture_radius_m > 0:
-                raise TransportError(
-                    f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
+        # Every estimator needs r: connect and deterministic use the vicinity rule for wall hits
+        # after a specular vertex.
+        if not cap.capture_radius_m > 0:
+            raise TransportError(
+                f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
         self.backend = _backend.resolve_backend(backend)
         self.T = _backend.types(self.backend)
         _backend.set_threads(threads)
