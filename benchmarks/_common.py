@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-FLATLAND = Path("/work/shared/data/flatland/article_scenes/fig10/Mid roughness.json")
+FLATLAND = Path(__file__).resolve().parents[1] / "scenes" / "flatland" / "article_scenes" / "fig10" / "Mid roughness.json"
 
 #: REFNLOS_BENCH_SMOKE=1 shrinks every size so the whole suite runs in seconds (tests/).
 SMOKE = os.environ.get("REFNLOS_BENCH_SMOKE", "") not in ("", "0")

@@ -41,7 +41,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-DATA_DIR = Path(os.environ.get("REFNLOS_FLATLAND_DATA", "/work/shared/data/flatland"))
+DATA_DIR = Path(os.environ.get("REFNLOS_FLATLAND_DATA", Path(__file__).resolve().parents[1] / "scenes" / "flatland"))
 ARTICLE_DIR = DATA_DIR / "article_scenes"
 
 #: Fig. 14: paths traced per laser spot of the exhaustive 128 × 128 Bunny capture (× samples

@@ -7,7 +7,7 @@ import pytest
 from refnlos.scene import (Diffuse, Mirror, Polyline, RoughMirror, Segment, builtin_scene,
                            load_flatland_json, load_scene, loads_flatland_json)
 
-FIG = Path("/work/shared/data/flatland/article_scenes")
+FIG = Path(__file__).resolve().parents[2] / "scenes" / "flatland" / "article_scenes"
 FILES = sorted(FIG.glob("*/*.json"))
 
 

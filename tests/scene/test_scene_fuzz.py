@@ -17,7 +17,7 @@ from refnlos.scene.toml_io import scene_from_dict
 
 from test_scene_toml import rich_scene  # noqa: E402  (same folder)
 
-FIG = Path("/work/shared/data/flatland/article_scenes")
+FIG = Path(__file__).resolve().parents[2] / "scenes" / "flatland" / "article_scenes"
 SCENES = builtin_path("Line").parent
 TOML_TEXTS = [dumps_toml(rich_scene())] + [
     (SCENES / f).read_text() for f in ("line.toml", "three_segments.toml", "bunny.toml",

@@ -156,7 +156,7 @@ def test_not_utf8_and_missing_file(tmp_path):
 
 
 # ---------------------------------------------------------------- Flatland JSON
-FIG = Path("/work/shared/data/flatland/article_scenes")
+FIG = Path(__file__).resolve().parents[2] / "scenes" / "flatland" / "article_scenes"
 
 
 def _cfg(**changes):

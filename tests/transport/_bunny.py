@@ -1,9 +1,10 @@
 """The Flatland Bunny as one closed polygon (the CSV's 779 segments chained end to end)."""
 import os
+from pathlib import Path
 
 import numpy as np
 
-CSV = "/work/shared/data/flatland/bunny_segments.csv"
+CSV = str(Path(__file__).resolve().parents[2] / "scenes" / "data" / "bunny_segments.csv")
 
 
 def bunny_polygon_points():
