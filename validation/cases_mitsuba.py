@@ -220,7 +220,7 @@ def transient(full: bool, out: Path):
                                  "checkout; the case runs once it exists.")]
     from . import extruded_mitsuba as X
 
-    names = ("segment", "occlusion") if full else ("segment",)
+    names = ("segment", "occlusion", "bunny") if full else ("segment",)
     res = []
     for nm in names:
         sc = _scenes()[nm]
