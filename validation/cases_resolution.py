@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from refnlos.imaging.metrics import fwhm
 from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
 
 from . import plots
@@ -36,24 +37,6 @@ from .suite import case
 WALL_X = 1.2
 SCALING_TOL = 0.10
 PATCH_M = 0.002
-
-
-def fwhm(profile, step):
-    """Full width at half maximum of a 1D profile around its maximum (metres)."""
-    p = np.asarray(profile, float)
-    p = p / p.max()
-    i = int(np.argmax(p))
-    lo = i
-    while lo > 0 and p[lo] > 0.5:
-        lo -= 1
-    hi = i
-    while hi < len(p) - 1 and p[hi] > 0.5:
-        hi += 1
-    if p[lo] > 0.5 or p[hi] > 0.5:
-        return float("nan")  # does not fall to half maximum inside the window
-    xl = lo + (0.5 - p[lo]) / (p[lo + 1] - p[lo])
-    xr = hi - 1 + (p[hi - 1] - 0.5) / (p[hi - 1] - p[hi])
-    return float((xr - xl) * step)
 
 
 def patch_capture(z, w, mode, gamma_m=None):

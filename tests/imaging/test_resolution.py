@@ -14,24 +14,15 @@ import pytest
 
 from _imaging_synth import WALL_X, point_capture
 from refnlos.imaging import reconstruct
+from refnlos.imaging.metrics import fwhm as _fwhm
 
 W = 0.5  # half aperture: SPADs over y ∈ [−0.5, 0.5]
 
 
 def fwhm(profile, step):
-    p = np.asarray(profile, float)
-    p = p / p.max()
-    i = int(np.argmax(p))
-    lo = i
-    while lo > 0 and p[lo] > 0.5:
-        lo -= 1
-    hi = i
-    while hi < len(p) - 1 and p[hi] > 0.5:
-        hi += 1
-    assert p[lo] <= 0.5 and p[hi] <= 0.5, "profile does not fall to half maximum in the window"
-    xl = lo + (0.5 - p[lo]) / (p[lo + 1] - p[lo])
-    xr = hi - 1 + (p[hi - 1] - 0.5) / (p[hi - 1] - p[hi])
-    return (xr - xl) * step
+    w = _fwhm(profile, step)
+    assert np.isfinite(w), "profile does not fall to half maximum in the window"
+    return w
 
 
 def _profiles(cap, half, n=121, **kw):
