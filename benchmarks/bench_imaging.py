@@ -42,27 +42,9 @@ def _capture(mode):
 
 
 def _tal_data(cap, first_and_last=None):
-    from tal.enums import GridFormat, HFormat
-    from tal.io.capture_data import NLOSCaptureData
+    from validation.tal_interop import tal_capture_data
 
-    d = NLOSCaptureData()
-    z = lambda p: np.c_[p, np.zeros(len(p))].astype(np.float32)  # noqa: E731
-    d.H = np.ascontiguousarray(cap.H.T)
-    d.H_format = HFormat.T_Si
-    d.sensor_xyz = np.r_[cap.sensor_origin, 0.0].astype(np.float32)
-    d.laser_xyz = np.r_[cap.laser_origin, 0.0].astype(np.float32)
-    d.sensor_grid_xyz = z(cap.spad_points)
-    d.sensor_grid_normals = z(cap.spad_normals)
-    d.laser_grid_xyz = z(cap.laser_points)
-    d.laser_grid_normals = z(cap.laser_normals)
-    d.sensor_grid_format = GridFormat.N_3
-    d.laser_grid_format = GridFormat.N_3
-    d.delta_t = np.float32(cap.delta_t_m)
-    d.t_start = np.float32(cap.t_start_m)
-    d.t_accounts_first_and_last_bounces = bool(
-        cap.first_and_last if first_and_last is None else first_and_last)
-    d.scene_info = {}
-    return d
+    return tal_capture_data(cap, first_and_last)
 
 
 def _volume(rec):
