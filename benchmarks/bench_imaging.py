@@ -14,7 +14,6 @@ refnlos reconstructions/s at Flatland's sizes.
   filter at 256×144 and 910×512 (targets ≥ 50/s and ≥ 5/s), with the phasor filter timed alone.
 All times are medians over the rounds (after a warm-up that compiles the Dr.Jit kernels).
 """
-import time
 
 import numpy as np
 import pytest

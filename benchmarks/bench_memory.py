@@ -15,7 +15,7 @@ resets its own high-water mark after the warm-up (``echo 5 > /proc/self/clear_re
 """
 import pytest
 
-from _common import ROOT, SMOKE, run_python, size
+from _common import ROOT, run_python, size
 
 _PRE = r"""
 import json, resource, time

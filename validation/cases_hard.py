@@ -571,7 +571,6 @@ def corridor_expected(W, rho, a, edges):
 
 
 def hard_mirror_corridor(full: bool) -> List[CaseResult]:
-    from refnlos.transport import render
 
     W, a, rho, dt = 2.0, 0.005, 0.5, 1e-3
     sc = corridor_scene(W, a, rho, dt)
@@ -647,7 +646,6 @@ def hard_albedo1_room(full: bool) -> List[CaseResult]:
 def hard_exhaustive_128(full: bool) -> List[CaseResult]:
     """A 128 × 128 exhaustive capture equals the stack of 128 single captures (one per laser
     spot, laser aimed at it) statistically: per-(laser, SPAD) steady-state values agree."""
-    from refnlos.transport import render
 
     n_l = 128
     sp = SpadArray(count=128)

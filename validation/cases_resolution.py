@@ -88,7 +88,7 @@ def psf(full: bool, out: Path):
             f"resolution/{family}", "REFERENCE §9 law (scaling)",
             "max |ratio / mean ratio − 1| over the sweep", dev, SCALING_TOL,
             seconds=time.perf_counter() - t0,
-            notes=(f"measured/law ratios: " + ", ".join(f"{lab}: {x:.3f}" for (lab, _), x in
+            notes=("measured/law ratios: " + ", ".join(f"{lab}: {x:.3f}" for (lab, _), x in
                                                        zip(points, r))
                    + f"; mean {r.mean():.3f} ({constant_note}).")))
 

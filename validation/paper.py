@@ -809,7 +809,7 @@ def checks_fig14(res: FigureResult) -> None:
     from refnlos.scene.builtin import builtin_scene
 
     segs = scene_segments(builtin_scene("Bunny"))
-    r1, rX = res.panels[0].recon, res.panels[1].recon
+    r1 = res.panels[0].recon
     d = distance_map(r1.x_m, r1.y_m, segs)
     out = {}
     for name, box in (("ear", BUNNY_EAR_BOX), ("head", BUNNY_HEAD_BOX)):

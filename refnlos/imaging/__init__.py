@@ -13,7 +13,6 @@ and never imports the light-transport engine.
 """
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from typing import Iterable, Iterator, Optional, Sequence

@@ -19,7 +19,7 @@ HALF_PI = 0.5 * math.pi
 
 def make_bsdf(T, g):
     dr = T.dr
-    Float, UInt32, Int32 = T.Float, T.UInt32, T.Int32
+    Float, UInt32 = T.Float, T.UInt32
     Array2f = T.Array2f
 
     def perp(n):

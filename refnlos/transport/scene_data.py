@@ -10,9 +10,8 @@ Material kinds (``KIND_*``) are small integers; the kernel dispatches on them.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import Optional
 
 import numpy as np
 

@@ -39,7 +39,6 @@ can be negative.
 """
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -546,9 +545,8 @@ def _trace_paths(K, rng, trng=None):
 
     ``trng``: the temporal-delay stream (:mod:`.temporal`; emitter delay at the start of a
     path, scattering delay at every vertex on a delayed material, sensor delay per deposit)."""
-    g, c, f, b = K.g, K.c, K.f, K.b
+    g, c, f = K.g, K.c, K.f
     Float, UInt32, Bool, Array2f = K.Float, K.UInt32, K.Bool, K.Array2f
-    perp = b["perp"]
     path = UInt32(0) + 0 * K.first       # index of the lane's current path (0 .. count-1)
     l, x, d, tau, seg, hit_u = _start_path(K, K.first)
     if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):

@@ -3,7 +3,7 @@ reference implementation."""
 import numpy as np
 import pytest
 
-from _imaging_synth import WALL_X, point_capture
+from _imaging_synth import point_capture
 from refnlos.imaging import reconstruct, reconstruct_video
 from refnlos.imaging.backprojection import backproject, capture_rows
 from refnlos.imaging.reconstruction import voxel_grid

@@ -4,7 +4,6 @@ another exception, never a hang (hypothesis ``deadline``). The default run uses 
 ``-m slow`` runs the same properties with 10^4."""
 from __future__ import annotations
 
-import io
 import os
 import tempfile
 import warnings

@@ -4,7 +4,7 @@ import pytest
 
 from refnlos.scene.model import CaptureSettings, Diffuse, Polygon, Scene, Segment, SpadArray
 from refnlos.transport import render
-from validation.analytic import third_bounce, third_bounce_confocal, third_bounce_steady
+from validation.analytic import third_bounce, third_bounce_confocal
 
 from _bunny import bunny_polygon_points
 from _helpers import batch_estimates, mean_and_stderr

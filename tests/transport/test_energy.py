@@ -3,7 +3,6 @@ dielectrics, slab delay (n − 1)·thickness and Fresnel transmission, TIR."""
 import math
 
 import numpy as np
-import pytest
 
 from refnlos.scene.model import (Box, CaptureSettings, Dielectric, Diffuse, LaserDevice, Mirror,
                                  Polyline, RelayWall, Scene, Segment, SensorDevice, SpadArray)

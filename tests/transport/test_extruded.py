@@ -4,7 +4,6 @@ independent NumPy integration of the same path integral."""
 import math
 
 import numpy as np
-import pytest
 from scipy import stats
 
 from refnlos.scene.model import (CaptureSettings, Diffuse, LaserDevice, Mirror, RelayWall, Scene,
