@@ -16,7 +16,10 @@ SEGMENT_TOL_M = 1e-6
 NO_HIT = 0xFFFFFFFF
 
 
+from . import bvh as _bvh
 from .backend import drjit as _drjit
+
+_COUNT_MASK = (1 << _bvh.COUNT_BITS) - 1
 
 dr = _drjit()
 
@@ -55,54 +58,74 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
 
     One flat loop (a small state machine, no nested loop): an iteration tests one segment of
     the current leaf while ``j < j_end``, else visits the node ``node``. SIMD lanes then stay in
-    step whatever mix of node visits and segment tests they need.
+    step whatever mix of node visits and segment tests they need. Segments and nodes are items
+    of one table (:func:`refnlos.transport.bvh.item_records`), so every iteration gathers one
+    4-float and one 2-word record for either kind.
+
+    The segment test is division-free: with s = sign(d × e) it compares t·|d × e| = s (w × e)
+    and u·|d × e| = s (w × d), and keeps the best hit as the fraction t = b_num / b_den; the
+    two divisions happen once, after the loop.
     """
-    t_best = g.Float(t_max)
-    idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
-    u_best = dr.zeros(g.Float, dr.width(t_best))
     tiny = 1e-12
     dx = dr.select(dr.abs(d[0]) < tiny, dr.select(d[0] < 0, -tiny, tiny), d[0])
     dy = dr.select(dr.abs(d[1]) < tiny, dr.select(d[1] < 0, -tiny, tiny), d[1])
     ix, iy = dr.rcp(dx), dr.rcp(dy)
     ox, oy = o[0] * ix, o[1] * iy
-    # Direction quadrant -> near-first layout [base, end).
+    # Direction quadrant -> near-first layout, items [base, end).
     quad = dr.select(d[0] < 0, g.UInt32(1), g.UInt32(0)) + dr.select(d[1] < 0, g.UInt32(2),
                                                                       g.UInt32(0))
-    base = quad * g.n_nodes
+    base = g.node_base + quad * g.n_nodes
     end = base + g.n_nodes
+    b_num = g.Float(t_max)
+    idx = dr.full(g.UInt32, NO_HIT, dr.width(b_num))
+    u_num = dr.zeros(g.Float, dr.width(b_num))
     if dr.hint(g.bvh.separate_wall, mode='scalar'):
-        t_best, idx, u_best = _seg_test(g, o, d, g.wall_id, t_best, idx, u_best, exclude,
-                                        active)
+        b_num, idx, u_num = _seg_test(g, o, d, g.wall_id, b_num, idx, u_num, exclude, active)
+    b_den = g.Float(1.0) + 0 * b_num
     node = dr.select(active, base, end)
     j = g.UInt32(0) + 0 * node
     j_end = g.UInt32(0) + 0 * node
     go = active & (node < end)
+    if dr.hint(any_hit, mode='scalar'):
+        go &= idx == NO_HIT
     while go:
         in_leaf = j < j_end
-        # -- a segment of the current leaf
-        t_seg, idx_seg, u_seg = _seg_test(g, o, d, j, t_best, idx, u_best, exclude, in_leaf)
-        t_best = dr.select(in_leaf, t_seg, t_best)
-        idx = dr.select(in_leaf, idx_seg, idx)
-        u_best = dr.select(in_leaf, u_seg, u_best)
-        # -- or a node
         visit = ~in_leaf
-        b = dr.gather(g.Array4f, g.node_box, node, visit)
-        tx0, tx1 = dr.fma(b[0], ix, -ox), dr.fma(b[2], ix, -ox)
-        ty0, ty1 = dr.fma(b[1], iy, -oy), dr.fma(b[3], iy, -oy)
+        item = dr.select(in_leaf, j, node)
+        q = dr.gather(g.Array4f, g.item4, item, go)
+        w = dr.gather(g.Array2u, g.item2, item, go)
+        # -- a segment of the current leaf: q = (p0, e), w = bits of (1/|e|, cull)
+        den = d[0] * q[3] - d[1] * q[2]
+        sgn = dr.select(den < 0, -1.0, 1.0)
+        aden = dr.abs(den)
+        wx, wy = q[0] - o[0], q[1] - o[1]
+        tn = (wx * q[3] - wy * q[2]) * sgn
+        un = (wx * d[1] - wy * d[0]) * sgn
+        tol = SEGMENT_TOL_M * dr.reinterpret_array(g.Float, w[0]) * aden
+        cull = dr.reinterpret_array(g.Float, w[1])
+        hit = (in_leaf & (aden > 0) & (tn > 0) & (tn * b_den < b_num * aden) & (un >= -tol)
+               & (un <= aden + tol) & (j != exclude) & (cull * den <= 0))
+        b_num = dr.select(hit, tn, b_num)
+        b_den = dr.select(hit, aden, b_den)
+        u_num = dr.select(hit, un, u_num)
+        idx = dr.select(hit, j, idx)
+        # -- or a node: q = box, w = (escape item, start << COUNT_BITS | count)
+        tx0, tx1 = dr.fma(q[0], ix, -ox), dr.fma(q[2], ix, -ox)
+        ty0, ty1 = dr.fma(q[1], iy, -oy), dr.fma(q[3], iy, -oy)
         tnear = dr.maximum(dr.maximum(dr.minimum(tx0, tx1), dr.minimum(ty0, ty1)), 0.0)
-        tfar = dr.minimum(dr.minimum(dr.maximum(tx0, tx1), dr.maximum(ty0, ty1)), t_best)
-        hitbox = visit & (tnear <= tfar)
-        cnt = dr.gather(g.UInt32, g.node_count, node, visit)
+        tfar = dr.minimum(dr.maximum(tx0, tx1), dr.maximum(ty0, ty1))
+        hitbox = visit & (tnear <= tfar) & (tnear * b_den <= b_num)
+        cnt = w[1] & _COUNT_MASK
         leaf = hitbox & (cnt > 0)
-        start = dr.gather(g.UInt32, g.node_start, node, leaf)
-        esc = dr.gather(g.UInt32, g.node_escape, node, visit)
+        start = w[1] >> _bvh.COUNT_BITS
         j = dr.select(in_leaf, j + 1, dr.select(leaf, start, j))
         j_end = dr.select(leaf, start + cnt, j_end)
-        node = dr.select(visit, dr.select(hitbox & ~leaf, node + 1, esc), node)
+        node = dr.select(visit, dr.select(hitbox & ~leaf, node + 1, w[0]), node)
         go = (j < j_end) | (node < end)
         if dr.hint(any_hit, mode='scalar'):
             go &= idx == NO_HIT
-    return t_best, idx, u_best
+    inv_den = dr.rcp(b_den)
+    return b_num * inv_den, idx, u_num * inv_den
 
 
 def intersect(g, o, d, t_max, exclude, active, any_hit=False):

@@ -125,7 +125,7 @@ def laser_spots(scene: Scene, mode: str) -> np.ndarray:
 
 
 def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
-            bvh: Optional[bool] = None, light_points=None) -> SceneData:
+            bvh=None, light_points=None) -> SceneData:
     """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture.
 
     ``light_points``: where light paths start (default: the laser spots); closed shapes that
@@ -225,7 +225,11 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         has_dispersion=bool(np.any(sellmeier[mat, :3].sum(1) > 0)),
     )
 
-    use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bool(bvh)
+    # bvh: None (automatic by size), False (brute force), True / "sah" / "median" (build).
+    if bvh is not None and not isinstance(bvh, bool) and bvh not in ("sah", "median"):
+        raise TransportError(f"bvh: {bvh!r} must be None, True, False, 'sah' or 'median'")
+    use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bvh is not False
+    method = bvh if isinstance(bvh, str) else "sah"
     tree = None
     if use_bvh:
         if wall_id >= 0 and len(p0) > 1:
@@ -233,11 +237,11 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
             # tree; the kernel tests it on its own before the traversal. ``order`` still
             # covers every segment, the wall last.
             hidden = np.arange(len(p0)) != wall_id
-            tree = _bvh.build(p0[hidden], p0[hidden] + e[hidden])
+            tree = _bvh.build(p0[hidden], p0[hidden] + e[hidden], method=method)
             tree.order = np.concatenate([np.nonzero(hidden)[0][tree.order], [wall_id]])
             tree.separate_wall = True
         else:
-            tree = _bvh.build(p0, p0 + e)
+            tree = _bvh.build(p0, p0 + e, method=method)
 
     if wall is not None:
         spads = np.asarray(scene.spads.positions(), float).reshape(-1, 2)

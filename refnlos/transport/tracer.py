@@ -43,6 +43,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from . import bvh as _bvh
 from .bsdf import make_bsdf
 from .extrusion import sample_sec_phi
 from .backend import drjit as _drjit
@@ -172,7 +173,7 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
         dr.make_opaque(x)
         return x
 
-    g = SimpleNamespace(Array4f=mod.Array4f, Array2f=T.Array2f, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
+    g = SimpleNamespace(Array4f=mod.Array4f, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
                         Bool=T.Bool)
     g.seg_pe = F(np.concatenate([p0, e], 1))
     g.seg_inv_len = F(1.0 / L)
@@ -203,12 +204,14 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
     else:
         g.mf_g1 = g.mf_vndf = g.mf_norm = g.mf_sigma = F(np.zeros(4))
     if sd.bvh is not None:
-        g.node_box = F(sd.bvh.box)
-        g.node_start = U(sd.bvh.start)
-        g.node_count = U(sd.bvh.count)
-        g.node_escape = U(sd.bvh.escape)
+        # Segments and nodes in one item table (bvh.item_records): a traversal step gathers
+        # one 4-float and one 2-word record, whether it visits a node or tests a segment.
+        rec4, rec2 = _bvh.item_records(sd.bvh, np.concatenate([p0, e], 1),
+                                       np.stack([1.0 / L, cull], 1))
+        g.item4 = F(rec4)
+        g.item2 = U(rec2)
         g.n_nodes = dr.opaque(UInt32, sd.bvh.n_nodes)
-        g.leaf_size = int(sd.bvh.count.max())
+        g.node_base = dr.opaque(UInt32, len(p0))
     g.occ = None          # connect-estimator occluder lists (Kernel: build_occluder_lists)
     g.spads = F(sd.spads)
     g.spots = F(sd.laser_spots)
