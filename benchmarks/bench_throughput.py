@@ -15,7 +15,7 @@ from _common import REPEATS, SCENES, SMOKE, median, run_bench, scene, shrink, si
 PATHS = {
     "connect": dict(line=150_000, three=150_000, infinity=300_000, bunny=5_000, lens=30_000,
                     rough=100_000),
-    "vicinity": dict(line=2_000_000, three=2_000_000, infinity=2_000_000, bunny=100_000,
+    "vicinity": dict(line=2_000_000, three=2_000_000, infinity=2_000_000, bunny=1_500_000,
                      lens=100_000, rough=1_000_000),
 }
 MODES = ("single", "confocal", "exhaustive")

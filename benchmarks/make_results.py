@@ -634,6 +634,20 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                          "vertices/path"], rows))
         md.append("")
 
+    bv = K.get("bvh", [])
+    if bv:
+        md.append("## Acceleration structure (Bunny)\n")
+        md.append(f"The same vicinity render of the Bunny (779 segments + wall) with the SAH "
+                  f"threaded BVH (default), a median-split BVH and brute force, interleaved in "
+                  f"one process, threads = 2, median over {bv[0]['runs']} runs "
+                  "(`benchmarks/bench_bvh.py`).\n")
+        rows = [[r["scene"], r["estimator"], *(f"{r['vertices_per_s'][k]:.3g}" for k in
+                                              ("sah", "median", "brute")),
+                 ratio(r["sah_vs_median"]), ratio(r["sah_vs_brute"])] for r in bv]
+        md.append(table(["scene", "estimator", "vertices/s SAH BVH", "vertices/s median BVH",
+                         "vertices/s brute force", "SAH / median", "SAH / brute force"], rows))
+        md.append("")
+
     # ---- memory
     mr, mimg, mo = K.get("memory_render", []), K.get("memory_imaging", []), K.get(
         "memory_oversize", [])

@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = {"throughput", "jit", "accuracy", "mitransient", "tal", "tal_pf_dev", "recon_rate",
          "specialise", "culling", "bounces", "memory_render", "memory_imaging",
-         "memory_oversize"}
+         "memory_oversize", "bvh"}
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,9 @@ def test_every_suite_runs_and_records(smoke_records):
         if r["kind"] == "specialise":
             t = r["times"]
             assert r["ratio"] == pytest.approx(t["general"] / t["specialised"])
+        if r["kind"] == "bvh":
+            v = r["vertices_per_s"]
+            assert r["sah_vs_median"] == pytest.approx(v["sah"] / v["median"])
         if r["kind"] == "memory_oversize":
             assert r["error"] and "exhaustive" in r["error"]
 
@@ -59,7 +62,8 @@ def test_report_is_generated(smoke_records):
     assert p.returncode == 0, p.stderr[-3000:]
     text = (out / "RESULTS.md").read_text()
     for heading in ("## Machine", "## Headline", "## Throughput", "## Accuracy versus time",
-                    "## Memory", "## Targets missed"):
+                    "## Memory", "## Targets missed",
+                    "## Acceleration structure (Bunny)"):
         assert heading in text
     for png in ("accuracy_vs_time.png", "throughput.png", "imaging.png"):
         assert (out / png).stat().st_size > 1000
