@@ -15,7 +15,20 @@ Laws (REFERENCE §9), with the constants the PSF's FWHM carries:
 - lateral, phasor wavelength λ (single laser spot, σ = λ): FWHM = 1.207·λz/A, A = 2w (the
   amplitude sinc of the aperture; the bare §9 law λz/A up to its FWHM constant 1.207).
 
-Pass criterion (stated, not statistical): the *scaling* — within each sweep (γ, aperture w,
+Case ``resolution/separation`` (O'Toole's law as the separation criterion it is): two 2 mm
+patches at (z, ±d/2), 256 SPADs, jitter γ; the Sparrow separation (smallest d at which the
+midpoint of the lateral profile through the image maximum turns from a maximum into a minimum:
+the quadratic coefficient of a parabola through the 5 samples nearest y = 0 changes sign; d
+scanned in steps of 0.1·Δx_law, linearly interpolated) divided by Δx = √(w² + z²)·γ/(2w), for
+unfiltered backprojection, the LCT (Wiener snr = 0.8, the value of O'Toole's reference code with
+the same unit-L2 PSF normalisation; the full run repeats it at snr 0.25 and 2.5) and f-k
+migration (Lindell's √H·τ amplitude; the full run adds f-k on H). Pass: |Sparrow/law − 1| ≤ 0.25
+at every setting of the γ (3, 5, 8 cm), w (0.35, 0.5, 0.7 m) and z (0.7, 1, 1.5 m) sweeps (quick
+run: γ = 8 cm, w = 0.7 m, z = 0.7 m). The single-patch FWHM and the Rayleigh separation (26.5 %
+dip) are reported beside it: neither follows the law with constant 1 (LCT FWHM ≈ 1.3-1.5×,
+Rayleigh ≈ 1.5-1.9×; BP FWHM ≈ 2.2-2.4×), so the law is a Sparrow-type two-point limit.
+
+Pass criterion of ``resolution/psf`` (stated, not statistical): the *scaling* — within each sweep (γ, aperture w,
 depth z, wavelength λ) the ratios measured / §9-law agree to 10 % (max |ratio/mean − 1| ≤ 0.1).
 The ratios themselves (the constants) are reported honestly in the table.
 """
@@ -39,13 +52,16 @@ SCALING_TOL = 0.10
 PATCH_M = 0.002
 
 
-def patch_capture(z, w, mode, gamma_m=None):
+def patch_capture(z, w, mode, gamma_m=None, *, ys=(0.0,), n_spads=64):
+    """Rendered bounce-3 capture of 2 mm patches at depth z (wall at x = 1.2), centred at the
+    lateral positions ``ys``, with ``n_spads`` SPADs over [−w, w] and jitter FWHM ``gamma_m``."""
     from refnlos.noise import add_noise
     from refnlos.transport import render
 
     sc = Scene(name="resolution-patch",
-               objects=(Segment((WALL_X - z, PATCH_M / 2), (WALL_X - z, -PATCH_M / 2)),),
-               spads=SpadArray(count=64, start=(WALL_X, -w), end=(WALL_X, w)),
+               objects=tuple(Segment((WALL_X - z, y + PATCH_M / 2), (WALL_X - z, y - PATCH_M / 2))
+                             for y in ys),
+               spads=SpadArray(count=n_spads, start=(WALL_X, -w), end=(WALL_X, w)),
                capture=CaptureSettings(bounce_min=3, bounce_max=3, delta_t_m=0.003,
                                        n_bins=2200))
     cap = render(sc, samples=1, seed=0, estimator="deterministic", mode=mode)
@@ -133,5 +149,177 @@ def psf(full: bool, out: Path):
     fig = plots.table(out, "resolution/psf", ["sweep", "parameter", "FWHM (mm)", "§9 law (mm)",
                                               "ratio"], rows,
                       title="PSF widths of rendered captures vs REFERENCE §9")
+    res[0].figures = [fig]
+    return res
+
+
+# --- lateral jitter limit as a two-point separation (O'Toole's criterion) -------------------
+
+#: Wiener SNR of the LCT: the value of the reference LCT code (O'Toole et al. 2018,
+#: ``cnlos_reconstruction.m``: ``snr = 8e-1``), whose PSF has the same unit-L2 normalisation as
+#: :func:`refnlos.imaging.reconstruct_lct` (mean |ĥ|² = 1). Fixed, not tuned per setting; the
+#: full run repeats the LCT at a decade around it (``LCT_SNR_DECADE``).
+LCT_SNR = 0.8
+LCT_SNR_DECADE = (0.25, 0.8, 2.5)
+SEPARATION_TOL = 0.25
+SEPARATION_SPADS = 256          # 3.9 mm pitch at w = 0.5: the LCT/f-k lateral grid
+BP_GRID = 241                   # unfiltered BP voxels over ±0.25 m (2.1 mm)
+RAYLEIGH_DIP = 0.265            # the dip of Rayleigh's criterion (two sinc² at their first zero)
+
+
+def lateral_image(method, cap, z, *, half_y=0.25, half_x=0.15, snr=LCT_SNR):
+    """(image[y, x], y_m, x_m) of ``method`` cropped to |y| ≤ half_y, |x − x_patch| ≤ half_x.
+
+    ``bp``: unfiltered confocal backprojection on a BP_GRID² grid; ``lct``: Wiener LCT with
+    ``snr``; ``fk``: f-k migration (Lindell's amplitude √H·τ); ``fk_linear``: f-k on H itself.
+    LCT and f-k images live on the SPAD grid (y) × Δt/2 (x)."""
+    from refnlos.imaging import reconstruct, reconstruct_fk, reconstruct_lct
+
+    x0 = WALL_X - z
+    if method == "bp":
+        r = reconstruct(cap, resolution=(BP_GRID, BP_GRID), camera="confocal", filter="none",
+                        extent=(x0 - half_x, x0 + half_x, -half_y, half_y))
+    elif method == "lct":
+        r = reconstruct_lct(cap, snr=snr, max_depth_m=z + 2 * half_x)
+    elif method in ("fk", "fk_linear"):
+        r = reconstruct_fk(cap, max_depth_m=z + 2 * half_x,
+                           amplitude_scaling=(method == "fk"))
+    else:
+        raise ValueError(f"method: {method!r} is not one of 'bp', 'lct', 'fk', 'fk_linear'")
+    mx = np.abs(r.x_m - x0) <= half_x
+    my = np.abs(r.y_m) <= half_y
+    return np.asarray(r.image, float)[np.ix_(my, mx)], r.y_m[my], r.x_m[mx]
+
+
+def lateral_profile(image, y_m):
+    """Normalised lateral profile p(y) through the image maximum (the column at its depth)."""
+    iy, ix = np.unravel_index(np.argmax(image), image.shape)
+    return image[:, ix] / image[iy, ix]
+
+
+def two_point_measures(profile, y_m):
+    """(curvature, dip) of a two-point lateral profile at the midpoint y = 0.
+
+    ``curvature``: the quadratic coefficient of a least-squares parabola through the 5 samples
+    nearest y = 0 (Sparrow: the two points are resolved when it turns positive, i.e. the
+    midpoint becomes a local minimum). ``dip``: 1 − p(0)/p_peak with p(0) from the same parabola
+    and p_peak the mean of the maxima left and right of y = 0 (Rayleigh: dip ≥ 0.265)."""
+    c5 = np.argsort(np.abs(y_m))[:5]
+    a2, _, a0 = np.polyfit(y_m[c5], profile[c5], 2)
+    peak = 0.5 * (profile[y_m < 0].max() + profile[y_m > 0].max())
+    return float(a2), float(1.0 - a0 / peak)
+
+
+def _crossing(xs, vs, thr):
+    """First upward crossing of ``thr`` by vs(xs), linearly interpolated (NaN if none)."""
+    for i in range(1, len(xs)):
+        if vs[i - 1] <= thr < vs[i]:
+            return xs[i - 1] + (xs[i] - xs[i - 1]) * (thr - vs[i - 1]) / (vs[i] - vs[i - 1])
+    return float("nan")
+
+
+def separations(z, w, gamma_m, variants, *, rayleigh=True, r_start=0.6, step=0.1, r_max=3.5,
+                capture=patch_capture):
+    """Two-point separations / O'Toole's law for each ``(method, kwargs)`` of ``variants``.
+
+    Two patches at ±d/2 (d = r·Δx_law, r = r_start, r_start + step, … until every variant's
+    criterion is crossed) are rendered once per r and reconstructed by every variant. Returns
+    ``{variant: (sparrow_ratio, rayleigh_ratio)}`` (Rayleigh NaN when ``rayleigh`` is False;
+    NaN also when a criterion already holds at r_start, i.e. a ratio below r_start = 0.6,
+    which fails the ±25 % criterion anyway)."""
+    law = _law_lateral_jitter(w, z, gamma_m)
+    rs, vals = [], {k: ([], []) for k in variants}
+    r = r_start
+    while r <= r_max + 1e-9:
+        cap = capture(z, w, "confocal", gamma_m, ys=(-r * law / 2, r * law / 2),
+                      n_spads=SEPARATION_SPADS)
+        rs.append(r)
+        for key, (method, kw) in variants.items():
+            a2, dip = two_point_measures(*_profile_of(method, cap, z, kw))
+            vals[key][0].append(a2)
+            vals[key][1].append(dip)
+        done = all(max(a) > 0 and (not rayleigh or max(d) > RAYLEIGH_DIP)
+                   for a, d in vals.values())
+        if done:
+            break
+        r = round(r + step, 6)
+    return {k: (_crossing(rs, a, 0.0), _crossing(rs, d, RAYLEIGH_DIP) if rayleigh
+                else float("nan")) for k, (a, d) in vals.items()}
+
+
+def _profile_of(method, cap, z, kw):
+    im, y, _ = lateral_image(method, cap, z, **kw)
+    return lateral_profile(im, y), y
+
+
+def _separation_variants(full):
+    v = {"BP (unfiltered)": ("bp", {}), f"LCT (snr {LCT_SNR:g})": ("lct", {"snr": LCT_SNR}),
+         "f-k": ("fk", {})}
+    if full:
+        for snr in LCT_SNR_DECADE:
+            v[f"LCT (snr {snr:g})"] = ("lct", {"snr": snr})
+        v["f-k (linear H)"] = ("fk_linear", {})
+    return v
+
+
+@case("resolution/separation")
+def separation(full: bool, out: Path):
+    """Lateral jitter limit √(w² + z²)·γ/(2w) as O'Toole's *separation* criterion.
+
+    Sparrow two-point separation (the smallest d at which the midpoint of two patches becomes a
+    local minimum) of rendered confocal captures with jitter γ, for unfiltered backprojection,
+    the LCT (Wiener, snr = LCT_SNR) and f-k migration; FWHM and the Rayleigh (26.5 % dip)
+    separation are reported beside it. Pass: |Sparrow / law − 1| ≤ 0.25 at every setting."""
+    t0 = time.perf_counter()
+    settings = [("γ=3 cm", 1.0, 0.5, 0.03), ("γ=5 cm", 1.0, 0.5, 0.05),
+                ("γ=8 cm", 1.0, 0.5, 0.08), ("w=0.35 m", 1.0, 0.35, 0.05),
+                ("w=0.7 m", 1.0, 0.7, 0.05), ("z=0.7 m", 0.7, 0.5, 0.05),
+                ("z=1.5 m", 1.5, 0.5, 0.05)]
+    if not full:   # one setting per swept parameter, the least favourable of each sweep
+        settings = [settings[i] for i in (2, 4, 5)]
+    variants = _separation_variants(full)
+    table = {k: [] for k in variants}
+    rows = []
+    for label, z, w, g in settings:
+        law = _law_lateral_jitter(w, z, g)
+        single = patch_capture(z, w, "confocal", g, n_spads=SEPARATION_SPADS)
+        sep = separations(z, w, g, variants, rayleigh=full)
+        for key, (method, kw) in variants.items():
+            p, y = _profile_of(method, single, z, kw)
+            f = fwhm(p, y[1] - y[0]) / law
+            s, ra = sep[key]
+            table[key].append((label, f, s, ra))
+            rows.append((label, key, f"{law * 1e3:.1f}", f"{f:.3f}",
+                         f"{s:.3f}", "-" if not np.isfinite(ra) else f"{ra:.3f}"))
+    dt = time.perf_counter() - t0
+    fig = plots.table(out, "resolution/separation",
+                      ["setting", "method", "law (mm)", "FWHM/law", "Sparrow/law",
+                       "Rayleigh/law"], rows,
+                      title="Lateral jitter limit (O'Toole): measured / √(w²+z²)·γ/(2w)")
+
+    def result(name, keys, what):
+        sp = np.array([t[2] for k in keys for t in table[k]])
+        dev = float(np.max(np.abs(sp - 1))) if np.all(np.isfinite(sp)) else float("nan")
+        notes = "; ".join(
+            f"{k}: Sparrow/law " + ", ".join(f"{lab} {s:.3f}" for lab, _, s, _ in table[k])
+            + " | FWHM/law " + ", ".join(f"{f:.2f}" for _, f, _, _ in table[k])
+            + ("" if not full else " | Rayleigh/law "
+               + ", ".join(f"{ra:.2f}" for _, _, _, ra in table[k]))
+            for k in keys)
+        return CaseResult(name, "REFERENCE §9: Δx = √(w²+z²)·γ/(2w) (O'Toole 2018)",
+                          "max |Sparrow separation / law − 1| over the settings", dev,
+                          SEPARATION_TOL, seconds=dt / 3,
+                          notes=f"{what}; {SEPARATION_SPADS} SPADs, 2 mm patches at ±d/2. "
+                                + notes)
+
+    lct_keys = [k for k in variants if k.startswith("LCT")]
+    fk_keys = [k for k in variants if k.startswith("f-k")]
+    res = [result("resolution/lateral_jitter_lct", lct_keys,
+                  "confocal LCT, Wiener snr = 0.8 (O'Toole's reference code)"
+                  + (", repeated at snr 0.25 and 2.5" if full else "")),
+           result("resolution/lateral_jitter_fk", fk_keys,
+                  "f-k migration (√H·τ amplitude" + ("; and on H" if full else "") + ")"),
+           result("resolution/lateral_jitter_bp", ["BP (unfiltered)"],
+                  "unfiltered confocal backprojection, 241² voxels over ±0.25 m")]
     res[0].figures = [fig]
     return res

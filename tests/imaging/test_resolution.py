@@ -8,13 +8,17 @@
 - Lateral (jitter γ): O'Toole's Δx = √(w² + z²)·γ/(2w) is a *separation* criterion (the edge
   SPAD's delay changes by γ); the FWHM of the unfiltered backprojection PSF follows the same
   law with a constant ≈ 2 (averaging over all SPADs of the aperture): tested as a scaling law.
+  As a separation it holds with constant ≈ 1: the Sparrow two-point separation (two points at
+  ±d/2 resolved when their midpoint becomes a local minimum) of unfiltered BP, the LCT
+  (snr 0.8, O'Toole's reference value) and f-k lies within 25 % of the law.
 """
 import numpy as np
 import pytest
-
 from _imaging_synth import WALL_X, point_capture
+
 from refnlos.imaging import reconstruct
 from refnlos.imaging.metrics import fwhm as _fwhm
+from validation import cases_resolution as CR
 
 W = 0.5  # half aperture: SPADs over y ∈ [−0.5, 0.5]
 
@@ -76,3 +80,24 @@ def test_lateral_resolution_jitter_scaling():
     # the §9 law up to one constant: all ratios equal within 10%
     assert np.ptp(ratios) / ratios.mean() < 0.10, ratios
     assert 1.6 < ratios.mean() < 2.4, ratios
+
+
+def _midpoint_curvature(method, z, w, gamma, d):
+    """Curvature of the lateral profile at the midpoint of two points at (z, ±d/2), analytic
+    confocal capture with 256 SPADs over [−w, w] and Gaussian jitter of FWHM γ."""
+    cap = point_capture([(WALL_X - z, -d / 2), (WALL_X - z, d / 2)], n_spads=256,
+                        n_bins=2200, sigma_m=gamma / 2.3548, aperture=(-w, w))
+    im, y, _ = CR.lateral_image(method, cap, z, snr=CR.LCT_SNR)
+    return CR.two_point_measures(CR.lateral_profile(im, y), y)[0]
+
+
+@pytest.mark.parametrize("method", ["bp", "lct", "fk"])
+@pytest.mark.parametrize("z,w,gamma", [(1.0, 0.5, 0.08), (1.0, 0.7, 0.05), (0.7, 0.5, 0.05)])
+def test_lateral_separation_jitter(method, z, w, gamma):
+    """Sparrow separation within 25 % of O'Toole's law: two points 0.75·Δx apart are not
+    resolved (midpoint a maximum), 1.25·Δx apart they are (midpoint a minimum). Measured
+    Sparrow/law on these captures: BP 1.15, LCT 0.99-1.04, f-k 0.99-1.03 (rendered captures,
+    with the cosines: BP 1.17-1.24, LCT 0.99-1.10, f-k 1.00-1.06: case resolution/separation)."""
+    law = np.sqrt(w ** 2 + z ** 2) * gamma / (2 * w)
+    assert _midpoint_curvature(method, z, w, gamma, 0.75 * law) < 0
+    assert _midpoint_curvature(method, z, w, gamma, 1.25 * law) > 0
