@@ -110,8 +110,12 @@ FIGURES: Dict[str, FigureSpec] = {
         log_panels=(0,)),
     "fig8": FigureSpec("fig8", "Fig. 8 — third, fourth and all bounces (Three segments, faceted)", [
         _p("3rd bounce", "fig8/3rd-bounce.json"), _p("4th bounce", "fig8/4th-bounce.json"),
-        _p("All bounces [3, 11]", "fig8/All bounces.json")], 3,
-        "Three segments modified with 1.54 cm facets, 5.0e6 paths, phasor λ = 4 cm."),
+        _p("All bounces [3, 11]", "fig8/All bounces.json"),
+        _p("VARIANT (not in the paper): 4th bounce + a mirror", "fig8/4th-bounce.json")], 4,
+        "Three segments modified with 1.54 cm facets, 5.0e6 paths, phasor λ = 4 cm. The fourth "
+        "panel is an added variant, not a configuration of the paper: the 4th-bounce "
+        "configuration with one flat Mirror segment added on the line through the laser spot "
+        "(drawn in its setup picture)."),
     "fig9": FigureSpec("fig9", "Fig. 9 — facet size vs virtual wavelength (Custom segment)", [
         _p(f"{f}, λ = {w}", f"fig9/{c} {w}.json")
         for f, c in (("1.47 cm facets", "1.4cm-facets"), ("5 cm facets", "5cm-facets"),
@@ -245,6 +249,50 @@ def fwhm(u: np.ndarray, prof: np.ndarray) -> float:
     return float(cross(hi - 1, hi) - cross(lo, lo + 1))
 
 
+def line_sharpness(image, x_m, y_m, p0, p1, dist, signed: bool, half_width_m: float = 0.15,
+                   step_m: float = 0.001, background_m: float = 0.1) -> Dict[str, float]:
+    """Sharpness of the image of the segment p0–p1, measured on the line's *envelope* so that a
+    signed image (Laplacian, LoG: a central lobe with negative side lobes) and a magnitude image
+    (phasor |field|) are compared as the same quantity.
+
+    Cross-sections along the normal (offsets u in ±``half_width_m``, at 61 points over the
+    central 60 % of the segment). The envelope of a section is its analytic-signal magnitude
+    |S + i·Hilbert(S)| for a ``signed`` image, |S| otherwise.
+
+    Returns
+    -------
+    dict with ``fwhm_envelope_m`` (FWHM of the mean envelope), ``fwhm_signed_m`` (FWHM of the mean
+    section itself, its central lobe for a signed image), ``ridge_rms_m`` (RMS over sections of
+    the envelope maximum's offset from the true line: localisation), ``snr`` ((mean |I| within
+    1 cm of the segment − mean |I| of the background) / std |I| of the background; background =
+    the hidden side x < 1.15 m farther than ``background_m`` from the segment).
+    """
+    from scipy.ndimage import map_coordinates
+    from scipy.signal import hilbert
+
+    img = np.asarray(image, np.float64)
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    t = (p1 - p0) / np.linalg.norm(p1 - p0)
+    n = np.array([-t[1], t[0]])
+    u = np.arange(-half_width_m, half_width_m + step_m / 2, step_m)
+    sfr = np.linspace(0.2, 0.8, 61)
+    pts = p0[None, None] + sfr[None, :, None] * (p1 - p0)[None, None] + \
+        u[:, None, None] * n[None, None]
+    dx, dy = float(x_m[1] - x_m[0]), float(y_m[1] - y_m[0])
+    S = map_coordinates(img, [((pts[..., 1] - y_m[0]) / dy).ravel(),
+                              ((pts[..., 0] - x_m[0]) / dx).ravel()], order=1).reshape(pts.shape[:2])
+    env = np.abs(hilbert(S, axis=0)) if signed else np.abs(S)
+    prof = S.mean(axis=1)
+    sgn = 1.0 if prof[int(np.argmin(np.abs(u)))] >= 0 else -1.0
+    ridge = u[np.argmax(env, axis=0)]
+    a = np.abs(img)
+    X, _ = np.meshgrid(x_m, y_m)
+    bg = (dist > background_m) & (X < 1.15)
+    return {"fwhm_envelope_m": fwhm(u, env.mean(axis=1)), "fwhm_signed_m": fwhm(u, sgn * prof),
+            "ridge_rms_m": float(np.sqrt(np.mean(ridge ** 2))),
+            "snr": float((a[dist <= 0.01].mean() - a[bg].mean()) / a[bg].std())}
+
+
 def segment_visibility(image, dist_to_each: Sequence[np.ndarray], band_m=0.01) -> List[float]:
     """Mean |I| within ``band_m`` of each segment, divided by the image maximum."""
     a = np.abs(np.asarray(image, np.float64))
@@ -334,6 +382,105 @@ def box_mask(x_m, y_m, box):
     """Voxels inside (x0, x1, y0, y1)."""
     X, Y = np.meshgrid(x_m, y_m)
     return (X >= box[0]) & (X <= box[1]) & (Y >= box[2]) & (Y <= box[3])
+
+
+def mirror_points(p, a, b) -> np.ndarray:
+    """Reflection of the points ``p`` (..., 2) about the line through ``a`` and ``b``."""
+    p, a, b = (np.asarray(v, float) for v in (p, a, b))
+    t = (b - a) / np.linalg.norm(b - a)
+    q = a + ((p - a) @ t)[..., None] * t
+    return 2 * q - p
+
+
+def legs_blocked(P, Q, segments, eps: float = 1e-6) -> np.ndarray:
+    """For each leg P[i] → Q[i]: does it cross one of ``segments`` ((m, 2, 2))? Crossings within
+    ``eps`` (in the leg's parameter) of its two ends do not count (a leg starts and ends on a
+    surface)."""
+    P = np.asarray(P, float).reshape(-1, 2)
+    Q = np.asarray(Q, float).reshape(-1, 2)
+    segs = np.asarray(segments, float).reshape(-1, 2, 2)
+    out = np.zeros(len(P), bool)
+    a, c = segs[:, 0], segs[:, 1] - segs[:, 0]
+    for i0 in range(0, len(P), 4096):
+        p = P[i0:i0 + 4096, None, :]
+        d = Q[i0:i0 + 4096, None, :] - p
+        den = d[..., 0] * c[None, :, 1] - d[..., 1] * c[None, :, 0]
+        w = a[None] - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[..., 0] * c[None, :, 1] - w[..., 1] * c[None, :, 0]) / den
+            u = (w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]) / den
+        hit = (np.abs(den) > 1e-15) & (t > eps) & (t < 1 - eps) & (u >= 0) & (u <= 1)
+        out[i0:i0 + 4096] = hit.any(axis=1)
+    return out
+
+
+def sample_segments(segments, n_per: int = 8):
+    """``n_per`` points at the cell centres of every segment ((m, 2, 2)): (points (m·n_per, 2),
+    unit normals, index of the segment of each point)."""
+    segs = np.asarray(segments, float).reshape(-1, 2, 2)
+    u = (np.arange(n_per) + 0.5) / n_per
+    pts = segs[:, None, 0] + u[None, :, None] * (segs[:, None, 1] - segs[:, None, 0])
+    t = segs[:, 1] - segs[:, 0]
+    n = np.stack([-t[:, 1], t[:, 0]], 1) / np.linalg.norm(t, axis=1)[:, None]
+    return (pts.reshape(-1, 2), np.repeat(n, n_per, axis=0),
+            np.repeat(np.arange(len(segs)), n_per))
+
+
+def specular_paths(sources, source_normals, mirrors, spads, laser_spot, occluders,
+                   source_segment=None) -> Dict[str, np.ndarray]:
+    """The fourth-bounce paths l → A → B* → s whose second hidden vertex B* obeys the mirror law
+    on one of the lines ``mirrors`` ((m, 2, 2)).
+
+    For a fixed first scatterer A, r_AB + r_Bs along B's line is stationary exactly at the
+    specular point B* (the point where A' → s, A' = A mirrored about the line, crosses it), with
+    the value |A' − s|. Such a path exists when B* lies inside the segment, A and s are on the
+    same side of its line, A is lit by the laser spot ``laser_spot`` and sends light to B* from
+    its lit side (``source_normals``), and none of the legs l → A, A → B*, B* → s is blocked by
+    ``occluders``. ``source_segment`` (index of the segment each source lies on) excludes B = A's
+    own segment.
+
+    Returns
+    -------
+    dict of arrays over the valid (source, mirror, SPAD) triples: ``ia``, ``ib``, ``js`` and
+    ``image`` (A', (n, 2)), ``point`` (B*, (n, 2)).
+    """
+    A = np.asarray(sources, float)
+    nA = np.asarray(source_normals, float)
+    M = np.asarray(mirrors, float).reshape(-1, 2, 2)
+    S = np.asarray(spads, float)
+    l = np.asarray(laser_spot, float)
+    lit = ~legs_blocked(np.repeat(l[None], len(A), 0), A, occluders)
+    side_l = np.sign(((l - A) * nA).sum(1))
+    res: Dict[str, list] = {k: [] for k in ("ia", "ib", "js", "image", "point")}
+    for ib, (a, b) in enumerate(M):
+        L = float(np.linalg.norm(b - a))
+        t = (b - a) / L
+        n = np.array([-t[1], t[0]])
+        Ap = mirror_points(A, a, b)
+        sa, ss = (A - a) @ n, (S - a) @ n
+        ok = (np.sign(sa)[:, None] == np.sign(ss)[None, :]) & (np.abs(sa)[:, None] > 1e-9)
+        d = S[None, :, :] - Ap[:, None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = -((Ap - a) @ n)[:, None] / (d @ n)
+        P = Ap[:, None, :] + lam[..., None] * d
+        u = ((P - a) @ t) / L
+        ok &= (u > 0) & (u < 1) & lit[:, None]
+        if source_segment is not None:
+            ok &= (np.asarray(source_segment) != ib)[:, None]
+        ok &= np.sign(((P - A[:, None, :]) * nA[:, None, :]).sum(-1)) == side_l[:, None]
+        ia, js = np.nonzero(ok)
+        if not len(ia):
+            continue
+        Pk = P[ia, js]
+        vis = ~legs_blocked(A[ia], Pk, occluders) & ~legs_blocked(Pk, S[js], occluders)
+        res["ia"].append(ia[vis])
+        res["js"].append(js[vis])
+        res["ib"].append(np.full(int(vis.sum()), ib))
+        res["image"].append(Ap[ia[vis]])
+        res["point"].append(Pk[vis])
+    return {k: (np.concatenate(v) if v else
+                (np.zeros((0, 2)) if k in ("image", "point") else np.zeros(0, int)))
+            for k, v in res.items()}
 
 
 def relative_field_error(noisy_field, ref_field) -> float:
@@ -495,6 +642,73 @@ def _run_standard(spec: FigureSpec, runner: Runner) -> FigureResult:
     return FigureResult(spec, panels, captures)
 
 
+#: Fig. 8 variant (not in the paper): a flat Mirror segment on the line through the laser spot
+#: x_l, turned FIG8_MIRROR_ANGLE_DEG below the direction from x_l to the object (−x), over
+#: x ∈ FIG8_MIRROR_X_M. Why this placement: (1) x_l on the mirror line makes the mirror image
+#: of the laser spot x_l itself, so |x_l − A| = |x_l − A'|: a specular path x_l → A → B* → s
+#: (length |x_l − A| + |A' − s|) has exactly the confocal camera's time for the voxel A', which
+#: must then be imaged at A' with no laser-leg offset; (2) x_l is seen from the mirror at grazing
+#: incidence, so the mirror adds no x_l → mirror → object paths; (3) 20° puts the image of the
+#: vertical segment, (0.15, −0.62)–(0.41, −0.92), inside the reconstruction grid and > 10 cm
+#: from every real surface and from the laser device; (4) x ∈ [0.55, 1.12] covers the specular
+#: points B* of the vertical segment for the SPADs y > 0 (those on the object's side of the
+#: mirror line). The price: the mirror hides the object from the SPADs y < 0.
+FIG8_MIRROR_ANGLE_DEG = 20.0
+FIG8_MIRROR_X_M = (0.55, 1.12)
+
+
+def laser_spot(scene) -> np.ndarray:
+    """Where the laser ray (origin → target) meets the relay wall's line x = wall x."""
+    o = np.asarray(scene.laser.origin, float)
+    t = np.asarray(scene.laser.target, float)
+    wx = float(scene.wall.p0[0])
+    return o + (t - o) * (wx - o[0]) / (t[0] - o[0])
+
+
+def fig8_mirror_segment(spot, angle_deg: float = FIG8_MIRROR_ANGLE_DEG,
+                        x_range_m: Tuple[float, float] = FIG8_MIRROR_X_M) -> np.ndarray:
+    """(2, 2) end points of the Fig. 8 variant's mirror: on the line through ``spot`` at
+    ``angle_deg`` below the −x direction, between x = x_range_m[1] and x_range_m[0]."""
+    a = math.radians(angle_deg)
+    u = np.array([-math.cos(a), -math.sin(a)])
+    spot = np.asarray(spot, float)
+    return np.stack([spot + u * (spot[0] - x) / math.cos(a) for x in
+                     (x_range_m[1], x_range_m[0])])
+
+
+def fig8_mirror_scene(scene):
+    """The Fig. 8 variant: ``scene`` plus the mirror of :func:`fig8_mirror_segment`."""
+    from refnlos.scene.model import Mirror, Segment
+
+    m = fig8_mirror_segment(laser_spot(scene))
+    return scene.replace(objects=tuple(scene.objects) + (
+        Segment(p0=tuple(map(float, m[0])), p1=tuple(map(float, m[1])), material=Mirror()),))
+
+
+def _run_fig8(spec: FigureSpec, runner: Runner) -> FigureResult:
+    import refnlos
+
+    paper_spec = dataclasses.replace(spec, panels=spec.panels[:3])
+    res = _run_standard(paper_spec, runner)
+    res.spec = spec
+    pv = spec.panels[3]
+    scene = fig8_mirror_scene(runner.scene(pv.config))
+    n = scaled(scene.capture.samples, runner.scale)
+    t0 = time.perf_counter()
+    cap = refnlos.render(scene, samples=n)
+    rt = time.perf_counter() - t0
+    runner.log(f"  render fig8 mirror variant ({n} paths): {rt:.1f} s")
+    rec, rs = runner.reconstruct(cap, scene)
+    key = f"fig8 mirror variant|{n}"
+    res.captures[key] = (scene, cap)
+    m = fig8_mirror_segment(laser_spot(scene))
+    res.panels.append(PanelResult(pv.label, pv.config, rec, key, int(cap.samples), rt, rs, None,
+                                  "plus a Mirror segment ({:.3f}, {:.3f})–({:.3f}, {:.3f}) on "
+                                  "the line through the laser spot".format(*m.ravel()),
+                                  scene=scene))
+    return res
+
+
 def _run_fig13(spec: FigureSpec, runner: Runner) -> FigureResult:
     from refnlos.noise import add_noise
 
@@ -556,27 +770,60 @@ def display_contrast(image: np.ndarray, dist: np.ndarray, band_m: float = BAND_M
 
 
 def checks_fig4(res: FigureResult) -> None:
+    scene = res.captures[res.panels[0].capture_key][0]
+    cap = res.captures[res.panels[0].capture_key][1]
     d = _dist(res)
-    seg = scene_segments(res.captures[res.panels[0].capture_key][0])[0]
-    fr, widths, dc = {}, {}, {}
+    seg = scene_segments(scene)[0]
+    fr, dc, sharp = {}, {}, {}
     for p in res.panels:
-        fr[p.label] = band_energy_fraction(p.recon.image, d)
-        dc[p.label] = display_contrast(p.recon.image, d)
-        u, prof = profile_across(p.recon.image, p.recon.x_m, p.recon.y_m, seg[0], seg[1])
-        widths[p.label] = fwhm(u, prof)
+        r = p.recon
+        fr[p.label] = band_energy_fraction(r.image, d)
+        dc[p.label] = display_contrast(r.image, d)
+        sharp[p.label] = line_sharpness(r.image, r.x_m, r.y_m, seg[0], seg[1], d,
+                                        signed=r.complex_image is None)
     lap, log_, ph = (p.label for p in res.panels)
-    res.numbers.update({"energy_within_2cm": fr, "fwhm_across_m": widths,
-                        "display_contrast": dc})
+    # predicted phasor envelope width: the time τ = |x_l − x| + |x − s| changes across the line
+    # at |∂τ/∂u| = |n·(x − x_l)/|x − x_l| + n·(x − s)/|x − s||; a Gaussian pulse of σ in time is
+    # a Gaussian of σ / |∂τ/∂u| across the line (FWHM 2.355 σ / ⟨|∂τ/∂u|⟩ over the SPADs)
+    rec_ph = res.panels[2].scene.reconstruction
+    c = 0.5 * (seg[0] + seg[1])
+    tng = (seg[1] - seg[0]) / np.linalg.norm(seg[1] - seg[0])
+    nrm = np.array([-tng[1], tng[0]])
+    xl = np.asarray(cap.laser_points[0], float)
+    sp = np.asarray(cap.spad_points, float)
+    dtau = np.abs(nrm @ (c - xl) / np.linalg.norm(c - xl)
+                  + ((c - sp) @ nrm) / np.linalg.norm(c - sp, axis=1))
+    pred_ph = 2 * math.sqrt(2 * math.log(2)) * float(rec_ph.sigma_m) / float(dtau.mean())
+    res.numbers.update({
+        "energy_within_2cm": fr, "display_contrast": dc,
+        "fwhm_envelope_m": {k: v["fwhm_envelope_m"] for k, v in sharp.items()},
+        "fwhm_signed_m": {k: v["fwhm_signed_m"] for k, v in sharp.items()},
+        "ridge_rms_m": {k: v["ridge_rms_m"] for k, v in sharp.items()},
+        "snr": {k: v["snr"] for k, v in sharp.items()},
+        "phasor_envelope_fwhm_predicted_m": pred_ph})
     res.checks += [
         Check("fig4 energy-within-2cm phasor / Laplacian", fr[ph] / fr[lap], ">", 1.0,
               "the phasor filter band-passes the data in time before backprojection; the 3x3 "
-              "Laplacian high-passes the backprojected image and amplifies its Monte Carlo "
-              "noise everywhere"),
-        Check("fig4 displayed contrast phasor / LoG", dc[ph] / dc[log_], ">", 1.0,
+              "Laplacian high-passes the backprojected image, its ellipse tails and noise alike"),
+        Check("fig4 SNR of the line phasor / Laplacian", sharp[ph]["snr"] / sharp[lap]["snr"],
+              ">", 1.0, "as above; SNR = (mean |I| on the line − background mean) / background "
+              "std, a signal-to-artefact ratio here (the background is backprojection "
+              "artefacts: the same at 1e5 and 1e6 paths)"),
+        Check("fig4 displayed contrast phasor / LoG (display only)", dc[ph] / dc[log_], ">", 1.0,
               "the phasor image is a magnitude (background 0); a signed image-space filter "
-              "leaves the background at its mid-level in the min–max display"),
-        Check("fig4 displayed contrast phasor / Laplacian", dc[ph] / dc[lap], ">", 1.0,
-              "as above")]
+              "leaves the background at its mid-level in Flatland's min–max display"),
+        Check("fig4 displayed contrast phasor / Laplacian (display only)", dc[ph] / dc[lap], ">",
+              1.0, "as above"),
+        Check("fig4 line width (envelope FWHM) LoG / phasor — the paper's 'sharpest' does NOT "
+              "hold against the LoG", sharp[log_]["fwhm_envelope_m"]
+              / sharp[ph]["fwhm_envelope_m"], "<", 1.0,
+              f"the LoG (σ = 1.5 px = 5.9 mm) acts on a backprojection with 3 mm time bins; the "
+              f"phasor field's envelope is its σ = 3 cm pulse mapped across the line, FWHM ≈ "
+              f"2.355 σ / ⟨|∂τ/∂u|⟩ = {pred_ph * 1000:.0f} mm for this geometry"),
+        Check("fig4 phasor envelope FWHM / its prediction 2.355 σ / ⟨|∂τ/∂u|⟩, |ratio − 1|",
+              abs(sharp[ph]["fwhm_envelope_m"] / pred_ph - 1.0), "<", 0.25,
+              "the incoherent-sum estimate ignores the phase variation across SPADs, which "
+              "narrows the coherent sum somewhat; 25 %")]
 
 
 def checks_fig5(res: FigureResult) -> None:
@@ -640,55 +887,184 @@ def checks_fig7(res: FigureResult) -> None:
                             "come from: the laser spot mirrored by the segment line, x = −0.4 m"))
 
 
-def _mirror(p, a, b):
-    p, a, b = (np.asarray(v, float) for v in (p, a, b))
-    t = (b - a) / np.linalg.norm(b - a)
-    q = a + ((p - a) @ t) * t
-    return 2 * q - p
-
-
 def checks_fig8(res: FigureResult) -> None:
-    from refnlos.scene.builtin import builtin_scene
+    from refnlos.scene.facets import FLATLAND_MODIFIABLE_SEGMENTS
 
-    base = scene_segments(builtin_scene("Three segments"))
-    s1 = base[0]                              # (0, 0.2)–(0, −0.2): the first segment
-    r3, r4, ra = (p.recon for p in res.panels)
-    sel = r3.x_m[None, :] < 1.15
-    def peak(r):
-        img = np.where(sel, r.image, 0)
+    base = np.array(FLATLAND_MODIFIABLE_SEGMENTS["Three segments"], float)  # vertical, upper, lower
+    names = ("vertical", "upper", "lower")
+    scene4 = res.captures[res.panels[1].capture_key][0]
+    facets = scene_segments(scene4)                          # 3 × 26 facets, in base order
+    nf = len(facets) // 3
+    s1 = base[0]                                             # (0, 0.2)–(0, −0.2): first segment
+    r3, r4, ra, rv = (p.recon for p in res.panels)
+    x, y = r3.x_m, r3.y_m
+    lam = float(scene4.reconstruction.wavelength_m)
+    X, Y = np.meshgrid(x, y)
+    e3, e4 = (np.asarray(r.image, np.float64) ** 2 for r in (r3, r4))
+
+    def frac(e, m):
+        return float(e[m].sum() / e.sum())
+
+    def peak(r, mask=None):
+        img = np.where(X < 1.15, np.asarray(r.image, float), 0.0)
+        if mask is not None:
+            img = np.where(mask, img, 0.0)
         iy, ix = np.unravel_index(int(np.argmax(img)), img.shape)
-        return np.array([r.x_m[ix], r.y_m[iy]])
+        return np.array([x[ix], y[iy]])
+
     p3, p4 = peak(r3), peak(r4)
-    m3 = _mirror(p3, s1[0], s1[1])
-    # the fourth bounce as the mirror image of the geometry about the first segment's line
-    mirrored = np.stack([[_mirror(a, s1[0], s1[1]), _mirror(b, s1[0], s1[1])] for a, b in base])
-    d_true = distance_map(r4.x_m, r4.y_m, base)
-    d_mirr = distance_map(r4.x_m, r4.y_m, mirrored[1:])
-    e4 = np.asarray(r4.image, float) ** 2
-    behind = (d_mirr <= BAND_M) & (d_true > BAND_M)
-    e3 = np.asarray(r3.image, float) ** 2
-    f4 = float(e4[behind].sum() / e4.sum())
-    f3 = float(e3[behind].sum() / e3.sum())
-    res.numbers.update({"peak_3rd": p3.tolist(), "peak_4th": p4.tolist(),
-                        "mirror_of_3rd_peak": m3.tolist(),
-                        "energy_on_mirrored_geometry_4th": f4,
-                        "energy_on_mirrored_geometry_3rd": f3})
+    d_true = distance_map(x, y, facets)
+    # -- where the paper's 4th-bounce energy goes -----------------------------------------------
+    bins = ((0, 0.01), (0.01, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, 0.3), (0.3, math.inf))
+    energy_by_distance = {f"{lo * 100:g}-{hi * 100:g} cm": {
+        "3rd": frac(e3, (d_true >= lo) & (d_true < hi)),
+        "4th": frac(e4, (d_true >= lo) & (d_true < hi))} for lo, hi in bins}
+    per_seg = {}
+    for k, name in enumerate(names):
+        a, b = base[k]
+        t = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-t[1], t[0]])
+        n = n if n[0] > 0 else -n                             # toward the wall
+        rel = np.stack([X - a[0], Y - a[1]], -1)
+        off, along = rel @ n, (rel @ t) / np.linalg.norm(b - a)
+        dk = distance_map(x, y, facets[k * nf:(k + 1) * nf])
+        inside = (along > 0) & (along < 1) & (d_true > BAND_M)
+        behind = inside & (off < -BAND_M) & (off > -0.06)
+        near = (dk <= 0.03) & (along > 0.05) & (along < 0.95)
+        per_seg[name] = {
+            "on_2cm": {"3rd": frac(e3, dk <= BAND_M), "4th": frac(e4, dk <= BAND_M)},
+            "behind_2_6cm": {"3rd": frac(e3, behind), "4th": frac(e4, behind)},
+            "offset_toward_wall_m": {
+                lab: float((e * off)[near].sum() / e[near].sum()) for lab, e in
+                (("3rd", e3), ("4th", e4))}}
+    # mirror images of each segment about every other segment's line
+    mirror_masks = {}
+    for kb in range(3):
+        for ka in range(3):
+            if ka != kb:
+                img = mirror_points(facets[ka * nf:(ka + 1) * nf].reshape(-1, 2),
+                                    *base[kb]).reshape(-1, 2, 2)
+                mirror_masks[f"{names[ka]} about {names[kb]}"] = distance_map(x, y, img) <= BAND_M
+    mirror_energy = {}
+    union = {excl: np.zeros(X.shape, bool) for excl in (BAND_M, lam)}
+    for key, m in mirror_masks.items():
+        mirror_energy[key] = {}
+        for excl in (BAND_M, lam):
+            mm = m & (d_true > excl)
+            union[excl] |= mm
+            mirror_energy[key][f"beyond {excl * 100:g} cm"] = {"3rd": frac(e3, mm),
+                                                               "4th": frac(e4, mm)}
+    mirror_union = {f"beyond {excl * 100:g} cm": {"3rd": frac(e3, m), "4th": frac(e4, m)}
+                    for excl, m in union.items()}
+    # -- can the specular condition be met? ----------------------------------------------------
+    spads = np.asarray(res.captures[res.panels[1].capture_key][1].spad_points, float)
+    lspot = np.asarray(res.captures[res.panels[1].capture_key][1].laser_points[0], float)
+    A, nA, ia = sample_segments(base, 200)
+    sp_lines = specular_paths(A, nA, base, spads, lspot, base, source_segment=ia)
+    A, nA, ia = sample_segments(facets, 8)
+    sp_fac = specular_paths(A, nA, facets, spads, lspot, facets, source_segment=ia)
+    seg_a, seg_b = ia[sp_fac["ia"]] // nf, sp_fac["ib"] // nf
+    cross = seg_a != seg_b
+    adjacent = (np.abs(ia[sp_fac["ia"]] - sp_fac["ib"]) == 1) & ~cross
+    ix = np.clip(np.round((sp_fac["image"][:, 0] - x[0]) / (x[1] - x[0])).astype(int), 0,
+                 len(x) - 1)
+    iy = np.clip(np.round((sp_fac["image"][:, 1] - y[0]) / (y[1] - y[0])).astype(int), 0,
+                 len(y) - 1)
+    cross_mask = np.zeros(X.shape, bool)
+    cross_mask[iy[cross], ix[cross]] = True
+    from scipy.ndimage import binary_dilation
+
+    cross_mask = binary_dilation(cross_mask, iterations=3) & (d_true > lam)
+    def toward_wall(k):
+        t = (base[k][1] - base[k][0]) / np.linalg.norm(base[k][1] - base[k][0])
+        n = np.array([-t[1], t[0]])
+        return n if n[0] > 0 else -n
+
+    groove_depth = np.array([-(img - base[k][0]) @ toward_wall(k) for img, k in
+                             zip(sp_fac["image"][adjacent], seg_b[adjacent])])
+    specular = {
+        "tested_triples_lines": int(len(sample_segments(base, 200)[0]) * 3 * len(spads)),
+        "valid_between_segment_lines": int(len(sp_lines["ia"])),
+        "facet_triples_valid": int(len(sp_fac["ia"])),
+        "facet_share_adjacent_facets_same_groove": float(adjacent.mean()) if len(adjacent) else 0.0,
+        "facet_share_between_segments": float(cross.mean()) if len(cross) else 0.0,
+        "groove_image_depth_behind_segment_line_m": [float(groove_depth.min()), float(groove_depth.max())]
+        if len(groove_depth) else [],
+        "cross_segment_image_centroid": sp_fac["image"][cross].mean(0).tolist() if cross.any()
+        else [],
+        "cross_segment_image_energy": {"3rd": frac(e3, cross_mask), "4th": frac(e4, cross_mask)}}
+    # -- the variant: a mirror on the line through the laser spot -------------------------------
+    scene_v = res.captures[res.panels[3].capture_key][0]
+    mseg = scene_segments(scene_v)[-1]
+    image_geom = mirror_points(facets.reshape(-1, 2), *mseg).reshape(-1, 2, 2)
+    d_img = distance_map(x, y, image_geom)
+    d_real_v = distance_map(x, y, np.concatenate([facets, mseg[None]]))
+    away = d_real_v > lam
+    pv = peak(rv, away)
+    iyv, ixv = int(np.argmin(np.abs(y - pv[1]))), int(np.argmin(np.abs(x - pv[0])))
+    loc_err = float(d_img[iyv, ixv])
+    ev = np.asarray(rv.image, np.float64) ** 2
+    at_image = (d_img <= BAND_M) & away
+    lpts = facets.reshape(-1, 2)
+    mismatch = float(np.max(np.abs(np.linalg.norm(lpts - lspot, axis=1)
+                                   - np.linalg.norm(image_geom.reshape(-1, 2) - lspot, axis=1))))
+    A, nA, ia = sample_segments(facets, 8)
+    sp_v = specular_paths(A, nA, mseg[None], spads, lspot, np.concatenate([facets, mseg[None]]))
+    variant = {
+        "mirror_segment": mseg.tolist(),
+        "laser_leg_mismatch_max_m": mismatch,
+        "specular_triples_via_mirror": int(len(sp_v["ia"])),
+        "spads_seeing_the_mirror_image": int(np.unique(sp_v["js"]).size),
+        "peak_away_from_real_geometry": pv.tolist(),
+        "peak_value_over_image_max": float(np.asarray(rv.image)[iyv, ixv] / np.max(rv.image)),
+        "peak_distance_to_mirror_image_m": loc_err,
+        "energy_at_mirror_image": {"variant": frac(ev, at_image), "paper 4th": frac(e4, at_image),
+                                   "paper 3rd": frac(e3, at_image)}}
     # intensity-weighted x of the image near the first segment (|y| < 0.15, within 5 cm)
-    d1 = distance_map(r3.x_m, r3.y_m, base[:1])
-    X, Y = np.meshgrid(r3.x_m, r3.y_m)
+    d1 = distance_map(x, y, base[:1])
     near = (d1 < 0.05) & (np.abs(Y) < 0.15)
     xbar = [float(((np.asarray(r.image, float) ** 2) * X)[near].sum()
                   / (np.asarray(r.image, float) ** 2)[near].sum()) for r in (r3, r4, ra)]
-    res.numbers["xbar_near_first_segment"] = dict(zip(("3rd", "4th", "all"), xbar))
-    res.checks.append(Check(
-        "fig8 4th-bounce minus 3rd-bounce image position at the first segment, x (m)",
-        xbar[1] - xbar[0], "<", 0.0,
-        "a fourth-bounce path l → A → B → s is focused at its last scatterer B (the wavefront "
-        "curvature at the wall), delayed by r_lA + r_AB − r_lB ≥ 0 (triangle inequality): the "
-        "confocal camera places it on or behind the geometry, away from the wall"))
-    res.checks.append(Check(
-        "fig8 4th-bounce peak x − first-segment x (m)", float(p4[0] - s1[0][0]), "<", 0.0,
-        "same delay argument: the 4th-bounce peak lies behind the first segment's line"))
+    res.numbers.update({
+        "peak_3rd": p3.tolist(), "peak_4th": p4.tolist(),
+        "xbar_near_first_segment": dict(zip(("3rd", "4th", "all"), xbar)),
+        "energy_by_distance_from_geometry": energy_by_distance,
+        "energy_per_segment": per_seg,
+        "energy_on_mirror_images_of_segments": mirror_energy,
+        "energy_on_mirror_images_union": mirror_union,
+        "specular_configurations": specular,
+        "mirror_variant": variant})
+    res.checks += [
+        Check("fig8 4th-bounce minus 3rd-bounce image position at the first segment, x (m)",
+              xbar[1] - xbar[0], "<", 0.0,
+              "a fourth-bounce path l → A → B → s through a diffuse B is focused near its last "
+              "scatterer B, delayed by r_lA + r_AB − r_lB ≥ 0 (triangle inequality): the "
+              "confocal camera places it on or behind the geometry, away from the wall"),
+        Check("fig8 4th-bounce peak x − first-segment x (m)", float(p4[0] - s1[0][0]), "<", 0.0,
+              "same delay argument: the 4th-bounce peak lies behind the first segment's line"),
+        Check("fig8 paper geometry: specular paths l → A → B* → s between the three segments' "
+              "lines", float(specular["valid_between_segment_lines"]), "<", 0.5,
+              f"the stationary point of r_AB + r_Bs (mirror law on B's line) must lie on B and "
+              f"be seen from the SPADs for the 4th bounce to image A' (A mirrored about B); "
+              f"tested {specular['tested_triples_lines']} (A, B, SPAD) triples, visibility and "
+              f"lit sides included: none exists in the Z geometry"),
+        Check("fig8 paper config: energy on the mirror images of the segments about each "
+              "other's lines (beyond λ of the geometry), 4th / 3rd bounce",
+              mirror_union[f"beyond {lam * 100:g} cm"]["4th"]
+              / max(mirror_union[f"beyond {lam * 100:g} cm"]["3rd"], 1e-30), "<", 1.0,
+              "no specular configuration, so no 4th-bounce image there: its energy is at or "
+              "below the 3rd-bounce image's (side lobes and noise) at the same voxels; within λ "
+              "of the geometry the voxels belong to the segments' own images (point spread ≈ λ)"),
+        Check("fig8 VARIANT: distance of the 4th-bounce peak (beyond λ of any real surface) "
+              "from the analytic mirror image of the object (m)", loc_err, "<", lam / 2,
+              "the mirror lies on a line through the laser spot, so |l − A| = |l − A'|: the "
+              "specular paths arrive at |l − A| + |A' − s|, exactly the confocal camera's time "
+              "for the voxel A'; tolerance λ/2 = 2 cm"),
+        Check("fig8 VARIANT: energy within 2 cm of the mirror image, variant / paper 4th bounce",
+              variant["energy_at_mirror_image"]["variant"]
+              / max(variant["energy_at_mirror_image"]["paper 4th"], 1e-30), ">", 1.0,
+              "with a specular second scatterer the mirror image of the object is formed; "
+              "without it (the paper's diffuse Z) nothing is there")]
 
 
 def checks_fig9(res: FigureResult) -> None:
@@ -834,7 +1210,7 @@ CHECKS: Dict[str, Callable[[FigureResult], None]] = {
     "fig12": checks_fig12, "fig13": checks_fig13, "fig14": checks_fig14}
 
 RUNNERS: Dict[str, Callable[[FigureSpec, Runner], FigureResult]] = {
-    "fig13": _run_fig13, "fig14": _run_fig14}
+    "fig8": _run_fig8, "fig13": _run_fig13, "fig14": _run_fig14}
 
 
 def run_figure(key: str, runner: Runner) -> FigureResult:
@@ -990,12 +1366,21 @@ def _jsonable(v):
 
 #: What the reproduction shows, per figure (verified on the gallery's pictures and numbers).
 FINDINGS: Dict[str, str] = {
-    "fig4": "As in the paper, the 3×3 Laplacian leaves a low-contrast picture with ringing "
-            "arcs and the phasor filter a clean one on a black background. The LoG (σ = 1.5 px = 5.9 mm) "
-            "draws a *narrower* line than the phasor (λ = 4 cm), and concentrates more of its "
-            "energy within 2 cm of the segment, but its signed output sits on a mid-level "
-            "background in Flatland's min–max display; 'sharpest' holds for the displayed "
-            "contrast and against the Laplacian, not for line width against the LoG.",
+    "fig4": "As in the paper's picture, the 3×3 Laplacian leaves a low-contrast image with "
+            "ringing arcs and the phasor filter a clean line on a black background. But measured "
+            "fairly — every filter's line as an *envelope* (phasor |field|; the analytic-signal "
+            "magnitude of the signed Laplacian / LoG sections), the measure of sharpness being "
+            "the width of that line-spread profile — the phasor line is the *widest*: envelope "
+            "FWHM 36.7 mm (predicted 2.355 σ / ⟨|∂τ/∂u|⟩ = 41 mm from its σ = 3 cm pulse) vs "
+            "22.8 mm for the LoG (σ = 1.5 px = 5.9 mm) and 9.3 mm for the noise-dominated "
+            "Laplacian. The LoG also wins on energy within 2 cm (0.69 vs 0.42) and on the "
+            "line's signal-to-background ratio (38.7 vs 22.8; the background is deterministic "
+            "backprojection artefacts, the same at 1e5 paths); ridge localisation is a tie "
+            "(RMS 1.1 mm phasor, 1.4 mm LoG, 10.6 mm Laplacian; voxel 3.9 mm). The phasor beats "
+            "the Laplacian on energy, SNR and localisation. **'The phasor filter gives the "
+            "sharpest image' holds against the Laplacian and for the displayed picture "
+            "(Flatland shows the signed LoG min–max, i.e. on a mid-grey background), not for "
+            "sharpness against the LoG.**",
     "fig5": "The vertical and the upper segments are reconstructed; the lower-left segment, "
             "whose normal ray meets the wall below the SPAD aperture, is nearly invisible "
             "(missing cone).",
@@ -1006,12 +1391,29 @@ FINDINGS: Dict[str, str] = {
             "inter-reflections appear as fainter copies 0.8 m further back each (x = −0.4 m "
             "at 0.3 % of the peak, log panel). The time-gated camera at t = 0 focuses the laser spot mirrored "
             "by the segment (x = −0.4 m), the 'infinity mirror' source.",
-    "fig8": "The 4th-bounce image lights the first (vertical) segment and the upper segment "
-            "near their shared corner, slightly behind the geometry; 'all bounces' is "
-            "dominated by the 3rd bounce. With diffuse facets the 4th bounce is focused at its "
-            "last scatterer, not at the mirror image of the object about the first segment "
-            "(that would need a specular second scatterer): the energy on the mirrored side "
-            "segments is the same in the 3rd- and 4th-bounce images (see numbers).",
+    "fig8": "**In the paper's configuration (diffuse Z, 1.54 cm facets) the 4th bounce does "
+            "not image a mirror reflection of the object.** 93 % of its energy lies within 2 cm "
+            "of the faceted geometry (3rd bounce: 86 %): on the vertical segment (71 %) and the "
+            "upper one (22 %) near their shared corner, shifted 8 mm (vertical) and 14 mm "
+            "(upper) behind the surface, i.e. the inter-reflections inside the 1.5 cm V-grooves "
+            "and across the corner, imaged at their last scatterer. No specular path "
+            "l → A → B* → s exists between the three segments' lines (0 of 115 200 tested "
+            "(A, B, SPAD) triples, visibility and lit sides included), so nothing is formed at "
+            "the mirror image of a segment about another: farther than λ = 4 cm from the "
+            "geometry the 4th-bounce energy there is 0.48 × the 3rd-bounce image's at the same "
+            "voxels (counted from 2 cm it is 1.4 ×: the 2–6 cm halo behind the corner). The "
+            "facets do create specular paths: 94 % inside one groove, where the mirror image "
+            "of a facet about its neighbour is the facet continued 0.9–2.9 cm behind the "
+            "segment (below the λ = 4 cm resolution, so indistinguishable from the diffuse "
+            "delay shift), and 6 % between segments (the upper segment seen in the vertical "
+            "segment's 45° facets), whose 4th-bounce energy is 9 × below the 3rd bounce's. "
+            "'All bounces' is dominated by the 3rd bounce. **Variant (4th panel, not in the "
+            "paper):** the same 4th-bounce configuration plus one flat Mirror on a line "
+            "through the laser spot (so |x_l − A| = |x_l − A'| and the confocal camera times "
+            "the mirror world exactly). Its 4th-bounce image peaks 4.0 mm from the analytic "
+            "mirror image of the Z and puts 53 % of its energy within 2 cm of it (paper's "
+            "configuration: 0.02 %): the mechanism behind the paper's statement needs a "
+            "specular second scatterer whose specular point is seen from the aperture.",
     "fig9": "The 1.47 cm facets are resolved only at λ = 2 cm, the 5 cm facets at λ = 2 and "
             "6 cm, none at λ = 10 cm, and the plain segment shows no component at the facet "
             "period: the paper's result.",
@@ -1164,4 +1566,6 @@ __all__ = ["main", "run_figure", "Runner", "FIGURES", "Check", "FigureResult", "
            "write_setup_png", "write_npz", "display_contrast",
            "distance_map", "band_energy_fraction", "localisation_gain", "facet_modulation",
            "segment_visibility", "normal_hits_aperture", "profile_across", "fwhm",
-           "profile_peaks", "relative_field_error", "bunny_feature_contrast", "scene_segments"]
+           "profile_peaks", "relative_field_error", "bunny_feature_contrast", "scene_segments",
+           "mirror_points", "legs_blocked", "sample_segments", "specular_paths", "line_sharpness",
+           "laser_spot", "fig8_mirror_segment", "fig8_mirror_scene"]

@@ -86,10 +86,87 @@ def test_normal_hits_aperture_three_segments():
 def test_fig4_phasor_sharpest():
     res = paper.run_figure("fig4", paper.Runner(0.1))
     _assert_checks(res)
-    # the LoG line is narrower than the phasor's (its σ = 1.5 px = 5.9 mm vs λ = 4 cm): a
-    # documented difference from the paper's claim, see the gallery
-    w = res.numbers["fwhm_across_m"]
+    # the LoG line envelope is narrower than the phasor's (its σ = 1.5 px = 5.9 mm vs the
+    # phasor's σ = 3 cm pulse): a documented difference from the paper's claim, see the gallery
+    w = res.numbers["fwhm_envelope_m"]
     assert w["LoG"] < w["Phasor (λ = 4 cm, σ = 3 cm)"]
+
+
+def test_mirror_points_reflects_about_a_line():
+    p = np.array([[0.3, 0.5], [-1.0, 2.0]])
+    # about y = x: (x, y) -> (y, x)
+    assert np.allclose(paper.mirror_points(p, (0, 0), (1, 1)), p[:, ::-1], atol=1e-15)
+
+
+def test_specular_paths_single_mirror_closed_form():
+    # mirror y = 0 over x ∈ [−1, 1], source A = (0, 0.5) lit from below by (−1, 0.3); a SPAD
+    # at (1, 0.5): the mirror law puts B* at (0.5, 0) and the image A' at (0, −0.5)
+    mirror = np.array([[[-1.0, 0.0], [1.0, 0.0]]])
+    r = paper.specular_paths(np.array([[0.0, 0.5]]), np.array([[0.0, 1.0]]), mirror,
+                             np.array([[1.0, 0.5], [3.0, -0.5]]), (-1.0, 0.3), mirror)
+    assert list(r["js"]) == [0]          # the SPAD below the mirror line sees nothing
+    assert np.allclose(r["point"][0], [0.5, 0.0]) and np.allclose(r["image"][0], [0.0, -0.5])
+    # an occluder across A → B* removes the path
+    occ = np.concatenate([mirror, [[[0.2, 0.1], [0.3, 0.4]]]])
+    assert len(paper.specular_paths(np.array([[0.0, 0.5]]), np.array([[0.0, 1.0]]), mirror,
+                                    np.array([[1.0, 0.5]]), (-1.0, 0.3), occ)["js"]) == 0
+    # lit from above, A sends no light down to the mirror (a two-sided surface reflects on
+    # the side it is lit from)
+    assert len(paper.specular_paths(np.array([[0.0, 0.5]]), np.array([[0.0, 1.0]]), mirror,
+                                    np.array([[1.0, 0.5]]), (0.0, 2.0), mirror)["js"]) == 0
+
+
+def test_three_segments_have_no_specular_path_between_their_lines():
+    # the argument of the gallery's Fig. 8 finding, by hand: the upper segment mirrored about
+    # x = 0 lies at y > 0.2, so the line from its image to any SPAD (x = 1.2, |y| ≤ 0.5)
+    # crosses x = 0 above the vertical segment; the other pairs face away from each other
+    from refnlos.scene.facets import FLATLAND_MODIFIABLE_SEGMENTS
+
+    base = np.array(FLATLAND_MODIFIABLE_SEGMENTS["Three segments"], float)
+    A, nA, ia = paper.sample_segments(base, 50)
+    spads = np.stack([np.full(64, 1.2), -0.5 + (np.arange(64) + 0.5) / 64], 1)
+    r = paper.specular_paths(A, nA, base, spads, (1.2, 0.0), base, source_segment=ia)
+    assert len(r["ia"]) == 0
+    # positive control: the same routine finds the paths through the Fig. 8 variant's mirror
+    # (on a line through the laser spot); from the vertical segment only for the SPADs on its
+    # side of the mirror line (y > 0)
+    m = paper.fig8_mirror_segment((1.2, 0.0))
+    occ = np.concatenate([base, m[None]])
+    r = paper.specular_paths(A, nA, m[None], spads, (1.2, 0.0), occ)
+    vert = ia[r["ia"]] == 0
+    assert vert.sum() > 0 and np.all(spads[r["js"][vert], 1] > 0)
+
+
+def test_fig8_mirror_geometry():
+    # the variant's mirror lies on a line through the laser spot: every point and its image are
+    # equidistant from the spot, and the spot is seen at grazing incidence
+    spot = np.array([1.2, 0.0006])
+    m = paper.fig8_mirror_segment(spot)
+    t = (m[1] - m[0]) / np.linalg.norm(m[1] - m[0])
+    assert abs(np.cross(t, spot - m[0])) < 1e-12
+    pts = np.array([[0.0, -0.2], [0.0, 0.2], [0.1, 0.373]])
+    img = paper.mirror_points(pts, *m)
+    assert np.allclose(np.linalg.norm(pts - spot, axis=1), np.linalg.norm(img - spot, axis=1))
+    # the image of the vertical segment lies inside the reconstruction grid (|y| < 1)
+    assert np.all(np.abs(img[:2, 1]) < 1.0) and np.all(img[:2, 0] < 1.2)
+
+
+def test_line_sharpness_of_a_gaussian_line():
+    x = np.linspace(-1, 1, 801)
+    y = np.linspace(-1, 1, 801)
+    X, Y = np.meshgrid(x, y)
+    s = 0.01
+    p0, p1 = np.array([0.0, -0.5]), np.array([0.0, 0.5])
+    d = paper.distance_map(x, y, np.array([[p0, p1]]))
+    img = np.exp(-X ** 2 / (2 * s * s))
+    r = paper.line_sharpness(img, x, y, p0, p1, d, signed=False)
+    assert r["fwhm_envelope_m"] == pytest.approx(2.3548 * s, rel=0.02)
+    assert r["ridge_rms_m"] < 1e-3
+    # a signed Ricker (−G'') line: its central lobe is 1.25 σ wide, its analytic envelope wider
+    ricker = (1 - X ** 2 / s ** 2) * np.exp(-X ** 2 / (2 * s * s))
+    r = paper.line_sharpness(ricker, x, y, p0, p1, d, signed=True)
+    assert r["fwhm_signed_m"] == pytest.approx(1.2535 * s, rel=0.05)
+    assert r["fwhm_envelope_m"] > r["fwhm_signed_m"]
 
 
 def test_fig5_missing_cone():
