@@ -460,14 +460,14 @@ def specular_paths(sources, source_normals, mirrors, spads, laser_spot, occluder
         sa, ss = (A - a) @ n, (S - a) @ n
         ok = (np.sign(sa)[:, None] == np.sign(ss)[None, :]) & (np.abs(sa)[:, None] > 1e-9)
         d = S[None, :, :] - Ap[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):   # s − A' parallel to the line
             lam = -((Ap - a) @ n)[:, None] / (d @ n)
-        P = Ap[:, None, :] + lam[..., None] * d
-        u = ((P - a) @ t) / L
-        ok &= (u > 0) & (u < 1) & lit[:, None]
-        if source_segment is not None:
-            ok &= (np.asarray(source_segment) != ib)[:, None]
-        ok &= np.sign(((P - A[:, None, :]) * nA[:, None, :]).sum(-1)) == side_l[:, None]
+            P = Ap[:, None, :] + lam[..., None] * d
+            u = ((P - a) @ t) / L
+            ok &= (u > 0) & (u < 1) & lit[:, None]
+            if source_segment is not None:
+                ok &= (np.asarray(source_segment) != ib)[:, None]
+            ok &= np.sign(((P - A[:, None, :]) * nA[:, None, :]).sum(-1)) == side_l[:, None]
         ia, js = np.nonzero(ok)
         if not len(ia):
             continue
