@@ -5,8 +5,12 @@ line meets a convex box with probability proportional to its perimeter. At each 
 axes, the segments are sorted by centroid and the split minimising
 ``P(left)·n_left + P(right)·n_right`` is taken; a node of at most ``leaf_size`` segments becomes a
 leaf when testing its segments is cheaper than one more level (``TRAVERSAL_COST``). On the Bunny
-(779 segments) this cuts the traversal iterations of rays leaving the surface by 19 % against a
-median split (48.4 against 59.4 per 16-lane packet).
+(779 segments) it needs 19 % fewer traversal iterations than a median split for rays leaving
+the surface uniformly (48.4 against 59.4 per 16-lane packet); inside an NLOS render the two
+trees cost the same (44.5 lane-iterations per path vertex, packet maxima included), because
+the mix of cheap and expensive rays in a SIMD packet, not the tree, sets the cost: a ray needs
+17.4 iterations on average, its packet waits for the slowest of 16. ``method="median"`` keeps
+the median split.
 
 The tree is stored as *four* threaded layouts, one per ray-direction quadrant
 (q = [d_x < 0] + 2 [d_y < 0]): in each layout the nodes are in depth-first pre-order with the
