@@ -8,7 +8,7 @@ import time
 import pytest
 
 import refnlos
-from _common import REPEATS, SMOKE, median, scene, shrink, size
+from _common import REPEATS, median, scene, shrink, size
 
 AB_REPEATS = size(max(REPEATS, 5), 1)
 #: paths per render: ≈ 0.3 s of kernel time for the BVH variants (brute force gets fewer).

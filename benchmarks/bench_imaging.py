@@ -100,7 +100,7 @@ def test_refnlos_vs_tal(record, res):
 
 
 def test_refnlos_vs_tal_pf_dev(record):
-    tal = pytest.importorskip("tal")
+    pytest.importorskip("tal")
     import tal.reconstruct.pf_dev as pf
     from tal.enums import CameraSystem, VolumeFormat
     _quiet_tal()

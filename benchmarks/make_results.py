@@ -29,7 +29,16 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
-TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=5.0, specialise=1.3)
+TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=5.0, specialise=1.3,
+               vertices_line=50e6, vertices_bunny=20e6)
+
+
+def _vertex_rate(K, key):
+    """Vicinity / single / 2 threads vertices/s of a throughput scene (None if absent)."""
+    for r in K.get("throughput", []):
+        if (r["key"], r["estimator"], r["mode"], r["threads"]) == (key, "vicinity", "single", 2):
+            return r["vertices_per_s"]
+    return None
 
 
 # -- running ----------------------------------------------------------------------------------
@@ -394,6 +403,12 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                      f"≥ {TARGETS['specialise']}×", f"{worst:.3g}× … {best:.3g}×",
                      _ok(worst, TARGETS["specialise"]) if worst >= TARGETS["specialise"]
                      else ("partly" if best >= TARGETS["specialise"] else "missed")])
+    for key, name in (("line", "Line"), ("bunny", "Bunny")):
+        v = _vertex_rate(K, key)
+        if v is not None:
+            tgt = TARGETS[f"vertices_{key}"]
+            head.append([f"path vertices/s, {name}, vicinity, single, 2 threads",
+                         f"≥ {tgt / 1e6:g} M/s", f"{v / 1e6:.3g} M/s", _ok(v, tgt)])
     conn = [r for r in acc if r["estimator"] == "connect"]
     vic = [r for r in acc if r["estimator"] == "vicinity" and abs((r["radius_m"] or 0) - 0.0035)
            < 1e-9]
@@ -755,6 +770,23 @@ def analysis(K) -> str:
                         "bounce-3 quadrature of the extruded transient (like `deterministic` "
                         "in flatland: convolve the two delay densities per hidden point) would "
                         "remove the noise entirely."))
+    for key, name in (("line", "Line"), ("bunny", "Bunny")):
+        v = _vertex_rate(K, key)
+        if v is not None and v < TARGETS[f"vertices_{key}"]:
+            out.append(
+                f"- **Path vertices/s on {name}**: {v / 1e6:.3g} M/s < "
+                f"{TARGETS[f'vertices_{key}'] / 1e6:g} M/s. " + (
+                    "The cost is the BVH traversal inside the one-kernel tracer: a ray needs "
+                    "17.4 traversal iterations on average, but a 16-lane SIMD packet waits for "
+                    "its slowest lane, 44.5 lane-iterations per path vertex (measured in the "
+                    "render); the Bunny's cheap rays (from the wall, missing it) and expensive "
+                    "ones (leaving its surface) share packets. The SAH build, one item table "
+                    "for nodes and segments and the division-free test made each iteration "
+                    "cheaper (~1.25× at equal render size); the tree itself is not the limit "
+                    "(SAH and median split cost the same). What would close it: a wavefront "
+                    "tracer that sorts rays by origin between bounces (coherent packets), or "
+                    "wider nodes tested per iteration." if key == "bunny" else
+                    "Few segments: brute force; the time is the per-vertex work."))
     spec = K.get("specialise", [])
     low = [r for r in spec if r["ratio"] < TARGETS["specialise"]]
     if low:
