@@ -49,6 +49,8 @@ from .suite import case
 
 WALL_X = 1.2
 SCALING_TOL = 0.10
+#: |measured / law − 1| allowed where a measure *is* the §9 quantity (issue #3: 25 %).
+RAYLEIGH_TOL = 0.25
 PATCH_M = 0.002
 
 
@@ -80,6 +82,37 @@ def widths(cap, z, half, n=121, **kw):
     iy, ix = np.unravel_index(np.argmax(rec.image), rec.image.shape)
     step = 2 * half / n
     return fwhm(rec.image[iy, :], step), fwhm(rec.image[:, ix], step)
+
+
+def first_minimum_distance(profile, step_m):
+    """Half the distance between the first local minima on either side of the profile's peak
+    (parabolic refinement): the Rayleigh distance of an oscillating PSF (for the amplitude sinc
+    of a 1D aperture of length A, exactly λz/A). NaN when a side has no minimum."""
+    p = np.asarray(profile, float)
+    i0 = int(np.argmax(p))
+
+    def side(step):
+        i = i0
+        while 0 < i + step < len(p) - 1:
+            if p[i + step] > p[i]:
+                a, b, c = p[i - 1], p[i], p[i + 1]
+                den = a - 2 * b + c
+                return (i + (0.5 * (a - c) / den if den > 0 else 0.0)) * step_m
+            i += step
+        return float("nan")
+
+    return 0.5 * (side(1) - side(-1))
+
+
+def lateral_rayleigh(cap, z, half, n, **kw):
+    """Rayleigh distance (first minimum) of the lateral profile through the image maximum."""
+    from refnlos.imaging import reconstruct
+
+    p0 = (WALL_X - z, 0.0)
+    rec = reconstruct(cap, resolution=(n, n), camera="confocal",
+                      extent=(p0[0] - half, p0[0] + half, p0[1] - half, p0[1] + half), **kw)
+    iy, ix = np.unravel_index(np.argmax(rec.image), rec.image.shape)
+    return first_minimum_distance(rec.image[:, ix], 2 * half / n)
 
 
 def _law_lateral_jitter(w, z, g):
@@ -146,6 +179,27 @@ def psf(full: bool, out: Path):
                              filter="phasor", wavelength_m=lam, sigma_m=lam)[1],
           lambda lam: lam * z_l / 1.0,
           "law λz/A with A = 2w = 1 m, z = 1.5 m; expected FWHM constant 1.207 (sinc)")
+    # The diffraction limit λz/A is the Rayleigh distance (PSF peak to first zero of the
+    # aperture's sinc); measured as such it is compared with the law itself, not its scaling.
+    t0 = time.perf_counter()
+    ray = []
+    for lam in lams:
+        m = lateral_rayleigh(cap_for(z_l, 0.5, "single", None), z_l, 0.25, 321,
+                             filter="phasor", wavelength_m=lam, sigma_m=lam)
+        e = lam * z_l / 1.0
+        ray.append(m / e)
+        rows.append(("lateral_wavelength_rayleigh", f"λ={lam * 100:g} cm", f"{m * 1e3:.2f}",
+                     f"{e * 1e3:.2f}", f"{m / e:.3f}"))
+    ray = np.array(ray)
+    res.append(CaseResult(
+        "resolution/lateral_wavelength_rayleigh", "REFERENCE §9: Δx ≈ λz/A (Rayleigh distance)",
+        "max |first-minimum distance / (λz/A) − 1| over the sweep",
+        float(np.max(np.abs(ray - 1))) if np.all(np.isfinite(ray)) else float("nan"),
+        RAYLEIGH_TOL, seconds=time.perf_counter() - t0,
+        notes=("phasor (σ = λ), single laser spot, A = 2w = 1 m, z = 1.5 m; first-minimum "
+               "distance / law: " + ", ".join(f"λ={lam * 100:g} cm: {x:.3f}"
+                                              for lam, x in zip(lams, ray))
+               + " (the FWHM of the same PSF is 1.27 λz/A; an ideal sinc's is 1.207)")))
     fig = plots.table(out, "resolution/psf", ["sweep", "parameter", "FWHM (mm)", "§9 law (mm)",
                                               "ratio"], rows,
                       title="PSF widths of rendered captures vs REFERENCE §9")

@@ -70,6 +70,25 @@ def test_lateral_resolution_phasor_wavelength(lam):
     assert lateral == pytest.approx(lam * z / A, rel=0.30)            # the bare §9 law
 
 
+@pytest.mark.parametrize("lam", [0.03, 0.05, 0.08])
+def test_lateral_rayleigh_distance_phasor_wavelength(lam):
+    """λz/A is the Rayleigh distance of the aperture's sinc (peak to first zero): measured as
+    the first minimum of the phasor PSF it is the law within 25 % (rendered captures: 1.08)."""
+    z = 1.5
+    cap = _cap(z, mode="single")
+    d = CR.lateral_rayleigh(cap, z, 0.25, 321, filter="phasor", wavelength_m=lam, sigma_m=lam)
+    assert d == pytest.approx(lam * z / (2 * W), rel=0.25)
+    assert d == pytest.approx(lam * z / (2 * W), rel=0.12)            # measured ≈ +6 %
+
+
+def test_first_minimum_distance_of_a_sinc():
+    y = np.linspace(-3, 3, 601)
+    step = y[1] - y[0]
+    assert CR.first_minimum_distance(np.abs(np.sinc(y / 0.7)), step) == pytest.approx(0.7,
+                                                                                      abs=0.01)
+    assert np.isnan(CR.first_minimum_distance(np.exp(-y ** 2), step))   # no minimum: NaN
+
+
 def test_lateral_resolution_jitter_scaling():
     ratios = []
     for z, gamma in [(1.0, 0.03), (1.0, 0.06), (1.5, 0.04), (0.7, 0.05)]:
