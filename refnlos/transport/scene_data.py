@@ -129,7 +129,9 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture.
 
     ``light_points``: where light paths start (default: the laser spots); closed shapes that
-    contain one are not back-face culled.
+    contain one are not back-face culled. ``bvh``: None picks brute force up to
+    ``BRUTE_FORCE_MAX_SEGMENTS`` segments and an SAH-built BVH above; False forces brute force;
+    True or ``"sah"`` / ``"median"`` force a BVH of that build (:func:`refnlos.transport.bvh.build`).
     """
     if need_nlos and scene.wall is None:
         raise TransportError("scene.wall: render() needs a relay wall (an NLOS scene); for a "
