@@ -76,7 +76,10 @@ def _values(draw):
     if kind == "scalar":
         return np.float64(draw(_specials))
     if kind == "text":
-        return draw(st.text(max_size=40))
+        # What HDF5 can store: UTF-8 text without NUL (h5py refuses to write NUL or lone
+        # surrogates, so such a "mutation" would fail in the fixture, not in the reader).
+        chars = st.characters(exclude_categories=("Cs",), exclude_characters="\x00")
+        return draw(st.text(chars, max_size=40))
     if kind == "empty":
         return h5py.Empty("f")
     if kind == "enum":
