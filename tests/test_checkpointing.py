@@ -3,7 +3,6 @@ last checkpoint readable, ``--resume`` continues with the same per-batch seeds t
 result as an uninterrupted render, Ctrl-C (SIGINT) keeps the result so far (exit status 130)."""
 from __future__ import annotations
 
-import inspect
 import os
 import signal
 import subprocess
@@ -18,12 +17,11 @@ from refnlos.checkpointing import ResumeError, merge_captures, render_to_file
 from refnlos.io.hdf5 import read_capture
 from refnlos.scene import dumps_toml
 from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
-from refnlos.transport import render, render_progressive
+from refnlos.transport import render
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = 30_000_000  # long enough (several seconds) to be interrupted mid-run
 BATCH = 50_000
-HAS_FIRST_BATCH = "first_batch" in inspect.signature(render_progressive).parameters
 
 
 def _scene(samples=SAMPLES):
@@ -105,9 +103,6 @@ def test_sigkill_leaves_last_checkpoint_readable(tmp_path, scene_file):
     assert cap.metadata.get("batches_done", cap.samples // BATCH) == cap.samples // BATCH
 
 
-@pytest.mark.xfail(not HAS_FIRST_BATCH, strict=True,
-                   reason="render_progressive(first_batch=...) is not in the engine yet; "
-                          "--resume cannot reuse the per-batch seeds without it")
 def test_resume_after_sigkill_matches_uninterrupted(tmp_path, scene_file):
     out = tmp_path / "cap.h5"
     proc = _start(scene_file, out)

@@ -26,7 +26,6 @@ Mitsuba is optional: without mitsuba/mitransient every case returns an error say
 from __future__ import annotations
 
 import importlib.util
-import inspect
 import math
 import time
 from pathlib import Path
@@ -47,10 +46,13 @@ MEDIAN_TARGET = 0.01
 L2_TARGET_TRANSIENT = 0.03
 
 
-def _missing():
+def _unavailable(name):
+    """[a failed CaseResult] when mitsuba/mitransient are not installed, else None."""
     if importlib.util.find_spec("mitsuba") is None or importlib.util.find_spec(
             "mitransient") is None:
-        return "mitsuba/mitransient not installed (pip install refnlos[validation])"
+        return [CaseResult(name, "mitransient", "-", float("nan"), 0.0,
+                           error="mitsuba/mitransient not installed "
+                                 "(pip install refnlos[validation])")]
     return None
 
 
@@ -108,9 +110,9 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
 @case("mitsuba/steady")
 def steady(full: bool, out: Path):
     """Absolute steady-state agreement with mitransient: a segment, occlusion, the Bunny."""
-    err = _missing()
-    if err:
-        return [CaseResult("mitsuba/steady", "mitransient", "-", float("nan"), 0.0, error=err)]
+    missing = _unavailable("mitsuba/steady")
+    if missing:
+        return missing
     res = []
     for name, sc in _scenes().items():
         if name != "segment" and not full:
@@ -139,10 +141,10 @@ MIRROR_STRIP_M = 0.02
 @case("mitsuba/steady_mirror")
 def steady_mirror(full: bool, out: Path):
     """Absolute steady state of a diffuse + mirror scene, bounces 3-4 (mitransient max_depth 4)."""
-    err = _missing()
     name = "mitsuba/steady_mirror"
-    if err:
-        return [CaseResult(name, "mitransient", "-", float("nan"), 0.0, error=err)]
+    missing = _unavailable(name)
+    if missing:
+        return missing
     from . import extruded_mitsuba as X
 
     sc = mirror_scene(16 if full else 8)
@@ -198,26 +200,12 @@ def steady_mirror(full: bool, out: Path):
     ]
 
 
-def extruded_available() -> bool:
-    """Whether refnlos.transport.render accepts ``extruded=True``."""
-    from refnlos.transport import render
-
-    return "extruded" in inspect.signature(render).parameters
-
-
 @case("mitsuba/transient")
 def transient(full: bool, out: Path):
     """refnlos extruded=True vs mitransient, bin by bin (1 cm bins)."""
-    err = _missing()
-    name = "mitsuba/transient/segment"
-    if err:
-        return [CaseResult(name, "mitransient", "-", float("nan"), 0.0, error=err)]
-    if not extruded_available():
-        return [CaseResult(name, "mitransient (extruded)", "rel. L2 of binned H (1 cm)",
-                           float("nan"), L2_TARGET_TRANSIENT,
-                           error="extruded mode not available",
-                           notes="refnlos.transport.render has no extruded= parameter in this "
-                                 "checkout; the case runs once it exists.")]
+    missing = _unavailable("mitsuba/transient/segment")
+    if missing:
+        return missing
     from . import extruded_mitsuba as X
 
     names = ("segment", "occlusion", "bunny") if full else ("segment",)
