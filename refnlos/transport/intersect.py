@@ -24,19 +24,35 @@ _COUNT_MASK = (1 << _bvh.COUNT_BITS) - 1
 dr = _drjit()
 
 
-def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
-    q = dr.gather(g.Array4f, g.seg_pe, i, active)
-    ex, ey = q[2], q[3]
+def _segment_hit(o, d, q, inv_len, cull, i, exclude, b_num, b_den, active):
+    """Division-free test of segment ``i`` (q = (p0_x, p0_y, e_x, e_y)) against the best hit so
+    far, t_best = b_num / b_den (b_den > 0).
+
+    With s = sign(d × e) it compares t·|d × e| = s (w × e) and u·|d × e| = s (w × d), so the
+    caller divides only for the hit it keeps. Returns ``(hit, tn, aden, un)``: t = tn / aden,
+    u = un / aden. ``inv_len`` = 1/|e| scales the end tolerance ``SEGMENT_TOL_M``; ``cull``
+    (±1 or 0) rejects hits from inside a closed opaque shape.
+    """
+    den = d[0] * q[3] - d[1] * q[2]
+    sgn = dr.select(den < 0, -1.0, 1.0)
+    aden = dr.abs(den)
     wx, wy = q[0] - o[0], q[1] - o[1]
-    den = d[0] * ey - d[1] * ex
-    inv = dr.rcp(den)
-    t = (wx * ey - wy * ex) * inv
-    u = (wx * d[1] - wy * d[0]) * inv
+    tn = (wx * q[3] - wy * q[2]) * sgn
+    un = (wx * d[1] - wy * d[0]) * sgn
+    tol = SEGMENT_TOL_M * inv_len * aden
+    hit = (active & (aden > 0) & (tn > 0) & (tn * b_den < b_num * aden) & (un >= -tol)
+           & (un <= aden + tol) & (i != exclude) & (cull * den <= 0))
+    return hit, tn, aden, un
+
+
+def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
+    """Closest of (segment ``i``, the best hit ``t_best, idx, u_best``)."""
+    q = dr.gather(g.Array4f, g.seg_pe, i, active)
     aux = dr.gather(g.Array2f, g.seg_aux, i, active)
-    tol = SEGMENT_TOL_M * aux[0]
-    hit = (active & (den != 0) & (t > 0) & (t < t_best) & (u >= -tol) & (u <= 1 + tol)
-           & (i != exclude) & (aux[1] * den <= 0))
-    return (dr.select(hit, t, t_best), dr.select(hit, i, idx), dr.select(hit, u, u_best))
+    hit, tn, aden, un = _segment_hit(o, d, q, aux[0], aux[1], i, exclude, t_best, 1.0, active)
+    inv = dr.rcp(aden)
+    return (dr.select(hit, tn * inv, t_best), dr.select(hit, i, idx),
+            dr.select(hit, un * inv, u_best))
 
 
 @dr.syntax
@@ -62,9 +78,8 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
     of one table (:func:`refnlos.transport.bvh.item_records`), so every iteration gathers one
     4-float and one 2-word record for either kind.
 
-    The segment test is division-free: with s = sign(d × e) it compares t·|d × e| = s (w × e)
-    and u·|d × e| = s (w × d), and keeps the best hit as the fraction t = b_num / b_den; the
-    two divisions happen once, after the loop.
+    The segment test is :func:`_segment_hit` (division-free); the best hit is kept as the
+    fraction t = b_num / b_den, and the two divisions happen once, after the loop.
     """
     tiny = 1e-12
     dx = dr.select(dr.abs(d[0]) < tiny, dr.select(d[0] < 0, -tiny, tiny), d[0])
@@ -95,16 +110,9 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
         q = dr.gather(g.Array4f, g.item4, item, go)
         w = dr.gather(g.Array2u, g.item2, item, go)
         # -- a segment of the current leaf: q = (p0, e), w = bits of (1/|e|, cull)
-        den = d[0] * q[3] - d[1] * q[2]
-        sgn = dr.select(den < 0, -1.0, 1.0)
-        aden = dr.abs(den)
-        wx, wy = q[0] - o[0], q[1] - o[1]
-        tn = (wx * q[3] - wy * q[2]) * sgn
-        un = (wx * d[1] - wy * d[0]) * sgn
-        tol = SEGMENT_TOL_M * dr.reinterpret_array(g.Float, w[0]) * aden
-        cull = dr.reinterpret_array(g.Float, w[1])
-        hit = (in_leaf & (aden > 0) & (tn > 0) & (tn * b_den < b_num * aden) & (un >= -tol)
-               & (un <= aden + tol) & (j != exclude) & (cull * den <= 0))
+        hit, tn, aden, un = _segment_hit(o, d, q, dr.reinterpret_array(g.Float, w[0]),
+                                         dr.reinterpret_array(g.Float, w[1]), j, exclude,
+                                         b_num, b_den, in_leaf)
         b_num = dr.select(hit, tn, b_num)
         b_den = dr.select(hit, aden, b_den)
         u_num = dr.select(hit, un, u_num)
