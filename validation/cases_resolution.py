@@ -72,16 +72,22 @@ def patch_capture(z, w, mode, gamma_m=None, *, ys=(0.0,), n_spads=64):
     return cap
 
 
-def widths(cap, z, half, n=121, **kw):
-    """(axial FWHM along x, lateral FWHM along y) of the reconstruction around the patch."""
+def _patch_image(cap, z, half, n, **kw):
+    """(image, iy, ix, voxel size): confocal-camera reconstruction on an n × n grid of
+    half-width ``half`` around the patch at depth z, and the index of its maximum."""
     from refnlos.imaging import reconstruct
 
     p0 = (WALL_X - z, 0.0)
     rec = reconstruct(cap, resolution=(n, n), camera="confocal",
                       extent=(p0[0] - half, p0[0] + half, p0[1] - half, p0[1] + half), **kw)
     iy, ix = np.unravel_index(np.argmax(rec.image), rec.image.shape)
-    step = 2 * half / n
-    return fwhm(rec.image[iy, :], step), fwhm(rec.image[:, ix], step)
+    return rec.image, iy, ix, 2 * half / n
+
+
+def widths(cap, z, half, n=121, **kw):
+    """(axial FWHM along x, lateral FWHM along y) of the reconstruction around the patch."""
+    im, iy, ix, step = _patch_image(cap, z, half, n, **kw)
+    return fwhm(im[iy, :], step), fwhm(im[:, ix], step)
 
 
 def first_minimum_distance(profile, step_m):
@@ -106,13 +112,8 @@ def first_minimum_distance(profile, step_m):
 
 def lateral_rayleigh(cap, z, half, n, **kw):
     """Rayleigh distance (first minimum) of the lateral profile through the image maximum."""
-    from refnlos.imaging import reconstruct
-
-    p0 = (WALL_X - z, 0.0)
-    rec = reconstruct(cap, resolution=(n, n), camera="confocal",
-                      extent=(p0[0] - half, p0[0] + half, p0[1] - half, p0[1] + half), **kw)
-    iy, ix = np.unravel_index(np.argmax(rec.image), rec.image.shape)
-    return first_minimum_distance(rec.image[:, ix], 2 * half / n)
+    im, _, ix, step = _patch_image(cap, z, half, n, **kw)
+    return first_minimum_distance(im[:, ix], step)
 
 
 def _law_lateral_jitter(w, z, g):
