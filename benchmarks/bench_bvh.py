@@ -1,6 +1,6 @@
 """What the acceleration structure buys on the Bunny (779 segments + the relay wall): path
-vertices/s of the same vicinity render with the SAH-built threaded BVH (the default), a
-median-split BVH (the build of earlier versions) and brute force (every segment tested per ray),
+vertices/s of the same vicinity render with the SAH-built threaded BVH, the median-split BVH
+(the default) and brute force (every segment tested per ray),
 interleaved in one process, threads = 2, medians over the runs; kernels compiled first.
 """
 import time

@@ -653,7 +653,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     if bv:
         md.append("## Acceleration structure (Bunny)\n")
         md.append(f"The same vicinity render of the Bunny (779 segments + wall) with the SAH "
-                  f"threaded BVH (default), a median-split BVH and brute force, interleaved in "
+                  f"threaded BVH, the median-split BVH (default) and brute force, interleaved in "
                   f"one process, threads = 2, median over {bv[0]['runs']} runs "
                   "(`benchmarks/bench_bvh.py`).\n")
         rows = [[r["scene"], r["estimator"], *(f"{r['vertices_per_s'][k]:.3g}" for k in
@@ -780,7 +780,7 @@ def analysis(K) -> str:
                     "17.4 traversal iterations on average, but a 16-lane SIMD packet waits for "
                     "its slowest lane, 44.5 lane-iterations per path vertex (measured in the "
                     "render); the Bunny's cheap rays (from the wall, missing it) and expensive "
-                    "ones (leaving its surface) share packets. The SAH build, one item table "
+                    "ones (leaving its surface) share packets. One item table "
                     "for nodes and segments and the division-free test made each iteration "
                     "cheaper (~1.25× at equal render size); the tree itself is not the limit "
                     "(SAH and median split cost the same). What would close it: a wavefront "

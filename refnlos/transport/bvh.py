@@ -1,16 +1,19 @@
 """A threaded (stackless) bounding-volume hierarchy over 2D segments, built in NumPy.
 
-Build: a surface-area-heuristic (SAH) split — in 2D the *perimeter* heuristic, since a random
-line meets a convex box with probability proportional to its perimeter. At each node, for both
-axes, the segments are sorted by centroid and the split minimising
-``P(left)·n_left + P(right)·n_right`` is taken; a node of at most ``leaf_size`` segments becomes a
-leaf when testing its segments is cheaper than one more level (``TRAVERSAL_COST``). On the Bunny
-(779 segments) it needs 19 % fewer traversal iterations than a median split for rays leaving
-the surface uniformly (48.4 against 59.4 per 16-lane packet); inside an NLOS render the two
-trees cost the same (44.5 lane-iterations per path vertex, packet maxima included), because
-the mix of cheap and expensive rays in a SIMD packet, not the tree, sets the cost: a ray needs
-17.4 iterations on average, its packet waits for the slowest of 16. ``method="median"`` keeps
-the median split.
+Two builds. ``median``: split at the median centroid of the longest axis, leaves of at most
+``leaf_size`` segments. ``sah``: a surface-area-heuristic split — in 2D the *perimeter*
+heuristic, since a random line meets a convex box with probability proportional to its
+perimeter. At each node, for both axes, the segments are sorted by centroid and the split
+minimising ``P(left)·n_left + P(right)·n_right`` is taken; a node of at most ``leaf_size``
+segments becomes a leaf when testing its segments is cheaper than one more level
+(``TRAVERSAL_COST``). On the Bunny (779 segments) it needs 19 % fewer traversal iterations than
+a median split for rays leaving the surface uniformly (48.4 against 59.4 per 16-lane packet);
+inside an NLOS render the two trees cost the same (44.5 lane-iterations per path vertex, packet
+maxima included), because the mix of cheap and expensive rays in a SIMD packet, not the tree,
+sets the cost: a ray needs 17.4 iterations on average, its packet waits for the slowest of 16.
+The SAH build also costs more (37 against 8 ms for the Bunny, at every render), so renders use
+the median split (:func:`refnlos.transport.scene_data.prepare`); ``method="sah"`` is kept for
+comparison and for scenes of very uneven segment sizes.
 
 The tree is stored as *four* threaded layouts, one per ray-direction quadrant
 (q = [d_x < 0] + 2 [d_y < 0]): in each layout the nodes are in depth-first pre-order with the
@@ -71,7 +74,7 @@ def _perimeter(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def build(p0: np.ndarray, p1: np.ndarray, leaf_size: int = LEAF_SIZE,
-          pad: float = 1e-5, method: str = "sah") -> ThreadedBVH:
+          pad: float = 1e-5, method: str = "median") -> ThreadedBVH:
     """BVH over the segments p0[i]–p1[i]; boxes padded by ``pad`` metres.
 
     Parameters

@@ -130,8 +130,9 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
 
     ``light_points``: where light paths start (default: the laser spots); closed shapes that
     contain one are not back-face culled. ``bvh``: None picks brute force up to
-    ``BRUTE_FORCE_MAX_SEGMENTS`` segments and an SAH-built BVH above; False forces brute force;
-    True or ``"sah"`` / ``"median"`` force a BVH of that build (:func:`refnlos.transport.bvh.build`).
+    ``BRUTE_FORCE_MAX_SEGMENTS`` segments and a median-split BVH above; False forces brute
+    force; True / ``"median"`` or ``"sah"`` force a BVH of that build
+    (:func:`refnlos.transport.bvh.build`).
     """
     if need_nlos and scene.wall is None:
         raise TransportError("scene.wall: render() needs a relay wall (an NLOS scene); for a "
@@ -231,7 +232,9 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     if bvh is not None and not isinstance(bvh, bool) and bvh not in ("sah", "median"):
         raise TransportError(f"bvh: {bvh!r} must be None, True, False, 'sah' or 'median'")
     use_bvh = (len(p0) > BRUTE_FORCE_MAX_SEGMENTS) if bvh is None else bvh is not False
-    method = bvh if isinstance(bvh, str) else "sah"
+    # Median split by default: it renders as fast as the SAH tree (the same per-vertex packet
+    # cost, see bvh.py) and builds in 8 instead of 37 ms for the Bunny, at every render.
+    method = bvh if isinstance(bvh, str) else "median"
     tree = None
     if use_bvh:
         if wall_id >= 0 and len(p0) > 1:
