@@ -41,6 +41,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .analytic import laser_spot
+
 DATA_DIR = Path(os.environ.get("REFNLOS_FLATLAND_DATA", Path(__file__).resolve().parents[1] / "scenes" / "flatland"))
 ARTICLE_DIR = DATA_DIR / "article_scenes"
 
@@ -655,14 +657,6 @@ def _run_standard(spec: FigureSpec, runner: Runner) -> FigureResult:
 #: mirror line). The price: the mirror hides the object from the SPADs y < 0.
 FIG8_MIRROR_ANGLE_DEG = 20.0
 FIG8_MIRROR_X_M = (0.55, 1.12)
-
-
-def laser_spot(scene) -> np.ndarray:
-    """Where the laser ray (origin → target) meets the relay wall's line x = wall x."""
-    o = np.asarray(scene.laser.origin, float)
-    t = np.asarray(scene.laser.target, float)
-    wx = float(scene.wall.p0[0])
-    return o + (t - o) * (wx - o[0]) / (t[0] - o[0])
 
 
 def fig8_mirror_segment(spot, angle_deg: float = FIG8_MIRROR_ANGLE_DEG,
