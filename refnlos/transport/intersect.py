@@ -136,6 +136,53 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
     return b_num * inv_den, idx, u_num * inv_den
 
 
+def pseudo_angle(d):
+    """Pseudo-angle in [0, 4) of the direction d (0 at +x, 1 at +y, 2 at −x, 3 at −y), monotone
+    in the polar angle; the same formula as :func:`refnlos.transport.direction_cells.pseudo_angle`."""
+    a = dr.abs(d[0]) + dr.abs(d[1])
+    x, y = d[0] / a, d[1] / a
+    return dr.select(y >= 0, dr.select(x >= 0, y, 1.0 - x), dr.select(x < 0, 2.0 - y, 3.0 + x))
+
+
+@dr.syntax
+def intersect_cells(g, o, d, t_max, seg, u_seg, active):
+    """Closest hit of a ray that leaves segment ``seg`` at parameter ``u_seg``, from the
+    candidate list of its direction cell (:mod:`refnlos.transport.direction_cells`).
+
+    The relay wall is tested first; then the cell's segments in increasing order of their
+    distance bound, stopping once the best hit is closer than the next bound. The list holds
+    every segment a ray of the cell can hit, so the result is the brute-force closest hit.
+    """
+    t_best = g.Float(t_max)
+    idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
+    u_best = dr.zeros(g.Float, dr.width(t_best))
+    if dr.hint(g.bvh.separate_wall, mode='scalar'):
+        t_best, idx, u_best = _seg_test(g, o, d, g.wall_id, t_best, idx, u_best, seg, active)
+    org = dr.gather(g.Array2u, g.cell_origin, seg, active)
+    piece = dr.minimum(g.UInt32(dr.maximum(u_seg, 0.0) * g.Float(org[1])), org[1] - 1)
+    b = dr.minimum(g.UInt32(pseudo_angle(d) * g.cell_bin_scale), g.cell_n_bins - 1)
+    cell = (org[0] + piece) * g.cell_n_bins + b
+    i = dr.gather(g.UInt32, g.cell_start, cell, active)
+    i_end = dr.gather(g.UInt32, g.cell_start, cell + 1, active)
+    b_num = t_best
+    b_den = g.Float(1.0) + 0 * b_num
+    u_num = u_best
+    while i < i_end:
+        ent = dr.gather(g.UInt32, g.cell_entry, i)
+        j = ent & 0xFFFF
+        more = g.Float(ent >> 16) * g.cell_lb_scale * b_den < b_num
+        q = dr.gather(g.Array4f, g.seg_pe, j, more)
+        aux = dr.gather(g.Array2f, g.seg_aux, j, more)
+        hit, tn, aden, un = _segment_hit(o, d, q, aux[0], aux[1], j, seg, b_num, b_den, more)
+        b_num = dr.select(hit, tn, b_num)
+        b_den = dr.select(hit, aden, b_den)
+        u_num = dr.select(hit, un, u_num)
+        idx = dr.select(hit, j, idx)
+        i = dr.select(more, i + 1, i_end)
+    inv_den = dr.rcp(b_den)
+    return b_num * inv_den, idx, u_num * inv_den
+
+
 def intersect(g, o, d, t_max, exclude, active, any_hit=False):
     """``(t, index, u)`` of the closest segment hit closer than ``t_max`` (index ``NO_HIT`` if
     none), skipping segment ``exclude``. ``g`` is the uploaded geometry. ``any_hit``: stop at

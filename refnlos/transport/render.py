@@ -98,7 +98,7 @@ class _Run:
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
-                 sensor_profile=None, scattering_delays=None):
+                 sensor_profile=None, scattering_delays=None, cells=True):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -173,7 +173,7 @@ class _Run:
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
             wavelength_nm=wavelength_nm, accumulate64=bool(reproducible),
-            temporal=self.temporal)
+            temporal=self.temporal, cells=cells)
         self.flux = None
         self.backhits = 0
         self.n_batches = -(-self.samples // self.batch_size)

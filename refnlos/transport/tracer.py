@@ -44,10 +44,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import bvh as _bvh
+from . import direction_cells as _cells
 from .bsdf import make_bsdf
 from .extrusion import sample_sec_phi
 from .backend import drjit as _drjit
-from .intersect import NO_HIT, _seg_test, intersect
+from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
 from .scene_data import (WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
                          KIND_ROUGH_MIRROR, SceneData)
 
@@ -144,9 +145,10 @@ def build_occluder_lists(T, g, n_seg, n_spads):
     return count, lst
 
 
-def upload(T, sd: SceneData) -> SimpleNamespace:
+def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
     """Upload the scene arrays as opaque Dr.Jit arrays (a new scene with the same feature set
-    reuses the compiled kernel)."""
+    reuses the compiled kernel). ``cells``: build the direction cells of the path loop's rays
+    (:mod:`.direction_cells`) for a scene with a BVH."""
     dr = T.dr
     mod = _array_module(T)
     Float, UInt32 = T.Float, T.UInt32
@@ -212,6 +214,17 @@ def upload(T, sd: SceneData) -> SimpleNamespace:
         g.item2 = U(rec2)
         g.n_nodes = dr.opaque(UInt32, sd.bvh.n_nodes)
         g.node_base = dr.opaque(UInt32, len(p0))
+    g.cells = None
+    if sd.bvh is not None and cells:
+        dc = _cells.build(p0, e, wall_id, T=T)
+        if dc is not None:
+            g.cells = dc
+            g.cell_origin = U(dc.origin)
+            g.cell_start = U(dc.start)
+            g.cell_entry = U(dc.entry)
+            g.cell_lb_scale = dr.opaque(Float, dc.lb_scale_m)
+            g.cell_n_bins = dr.opaque(UInt32, dc.n_bins)
+            g.cell_bin_scale = dr.opaque(Float, dc.n_bins / 4.0)
     g.occ = None          # connect-estimator occluder lists (Kernel: build_occluder_lists)
     g.spads = F(sd.spads)
     g.spots = F(sd.laser_spots)
@@ -243,7 +256,7 @@ class Kernel:
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
                  tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
-                 wavelength_nm=None, accumulate64=False, temporal=None):
+                 wavelength_nm=None, accumulate64=False, temporal=None, cells=True):
         self.T, self.sd = T, sd
         self.temporal = None if temporal is None else temporal.upload(T)
         self.extruded = bool(extruded)
@@ -254,7 +267,7 @@ class Kernel:
         self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
         self.bounce_max = int(bounce_max)
         self.mode, self.estimator = mode, estimator
-        self.g = upload(T, sd)
+        self.g = upload(T, sd, cells)
         dr = T.dr
         Float, UInt32 = T.Float, T.UInt32
         f = dict(sd.features)
@@ -642,7 +655,10 @@ def _trace_paths(K, rng, trng=None):
         tx = dr.select(wo[0] == 0, dr.inf, tx)
         ty = dr.select(wo[1] == 0, dr.inf, ty)
         t_box = dr.maximum(dr.minimum(tx, ty), 0.0) + 1e-5  # geometry on the box edge counts
-        t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
+        if dr.hint(g.cells is not None, mode='scalar'):
+            t, hit, u = intersect_cells(g, spawn, wo, t_box, seg, uc, active)
+        else:
+            t, hit, u = intersect(g, spawn, wo, t_box, seg, active)
         found = active & (hit != NO_HIT)
         x_next = spawn + t * wo
         # OPL of the segment from the vertex itself, not from the offset spawn point (the

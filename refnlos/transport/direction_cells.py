@@ -1,0 +1,239 @@
+"""Direction cells: exact candidate lists for rays that leave a segment, built in NumPy.
+
+Every ray of the path loop starts on a segment (the laser spot on the relay wall, or the
+previous hit). Its possible first hits depend only on *where* on that segment it starts and
+*which way* it goes, so the rays are binned by (origin piece, direction bin):
+
+- an *origin piece* is a segment, or one of ``ceil(|e| / PIECE_M)`` equal parts of a long one
+  (the relay wall is cut into ~2 cm pieces);
+- a *direction bin* is one of ``N_BINS`` equal intervals of the pseudo-angle
+  ``pa(d) ∈ [0, 4)`` (monotone in the polar angle, no trigonometry:
+  ``y/(|x|+|y|)`` mapped per quadrant, see :func:`pseudo_angle`).
+
+A cell lists every segment that *some* ray of the cell can hit: segment j is in the cell of
+piece k and bin b iff the directions from points of k to points of j (the angular span of the
+parallelogram ``S_j ⊖ S_k``, widened for the spawn offset and the end tolerance by ``PAD_M``)
+meet bin b. No occlusion is assumed, so the list is a superset of the hits and the closest hit
+found by testing it equals the brute-force one. Entries are sorted by the lower bound
+``lb = dist(S_k, S_j) − 2 PAD_M`` of the ray parameter, so the kernel stops as soon as the best
+hit is closer than the next entry's bound (:func:`refnlos.transport.intersect.intersect_cells`).
+A ray from the Bunny's outer surface pointing into free space has an empty list; one crossing
+the Bunny tests the few segments of the first crossing. The relay wall is not listed (the
+kernel tests it first, on its own).
+
+Entry word: ``j | lbq << 16`` with the bound quantised *down* to ``lb_scale_m`` units
+(``lbq = floor(lb / lb_scale_m)``), so scenes need fewer than 2^16 segments.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Direction bins over the full circle.
+N_BINS = 1024
+#: Length of an origin piece (metres); long segments (the relay wall) are cut into pieces.
+PIECE_M = 0.005
+#: Most pieces per segment.
+MAX_PIECES = 1024
+#: Padding (metres) of origins and targets: covers the spawn offset (1 µm), the segment end
+#: tolerance (1 µm) and float32 rounding of the kernel's positions and piece boundaries.
+PAD_M = 3e-6
+#: The tracer's spawn margin from segment ends (metres; ``tracer.SPAWN_END_MARGIN_M``).
+END_MARGIN_M = 1e-5
+#: Largest (origin pieces × targets) pair count that is built (else the BVH alone is used).
+MAX_PAIRS = 1 << 23
+#: Largest segment index an entry word holds.
+MAX_SEGMENTS = 1 << 16
+
+
+@dataclass
+class DirectionCells:
+    origin: np.ndarray    # (n_segments, 2) uint32: first piece, number of pieces
+    start: np.ndarray     # (n_pieces * n_bins + 1,) uint32: cell c lists entries [start[c], start[c+1])
+    entry: np.ndarray     # (n_entries,) uint32: segment | quantised lower bound << 16
+    lb_scale_m: float     # metres per unit of the quantised bound
+    n_bins: int = N_BINS
+
+    @property
+    def n_entries(self) -> int:
+        return len(self.entry)
+
+
+def pseudo_angle(x, y):
+    """Pseudo-angle in [0, 4) of the direction (x, y): 0 at +x, 1 at +y, 2 at −x, 3 at −y,
+    monotone in the polar angle (the kernel's copy is in :mod:`.intersect`)."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    a = np.abs(x) + np.abs(y)
+    a = np.where(a > 0, a, 1.0)
+    return np.where(y >= 0, np.where(x >= 0, y / a, 1.0 - x / a),
+                    np.where(x < 0, 2.0 - y / a, 3.0 + x / a))
+
+
+def _point_segment_distance(x, s0, s1):
+    d = s1 - s0
+    L2 = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", x - s0, d) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    r = x - (s0 + t[:, None] * d)
+    return np.sqrt(np.einsum("ij,ij->i", r, r))
+
+
+def _cross(u, v):
+    return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+
+def segment_distance(a, b, p, q):
+    """Minimum distance between the segments a–b and p–q (row-wise; 0 if they cross)."""
+    dm = np.minimum(np.minimum(_point_segment_distance(a, p, q), _point_segment_distance(b, p, q)),
+                    np.minimum(_point_segment_distance(p, a, b), _point_segment_distance(q, a, b)))
+    d1, d2 = _cross(b - a, p - a), _cross(b - a, q - a)
+    d3, d4 = _cross(q - p, a - p), _cross(q - p, b - p)
+    return np.where((d1 * d2 <= 0) & (d3 * d4 <= 0), 0.0, dm)
+
+
+def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
+    """Per (origin piece k, target j) pair: the first direction bin and the number of bins its
+    rays to j can fall in, and the quantised distance bound (Dr.Jit, float64, one kernel).
+    Returns NumPy arrays (k, j, b_lo, count, lbq) of the pairs with j not k's own segment, and
+    the bound's scale (metres per unit)."""
+    dr = T.dr
+    F, U = T.Float64, T.UInt32
+    n_org, n_t = len(A), len(P)
+    lane = dr.arange(U, n_org * n_t)
+    k = lane // n_t
+    jt = lane - k * n_t
+
+    def col(x, i, idx):
+        return dr.gather(F, F(np.ascontiguousarray(x[:, i])), idx)
+
+    ax, ay, bx, by = col(A, 0, k), col(A, 1, k), col(Bp, 0, k), col(Bp, 1, k)
+    px, py, qx, qy = col(P, 0, jt), col(P, 1, jt), col(Q, 0, jt), col(Q, 1, jt)
+
+    def pt_seg(x, y, s0x, s0y, s1x, s1y):
+        dx, dy = s1x - s0x, s1y - s0y
+        L2 = dx * dx + dy * dy
+        t = dr.clip(((x - s0x) * dx + (y - s0y) * dy) / dr.select(L2 > 0, L2, 1.0), 0.0, 1.0)
+        rx, ry = x - (s0x + t * dx), y - (s0y + t * dy)
+        return dr.sqrt(rx * rx + ry * ry)
+
+    def cross(ux, uy, vx, vy):
+        return ux * vy - uy * vx
+
+    dmin = dr.minimum(dr.minimum(pt_seg(ax, ay, px, py, qx, qy), pt_seg(bx, by, px, py, qx, qy)),
+                      dr.minimum(pt_seg(px, py, ax, ay, bx, by), pt_seg(qx, qy, ax, ay, bx, by)))
+    d1 = cross(bx - ax, by - ay, px - ax, py - ay)
+    d2 = cross(bx - ax, by - ay, qx - ax, qy - ay)
+    d3 = cross(qx - px, qy - py, ax - px, ay - py)
+    d4 = cross(qx - px, qy - py, bx - px, by - py)
+    dmin = dr.select((d1 * d2 <= 0) & (d3 * d4 <= 0), 0.0, dmin)
+    # Angular span of the parallelogram S_j ⊖ S_k (0 is outside it when dmin > 2 pad),
+    # widened by the padding as seen from dmin.
+    phi0 = dr.atan2(py - ay, px - ax)
+    lo = dr.zeros(F, dr.width(lane))
+    hi = dr.zeros(F, dr.width(lane))
+    for vx, vy in ((px - bx, py - by), (qx - ax, qy - ay), (qx - bx, qy - by)):
+        d = dr.atan2(vy, vx) - phi0
+        d = d - 2 * np.pi * dr.floor((d + np.pi) / (2 * np.pi))
+        lo = dr.minimum(lo, d)
+        hi = dr.maximum(hi, d)
+    widen = dr.asin(dr.minimum(1.0, 2 * pad_m / dr.maximum(dmin, 1e-300))) + 1e-5
+    lo = phi0 + lo - widen
+    hi = phi0 + hi + widen
+    full = (dmin <= 2 * pad_m) | (hi - lo >= np.pi)
+    scale_bins = n_bins / 4.0
+
+    def bin_of(phi):
+        s, c = dr.sincos(phi)
+        a = dr.abs(c) + dr.abs(s)
+        x, y = c / a, s / a
+        pa = dr.select(y >= 0, dr.select(x >= 0, y, 1.0 - x), dr.select(x < 0, 2.0 - y, 3.0 + x))
+        return dr.minimum(dr.floor(pa * scale_bins), n_bins - 1)
+
+    b_lo = bin_of(lo)
+    b_hi = bin_of(hi)
+    span = b_hi - b_lo
+    count = dr.select(full, n_bins, dr.select(span < 0, span + n_bins, span) + 1)
+    b_lo = dr.select(full, 0.0, b_lo)
+    lb = dr.maximum(dmin - 2 * pad_m, 0.0)
+    keep = U(np.ascontiguousarray(oseg, np.uint32))
+    valid = dr.gather(U, keep, k) != dr.gather(U, U(np.ascontiguousarray(targets, np.uint32)), jt)
+    dr.eval(lb, b_lo, count, valid)
+    lb_np = lb.numpy()
+    ok = valid.numpy()
+    lb_scale = max(float(lb_np[ok].max()) if ok.any() else 0.0, 1e-9 * 65535) / 65535.0
+    kk = k.numpy()[ok].astype(np.int64)
+    jj = targets[jt.numpy()[ok]].astype(np.int64)
+    lbq = np.floor(lb_np[ok] / lb_scale).astype(np.int64)
+    return (kk, jj, b_lo.numpy()[ok].astype(np.int64), count.numpy()[ok].astype(np.int64), lbq,
+            lb_scale)
+
+
+def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: int = N_BINS,
+          piece_m: float = PIECE_M, pad_m: float = PAD_M, end_margin_m: float = END_MARGIN_M):
+    """Direction cells of the segments p0[i] + [0, 1] e[i] (metres), or None when the scene is
+    too large (more than ``MAX_PAIRS`` origin–target pairs or ``MAX_SEGMENTS`` segments).
+
+    Parameters
+    ----------
+    p0, e : (N, 2) arrays
+        Segment start points and edge vectors, in the kernel's segment order.
+    wall_id : int
+        The relay wall (an origin, never a target: the kernel tests it on its own); −1: none.
+    n_bins : int
+        Direction bins over the circle.
+    piece_m : float
+        Origin piece length (metres).
+    pad_m : float
+        Padding (metres) of origins and of targets.
+    T : the backend's type namespace (:func:`refnlos.transport.backend.types`) that computes
+        the pair terms (float64); default LLVM.
+    end_margin_m : float
+        Rays start at least this far from a segment end (the tracer's spawn margin), so a
+        piece at a segment end starts or stops there: neighbours that share the end point are
+        then listed only for the directions that can reach them.
+    """
+    p0 = np.asarray(p0, float)
+    e = np.asarray(e, float)
+    n = len(p0)
+    if n >= MAX_SEGMENTS or n == 0:
+        return None
+    L = np.linalg.norm(e, axis=1)
+    pieces = np.clip(np.ceil(L / piece_m), 1, MAX_PIECES).astype(np.int64)
+    is_target = np.arange(n) != wall_id
+    targets = np.nonzero(is_target)[0]
+    n_org = int(pieces.sum())
+    if n_org * len(targets) > MAX_PAIRS or len(targets) == 0:
+        return None
+    first = np.concatenate([[0], np.cumsum(pieces)[:-1]])
+    oseg = np.repeat(np.arange(n), pieces)
+    opiece = np.arange(n_org) - first[oseg]
+    # Piece k of segment i covers u in [k/n_i, (k+1)/n_i], clipped to the spawn margins.
+    m = np.minimum(end_margin_m / np.maximum(L, 1e-300), 0.5)[oseg]
+    fa = np.clip(opiece / pieces[oseg], m, 1.0 - m)[:, None]
+    fb = np.clip((opiece + 1) / pieces[oseg], m, 1.0 - m)[:, None]
+    A = p0[oseg] + e[oseg] * fa
+    Bp = p0[oseg] + e[oseg] * fb
+    if T is None:
+        from .backend import types
+        T = types("llvm")
+    k, j, b_lo, count, lbq, lb_scale = _pairs(T, A, Bp, oseg, p0[targets], p0[targets] + e[targets],
+                                              targets, n_bins, pad_m)
+
+    # Pairs in increasing bound, expanded to (cell, pair) entries, then stably grouped by
+    # cell (two 16-bit radix passes: bin, then origin): each list is in increasing bound.
+    by_lb = np.argsort(lbq.astype(np.uint16), kind="stable")
+    count, b_lo, k, j, lbq = count[by_lb], b_lo[by_lb], k[by_lb], j[by_lb], lbq[by_lb]
+    rep = np.repeat(np.arange(len(count)), count)
+    off = np.arange(len(rep)) - np.repeat(np.cumsum(count) - count, count)
+    bins = np.remainder(b_lo[rep] + off, n_bins)
+    kk = k[rep]
+    srt = np.argsort(bins.astype(np.uint16), kind="stable")
+    srt = srt[np.argsort(kk[srt].astype(np.uint16), kind="stable")] if n_org <= 65536 else \
+        srt[np.argsort(kk[srt], kind="stable")]
+    entry = (j[rep] | (lbq[rep] << 16))[srt].astype(np.uint32)
+    per_cell = np.bincount(kk * n_bins + bins, minlength=n_org * n_bins)
+    start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.uint32)
+    origin = np.stack([first, pieces], 1).astype(np.uint32)
+    return DirectionCells(origin=origin, start=start, entry=entry, lb_scale_m=lb_scale,
+                          n_bins=n_bins)
