@@ -26,6 +26,8 @@ Entry word: ``j | lbq << 16`` with the bound quantised *down* to ``lb_scale_m`` 
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,3 +239,26 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     origin = np.stack([first, pieces], 1).astype(np.uint32)
     return DirectionCells(origin=origin, start=start, entry=entry, lb_scale_m=lb_scale,
                           n_bins=n_bins)
+
+
+#: Builds kept by :func:`cached_build` (a render of the same geometry reuses its cells).
+CACHE_SIZE = 2
+_cache: "OrderedDict[str, DirectionCells | None]" = OrderedDict()
+
+
+def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
+    """:func:`build` with the default parameters, memoised on the geometry (the last
+    ``CACHE_SIZE`` distinct geometries): repeated renders of one scene build it once
+    (~0.4 s for the Bunny on 2 cores)."""
+    p0 = np.ascontiguousarray(p0, float)
+    e = np.ascontiguousarray(e, float)
+    key = hashlib.sha1(p0.tobytes() + e.tobytes() + str((wall_id, N_BINS, PIECE_M, PAD_M,
+                                                        END_MARGIN_M, MAX_PAIRS)).encode()).hexdigest()
+    if key in _cache:
+        _cache.move_to_end(key)
+        return _cache[key]
+    cells = build(p0, e, wall_id, T=T)
+    _cache[key] = cells
+    while len(_cache) > CACHE_SIZE:
+        _cache.popitem(last=False)
+    return cells

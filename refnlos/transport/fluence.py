@@ -120,7 +120,7 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     # contain light and must not be back-face culled.
     starts = np.concatenate([em[:, 1:3], em[:, 1:3] + 0.5 * em[:, 3:5] * (em[:, :1] == EMITTER_AREA)])
     sd = prepare(scene, "single", need_nlos=False, light_points=starts)
-    g = upload(T, sd)
+    g = upload(T, sd, cells=False)
     features = dict(sd.features)
     K = SimpleNamespace(T=T, g=g, b=make_bsdf(T, g), f=features, Float=T.Float, UInt32=T.UInt32,
                         Bool=T.Bool, Array2f=T.Array2f, wall_rough=features["wall_rough"])
