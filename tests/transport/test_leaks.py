@@ -1,4 +1,5 @@
-"""No ray leaks through the closed Bunny polygon (779 segments, BVH) or a tessellated circle."""
+"""No ray leaks through the closed Bunny polygon (779 segments; the BVH, and the direction cells
+of rays that start on the relay wall) or a tessellated circle."""
 import numpy as np
 import pytest
 from matplotlib.path import Path
@@ -6,7 +7,7 @@ from matplotlib.path import Path
 from refnlos.scene.model import (CaptureSettings, Circle, Diffuse, Polygon, RelayWall, Scene,
                                  SpadArray)
 from refnlos.transport import render
-from refnlos.transport.intersect import NO_HIT, intersect
+from refnlos.transport.intersect import NO_HIT, intersect, intersect_cells
 from refnlos.transport.render import _Run
 
 from _bunny import bunny_polygon_points
@@ -48,6 +49,49 @@ def _leaks_from_outside(obj, poly_pts, n_rays, seed):
     t, idx = t.numpy(), idx.numpy()
     leak = (idx == NO_HIT) | (t > dist + 1e-4)
     return int(leak.sum()), n_rays
+
+
+def _leaks_from_wall(poly_pts, n_rays, seed):
+    """Rays spawned on the relay wall as the tracer spawns them (a wall point, 1 µm off it),
+    aimed at interior points of the Bunny, through the direction cells. Returns leaks."""
+    run = _Run(_scene(Polygon(tuple(map(tuple, poly_pts)), Diffuse(0.5))), 1, 0, "vicinity",
+               None, None, None, None)
+    T, g, sd = run.T, run.kernel.g, run.kernel.sd
+    assert g.cells is not None
+    wall = int(np.nonzero(sd.bvh.order == sd.wall_id)[0][0])
+    rng = np.random.default_rng(seed)
+    path = Path(poly_pts)
+    lo, hi = poly_pts.min(0), poly_pts.max(0)
+    targets = np.zeros((0, 2))
+    while len(targets) < n_rays:
+        c = rng.uniform(lo, hi, size=(2 * n_rays, 2))
+        targets = np.concatenate([targets, c[path.contains_points(c)]])
+    targets = targets[:n_rays]
+    u = rng.uniform(1e-4, 1 - 1e-4, n_rays)
+    we = sd.e[sd.wall_id]
+    orig = sd.p0[sd.wall_id] + u[:, None] * we + 1e-6 * sd.wall_n
+    dvec = targets - orig
+    dist = np.linalg.norm(dvec, axis=1)
+    dvec /= dist[:, None]
+    F = lambda a: T.Float(a.astype(np.float32))
+    o = T.Array2f(F(orig[:, 0]), F(orig[:, 1]))
+    d = T.Array2f(F(dvec[:, 0]), F(dvec[:, 1]))
+    seg = T.UInt32(np.full(n_rays, wall, np.uint32))
+    t, idx, _ = intersect_cells(g, o, d, F(np.full(n_rays, 10.0)), seg, F(u),
+                                T.Bool(np.ones(n_rays, bool)))
+    t, idx = t.numpy(), idx.numpy()
+    return int(((idx == NO_HIT) | (t > dist + 1e-4)).sum())
+
+
+@needs_bunny
+def test_no_leak_into_bunny_from_the_wall_1e6():
+    assert _leaks_from_wall(PTS, 1_000_000, 7) == 0
+
+
+@needs_bunny
+@pytest.mark.slow
+def test_no_leak_into_bunny_from_the_wall_1e7():
+    assert sum(_leaks_from_wall(PTS, 1_000_000, 200 + s) for s in range(10)) == 0
 
 
 @needs_bunny
