@@ -651,16 +651,27 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
 
     bv = K.get("bvh", [])
     if bv:
-        md.append("## Acceleration structure (Bunny)\n")
-        md.append(f"The same vicinity render of the Bunny (779 segments + wall) with the SAH "
-                  f"threaded BVH, the median-split BVH (default) and brute force, interleaved in "
-                  f"one process, threads = 2, median over {bv[0]['runs']} runs "
-                  "(`benchmarks/bench_bvh.py`).\n")
+        md.append("## Acceleration structures (Bunny)\n")
+        md.append(f"The same vicinity render of the Bunny (779 segments + wall): the direction "
+                  f"cells (default for the path loop's rays, exact candidate lists per origin "
+                  f"piece and direction bin), the median-split threaded BVH alone, the SAH BVH "
+                  f"alone and brute force, interleaved in one process, threads = 2, median over "
+                  f"{bv[0]['runs']} runs (`benchmarks/bench_bvh.py`). Cells / BVH is the median "
+                  "of the per-round ratios.\n")
         rows = [[r["scene"], r["estimator"], *(f"{r['vertices_per_s'][k]:.3g}" for k in
-                                              ("sah", "median", "brute")),
-                 ratio(r["sah_vs_median"]), ratio(r["sah_vs_brute"])] for r in bv]
-        md.append(table(["scene", "estimator", "vertices/s SAH BVH", "vertices/s median BVH",
-                         "vertices/s brute force", "SAH / median", "SAH / brute force"], rows))
+                                              ("cells", "median", "sah", "brute")),
+                 ratio(r["cells_vs_median"]), ratio(r["sah_vs_median"]),
+                 ratio(r["median_vs_brute"])] for r in bv if "cells" in r["vertices_per_s"]]
+        md.append(table(["scene", "estimator", "vertices/s cells", "vertices/s median BVH",
+                         "vertices/s SAH BVH", "vertices/s brute force", "cells / median BVH",
+                         "SAH / median", "median BVH / brute force"], rows))
+        for r in bv:
+            if "build_s" in r:
+                b = r["build_s"]
+                md.append(f"\nBuild times (median of 3): median BVH {fmt_s(b['bvh_median'])}, "
+                          f"SAH BVH {fmt_s(b['bvh_sah'])}, direction cells {fmt_s(b['cells'])} "
+                          f"({r['cell_entries']:,} list entries, {fmt_bytes(r['cell_bytes'])}; "
+                          "built once per geometry and process, then reused).\n")
         md.append("")
 
     # ---- memory
@@ -776,16 +787,12 @@ def analysis(K) -> str:
             out.append(
                 f"- **Path vertices/s on {name}**: {v / 1e6:.3g} M/s < "
                 f"{TARGETS[f'vertices_{key}'] / 1e6:g} M/s. " + (
-                    "The cost is the BVH traversal inside the one-kernel tracer: a ray needs "
-                    "17.4 traversal iterations on average, but a 16-lane SIMD packet waits for "
-                    "its slowest lane, 44.5 lane-iterations per path vertex (measured in the "
-                    "render); the Bunny's cheap rays (from the wall, missing it) and expensive "
-                    "ones (leaving its surface) share packets. One item table "
-                    "for nodes and segments and the division-free test made each iteration "
-                    "cheaper (~1.25× at equal render size); the tree itself is not the limit "
-                    "(SAH and median split cost the same). What would close it: a wavefront "
-                    "tracer that sorts rays by origin between bounces (coherent packets), or "
-                    "wider nodes tested per iteration." if key == "bunny" else
+                    "The path loop's rays already use the direction cells (2.0 list tests "
+                    "per Bunny ray, against 17.7 iterations in the BVH and a 16-lane SIMD packet "
+                    "waiting for its slowest lane, measured in the render); what remains is "
+                    "the per-vertex work (material gathers, BSDF sampling, the capture-disc "
+                    "deposit, path regeneration) and the load of this shared machine — see the "
+                    "interleaved A/B of the acceleration-structure section." if key == "bunny" else
                     "Few segments: brute force; the time is the per-vertex work."))
     spec = K.get("specialise", [])
     low = [r for r in spec if r["ratio"] < TARGETS["specialise"]]
@@ -794,12 +801,9 @@ def analysis(K) -> str:
         out.append(
             f"- **Specialisation below {TARGETS['specialise']}×** for {rows}. The general "
             "kernel's extra material branches are evaluated per vertex (masked), which costs "
-            "work and register pressure in proportion to the BSDF's share of the time; in "
-            "the Bunny that share is small, because each vertex's ray traversal of the "
-            "779-segment BVH (identical in both kernels) dominates, so the general kernel is "
-            "only ~1.1-1.3× slower there, against 1.5-3.3× on the few-segment diffuse scenes. "
-            "Closing it is not a matter of specialisation but of traversal cost (wider BVH "
-            "nodes, or packet traversal).")
+            "work and register pressure in proportion to the BSDF's share of the time; where "
+            "the ray cast (identical in both kernels) takes most of a vertex's time, the "
+            "general kernel is only slightly slower.")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"

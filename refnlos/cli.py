@@ -73,6 +73,13 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=_positive_int, default=None,
                    help="paths per kernel launch (default: automatic)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--pulse-fwhm-m", type=_positive_float, default=None,
+                   help="laser pulse: a Gaussian emitter time profile of this FWHM (OPL metres, "
+                        "0.003 m = 10.007 ps), sampled inside the path integral (default: a "
+                        "delta pulse)")
+    p.add_argument("--sensor-fwhm-m", type=_positive_float, default=None,
+                   help="sensor impulse response (jitter): a Gaussian of this FWHM (OPL metres), "
+                        "sampled per deposit (default: an ideal sensor)")
 
 
 def _add_recon_options(p: argparse.ArgumentParser) -> None:
@@ -202,6 +209,13 @@ def _render_kwargs(args) -> dict:
     kw = dict(samples=args.samples, seed=args.seed, estimator=args.estimator, mode=args.mode,
               backend=args.backend, batch_size=args.batch_size, threads=args.threads,
               progress=not args.no_progress)
+    if getattr(args, "pulse_fwhm_m", None) is not None or getattr(args, "sensor_fwhm_m", None):
+        from .transport.temporal import GaussianProfile
+
+        if args.pulse_fwhm_m is not None:
+            kw["emitter_profile"] = GaussianProfile(fwhm_m=args.pulse_fwhm_m)
+        if args.sensor_fwhm_m is not None:
+            kw["sensor_profile"] = GaussianProfile(fwhm_m=args.sensor_fwhm_m)
     return {k: v for k, v in kw.items() if v is not None}
 
 

@@ -70,6 +70,26 @@ def test_render_matches_api(files):
     assert cap.metadata["scene_format"] == "refnlos-toml" and cap.metadata["scene_text"]
 
 
+def test_render_pulse_and_sensor_profiles(files, tmp_path):
+    """--pulse-fwhm-m / --sensor-fwhm-m are the API's Gaussian emitter and sensor profiles (same
+    H for the same seed); they only move energy in time: the time-integrated H per SPAD equals
+    the delta-pulse render's (same spatial paths), while the peak drops."""
+    from refnlos.transport.temporal import GaussianProfile
+
+    d, scene, cap_path = files
+    out = tmp_path / "pulse.h5"
+    assert main(["render", str(scene), "-o", str(out), "--no-progress", "--pulse-fwhm-m", "0.03",
+                 "--sensor-fwhm-m", "0.02"]) == 0
+    cap = read_capture(out)
+    ref = api.render(_scene(), emitter_profile=GaussianProfile(fwhm_m=0.03),
+                     sensor_profile=GaussianProfile(fwhm_m=0.02))
+    assert np.max(np.abs(cap.H - ref.H)) <= 1e-6 * float(ref.H.max())
+    assert "GaussianProfile" in str(cap.metadata["emitter_profile"])
+    delta = read_capture(cap_path)
+    np.testing.assert_allclose(cap.H.sum(-1), delta.H.sum(-1), rtol=1e-4)
+    assert cap.H.max() < 0.8 * delta.H.max()
+
+
 @pytest.mark.parametrize("ext", [".npy", ".npz", ".h5", ".png"])
 def test_reconstruct_outputs(capsys, files, ext):
     d, scene, cap_path = files

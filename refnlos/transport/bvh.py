@@ -13,7 +13,9 @@ maxima included), because the mix of cheap and expensive rays in a SIMD packet, 
 sets the cost: a ray needs 17.4 iterations on average, its packet waits for the slowest of 16.
 The SAH build also costs more (37 against 8 ms for the Bunny, at every render), so renders use
 the median split (:func:`refnlos.transport.scene_data.prepare`); ``method="sah"`` is kept for
-comparison and for scenes of very uneven segment sizes.
+comparison and for scenes of very uneven segment sizes. The path loop's own rays (they leave a
+segment) use the direction cells (:mod:`refnlos.transport.direction_cells`) where they can be
+built; the tree serves shadow rays, fluence renders and scenes too large for the cells.
 
 The tree is stored as *four* threaded layouts, one per ray-direction quadrant
 (q = [d_x < 0] + 2 [d_y < 0]): in each layout the nodes are in depth-first pre-order with the

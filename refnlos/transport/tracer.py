@@ -3,7 +3,8 @@
 Each lane traces one light path. The path starts at the laser spot x1 (vertex 1) with unit flux,
 β = 1, and OPL τ = |x0 − x1| (when ``first_and_last``). One loop iteration *processes* the current
 vertex x_k (deposit into H, sample the continuation, multiply β by the BSDF weight) and then
-*traces* the next segment (nested loop over the segments or the threaded BVH), adding n·t to τ.
+*traces* the next segment (nested loop over the segments, or — scenes with a BVH — the
+candidate list of the ray's direction cell, :mod:`.direction_cells`), adding n·t to τ.
 
 Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2r):
 
