@@ -1,14 +1,17 @@
-"""Direction cells: exact candidate lists for rays that leave a segment, built in NumPy.
+"""Direction cells: exact candidate lists for rays that leave a segment.
+
+Built once per geometry: one float64 Dr.Jit kernel for the (origin piece, target) pair terms,
+NumPy radix sorts for the lists.
 
 Every ray of the path loop starts on a segment (the laser spot on the relay wall, or the
 previous hit). Its possible first hits depend only on *where* on that segment it starts and
 *which way* it goes, so the rays are binned by (origin piece, direction bin):
 
 - an *origin piece* is a segment, or one of ``ceil(|e| / PIECE_M)`` equal parts of a long one
-  (the relay wall is cut into ~2 cm pieces);
+  (``PIECE_M`` = 5 mm: the relay wall has ~400 pieces, a long Bunny facet 2–3);
 - a *direction bin* is one of ``N_BINS`` equal intervals of the pseudo-angle
   ``pa(d) ∈ [0, 4)`` (monotone in the polar angle, no trigonometry:
-  ``y/(|x|+|y|)`` mapped per quadrant, see :func:`pseudo_angle`).
+  ``y/(|x|+|y|)`` mapped per quadrant, see :func:`refnlos.transport.intersect.pseudo_angle`).
 
 A cell lists every segment that *some* ray of the cell can hit: segment j is in the cell of
 piece k and bin b iff the directions from points of k to points of j (the angular span of the
@@ -32,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .intersect import pseudo_angle
+
 #: Direction bins over the full circle.
 N_BINS = 1024
 #: Length of an origin piece (metres); long segments (the relay wall) are cut into pieces.
@@ -44,7 +49,10 @@ PAD_M = 3e-6
 #: The tracer's spawn margin from segment ends (metres; ``tracer.SPAWN_END_MARGIN_M``).
 END_MARGIN_M = 1e-5
 #: Largest (origin pieces × targets) pair count that is built (else the BVH alone is used).
-MAX_PAIRS = 1 << 23
+MAX_PAIRS = 1 << 22
+#: Largest number of list entries (4 bytes each) that is built (else the BVH alone is used):
+#: the Bunny needs 3.8 M; a soup of 800 random 3 cm segments would need 21 M.
+MAX_ENTRIES = 1 << 23
 #: Largest segment index an entry word holds.
 MAX_SEGMENTS = 1 << 16
 
@@ -60,38 +68,6 @@ class DirectionCells:
     @property
     def n_entries(self) -> int:
         return len(self.entry)
-
-
-def pseudo_angle(x, y):
-    """Pseudo-angle in [0, 4) of the direction (x, y): 0 at +x, 1 at +y, 2 at −x, 3 at −y,
-    monotone in the polar angle (the kernel's copy is in :mod:`.intersect`)."""
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    a = np.abs(x) + np.abs(y)
-    a = np.where(a > 0, a, 1.0)
-    return np.where(y >= 0, np.where(x >= 0, y / a, 1.0 - x / a),
-                    np.where(x < 0, 2.0 - y / a, 3.0 + x / a))
-
-
-def _point_segment_distance(x, s0, s1):
-    d = s1 - s0
-    L2 = np.einsum("ij,ij->i", d, d)
-    t = np.clip(np.einsum("ij,ij->i", x - s0, d) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    r = x - (s0 + t[:, None] * d)
-    return np.sqrt(np.einsum("ij,ij->i", r, r))
-
-
-def _cross(u, v):
-    return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-
-
-def segment_distance(a, b, p, q):
-    """Minimum distance between the segments a–b and p–q (row-wise; 0 if they cross)."""
-    dm = np.minimum(np.minimum(_point_segment_distance(a, p, q), _point_segment_distance(b, p, q)),
-                    np.minimum(_point_segment_distance(p, a, b), _point_segment_distance(q, a, b)))
-    d1, d2 = _cross(b - a, p - a), _cross(b - a, q - a)
-    d3, d4 = _cross(q - p, a - p), _cross(q - p, b - p)
-    return np.where((d1 * d2 <= 0) & (d3 * d4 <= 0), 0.0, dm)
 
 
 def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
@@ -147,10 +123,7 @@ def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
 
     def bin_of(phi):
         s, c = dr.sincos(phi)
-        a = dr.abs(c) + dr.abs(s)
-        x, y = c / a, s / a
-        pa = dr.select(y >= 0, dr.select(x >= 0, y, 1.0 - x), dr.select(x < 0, 2.0 - y, 3.0 + x))
-        return dr.minimum(dr.floor(pa * scale_bins), n_bins - 1)
+        return dr.minimum(dr.floor(pseudo_angle((c, s)) * scale_bins), n_bins - 1)
 
     b_lo = bin_of(lo)
     b_hi = bin_of(hi)
@@ -174,7 +147,8 @@ def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
 def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: int = N_BINS,
           piece_m: float = PIECE_M, pad_m: float = PAD_M, end_margin_m: float = END_MARGIN_M):
     """Direction cells of the segments p0[i] + [0, 1] e[i] (metres), or None when the scene is
-    too large (more than ``MAX_PAIRS`` origin–target pairs or ``MAX_SEGMENTS`` segments).
+    too large (more than ``MAX_PAIRS`` origin–target pairs, ``MAX_ENTRIES`` list entries or
+    ``MAX_SEGMENTS`` segments).
 
     Parameters
     ----------
@@ -222,6 +196,8 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     k, j, b_lo, count, lbq, lb_scale = _pairs(T, A, Bp, oseg, p0[targets], p0[targets] + e[targets],
                                               targets, n_bins, pad_m)
 
+    if int(count.sum()) > MAX_ENTRIES:
+        return None
     # Pairs in increasing bound, expanded to (cell, pair) entries, then stably grouped by
     # cell (two 16-bit radix passes: bin, then origin): each list is in increasing bound.
     by_lb = np.argsort(lbq.astype(np.uint16), kind="stable")
@@ -253,7 +229,7 @@ def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
     p0 = np.ascontiguousarray(p0, float)
     e = np.ascontiguousarray(e, float)
     key = hashlib.sha1(p0.tobytes() + e.tobytes() + str((wall_id, N_BINS, PIECE_M, PAD_M,
-                                                        END_MARGIN_M, MAX_PAIRS)).encode()).hexdigest()
+                                                        END_MARGIN_M, MAX_PAIRS, MAX_ENTRIES)).encode()).hexdigest()
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]

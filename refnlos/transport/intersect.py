@@ -140,7 +140,8 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
 
 def pseudo_angle(d):
     """Pseudo-angle in [0, 4) of the direction d (0 at +x, 1 at +y, 2 at −x, 3 at −y), monotone
-    in the polar angle; the same formula as :func:`refnlos.transport.direction_cells.pseudo_angle`."""
+    in the polar angle: y/(|x|+|y|) per quadrant (any Dr.Jit float type; the direction cells
+    bin rays by it, :mod:`refnlos.transport.direction_cells`)."""
     a = dr.abs(d[0]) + dr.abs(d[1])
     x, y = d[0] / a, d[1] / a
     return dr.select(y >= 0, dr.select(x >= 0, y, 1.0 - x), dr.select(x < 0, 2.0 - y, 3.0 + x))

@@ -217,7 +217,7 @@ def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
         g.node_base = dr.opaque(UInt32, len(p0))
     g.cells = None
     if sd.bvh is not None and cells:
-        dc = _cells.cached_build(p0, e, wall_id, T=T)
+        dc = _cells.cached_build(p0, e, wall_id if sd.bvh.separate_wall else -1, T=T)
         if dc is not None:
             g.cells = dc
             g.cell_origin = U(dc.origin)

@@ -22,6 +22,14 @@ PTS = bunny_polygon_points()
 needs_bunny = pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
 
 
+def pseudo_angle(x, y):
+    """NumPy reference of the kernel's pseudo-angle (0 at +x, 1 at +y, 2 at −x, 3 at −y)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    a = np.abs(x) + np.abs(y)
+    return np.where(y >= 0, np.where(x >= 0, y / a, 1.0 - x / a),
+                    np.where(x < 0, 2.0 - y / a, 3.0 + x / a))
+
+
 def _soup(seed):
     """Random segments that cross, a closed polygon with a sharp spike and a collinear chain,
     a fan of segments sharing one vertex, and micrometre segments."""
@@ -117,7 +125,7 @@ def test_first_hit_is_in_its_cell_list(which):
     o, d, i, u = _spawned_rays(p0, e, 6000, 2)
     j, t = _first_hits64(p0, e, o, d, i, wall)
     piece = np.minimum((u * cells.origin[i, 1]).astype(int), cells.origin[i, 1] - 1)
-    b = np.minimum((dc.pseudo_angle(d[:, 0], d[:, 1]) * cells.n_bins / 4).astype(int),
+    b = np.minimum((pseudo_angle(d[:, 0], d[:, 1]) * cells.n_bins / 4).astype(int),
                    cells.n_bins - 1)
     cell = (cells.origin[i, 0] + piece) * cells.n_bins + b
     hit = j != NO_HIT
@@ -174,8 +182,9 @@ def test_render_with_cells_equals_render_with_bvh():
     assert np.abs(ha - hb).max() < 0.1 * np.abs(ha - hc).max()
 
 
-def test_too_many_pairs_falls_back_to_the_bvh(monkeypatch):
-    monkeypatch.setattr(dc, "MAX_PAIRS", 100)
+@pytest.mark.parametrize("limit", ["MAX_PAIRS", "MAX_ENTRIES"])
+def test_too_large_scene_falls_back_to_the_bvh(monkeypatch, limit):
+    monkeypatch.setattr(dc, limit, 100)
     sc = _soup(2)
     run = _Run(sc, 1, 0, "vicinity", None, None, None, None)
     assert run.kernel.g.cells is None and run.kernel.g.bvh is not None
@@ -183,10 +192,19 @@ def test_too_many_pairs_falls_back_to_the_bvh(monkeypatch):
     assert np.isfinite(cap.H).all()
 
 
-def test_pseudo_angle_is_monotone_and_spans_the_circle():
+def test_pseudo_angle_is_monotone_and_matches_the_reference():
+    """The kernel's pseudo-angle (float32 and float64) equals the NumPy reference, is monotone
+    in the polar angle and spans [0, 4)."""
+    from refnlos.transport.backend import types
+    from refnlos.transport.intersect import pseudo_angle as pa_kernel
+
+    T = types("llvm")
     phi = np.linspace(-np.pi, np.pi, 10001)[:-1]
-    pa = dc.pseudo_angle(np.cos(phi), np.sin(phi))
+    pa = pseudo_angle(np.cos(phi), np.sin(phi))
     k = np.argmin(pa)
     assert pa.min() >= 0 and pa.max() < 4
     assert np.all(np.diff(np.roll(pa, -k)) > 0)
-    np.testing.assert_allclose(dc.pseudo_angle([1, 0, -1, 0], [0, 1, 0, -1]), [0, 1, 2, 3])
+    np.testing.assert_allclose(pseudo_angle([1, 0, -1, 0], [0, 1, 0, -1]), [0, 1, 2, 3])
+    for F, tol in ((T.Float, 3e-7), (T.Float64, 1e-15)):
+        got = pa_kernel((F(np.cos(phi)), F(np.sin(phi)))).numpy()
+        np.testing.assert_allclose(got, pa, atol=tol * 4)

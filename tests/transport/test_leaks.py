@@ -21,6 +21,27 @@ def _scene(obj):
                  capture=CaptureSettings(bounce_min=3, bounce_max=11, n_bins=4000))
 
 
+def _interior_points(poly_pts, n, rng):
+    """n uniform points inside the polygon (rejection sampling in its bounding box)."""
+    lo, hi = poly_pts.min(0), poly_pts.max(0)
+    path = Path(poly_pts)
+    pts = np.zeros((0, 2))
+    while len(pts) < n:
+        c = rng.uniform(lo, hi, size=(2 * n, 2))
+        pts = np.concatenate([pts, c[path.contains_points(c)]])
+    return pts[:n]
+
+
+def _rays_to(T, orig, targets):
+    """Dr.Jit origins and unit directions of the rays orig → targets, and their lengths."""
+    dvec = targets - orig
+    dist = np.linalg.norm(dvec, axis=1)
+    dvec /= dist[:, None]
+    F = lambda a: T.Float(a.astype(np.float32))
+    return (T.Array2f(F(orig[:, 0]), F(orig[:, 1])), T.Array2f(F(dvec[:, 0]), F(dvec[:, 1])),
+            dist)
+
+
 def _leaks_from_outside(obj, poly_pts, n_rays, seed):
     """Rays from a circle around the shape aimed at interior points: every ray must hit the
     boundary before reaching its target. Returns (leaks, rays)."""
@@ -28,23 +49,11 @@ def _leaks_from_outside(obj, poly_pts, n_rays, seed):
     T, g = run.T, run.kernel.g
     assert (g.bvh is not None) == (len(poly_pts) + 1 > 24)
     rng = np.random.default_rng(seed)
-    lo, hi = poly_pts.min(0), poly_pts.max(0)
-    path = Path(poly_pts)
-    targets = np.zeros((0, 2))
-    while len(targets) < n_rays:
-        c = rng.uniform(lo, hi, size=(2 * n_rays, 2))
-        targets = np.concatenate([targets, c[path.contains_points(c)]])
-    targets = targets[:n_rays]
-    centre = 0.5 * (lo + hi)
+    targets = _interior_points(poly_pts, n_rays, rng)
+    centre = 0.5 * (poly_pts.min(0) + poly_pts.max(0))
     phi = rng.uniform(0, 2 * np.pi, n_rays)
-    orig = centre + 1.0 * np.stack([np.cos(phi), np.sin(phi)], 1)
-    dvec = targets - orig
-    dist = np.linalg.norm(dvec, axis=1)
-    dvec /= dist[:, None]
-    F = lambda a: T.Float(a.astype(np.float32))
-    o = T.Array2f(F(orig[:, 0]), F(orig[:, 1]))
-    d = T.Array2f(F(dvec[:, 0]), F(dvec[:, 1]))
-    t, idx, _ = intersect(g, o, d, F(np.full(n_rays, 10.0)), T.UInt32(NO_HIT),
+    o, d, dist = _rays_to(T, centre + 1.0 * np.stack([np.cos(phi), np.sin(phi)], 1), targets)
+    t, idx, _ = intersect(g, o, d, T.Float(np.full(n_rays, 10.0, np.float32)), T.UInt32(NO_HIT),
                           T.Bool(np.ones(n_rays, bool)))
     t, idx = t.numpy(), idx.numpy()
     leak = (idx == NO_HIT) | (t > dist + 1e-4)
@@ -60,22 +69,11 @@ def _leaks_from_wall(poly_pts, n_rays, seed):
     assert g.cells is not None
     wall = int(np.nonzero(sd.bvh.order == sd.wall_id)[0][0])
     rng = np.random.default_rng(seed)
-    path = Path(poly_pts)
-    lo, hi = poly_pts.min(0), poly_pts.max(0)
-    targets = np.zeros((0, 2))
-    while len(targets) < n_rays:
-        c = rng.uniform(lo, hi, size=(2 * n_rays, 2))
-        targets = np.concatenate([targets, c[path.contains_points(c)]])
-    targets = targets[:n_rays]
+    targets = _interior_points(poly_pts, n_rays, rng)
     u = rng.uniform(1e-4, 1 - 1e-4, n_rays)
-    we = sd.e[sd.wall_id]
-    orig = sd.p0[sd.wall_id] + u[:, None] * we + 1e-6 * sd.wall_n
-    dvec = targets - orig
-    dist = np.linalg.norm(dvec, axis=1)
-    dvec /= dist[:, None]
+    o, d, dist = _rays_to(T, sd.p0[sd.wall_id] + u[:, None] * sd.e[sd.wall_id] + 1e-6 * sd.wall_n,
+                          targets)
     F = lambda a: T.Float(a.astype(np.float32))
-    o = T.Array2f(F(orig[:, 0]), F(orig[:, 1]))
-    d = T.Array2f(F(dvec[:, 0]), F(dvec[:, 1]))
     seg = T.UInt32(np.full(n_rays, wall, np.uint32))
     t, idx, _ = intersect_cells(g, o, d, F(np.full(n_rays, 10.0)), seg, F(u),
                                 T.Bool(np.ones(n_rays, bool)))
