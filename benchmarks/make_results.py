@@ -801,9 +801,11 @@ def analysis(K) -> str:
         out.append(
             f"- **Specialisation below {TARGETS['specialise']}×** for {rows}. The general "
             "kernel's extra material branches are evaluated per vertex (masked), which costs "
-            "work and register pressure in proportion to the BSDF's share of the time; where "
-            "the ray cast (identical in both kernels) takes most of a vertex's time, the "
-            "general kernel is only slightly slower.")
+            "work and register pressure in proportion to the BSDF's share of the time. With "
+            "the connect estimator on the Bunny most of a vertex's time goes to its 64 "
+            "connections (shadow rays through the occluder lists, the same code in both "
+            "kernels), so the general kernel is only slightly slower there; these renders "
+            "take ~0.2 s, and their ratio moves between runs (1.49× in the run before).")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
