@@ -787,7 +787,7 @@ def analysis(K) -> str:
             out.append(
                 f"- **Path vertices/s on {name}**: {v / 1e6:.3g} M/s < "
                 f"{TARGETS[f'vertices_{key}'] / 1e6:g} M/s. " + (
-                    "The path loop's rays already use the direction cells (2.0 list tests "
+                    "The path loop's rays already use the direction cells (1.6 list tests "
                     "per Bunny ray, against 17.7 iterations in the BVH and a 16-lane SIMD packet "
                     "waiting for its slowest lane, measured in the render); what remains is "
                     "the per-vertex work (material gathers, BSDF sampling, the capture-disc "

@@ -63,7 +63,7 @@ def test_report_is_generated(smoke_records):
     text = (out / "RESULTS.md").read_text()
     for heading in ("## Machine", "## Headline", "## Throughput", "## Accuracy versus time",
                     "## Memory", "## Targets missed",
-                    "## Acceleration structure (Bunny)"):
+                    "## Acceleration structures (Bunny)"):
         assert heading in text
     for png in ("accuracy_vs_time.png", "throughput.png", "imaging.png"):
         assert (out / png).stat().st_size > 1000

@@ -1,6 +1,6 @@
 """Ray–segment intersection kernels (Dr.Jit, symbolic loops): brute force, a threaded BVH, and
 the direction cells of rays that leave a segment (:func:`intersect_cells`; the path loop's
-rays in scenes with a BVH: 2.0 list tests per Bunny ray against 17.7 BVH iterations).
+rays in scenes with a BVH: 1.6 list tests per Bunny ray against 17.7 BVH iterations).
 
 The segment test solves o + t d = p0 + u e (e = p1 − p0) with 2D cross products,
 t = (w × e) / (d × e), u = (w × d) / (d × e), w = p0 − o, and accepts the *closed* interval
