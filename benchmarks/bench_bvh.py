@@ -38,7 +38,7 @@ def _build_times(sc):
         ts = []
         for _ in range(3):
             t0 = time.perf_counter()
-            res = fn()
+            fn()
             ts.append(time.perf_counter() - t0)
         out[k] = median(ts)
     cells = _dc.build(sd.p0[order], sd.e[order], wall)

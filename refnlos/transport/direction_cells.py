@@ -156,14 +156,14 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
         Segment start points and edge vectors, in the kernel's segment order.
     wall_id : int
         The relay wall (an origin, never a target: the kernel tests it on its own); −1: none.
+    T : the backend's type namespace (:func:`refnlos.transport.backend.types`) that computes
+        the pair terms (float64); default LLVM.
     n_bins : int
         Direction bins over the circle.
     piece_m : float
         Origin piece length (metres).
     pad_m : float
         Padding (metres) of origins and of targets.
-    T : the backend's type namespace (:func:`refnlos.transport.backend.types`) that computes
-        the pair terms (float64); default LLVM.
     end_margin_m : float
         Rays start at least this far from a segment end (the tracer's spawn margin), so a
         piece at a segment end starts or stops there: neighbours that share the end point are

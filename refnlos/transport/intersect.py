@@ -152,9 +152,11 @@ def intersect_cells(g, o, d, t_max, seg, u_seg, active):
     """Closest hit of a ray that leaves segment ``seg`` at parameter ``u_seg``, from the
     candidate list of its direction cell (:mod:`refnlos.transport.direction_cells`).
 
-    The relay wall is tested first; then the cell's segments in increasing order of their
-    distance bound, stopping once the best hit is closer than the next bound. The list holds
-    every segment a ray of the cell can hit, so the result is the brute-force closest hit.
+    ``o`` must be the tracer's spawn point: the segment point at ``u_seg`` (within the spawn
+    margins, ``tracer.SPAWN_END_MARGIN_M``) moved 1 µm off the surface; the lists are padded for
+    no more. The relay wall is tested first; then the cell's segments in increasing order of
+    their distance bound, stopping once the best hit is closer than the next bound. The list
+    holds every segment a ray of the cell can hit, so the result is the brute-force closest hit.
     """
     t_best = g.Float(t_max)
     idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))

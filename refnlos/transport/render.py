@@ -393,6 +393,11 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         wavelength λ uniform in [380, 780] nm (a white source) and n(λ) = √(n²(λ)) (Tantalum's
         function returns n²). ``wavelength_nm`` fixes λ. The OPL inside uses this (phase)
         index n(λ)·d, not the group index.
+    bvh, cells : optional (keyword; comparisons and tests)
+        ``bvh``: None (automatic: brute force up to 24 segments, else a median-split BVH),
+        False, ``"median"`` or ``"sah"``. ``cells=False``: the path loop's rays traverse the
+        BVH instead of the direction cells (:mod:`refnlos.transport.direction_cells`); both
+        give the same closest hits.
 
     Returns
     -------

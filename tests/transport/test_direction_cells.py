@@ -4,7 +4,6 @@ the cell's list (float64 brute force, independent of the kernel), and the kernel
 spawned the way the tracer spawns them (spot on the wall, previous hit on a segment; grazing
 directions, piece boundaries and the spawn margins included), on the Bunny and on soups with
 crossings, shared vertices, spikes and micrometre segments."""
-import dataclasses
 
 import numpy as np
 import pytest
