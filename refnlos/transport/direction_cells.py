@@ -201,16 +201,19 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     # Pairs in increasing bound, expanded to (cell, pair) entries, then stably grouped by
     # cell (two 16-bit radix passes: bin, then origin): each list is in increasing bound.
     by_lb = np.argsort(lbq.astype(np.uint16), kind="stable")
-    count, b_lo, k, j, lbq = count[by_lb], b_lo[by_lb], k[by_lb], j[by_lb], lbq[by_lb]
-    rep = np.repeat(np.arange(len(count)), count)
-    off = np.arange(len(rep)) - np.repeat(np.cumsum(count) - count, count)
-    bins = np.remainder(b_lo[rep] + off, n_bins)
+    count, b_lo, k = count[by_lb], b_lo[by_lb].astype(np.int32), k[by_lb].astype(np.int32)
+    word = (j[by_lb] | (lbq[by_lb] << 16)).astype(np.uint32)
+    rep = np.repeat(np.arange(len(count), dtype=np.int32), count)
+    bins = np.arange(len(rep), dtype=np.int32)
+    bins -= np.repeat((np.cumsum(count) - count).astype(np.int32), count)
+    bins += b_lo[rep]
+    bins %= n_bins
     kk = k[rep]
     srt = np.argsort(bins.astype(np.uint16), kind="stable")
     srt = srt[np.argsort(kk[srt].astype(np.uint16), kind="stable")] if n_org <= 65536 else \
         srt[np.argsort(kk[srt], kind="stable")]
-    entry = (j[rep] | (lbq[rep] << 16))[srt].astype(np.uint32)
-    per_cell = np.bincount(kk * n_bins + bins, minlength=n_org * n_bins)
+    entry = word[rep[srt]]
+    per_cell = np.bincount(kk.astype(np.int64) * n_bins + bins, minlength=n_org * n_bins)
     start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.uint32)
     origin = np.stack([first, pieces], 1).astype(np.uint32)
     return DirectionCells(origin=origin, start=start, entry=entry, lb_scale_m=lb_scale,
