@@ -17,7 +17,8 @@ A cell lists every segment that *some* ray of the cell can hit: segment j is in 
 piece k and bin b iff the directions from points of k to points of j (the angular span of the
 parallelogram ``S_j ⊖ S_k``, widened for the spawn offset and the end tolerance by ``PAD_M``)
 meet bin b. No occlusion is assumed, so the list is a superset of the hits and the closest hit
-found by testing it equals the brute-force one. Entries are sorted by the lower bound
+found by testing it is the brute-force one (when two segments are hit at the same t, either
+may be reported, as with the BVH). Entries are sorted by the lower bound
 ``lb = dist(S_k, S_j) − 2 PAD_M`` of the ray parameter, so the kernel stops as soon as the best
 hit is closer than the next entry's bound (:func:`refnlos.transport.intersect.intersect_cells`).
 A ray from the Bunny's outer surface pointing into free space has an empty list; one crossing
@@ -44,8 +45,10 @@ PIECE_M = 0.005
 #: Most pieces per segment.
 MAX_PIECES = 1024
 #: Padding (metres) of origins and targets: covers the spawn offset (1 µm), the segment end
-#: tolerance (1 µm) and float32 rounding of the kernel's positions and piece boundaries.
+#: tolerance (1 µm) and float32 rounding of the kernel's positions and piece boundaries; plus
+#: ``PAD_ULPS`` float32 units of the largest coordinate (scenes far from the origin).
 PAD_M = 3e-6
+PAD_ULPS = 16
 #: The tracer's spawn margin from segment ends (metres; ``tracer.SPAWN_END_MARGIN_M``).
 END_MARGIN_M = 1e-5
 #: Largest (origin pieces × targets) pair count that is built (else the BVH alone is used).
@@ -53,6 +56,8 @@ MAX_PAIRS = 1 << 22
 #: Largest number of list entries (4 bytes each) that is built (else the BVH alone is used):
 #: the Bunny needs 3.8 M; a soup of 800 random 3 cm segments would need 21 M.
 MAX_ENTRIES = 1 << 23
+#: Largest number of cells (origin pieces × direction bins; 4 bytes each) that is built.
+MAX_CELLS = 1 << 23
 #: Largest segment index an entry word holds.
 MAX_SEGMENTS = 1 << 16
 
@@ -147,8 +152,8 @@ def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
 def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: int = N_BINS,
           piece_m: float = PIECE_M, pad_m: float = PAD_M, end_margin_m: float = END_MARGIN_M):
     """Direction cells of the segments p0[i] + [0, 1] e[i] (metres), or None when the scene is
-    too large (more than ``MAX_PAIRS`` origin–target pairs, ``MAX_ENTRIES`` list entries or
-    ``MAX_SEGMENTS`` segments).
+    too large (more than ``MAX_PAIRS`` origin–target pairs, ``MAX_CELLS`` cells,
+    ``MAX_ENTRIES`` list entries or ``MAX_SEGMENTS`` segments).
 
     Parameters
     ----------
@@ -163,7 +168,8 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     piece_m : float
         Origin piece length (metres).
     pad_m : float
-        Padding (metres) of origins and of targets.
+        Padding (metres) of origins and of targets, before the ``PAD_ULPS`` float32 units of the
+        largest coordinate are added.
     end_margin_m : float
         Rays start at least this far from a segment end (the tracer's spawn margin), so a
         piece at a segment end starts or stops there: neighbours that share the end point are
@@ -179,8 +185,10 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     is_target = np.arange(n) != wall_id
     targets = np.nonzero(is_target)[0]
     n_org = int(pieces.sum())
-    if n_org * len(targets) > MAX_PAIRS or len(targets) == 0:
+    if n_org * len(targets) > MAX_PAIRS or n_org * n_bins > MAX_CELLS or len(targets) == 0:
         return None
+    scale = max(float(np.abs(p0).max()), float(np.abs(p0 + e).max()), 1.0)
+    pad_m = pad_m + PAD_ULPS * scale * 2.0 ** -24
     first = np.concatenate([[0], np.cumsum(pieces)[:-1]])
     oseg = np.repeat(np.arange(n), pieces)
     opiece = np.arange(n_org) - first[oseg]
@@ -231,8 +239,9 @@ def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
     (~0.4 s for the Bunny on 2 cores)."""
     p0 = np.ascontiguousarray(p0, float)
     e = np.ascontiguousarray(e, float)
-    key = hashlib.sha1(p0.tobytes() + e.tobytes() + str((wall_id, N_BINS, PIECE_M, PAD_M,
-                                                        END_MARGIN_M, MAX_PAIRS, MAX_ENTRIES)).encode()).hexdigest()
+    params = (wall_id, N_BINS, PIECE_M, PAD_M, PAD_ULPS, END_MARGIN_M, MAX_PAIRS, MAX_CELLS,
+              MAX_ENTRIES)
+    key = hashlib.sha1(p0.tobytes() + e.tobytes() + repr(params).encode()).hexdigest()
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]

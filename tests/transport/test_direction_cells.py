@@ -160,10 +160,92 @@ def test_intersect_cells_equals_brute_force(which):
     assert 0.05 < hit0.mean() < 0.98
     same = i1 == i0
     # A ray through a shared vertex may report either neighbour (same t); nothing else differs.
-    tie = ~same & (np.abs(t1 - t0) < 1e-5)
+    tie = ~same & (np.abs(t1 - t0) < 1e-6)
     assert np.mean(same) > 0.999 and np.all(same | tie)
     np.testing.assert_allclose(t1[same & hit0], t0[same & hit0], rtol=2e-6, atol=2e-7)
     np.testing.assert_allclose(u1[same & hit0], u0[same & hit0], atol=1e-5)
+
+
+def _aimed_rays(p0, e, rng, n_origins=4, jitter=(0.0, 1e-7, -1e-7, 1e-5, -1e-5, 1e-3, -1e-3),
+                near_m=None):
+    """The rays most likely to slip past a list: float32 spawn points (as the tracer computes
+    them) at the spawn margins, at piece boundaries (±3e-8 in u) and inside, on both sides,
+    aimed at every target end point, at 1 µm past it and at its middle, with small angular
+    jitter. ``near_m``: only targets whose end points lie within this distance of the origin
+    segment (neighbours)."""
+    f32 = np.float32
+    L = np.linalg.norm(e, axis=1)
+    nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(L, 1e-30)[:, None]
+    t_hat = e / np.maximum(L, 1e-30)[:, None]
+    tgt = np.concatenate([p0, p0 + e, p0 - 1e-6 * t_hat, p0 + e + 1e-6 * t_hat, p0 + 0.5 * e])
+    p0f, ef = p0.astype(f32), e.astype(f32)
+    O, D, I, U = [], [], [], []
+    for i in range(len(p0)):
+        pieces = int(np.clip(np.ceil(L[i] / dc.PIECE_M), 1, dc.MAX_PIECES))
+        us = np.concatenate([[0.0, 1.0], rng.integers(0, pieces + 1, n_origins) / pieces,
+                             rng.uniform(0, 1, 2)])
+        us = np.concatenate([us, us + 3e-8, us - 3e-8])
+        m = f32(_tr.SPAWN_END_MARGIN_M) / f32(max(L[i], 1e-30))
+        uc = np.clip(us.astype(f32), min(m, f32(0.5)), max(f32(1) - m, f32(0.5))).astype(f32)
+        tg = tgt
+        if near_m is not None:
+            mid = p0[i] + 0.5 * e[i]
+            tg = tgt[np.linalg.norm(tgt - mid, axis=1) < near_m + 0.5 * L[i]]
+        for side in (1.0, -1.0):
+            o = p0f[i] + uc[:, None] * ef[i] + f32(_tr.SPAWN_OFFSET_M) * (side * nrm[i]).astype(f32)
+            v = tg[None] - o[:, None].astype(np.float64)
+            ang = np.arctan2(v[..., 1], v[..., 0])
+            for jt in jitter:
+                d = np.stack([np.cos(ang + jt), np.sin(ang + jt)], -1).astype(f32)
+                ok = side * (d.astype(np.float64) @ nrm[i]) >= 0       # leaves by that side
+                O.append(np.broadcast_to(o[:, None], d.shape)[ok])
+                D.append(d[ok])
+                I.append(np.full(int(ok.sum()), i))
+                U.append(np.broadcast_to(uc[:, None], ok.shape)[ok])
+    return np.concatenate(O), np.concatenate(D), np.concatenate(I), np.concatenate(U)
+
+
+def _mismatches(run, o, d, i, u):
+    """Rays whose cell hit differs from brute force beyond a tie (same t within 1e-6 m)."""
+    T, g = run.T, run.kernel.g
+    F = lambda a: T.Float(np.ascontiguousarray(a, np.float32))
+    bad = 0
+    for s in range(0, len(o), 1 << 21):
+        sl = slice(s, s + (1 << 21))
+        n = len(o[sl])
+        O, D = T.Array2f(F(o[sl, 0]), F(o[sl, 1])), T.Array2f(F(d[sl, 0]), F(d[sl, 1]))
+        tm, act = F(np.full(n, 10.0)), T.Bool(np.ones(n, bool))
+        seg = T.UInt32(i[sl].astype(np.uint32))
+        t1, i1, _ = (a.numpy() for a in intersect_cells(g, O, D, tm, seg, F(u[sl]), act))
+        t0, i0, _ = (a.numpy() for a in intersect_brute_force(g, O, D, tm, seg, act))
+        bad += int(np.sum((i1 != i0) & ~(np.abs(t1 - t0) < 1e-6)))
+    return bad
+
+
+def test_rays_aimed_at_end_points_find_the_brute_force_hit():
+    """Adversarial rays (spawn margins, piece boundaries, aimed at end points and just past
+    them, jitter down to 1e-7 rad) on the soup: no mismatch beyond a 1 µm tie. (Without the
+    angular widening of the lists ~100 of them miss.)"""
+    run = _Run(_soup(4), 1, 0, "vicinity", None, None, None, None)
+    p0, e, _ = _kernel_arrays(run.sd)
+    o, d, i, u = _aimed_rays(p0, e, np.random.default_rng(8))
+    assert len(o) > 300_000
+    assert _mismatches(run, o, d, i, u) == 0
+
+
+@needs_bunny
+@pytest.mark.slow
+def test_bunny_rays_aimed_at_neighbours_find_the_brute_force_hit():
+    run = _Run(_bunny_scene(), 1, 0, "vicinity", None, None, None, None)
+    p0, e, _ = _kernel_arrays(run.sd)
+    o, d, i, u = _aimed_rays(p0, e, np.random.default_rng(9), near_m=0.02)
+    assert _mismatches(run, o, d, i, u) == 0
+
+
+def test_spawn_constants_match_the_tracer():
+    """The lists assume the tracer's spawn margin and an offset the padding covers."""
+    assert dc.END_MARGIN_M == _tr.SPAWN_END_MARGIN_M
+    assert dc.PAD_M >= 2 * _tr.SPAWN_OFFSET_M
 
 
 def test_render_with_cells_equals_render_with_bvh():
