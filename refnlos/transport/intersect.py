@@ -47,6 +47,13 @@ def _segment_hit(o, d, q, inv_len, cull, i, exclude, b_num, b_den, active):
     return hit, tn, aden, un
 
 
+def _keep(hit, tn, aden, un, i, b_num, b_den, u_num, idx):
+    """The best hit as fractions (t = b_num / b_den, u = u_num / b_den) after
+    :func:`_segment_hit` of segment ``i``: replaced where ``hit``."""
+    return (dr.select(hit, tn, b_num), dr.select(hit, aden, b_den), dr.select(hit, un, u_num),
+            dr.select(hit, i, idx))
+
+
 def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
     """Closest of (segment ``i``, the best hit ``t_best, idx, u_best``)."""
     q = dr.gather(g.Array4f, g.seg_pe, i, active)
@@ -115,10 +122,7 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
         hit, tn, aden, un = _segment_hit(o, d, q, dr.reinterpret_array(g.Float, w[0]),
                                          dr.reinterpret_array(g.Float, w[1]), j, exclude,
                                          b_num, b_den, in_leaf)
-        b_num = dr.select(hit, tn, b_num)
-        b_den = dr.select(hit, aden, b_den)
-        u_num = dr.select(hit, un, u_num)
-        idx = dr.select(hit, j, idx)
+        b_num, b_den, u_num, idx = _keep(hit, tn, aden, un, j, b_num, b_den, u_num, idx)
         # -- or a node: q = box, w = (escape item, start << COUNT_BITS | count)
         tx0, tx1 = dr.fma(q[0], ix, -ox), dr.fma(q[2], ix, -ox)
         ty0, ty1 = dr.fma(q[1], iy, -oy), dr.fma(q[3], iy, -oy)
@@ -179,10 +183,7 @@ def intersect_cells(g, o, d, t_max, seg, u_seg, active):
         q = dr.gather(g.Array4f, g.seg_pe, j, more)
         aux = dr.gather(g.Array2f, g.seg_aux, j, more)
         hit, tn, aden, un = _segment_hit(o, d, q, aux[0], aux[1], j, seg, b_num, b_den, more)
-        b_num = dr.select(hit, tn, b_num)
-        b_den = dr.select(hit, aden, b_den)
-        u_num = dr.select(hit, un, u_num)
-        idx = dr.select(hit, j, idx)
+        b_num, b_den, u_num, idx = _keep(hit, tn, aden, un, j, b_num, b_den, u_num, idx)
         i = dr.select(more, i + 1, i_end)
     inv_den = dr.rcp(b_den)
     return b_num * inv_den, idx, u_num * inv_den
