@@ -46,6 +46,7 @@ import numpy as np
 
 from . import bvh as _bvh
 from . import direction_cells as _cells
+from . import microfacet as _mf
 from .bsdf import make_bsdf
 from .extrusion import sample_sec_phi
 from .backend import drjit as _drjit
@@ -205,7 +206,12 @@ def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
         g.mf_norm = F(sd.mf.norm)
         g.mf_sigma = F(sd.mf.roughness)
     else:
-        g.mf_g1 = g.mf_vndf = g.mf_norm = g.mf_sigma = F(np.zeros(4))
+        # No rough material: one table of the real sizes, so that the general kernel
+        # (specialise=False), which evaluates every branch on every lane before selecting,
+        # gathers in bounds (a 4-entry placeholder was read out of bounds: a segfault on AVX2).
+        g.mf_g1 = F(np.ones(_mf.N_G1))
+        g.mf_vndf = F(np.zeros(_mf.N_THETA_I * _mf.N_U))
+        g.mf_norm = g.mf_sigma = F(np.ones(1))
     if sd.bvh is not None:
         # Segments and nodes in one item table (bvh.item_records): a traversal step gathers
         # one 4-float and one 2-word record, whether it visits a node or tests a segment.
