@@ -412,16 +412,40 @@ def cmd_scenes(args) -> int:
     return 0
 
 
-def cmd_validate(args) -> int:
-    from validation.suite import main as validate_main  # validation/ is a top-level package
+def _checkout_module(name: str, command: str):
+    """Import ``validation.<name>`` from the refnlos source checkout this package runs from.
 
-    return validate_main(full=args.full, output=args.output, cases=args.case)
+    The validation suite and the Flatland article data live in the checkout (``validation/``,
+    ``scenes/flatland/``), not in the installed package; outside a checkout this raises
+    :class:`CLIError` with one line saying what the command needs.
+    """
+    import importlib
+
+    root = Path(__file__).resolve().parents[1]
+    suite = root / "validation" / "suite.py"
+    if not (suite.is_file() and (root / "pyproject.toml").is_file()):
+        raise CLIError(f"`refnlos {command}` needs a source checkout of refnlos (its validation/ "
+                       "suite and scenes/flatland/ data are not part of the installed package); "
+                       "clone the repository, run `pip install -e '.[validation]'` in it and run "
+                       f"`refnlos {command}` there")
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    mod = importlib.import_module(f"validation.{name}")
+    if Path(mod.__file__).resolve().parent != suite.parent:
+        raise CLIError(f"`refnlos {command}`: the module 'validation' imported from "
+                       f"{mod.__file__} is not refnlos's suite in {suite.parent}; uninstall the "
+                       "other package named 'validation'")
+    return mod
+
+
+def cmd_validate(args) -> int:
+    suite = _checkout_module("suite", "validate")
+    return suite.main(full=args.full, output=args.output, cases=args.case)
 
 
 def cmd_paper(args) -> int:
-    from validation.paper import main as paper_main
-
-    return paper_main(figures=args.figure, output=args.output, samples_scale=args.samples_scale)
+    paper = _checkout_module("paper", "paper")
+    return paper.main(figures=args.figure, output=args.output, samples_scale=args.samples_scale)
 
 
 COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run,

@@ -1,7 +1,12 @@
 """Built-in scenes: Flatland's set (REFERENCE §10) and a few Tantalum-style scenes.
 
-They are TOML files in the repository's ``scenes/`` folder (``Path(refnlos.__file__).parents[1]
-/ "scenes"``), or in the folder named by the environment variable ``REFNLOS_SCENES_DIR``.
+They are TOML files (and the data they reference) found, in this order, in
+
+1. the folder named by the environment variable ``REFNLOS_SCENES_DIR``;
+2. ``refnlos/_scenes/`` inside the installed package (a wheel: ``setup.py`` copies the
+   checkout's ``scenes/`` there at build time);
+3. the checkout's top-level ``scenes/`` folder (``Path(refnlos.__file__).parents[1] /
+   "scenes"``; the source of truth, used by editable installs and from a checkout).
 
 >>> from refnlos.scene import builtin_scene
 >>> len(builtin_scene("bunny").objects)
@@ -40,14 +45,20 @@ FLATLAND_BUILTINS = ("Line", "Circle", "Box", "Three segments", "Infinity mirror
                      "Rotated segment", "Two boxes", "Bunny")
 
 
+def _package_dir() -> Path:
+    return Path(__file__).resolve().parents[1]
+
+
 def scenes_dir() -> Path:
-    """The folder holding the built-in scene files (``$REFNLOS_SCENES_DIR`` if set)."""
+    """The folder holding the built-in scene files: ``$REFNLOS_SCENES_DIR`` if set, else the
+    copy inside the installed package (``refnlos/_scenes``), else the checkout's ``scenes/``."""
     env = os.environ.get("REFNLOS_SCENES_DIR")
     if env:
         return Path(env)
-    import refnlos
-
-    return Path(refnlos.__file__).resolve().parents[1] / "scenes"
+    packaged = _package_dir() / "_scenes"
+    if packaged.is_dir():
+        return packaged
+    return _package_dir().parent / "scenes"
 
 
 def builtin_names() -> List[str]:
