@@ -124,7 +124,7 @@ def versions() -> dict:
 def backend_info() -> dict:
     info = {}
     try:
-        from refnlos.transport.backend import configure_llvm, drjit
+        from refnlos.runtime.backend import configure_llvm, drjit
         info["libllvm"] = configure_llvm()
         info["drjit_default_threads"] = int(drjit().thread_count())
     except Exception as exc:   # pragma: no cover

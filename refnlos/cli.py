@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
+from .options import Backend, Camera, CaptureMode, Estimator, Filter, Interpolation, ToneMap
+
 
 class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
@@ -55,18 +57,25 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _option(option) -> dict:
+    """``choices`` / ``type`` / ``metavar`` of an option of :mod:`refnlos.options`: the canonical
+    names are listed, every alias is accepted and becomes its canonical name."""
+    return dict(choices=option.values(), type=option.argparse_type(),
+                metavar="{" + ",".join(option.values()) + "}")
+
+
 def _add_render_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=_positive_int, default=None,
                    help="light paths traced per laser spot (default: the scene's capture.samples)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the scene's)")
-    p.add_argument("--estimator", choices=["vicinity", "connect", "deterministic"], default=None,
+    p.add_argument("--estimator", **_option(Estimator), default=None,
                    help="vicinity: Flatland's capture disc of radius capture_radius_m (biased, "
                         "O(r)); connect: deterministic connection of every hidden vertex to every "
                         "SPAD (unbiased); deterministic: quadrature for the third bounce + "
                         "connection for higher orders (default: the scene's)")
-    p.add_argument("--mode", choices=["single", "confocal", "exhaustive"], default=None,
+    p.add_argument("--mode", **_option(CaptureMode), default=None,
                    help="capture mode (default: the scene's capture.mode)")
-    p.add_argument("--backend", choices=["llvm", "cuda"], default=None,
+    p.add_argument("--backend", **_option(Backend), default=None,
                    help="Dr.Jit backend (default: $REFNLOS_BACKEND or llvm)")
     p.add_argument("--threads", type=_positive_int, default=None,
                    help="CPU worker threads of the LLVM backend (default: all cores)")
@@ -83,9 +92,9 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_recon_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--camera", choices=["confocal", "time-gated", "steady-state"], default=None,
+    p.add_argument("--camera", **_option(Camera), default=None,
                    help="camera model (default: the scene's reconstruction.camera, else confocal)")
-    p.add_argument("--filter", choices=["none", "laplacian", "log", "phasor"], default=None,
+    p.add_argument("--filter", **_option(Filter), default=None,
                    help="filter: none, laplacian (3x3 on the image), log (Laplacian of Gaussian on "
                         "the image), phasor (phasor-field virtual illumination on H)")
     p.add_argument("--wavelength-m", type=_positive_float, default=None,
@@ -101,9 +110,9 @@ def _add_recon_options(p: argparse.ArgumentParser) -> None:
                    default=None, help="grid extent in metres (default -1.78 1.78 -1 1)")
     p.add_argument("--gate-time-m", type=float, default=None,
                    help="time-gated camera gate t_g (OPL metres, default 0)")
-    p.add_argument("--interpolation", choices=["linear", "nearest"], default="linear",
+    p.add_argument("--interpolation", **_option(Interpolation), default="linear",
                    help="reading H between bins: linear (default) or nearest (Flatland)")
-    p.add_argument("--tone", choices=["linear", "log", "sqrt"], default="linear",
+    p.add_argument("--tone", **_option(ToneMap), default="linear",
                    help="PNG tone mapping (the float image is never tone mapped)")
     p.add_argument("--overlay", default=None, metavar="CONFIG",
                    help="draw this scene's geometry over the PNG")
@@ -142,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output image: .npy (float), .npz/.h5 (float + grid + parameters), .png; "
                         "repeat for several")
     _add_recon_options(p)
-    p.add_argument("--backend", choices=["llvm", "cuda"], default=None, help="Dr.Jit backend")
+    p.add_argument("--backend", **_option(Backend), default=None, help="Dr.Jit backend")
 
     p = sub.add_parser("run", help="render + reconstruct a scene, writing capture, image and PNG",
                        description="The main job: render CONFIG, reconstruct it with the scene's "
@@ -465,7 +474,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     from .scene.errors import SceneError
-    from .transport.backend import BackendError
+    from .runtime.backend import BackendError
 
     known = [SceneError, BackendError, CLIError, FileNotFoundError]
     try:

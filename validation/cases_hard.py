@@ -125,7 +125,7 @@ def _n(full, fast, slow):
 def cast_rays(scene, origins, directions, bvh=False):
     """Closest hits (t, segment index, u) of rays against the prepared scene geometry (the
     engine's own intersection kernel); index 0xFFFFFFFF = no hit."""
-    from refnlos.transport.backend import types
+    from refnlos.runtime.backend import types
     from refnlos.transport.intersect import NO_HIT, intersect
     from refnlos.transport.scene_data import prepare
     from refnlos.transport.tracer import upload
@@ -402,7 +402,7 @@ def fresnel64(cos_i, eta):
 def kernel_fresnel(theta_i, eta, n_u=4096):
     """Reflection fraction of the engine's ``fresnel_scatter`` over a uniform grid of u (= its
     Fresnel factor F to 1/n_u), and whether all outgoing directions are finite unit vectors."""
-    from refnlos.transport.backend import types
+    from refnlos.runtime.backend import types
     from refnlos.transport.bsdf import make_bsdf
 
     T = types(None)

@@ -98,7 +98,7 @@ def _mitsuba():
     global _MI
     if _MI is not None:
         return _MI
-    from refnlos.transport.backend import configure_llvm
+    from refnlos.runtime.backend import configure_llvm
 
     configure_llvm()
     import mitsuba as mi

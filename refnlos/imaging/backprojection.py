@@ -40,10 +40,11 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from refnlos.transport import backend as _backend
+from refnlos.options import Camera, Interpolation
+from refnlos.runtime import backend as _backend
 
-CAMERAS = ("confocal", "time-gated", "steady-state")
-INTERPOLATIONS = ("linear", "nearest")
+CAMERAS = Camera.values()
+INTERPOLATIONS = Interpolation.values()
 
 
 @dataclass

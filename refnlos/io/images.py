@@ -31,10 +31,11 @@ import numpy as np
 
 from . import _meta
 from ._atomic import atomic_path
+from ..options import ToneMap
 
 PathLike = Union[str, os.PathLike]
 
-TONES = ("linear", "log", "sqrt")
+TONES = ToneMap.values()
 IMAGE_EXTENSIONS = (".npy", ".npz", ".h5", ".hdf5", ".png")
 VIDEO_EXTENSIONS = (".gif", ".mp4")
 
@@ -166,8 +167,7 @@ def tone_map(image: np.ndarray, tone: str = "linear", *, vmax: Optional[float] =
     or ``log`` (``1 + log10(v) / log_decades``: the top ``log_decades`` decades map to [0, 1]).
     An all-zero image maps to 0; NaN / inf pixels map to 0.
     """
-    if tone not in TONES:
-        raise ImageFileError(f"tone: {tone!r} is not one of {', '.join(TONES)}")
+    tone = ToneMap.canonical(tone, error=ImageFileError)
     if normalize not in NORMALIZATIONS:
         raise ImageFileError(f"normalize: {normalize!r} is not one of "
                              f"{', '.join(NORMALIZATIONS)}")

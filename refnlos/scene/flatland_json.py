@@ -75,6 +75,8 @@ _RECON = ("resolution", "camera_model", "instant", "time", "filter")
 _CAMERA_KEYS = ("type", "add_mode")
 _FILTER_KEYS = ("type", "wl", "sigma")
 
+# Flatland's own spellings (this loader reads Flatland's format and accepts exactly what Flatland
+# writes); each maps to the refnlos.options name of the same meaning (tests/test_options.py).
 _MATERIALS = ("Diffuse", "Mirror", "Dielectric", "RoughMirror", "RoughDielectric")
 _WALL_MATERIALS = ("Diffuse", "RoughMirror")
 _SPREADS = ("Point", "Cone", "Beam", "Laser", "Area")

@@ -14,6 +14,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional, Tuple, Union
 
+from ..options import Camera, CaptureMode, Estimator, Filter, LensShape
+
 Point = Tuple[float, float]
 
 # --------------------------------------------------------------------------------------------
@@ -88,6 +90,15 @@ MATERIAL_TYPES = {
 }
 
 
+def _canonicalise(obj, **options) -> None:
+    """Replace each named string field of a frozen dataclass by its canonical option name
+    (:mod:`refnlos.options`); values that are no known name are left unchanged."""
+    for name, option in options.items():
+        c = option.lookup(getattr(obj, name))
+        if c is not None and c != getattr(obj, name):
+            object.__setattr__(obj, name, c)
+
+
 def _kind_of(obj, table: dict, what: str) -> str:
     for name, cls in table.items():
         if type(obj) is cls:
@@ -153,7 +164,7 @@ class Circle:
     material: Material = field(default_factory=Diffuse)
 
 
-LENS_SHAPES = ("biconvex", "biconcave", "meniscus", "plano_convex", "plano_concave")
+LENS_SHAPES = LensShape.values()
 
 
 @dataclass(frozen=True)
@@ -180,6 +191,9 @@ class Lens:
     radius_right_m: float = 1.0
     material: Material = field(default_factory=Dielectric)
     rotation_deg: float = 0.0
+
+    def __post_init__(self):
+        _canonicalise(self, shape=LensShape)
 
 
 @dataclass(frozen=True)
@@ -368,8 +382,8 @@ class SensorDevice:
     origin: Point = (0.0, -0.6)
 
 
-CAPTURE_MODES = ("single", "confocal", "exhaustive")
-ESTIMATORS = ("vicinity", "connect", "deterministic")
+CAPTURE_MODES = CaptureMode.values()
+ESTIMATORS = Estimator.values()
 
 
 @dataclass(frozen=True)
@@ -407,14 +421,19 @@ class CaptureSettings:
     seed: int = 0
     laser_points: Optional[Tuple[Point, ...]] = None
 
+    def __post_init__(self):
+        # Aliases ("non-confocal", ...) become the canonical names of refnlos.options; an
+        # unknown name is kept for validate_scene to report with the allowed values.
+        _canonicalise(self, mode=CaptureMode, estimator=Estimator)
+
     @property
     def t_max_m(self) -> float:
         """OPL at the end of the last bin."""
         return self.t_start_m + self.n_bins * self.delta_t_m
 
 
-CAMERA_MODELS = ("confocal", "time-gated", "steady-state")
-FILTERS = ("none", "laplacian", "log", "phasor")
+CAMERA_MODELS = Camera.values()
+FILTERS = Filter.values()
 
 
 @dataclass(frozen=True)
@@ -435,6 +454,9 @@ class ReconstructionSettings:
     sigma_m: float = 0.03
     log_size_px: int = 45
     log_sigma_px: float = 1.5
+
+    def __post_init__(self):
+        _canonicalise(self, camera=Camera, filter=Filter)
 
 
 @dataclass(frozen=True)

@@ -32,9 +32,9 @@ import tomllib
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
+from ..options import Camera, CaptureMode, Choice, Estimator, Filter, LensShape, MaterialKind
 from .errors import decode_scene_text, MISSING, SceneError, did_you_mean, join_path
-from .model import (BK7_SELLMEIER_B, BK7_SELLMEIER_C, CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS,
-                    FILTERS, LENS_SHAPES, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
+from .model import (BK7_SELLMEIER_B, BK7_SELLMEIER_C, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
                     ConeEmitter, Dielectric, Diffuse, LaserDevice, LaserEmitter, Lens, Material,
                     Mirror, PointEmitter, Polygon, Polyline, Prism, ReconstructionSettings,
                     RelayWall, RoughDielectric, RoughMirror, Scene, SceneBounds, Segment,
@@ -72,21 +72,10 @@ def _norm(word: str) -> str:
     return re.sub(r"[\s_\-]+", "_", word.strip().lower())
 
 
-_MATERIAL_ALIASES = {
-    "diffuse": "diffuse", "lambertian": "diffuse", "mirror": "mirror",
-    "dielectric": "dielectric", "glass": "dielectric",
-    "rough_mirror": "rough_mirror", "roughmirror": "rough_mirror",
-    "rough_dielectric": "rough_dielectric", "roughdielectric": "rough_dielectric",
-}
+#: Material type name or alias (refnlos.options.MaterialKind) → model class.
 _MATERIAL_CLASSES = {"diffuse": Diffuse, "mirror": Mirror, "dielectric": Dielectric,
                      "rough_mirror": RoughMirror, "rough_dielectric": RoughDielectric}
 _SELLMEIER_PRESETS = {"bk7": (BK7_SELLMEIER_B, BK7_SELLMEIER_C)}
-_CAMERA_ALIASES = {"confocal": "confocal", "time_gated": "time-gated", "timegated": "time-gated",
-                   "transient": "time-gated", "steady_state": "steady-state",
-                   "steadystate": "steady-state", "conventional": "steady-state"}
-_FILTER_ALIASES = {"none": "none", "laplacian": "laplacian", "log": "log",
-                   "laplacian_of_gaussian": "log", "phasor": "phasor", "phasor_based": "phasor",
-                   "phasor_fields": "phasor", "pf": "phasor"}
 _SHAPE_TYPES = ("segment", "segments", "segments_csv", "polyline", "polygon", "box", "circle",
                 "lens", "prism")
 _EMITTER_TYPES = ("point", "cone", "beam", "laser", "area")
@@ -178,8 +167,12 @@ class _Table:
                              value=v)
         return v
 
-    def enum(self, key: str, allowed: Sequence[str], default=MISSING,
-             aliases: Optional[Dict[str, str]] = None) -> str:
+    def enum(self, key: str, allowed, default=MISSING) -> str:
+        """A name among ``allowed``: a :class:`refnlos.options.Choice` (its canonical names and
+        aliases) or a sequence of names (matched case-, space-, '-' and '_'-insensitively)."""
+        option = allowed if isinstance(allowed, type) and issubclass(allowed, Choice) else None
+        if option is not None:
+            allowed = option.values()
         v = self.data.get(key, MISSING)
         if v is MISSING:
             if default is MISSING:
@@ -188,10 +181,9 @@ class _Table:
         if isinstance(v, str):
             if v in allowed:
                 return v
+            if option is not None and option.lookup(v) is not None:
+                return option.lookup(v)
             n = _norm(v)
-            table = aliases or {}
-            if n in table:
-                return table[n]
             for a in allowed:
                 if _norm(a) == n:
                     return a
@@ -270,11 +262,11 @@ def _material(v, path: str, named: Dict[str, Material]) -> Material:
     if isinstance(v, str):
         if v in named:
             return named[v]
-        kind = _MATERIAL_ALIASES.get(_norm(v))
+        kind = MaterialKind.lookup(v)
         if kind is not None:
             return _MATERIAL_CLASSES[kind]()
         choices = sorted(named) + list(_MATERIAL_CLASSES)
-        guess = did_you_mean(v, choices + sorted(set(_MATERIAL_ALIASES) - set(choices)))
+        guess = did_you_mean(v, choices + sorted(set(MaterialKind.aliases()) - set(choices)))
         raise SceneError("is neither a material type nor a name from [materials]", field=path,
                          value=v, allowed=choices,
                          fix=f"did you mean '{guess}'?" if guess else None)
@@ -285,7 +277,7 @@ def _material(v, path: str, named: Dict[str, Material]) -> Material:
         raise SceneError("is required (one of diffuse, mirror, dielectric, rough_mirror, "
                          "rough_dielectric)", field=join_path(path, "type"))
     t0 = v["type"]
-    kind = _MATERIAL_ALIASES.get(_norm(t0)) if isinstance(t0, str) else None
+    kind = MaterialKind.lookup(t0)
     if kind is None:
         guess = did_you_mean(t0, list(_MATERIAL_CLASSES)) if isinstance(t0, str) else None
         raise SceneError("is not a known material type", field=join_path(path, "type"),
@@ -417,7 +409,7 @@ def _shapes(v, path: str, named: Dict[str, Material], base_dir: Optional[Path]) 
                           radius_m=t.number("radius_m", unit="length", what="a radius"),
                           material=mat))
     elif kind == "lens":
-        out.append(Lens(shape=t.enum("shape", LENS_SHAPES), center=t.point("center"),
+        out.append(Lens(shape=t.enum("shape", LensShape), center=t.point("center"),
                         aperture_m=t.number("aperture_m", unit="length", what="a length"),
                         thickness_m=t.number("thickness_m", unit="length", what="a length"),
                         radius_left_m=t.number("radius_left_m", Lens.radius_left_m, "length"),
@@ -535,7 +527,7 @@ def _capture(t: Optional[_Table], spads: SpadArray) -> CaptureSettings:
     if t is None:
         r_default = min(d.capture_radius_m, 0.5 * spad_spacing_m(spads))
         return CaptureSettings(capture_radius_m=r_default)
-    mode = t.enum("mode", CAPTURE_MODES, d.mode)
+    mode = t.enum("mode", CaptureMode, d.mode)
     dt = t.number("delta_t_m", d.delta_t_m, "opl")
     t0 = t.number("t_start_m", d.t_start_m, "opl")
     if t.has("n_bins") or not t.has("t_max_m"):
@@ -577,7 +569,7 @@ def _capture(t: Optional[_Table], spads: SpadArray) -> CaptureSettings:
     return CaptureSettings(
         mode=mode, delta_t_m=dt, t_start_m=t0, n_bins=n_bins, bounce_min=bmin, bounce_max=bmax,
         first_and_last=t.boolean("first_and_last", d.first_and_last),
-        estimator=t.enum("estimator", ESTIMATORS, d.estimator),
+        estimator=t.enum("estimator", Estimator, d.estimator),
         capture_radius_m=radius,
         samples=t.integer("samples", d.samples), seed=t.integer("seed", d.seed),
         laser_points=t.points("laser_points", None))
@@ -600,8 +592,8 @@ def _reconstruction(t: Optional[_Table]) -> ReconstructionSettings:
         ext = _number_list(t.raw("extent"), t.p("extent"), 4,
                            "[x0, x1, y0, y1], 4 numbers (metres)")
     return ReconstructionSettings(
-        camera=t.enum("camera", CAMERA_MODELS, d.camera, _CAMERA_ALIASES),
-        filter=t.enum("filter", FILTERS, d.filter, _FILTER_ALIASES),
+        camera=t.enum("camera", Camera, d.camera),
+        filter=t.enum("filter", Filter, d.filter),
         resolution=res, extent=ext,
         gate_time_m=t.number("gate_time_m", d.gate_time_m, "opl"),
         wavelength_m=t.number("wavelength_m", d.wavelength_m, "length"),

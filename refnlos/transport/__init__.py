@@ -9,7 +9,7 @@
   (profiles of :mod:`.temporal`).
 - :func:`render_fluence`: track-length fluence pictures of free-emitter scenes.
 
-Import drjit only through :mod:`refnlos.transport.backend`.
+Import drjit only through :mod:`refnlos.runtime.backend`.
 """
 from .render import render, render_progressive  # noqa: F401
 from .fluence import render_fluence  # noqa: F401

@@ -22,7 +22,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .backend import drjit as _drjit
+from ..runtime.backend import drjit as _drjit
 from .scene_data import KIND_DIFFUSE, KIND_ROUGH_MIRROR
 from .intersect import NO_HIT, intersect
 from . import tracer as _tr

@@ -161,7 +161,7 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
         Segment start points and edge vectors, in the kernel's segment order.
     wall_id : int
         The relay wall (an origin, never a target: the kernel tests it on its own); −1: none.
-    T : the backend's type namespace (:func:`refnlos.transport.backend.types`) that computes
+    T : the backend's type namespace (:func:`refnlos.runtime.backend.types`) that computes
         the pair terms (float64); default LLVM.
     n_bins : int
         Direction bins over the circle.
@@ -199,7 +199,7 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
     A = p0[oseg] + e[oseg] * fa
     Bp = p0[oseg] + e[oseg] * fb
     if T is None:
-        from .backend import types
+        from ..runtime.backend import types
         T = types("llvm")
     k, j, b_lo, count, lbq, lb_scale = _pairs(T, A, Bp, oseg, p0[targets], p0[targets] + e[targets],
                                               targets, n_bins, pad_m)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 
-from .backend import drjit as _drjit
+from ..runtime.backend import drjit as _drjit
 
 dr = _drjit()
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, PointEmitter,
                            Scene)
-from . import backend as _backend
+from ..runtime import backend as _backend
 from .intersect import NO_HIT, intersect
 from .render import batch_seed
 from .scene_data import TransportError, prepare

@@ -19,7 +19,7 @@ NO_HIT = 0xFFFFFFFF
 
 
 from . import bvh as _bvh
-from .backend import drjit as _drjit
+from ..runtime.backend import drjit as _drjit
 
 _COUNT_MASK = (1 << _bvh.COUNT_BITS) - 1
 

@@ -17,9 +17,10 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from ..capture import Capture
-from ..scene.model import CAPTURE_MODES, Scene
-from . import backend as _backend
-from .resources import check_memory
+from ..options import CaptureMode, Estimator
+from ..scene.model import Scene
+from ..runtime import backend as _backend
+from ..runtime.resources import check_memory
 from .scene_data import TransportError, prepare
 from .temporal import build_temporal
 from .tracer import Kernel
@@ -103,14 +104,8 @@ class _Run:
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
         self.scene = scene
-        self.mode = mode or cap.mode
-        if self.mode not in CAPTURE_MODES:
-            raise TransportError(f"mode: {self.mode!r} is not one of {CAPTURE_MODES}")
-        self.estimator = estimator or cap.estimator
-        if self.estimator not in ("vicinity", "connect", "deterministic"):
-            raise TransportError(
-                f"estimator: {self.estimator!r} is not one of 'vicinity', 'connect', "
-                "'deterministic'")
+        self.mode = CaptureMode.canonical(mode or cap.mode, error=TransportError)
+        self.estimator = Estimator.canonical(estimator or cap.estimator, error=TransportError)
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")

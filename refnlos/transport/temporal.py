@@ -132,7 +132,7 @@ def _check_profile(name, p):
 
 
 def _dr():
-    from .backend import drjit
+    from ..runtime.backend import drjit
     return drjit()
 
 

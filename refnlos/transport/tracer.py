@@ -48,7 +48,7 @@ from . import bvh as _bvh
 from . import direction_cells as _cells
 from .bsdf import make_bsdf
 from .extrusion import sample_sec_phi
-from .backend import drjit as _drjit
+from ..runtime.backend import drjit as _drjit
 from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
 from .scene_data import (WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
                          KIND_ROUGH_MIRROR, SceneData)
@@ -241,7 +241,7 @@ class Kernel:
 
     Parameters
     ----------
-    T : the backend's type namespace (:func:`refnlos.transport.backend.types`).
+    T : the backend's type namespace (:func:`refnlos.runtime.backend.types`).
     sd : the prepared scene.
     mode : ``single``, ``confocal`` or ``exhaustive``.
     estimator : ``vicinity`` or ``connect``.

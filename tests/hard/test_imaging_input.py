@@ -36,7 +36,7 @@ def test_huge_grid_fails_fast_naming_the_grid():
 
 def test_video_memory_counts_frames():
     from refnlos.imaging import reconstruct_video
-    import refnlos.imaging as im
+    import refnlos.imaging.pipeline as im  # where the limit lives
 
     cap = _capture()
     old = im.MAX_BYTES

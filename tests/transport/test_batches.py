@@ -6,7 +6,7 @@ from refnlos.checkpointing import merge_captures
 from refnlos.scene.model import CaptureSettings, Scene, Segment, SpadArray
 from refnlos.transport import render, render_progressive
 from refnlos.transport.render import check_render_memory
-from refnlos.transport.resources import available_memory_bytes, check_memory, InsufficientMemoryError
+from refnlos.runtime.resources import available_memory_bytes, check_memory, InsufficientMemoryError
 from refnlos.transport.scene_data import TransportError
 
 SC = Scene(name="line", objects=(Segment((0.0, 0.2), (0.0, -0.2)),), spads=SpadArray(count=8),

@@ -276,7 +276,7 @@ def test_too_large_scene_falls_back_to_the_bvh(monkeypatch, limit):
 def test_pseudo_angle_is_monotone_and_matches_the_reference():
     """The kernel's pseudo-angle (float32 and float64) equals the NumPy reference, is monotone
     in the polar angle and spans [0, 4)."""
-    from refnlos.transport.backend import types
+    from refnlos.runtime.backend import types
     from refnlos.transport.intersect import pseudo_angle as pa_kernel
 
     T = types("llvm")

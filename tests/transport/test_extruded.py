@@ -9,7 +9,7 @@ from scipy import stats
 from refnlos.scene.model import (CaptureSettings, Diffuse, LaserDevice, Mirror, RelayWall, Scene,
                                  Segment, SensorDevice, SpadArray)
 from refnlos.transport import render
-from refnlos.transport.backend import types
+from refnlos.runtime.backend import types
 from refnlos.transport.extrusion import MEAN_SEC, sec_phi
 
 from _helpers import batch_estimates, mean_and_stderr

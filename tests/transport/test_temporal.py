@@ -17,7 +17,7 @@ from scipy.ndimage import uniform_filter1d
 
 from refnlos.scene.model import CaptureSettings, Diffuse, Scene, Segment, SpadArray
 from refnlos.transport import render
-from refnlos.transport.backend import types
+from refnlos.runtime.backend import types
 from refnlos.transport.scene_data import TransportError
 from refnlos.transport.temporal import (DeltaProfile, ExponentialDelay, GateResponse,
                                         GaussianProfile, TabulatedProfile, convolve_bins)

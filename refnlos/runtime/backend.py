@@ -108,11 +108,15 @@ def drjit():
 
 def resolve_backend(backend: Optional[str] = None) -> str:
     """``backend`` or ``$REFNLOS_BACKEND`` or ``"llvm"``; validated."""
-    name = (backend or os.environ.get("REFNLOS_BACKEND") or "llvm").lower()
-    if name not in ("llvm", "cuda"):
-        raise BackendError(f"backend: {name!r} is not one of 'llvm', 'cuda' "
+    from ..options import Backend
+
+    name = backend or os.environ.get("REFNLOS_BACKEND") or "llvm"
+    canonical = Backend.lookup(name)
+    if canonical is None:
+        raise BackendError(f"backend: {name!r} is not one of "
+                           f"{', '.join(repr(v) for v in Backend.values())} "
                            "(set with --backend or REFNLOS_BACKEND)")
-    return name
+    return canonical
 
 
 _TYPES = {}
