@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Iterator, Union
+from typing import Callable, Iterator, Optional, Sequence, Tuple, Union
 
 from .capture import Capture
 
@@ -46,47 +46,105 @@ def scene_source_text(source: Union[str, os.PathLike]) -> tuple[str, str]:
 
 
 # -- light transport ----------------------------------------------------------------------------
-def render(scene, **kwargs) -> Capture:
-    """Render the NLOS measurement H of ``scene`` (see :func:`refnlos.transport.render`).
+# The wrappers below spell out the signatures of the functions they call (so ``help()`` and
+# editors show them) but import those modules only when called (``import refnlos`` starts no
+# Dr.Jit). tests/test_imports.py checks that each signature equals its implementation's.
+def _forward(local: dict, *positional: str) -> dict:
+    """Keyword arguments of a wrapper's call: its parameters minus ``positional`` and the
+    catch-all ``internal``, plus the contents of ``internal``."""
+    kw = {k: v for k, v in local.items() if k not in positional and k != "internal"}
+    kw.update(local.get("internal") or {})
+    return kw
 
-    Keyword arguments: ``samples`` (paths per laser spot), ``seed``, ``estimator``
+
+def render(scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
+           estimator: Optional[str] = None, mode: Optional[str] = None,
+           backend: Optional[str] = None, batch_size: Optional[int] = None,
+           threads: Optional[int] = None, progress: bool = False,
+           callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
+           reproducible: bool = False, emitter_profile=None, sensor_profile=None,
+           scattering_delays=None, **internal) -> Capture:
+    """Render the NLOS measurement H of ``scene`` (full reference:
+    :func:`refnlos.transport.render`).
+
+    ``samples`` (paths per laser spot; default the scene's), ``seed``, ``estimator``
     (``vicinity`` | ``connect`` | ``deterministic``), ``mode`` (``single`` | ``confocal`` |
-    ``exhaustive``), ``backend`` (``llvm`` | ``cuda``), ``batch_size``, ``threads``,
-    ``progress``, ``callback``.
+    ``exhaustive``), ``backend`` (``llvm`` | ``cuda``; names and aliases of
+    :mod:`refnlos.options`), ``batch_size``, ``threads``, ``progress``, ``callback``,
+    ``first_batch`` (resume), ``extruded`` (3D line source), ``reproducible`` (bitwise-identical
+    H), ``emitter_profile`` / ``sensor_profile`` / ``scattering_delays`` (temporal terms).
     """
+    kw = _forward(locals(), "scene")  # before any other local name exists
     from .transport import render as _render
 
-    return _render(scene, **kwargs)
+    return _render(scene, **kw)
 
 
-def render_progressive(scene, **kwargs) -> Iterator[Capture]:
-    """Yield the running estimate of H after each batch (normalised by the paths so far)."""
+def render_progressive(scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
+                       estimator: Optional[str] = None, mode: Optional[str] = None,
+                       backend: Optional[str] = None, batch_size: Optional[int] = None,
+                       threads: Optional[int] = None, progress: bool = False,
+                       callback: Optional[Callable] = None, first_batch: int = 0,
+                       extruded: bool = False, reproducible: bool = False,
+                       emitter_profile=None, sensor_profile=None, scattering_delays=None,
+                       **internal) -> Iterator[Capture]:
+    """Yield the running estimate of H after each batch (normalised by the paths so far);
+    arguments as in :func:`render` (:func:`refnlos.transport.render_progressive`)."""
+    kw = _forward(locals(), "scene")  # before any other local name exists
     from .transport import render_progressive as _rp
 
-    return _rp(scene, **kwargs)
+    return _rp(scene, **kw)
 
 
-def render_fluence(scene, **kwargs):
-    """Steady-state (or time-gated) fluence picture of a scene (track-length estimate)."""
+def render_fluence(scene, resolution: Tuple[int, int] = (512, 288), *,
+                   extent: Optional[Tuple[float, float, float, float]] = None,
+                   samples: int = 1_000_000, seed: int = 0, max_bounces: int = 16,
+                   time_gates: Optional[Sequence[float]] = None,
+                   backend: Optional[str] = None, batch_size: int = 1 << 20,
+                   threads: Optional[int] = None, wavelength_nm: Optional[float] = None):
+    """Steady-state (or time-gated) fluence picture of a scene (track-length estimate; see
+    :func:`refnlos.transport.render_fluence`)."""
+    kw = _forward(locals(), "scene", "resolution")  # before any other local name exists
     from .transport import render_fluence as _rf
 
-    return _rf(scene, **kwargs)
+    return _rf(scene, resolution, **kw)
 
 
 # -- sensor -----------------------------------------------------------------------------------
-def add_noise(capture: Capture, **kwargs) -> Capture:
-    """Apply sensor noise to a capture (see :func:`refnlos.noise.add_noise`)."""
+def add_noise(capture: Capture, *, jitter_fwhm_m: Optional[float] = None,
+              jitter_fwhm_ps: Optional[float] = None, photons: Optional[float] = None,
+              dark_counts_per_bin: float = 0.0, pileup_cycles: Optional[int] = None,
+              afterpulse_prob: float = 0.0, afterpulse_delay_m: float = 0.3,
+              seed: int = 0) -> Capture:
+    """Apply sensor noise to a capture (see :func:`refnlos.noise.add_noise`): Gaussian jitter
+    (FWHM in OPL metres or picoseconds), a photon budget (Poisson), dark counts per bin,
+    first-photon pile-up, afterpulsing."""
+    kw = _forward(locals(), "capture")  # before any other local name exists
     from .noise import add_noise as _noise
 
-    return _noise(capture, **kwargs)
+    return _noise(capture, **kw)
 
 
 # -- imaging ----------------------------------------------------------------------------------
-def reconstruct(capture: Capture, **kwargs):
-    """Image the hidden scene from a capture (see :func:`refnlos.imaging.reconstruct`)."""
+def reconstruct(capture: Capture, *, camera: str = "confocal", filter: str = "phasor",
+                wavelength_m: float = 0.03, sigma_m: float = 0.03,
+                cycles: Optional[float] = None,
+                resolution: Sequence[int] = (910, 512),
+                extent: Sequence[float] = (-1.78, 1.78, -1.0, 1.0), gate_time_m: float = 0.0,
+                interpolation: str = "linear", log_size_px: int = 45,
+                log_sigma_px: float = 1.5, support_sigmas: float = 3.0,
+                phasor_method: str = "fft", laser_delta: float = 1.0,
+                steady_gate_stride: int = 1, backend: Optional[str] = None):
+    """Image the hidden scene from a capture: backprojection with Flatland's cameras
+    (``confocal``, ``time-gated``, ``steady-state``) and filters (``none``, ``phasor``,
+    ``laplacian``, ``log``; every alias of :mod:`refnlos.options`, e.g.
+    ``"laplacian_of_gaussian"``). Full reference: :func:`refnlos.imaging.reconstruct`.
+    Returns a :class:`refnlos.imaging.Reconstruction`.
+    """
+    kw = _forward(locals(), "capture")  # before any other local name exists
     from .imaging import reconstruct as _rec
 
-    return _rec(capture, **kwargs)
+    return _rec(capture, **kw)
 
 
 def reconstruction_kwargs(settings) -> dict:

@@ -493,5 +493,3 @@ def fourth_bounce(full: bool, out: Path):
         res += rs
     return res
 
-
-from . import convergence  # noqa: E402,F401  (registers the convergence/ cases)

@@ -30,6 +30,7 @@ from refnlos.scene import load_scene
 from refnlos.scene.model import SpadArray
 
 from . import analytic as A
+from .cases_analytic import disc_average_third, v_pair_scene
 from . import plots
 from .report import CaseResult
 from .suite import case
@@ -73,7 +74,6 @@ def _errors(scene, ref, estimator, Ns, base_seed=5000):
 def estimators(full: bool, out: Path):
     line = load_scene("Line").replace(spads=SpadArray(count=16)).with_capture(
         bounce_min=3, bounce_max=3, delta_t_m=0.01, n_bins=1000)
-    from .cases_analytic import disc_average_third, v_pair_scene
 
     H_line = A.third_bounce(line)
     H_disc = disc_average_third(line, line.capture.capture_radius_m)

@@ -16,7 +16,8 @@ from typing import Callable, Dict, List, Optional
 from .report import CaseResult, write_report
 
 _CASES: Dict[str, Callable] = {}
-_GROUP_MODULES = ("validation.cases_analytic", "validation.cases_mitsuba", "validation.cases_tal",
+_GROUP_MODULES = ("validation.cases_analytic", "validation.convergence",
+                  "validation.cases_mitsuba", "validation.cases_tal",
                   "validation.cases_resolution", "validation.cases_hard")
 
 
