@@ -41,6 +41,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from refnlos.imaging.metrics import fwhm  # the one FWHM (inf when unresolved)
+
 from .analytic import laser_spot
 
 DATA_DIR = Path(os.environ.get("REFNLOS_FLATLAND_DATA", Path(__file__).resolve().parents[1] / "scenes" / "flatland"))
@@ -231,26 +233,6 @@ def profile_across(image, x_m, y_m, p0, p1, half_width_m=0.15, step_m=None):
     return u, vals.reshape(len(u), len(s)).mean(axis=1)
 
 
-def fwhm(u: np.ndarray, prof: np.ndarray) -> float:
-    """Full width at half maximum of the central peak of a profile (linear interpolation)."""
-    prof = np.asarray(prof, float)
-    i = int(np.argmax(prof))
-    h = prof[i] / 2
-    lo = i
-    while lo > 0 and prof[lo] > h:
-        lo -= 1
-    hi = i
-    while hi < len(prof) - 1 and prof[hi] > h:
-        hi += 1
-    if prof[lo] > h or prof[hi] > h:
-        return math.inf
-
-    def cross(a, b):
-        return u[a] + (h - prof[a]) * (u[b] - u[a]) / (prof[b] - prof[a])
-
-    return float(cross(hi - 1, hi) - cross(lo, lo + 1))
-
-
 def line_sharpness(image, x_m, y_m, p0, p1, dist, signed: bool, half_width_m: float = 0.15,
                    step_m: float = 0.001, background_m: float = 0.1) -> Dict[str, float]:
     """Sharpness of the image of the segment p0–p1, measured on the line's *envelope* so that a
@@ -290,7 +272,7 @@ def line_sharpness(image, x_m, y_m, p0, p1, dist, signed: bool, half_width_m: fl
     a = np.abs(img)
     X, _ = np.meshgrid(x_m, y_m)
     bg = (dist > background_m) & (X < 1.15)
-    return {"fwhm_envelope_m": fwhm(u, env.mean(axis=1)), "fwhm_signed_m": fwhm(u, sgn * prof),
+    return {"fwhm_envelope_m": fwhm(env.mean(axis=1), x=u), "fwhm_signed_m": fwhm(sgn * prof, x=u),
             "ridge_rms_m": float(np.sqrt(np.mean(ridge ** 2))),
             "snr": float((a[dist <= 0.01].mean() - a[bg].mean()) / a[bg].std())}
 

@@ -18,6 +18,7 @@ from refnlos.imaging.reconstruction import (DEFAULT_EXTENT, DEFAULT_RESOLUTION, 
                                             VideoReconstruction, voxel_grid)
 from refnlos.options import Camera, Filter, Interpolation, PhasorMethod
 from refnlos.runtime import resources
+from refnlos.runtime.backend import resolve_backend
 
 FILTERS = Filter.values()
 CAMERAS = Camera.values()
@@ -72,11 +73,20 @@ class ReconstructionMemoryError(resources.InsufficientMemoryError, ValueError):
     parameter value)."""
 
 
-def check_memory(resolution, n_frames: int, capture, *, available: Optional[int] = None) -> int:
+#: GPU bytes per voxel and frame (the kernel's re/im float32 outputs) and per entry of H (its
+#: float32 re/im upload), checked against the GPU's free memory for the CUDA backend.
+GPU_BYTES_PER_VOXEL = 8
+GPU_BYTES_PER_H_ENTRY = 8
+
+
+def check_memory(resolution, n_frames: int, capture, *, available: Optional[int] = None,
+                 backend: Optional[str] = None, available_gpu: Optional[int] = None) -> int:
     """Estimated bytes of a reconstruction of ``capture`` on a ``resolution`` grid with
     ``n_frames`` gate times; raises :class:`ReconstructionMemoryError` naming the grid before
     anything is allocated when it exceeds the limit (:data:`MAX_BYTES` when set, else the rule
-    of :func:`refnlos.runtime.resources.check_memory`)."""
+    of :func:`refnlos.runtime.resources.check_memory`). With ``backend`` ``cuda`` the kernel's
+    arrays are also checked against the GPU's free memory (``available_gpu``, default: asked
+    from the driver; unknown → not checked). Returns the host bytes."""
     try:
         nx, ny = (int(v) for v in resolution)
     except (TypeError, ValueError):
@@ -89,11 +99,19 @@ def check_memory(resolution, n_frames: int, capture, *, available: Optional[int]
     kw = dict(available=available)
     if MAX_BYTES is not None:
         kw = dict(available=int(MAX_BYTES), fraction=1.0)
-    return resources.check_memory(
-        items, what=f"resolution: a {nx}x{ny} grid x {n_frames} frame(s) on H "
-                    f"{tuple(np.shape(capture.H))}",
-        fix="Use a coarser grid (e.g. 910x512) or fewer gate times.",
-        error=ReconstructionMemoryError, **kw)
+    what = f"resolution: a {nx}x{ny} grid x {n_frames} frame(s) on H {tuple(np.shape(capture.H))}"
+    need = resources.check_memory(items, what=what, error=ReconstructionMemoryError,
+                                  fix="Use a coarser grid (e.g. 910x512) or fewer gate times.",
+                                  **kw)
+    if available_gpu is not None or resolve_backend(backend) == "cuda":
+        gpu = [(f"kernel output ({GPU_BYTES_PER_VOXEL} bytes per voxel and frame)",
+                GPU_BYTES_PER_VOXEL * max(nx, 0) * max(ny, 0) * frames),
+               (f"H upload ({GPU_BYTES_PER_H_ENTRY} bytes per entry)",
+                GPU_BYTES_PER_H_ENTRY * n_h)]
+        resources.check_memory(gpu, what=what + " on the GPU", device="cuda",
+                               available=available_gpu, error=ReconstructionMemoryError,
+                               fix="Use a coarser grid, fewer gate times or backend='llvm'.")
+    return need
 
 
 def _check_extent_side(capture, extent) -> None:
@@ -117,12 +135,12 @@ def _check_extent_side(capture, extent) -> None:
 
 def _settings(capture, camera, filter, wavelength_m, sigma_m, cycles, resolution, extent,
               interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method,
-              n_frames=1):
+              n_frames=1, backend=None):
     check_capture(capture)
     camera = Camera.canonical(camera)
     filt = Filter.canonical("none" if filter is None else filter)
     interpolation = Interpolation.canonical(interpolation)
-    check_memory(resolution, n_frames, capture)
+    check_memory(resolution, n_frames, capture, backend=backend)
     x_m, y_m = voxel_grid(resolution, extent)
     _check_extent_side(capture, extent)
     sigma = None
@@ -198,7 +216,8 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
     """
     camera, filt, x_m, y_m, sigma, params = _settings(
         capture, camera, filter, wavelength_m, sigma_m, cycles, resolution, extent,
-        interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method)
+        interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method,
+        backend=backend)
     if not np.isfinite(gate_time_m):
         raise ValueError(f"gate_time_m: {gate_time_m!r} must be a finite OPL in metres")
     if camera == "steady-state" and gate_time_m != 0:
@@ -245,7 +264,7 @@ def reconstruct_video(capture, gate_times_m: Sequence[float], *, camera: str = "
     camera, filt, x_m, y_m, sigma, params = _settings(
         capture, camera, filter, wavelength_m, sigma_m, cycles, resolution, extent,
         interpolation, log_size_px, log_sigma_px, support_sigmas, phasor_method,
-        n_frames=max(len(gates), 1))
+        n_frames=max(len(gates), 1), backend=backend)
     if camera == "steady-state":
         raise ValueError("camera: the steady-state camera has no gate times; use "
                          "camera='time-gated' (or 'confocal') for a video")

@@ -8,15 +8,22 @@ to fix it.
 Backend choice: ``llvm`` (CPU, default) or ``cuda``, from the ``backend=`` argument of the public
 functions or the ``REFNLOS_BACKEND`` environment variable. Kernels are written once against the
 array types returned by :func:`types`.
+
+Only the LLVM backend needs a CPU libLLVM: :func:`configure` requires one for ``llvm`` and merely
+points Dr.Jit at one (if present) for ``cuda``, so a GPU machine without libLLVM >= 17 can render
+with ``--backend cuda``. :func:`gpu_memory` reports the free and total memory of the CUDA device
+(through ``nvidia-smi``) for the memory checks of :mod:`refnlos.runtime.resources`.
 """
 from __future__ import annotations
 
 import glob
 import os
 import re
+import shutil
+import subprocess
 import sys
 from types import SimpleNamespace
-from typing import Optional
+from typing import Optional, Tuple
 
 MIN_LLVM_MAJOR = 17
 _SEARCH_GLOBS = (
@@ -92,15 +99,31 @@ def configure_llvm() -> str:
     return path
 
 
+def configure(backend: Optional[str] = None) -> Optional[str]:
+    """Prepare the environment for ``backend`` before drjit is imported.
+
+    ``llvm`` needs libLLVM >= 17: returns its path or raises :class:`BackendError` (see
+    :func:`configure_llvm`). ``cuda`` needs no CPU LLVM: a usable one is still configured when
+    there is one (so a later LLVM use works), else None is returned and nothing is raised.
+    """
+    if resolve_backend(backend) == "llvm":
+        return configure_llvm()
+    try:
+        return configure_llvm()
+    except BackendError:
+        return None
+
+
 _dr = None
 
 
-def drjit():
-    """Import and return the ``drjit`` module, configuring LLVM first."""
+def drjit(backend: Optional[str] = None):
+    """Import and return the ``drjit`` module, configuring LLVM first when ``backend`` (default:
+    ``$REFNLOS_BACKEND`` or llvm) is the LLVM backend (:func:`configure`)."""
     global _dr
     if _dr is None:
-        configure_llvm()
-        import drjit as dr  # noqa: E402  (must come after configure_llvm)
+        configure(backend)
+        import drjit as dr  # noqa: E402  (must come after configure)
 
         _dr = dr
     return _dr
@@ -129,13 +152,14 @@ def types(backend: Optional[str] = None) -> SimpleNamespace:
     name = resolve_backend(backend)
     if name in _TYPES:
         return _TYPES[name]
-    dr = drjit()
+    dr = drjit(name)
     if name == "cuda":
         if not dr.has_backend(dr.JitBackend.CUDA):
             raise BackendError("backend 'cuda' requested but Dr.Jit found no CUDA device; use "
                                "--backend llvm (or unset REFNLOS_BACKEND)")
         import drjit.cuda as m
     else:
+        configure_llvm()  # raises when Dr.Jit was started for CUDA on a machine without LLVM
         if not dr.has_backend(dr.JitBackend.LLVM):
             raise BackendError(LLVM_HELP.format(min=MIN_LLVM_MAJOR,
                                                 detail="(Dr.Jit could not load LLVM.)"))
@@ -154,3 +178,54 @@ def set_threads(n: Optional[int]) -> None:
     """Set the number of CPU worker threads of the LLVM backend (None: leave Dr.Jit's default)."""
     if n is not None:
         drjit().set_thread_count(int(n))
+
+
+# -- GPU memory -------------------------------------------------------------------------------
+_NVIDIA_SMI_QUERY = ("--query-gpu=index,memory.free,memory.total",
+                     "--format=csv,noheader,nounits")
+
+
+def _run_nvidia_smi() -> Optional[str]:
+    """stdout of ``nvidia-smi`` listing ``index, free MiB, total MiB`` per GPU, or None."""
+    exe = shutil.which("nvidia-smi")
+    if exe is None:
+        return None
+    try:
+        r = subprocess.run([exe, *_NVIDIA_SMI_QUERY], capture_output=True, text=True,
+                           timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout if r.returncode == 0 else None
+
+
+def parse_nvidia_smi(text: str, device: Optional[int] = None) -> Optional[Tuple[int, int]]:
+    """(free, total) bytes of GPU ``device`` from ``nvidia-smi`` CSV output (MiB values).
+
+    ``device`` defaults to the first entry of ``$CUDA_VISIBLE_DEVICES`` (the GPU Dr.Jit uses as
+    device 0), else GPU 0. Returns None when the device is not listed or the text is malformed.
+    """
+    if device is None:
+        first = os.environ.get("CUDA_VISIBLE_DEVICES", "0").split(",")[0].strip()
+        device = int(first) if first.isdigit() else 0
+    for line in (text or "").strip().splitlines():
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) != 3 or not all(p.isdigit() for p in parts):
+            continue
+        if int(parts[0]) == device:
+            return int(parts[1]) << 20, int(parts[2]) << 20
+    return None
+
+
+def gpu_memory(device: Optional[int] = None) -> Optional[Tuple[int, int]]:
+    """(free, total) bytes of the CUDA device, or None when unknown (no ``nvidia-smi``).
+
+    When this process already runs Dr.Jit, its allocation cache is released first
+    (``dr.flush_malloc_cache``) so that memory it holds but does not use counts as free.
+    """
+    if _dr is not None and hasattr(_dr, "flush_malloc_cache"):
+        try:
+            _dr.flush_malloc_cache()
+        except Exception:  # pragma: no cover - best effort
+            pass
+    text = _run_nvidia_smi()
+    return None if text is None else parse_nvidia_smi(text, device)

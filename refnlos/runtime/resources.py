@@ -39,6 +39,20 @@ def available_memory_bytes() -> Optional[int]:
         return None
 
 
+def available_device_memory_bytes(device: str = "host") -> Optional[int]:
+    """Bytes that can be allocated now on ``device``: ``host`` (or ``llvm``: the CPU backend
+    uses host memory) → :func:`available_memory_bytes`; ``cuda`` → the GPU's free memory
+    (:func:`refnlos.runtime.backend.gpu_memory`); None when unknown."""
+    if device in ("host", "llvm"):
+        return available_memory_bytes()
+    if device == "cuda":
+        from .backend import gpu_memory
+
+        m = gpu_memory()
+        return None if m is None else m[0]
+    raise ValueError(f"device: {device!r} is not one of 'host', 'llvm', 'cuda'")
+
+
 def format_bytes(n: float) -> str:
     """``1536`` → ``'1.5 KiB'``."""
     n = float(n)
@@ -51,7 +65,8 @@ def format_bytes(n: float) -> str:
 
 def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
                  fix: str = "", available: Optional[int] = None,
-                 fraction: float = DEFAULT_FRACTION, error=InsufficientMemoryError) -> int:
+                 fraction: float = DEFAULT_FRACTION, error=InsufficientMemoryError,
+                 device: str = "host") -> int:
     """Raise ``error`` when the planned allocations ``items`` exceed ``fraction`` of the
     available memory.
 
@@ -64,11 +79,15 @@ def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
     fix : str
         How to reduce the need (appended to the message).
     available : int, optional
-        Available bytes (default :func:`available_memory_bytes`; unknown → no check).
+        Available bytes (default :func:`available_device_memory_bytes` of ``device``;
+        unknown → no check).
     fraction : float
         Usable share of ``available``.
     error : exception class
         Raised with the message (default :class:`InsufficientMemoryError`).
+    device : str
+        Where the items live: ``host`` (CPU memory; also the LLVM backend's arrays) or
+        ``cuda`` (GPU memory). The same rule applies to both.
 
     Returns
     -------
@@ -76,12 +95,13 @@ def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
         The total planned bytes.
     """
     total = int(sum(int(b) for _, b in items))
-    avail = available_memory_bytes() if available is None else int(available)
+    avail = available_device_memory_bytes(device) if available is None else int(available)
     if avail is None:
         return total
     if total > fraction * avail:
         parts = ", ".join(f"{label} {format_bytes(b)}" for label, b in items)
         raise error(
             f"{what}: needs {format_bytes(total)} ({parts}) but only {format_bytes(avail)} of "
-            f"memory is available (limit {fraction:.0%} of it). {fix}".rstrip())
+            f"{'GPU ' if device == 'cuda' else ''}memory is available (limit {fraction:.0%} of "
+            f"it). {fix}".rstrip())
     return total

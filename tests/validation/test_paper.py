@@ -40,7 +40,7 @@ def test_distance_map_matches_point_segment_distance():
 def test_fwhm_of_gaussian():
     u = np.linspace(-1, 1, 4001)
     s = 0.07
-    assert paper.fwhm(u, np.exp(-u ** 2 / (2 * s * s))) == pytest.approx(
+    assert paper.fwhm(np.exp(-u ** 2 / (2 * s * s)), x=u) == pytest.approx(
         2 * math.sqrt(2 * math.log(2)) * s, rel=1e-4)
 
 
