@@ -343,6 +343,7 @@ def cmd_live(args) -> int:
     from . import api
 
     scene = api.load_scene(args.config)
+    overlay = api.load_scene(args.overlay) if args.overlay else None  # before any work
     kw = _render_kwargs(args)
     kw["progress"] = False
     recon_kw = _recon_kwargs(args, scene)
@@ -350,7 +351,10 @@ def cmd_live(args) -> int:
 
     n = 0
     for rec in progressive(api.render_progressive(scene, **kw), **recon_kw):
-        api.save_image(args.output, rec, tone=args.tone)
+        if overlay is not None:
+            api.save_image(args.output, rec, tone=args.tone, overlay=overlay)
+        else:
+            api.save_image(args.output, rec, tone=args.tone)
         n += 1
         print(f"\rbatch {n}: {rec.params.get('samples', '?')} paths -> {args.output}", end="",
               flush=True)
