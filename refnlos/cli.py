@@ -444,10 +444,11 @@ def _checkout_module(name: str, command: str):
     if str(root) not in sys.path:
         sys.path.insert(0, str(root))
     mod = importlib.import_module(f"validation.{name}")
-    if Path(mod.__file__).resolve().parent != suite.parent:
-        raise CLIError(f"`refnlos {command}`: the module 'validation' imported from "
-                       f"{mod.__file__} is not refnlos's suite in {suite.parent}; uninstall the "
-                       "other package named 'validation'")
+    found = Path(sys.modules["validation"].__file__).resolve().parent
+    if found != suite.parent:
+        raise CLIError(f"`refnlos {command}`: the package 'validation' imported from {found} is "
+                       f"not refnlos's suite in {suite.parent}; uninstall the other package "
+                       "named 'validation'")
     return mod
 
 
