@@ -185,3 +185,12 @@ def test_imaging_and_transport_share_the_rule():
         check_memory((200, 100), 3, cap, available=int(need / f) - 1)
     with pytest.raises(R.InsufficientMemoryError):
         R.check_memory([("x", need)], available=int(need / f) - 1)
+
+
+def test_former_module_paths_are_the_runtime_modules():
+    """Code written against refnlos.transport.backend / .resources keeps working, on the same
+    module objects (so monkeypatching either path patches both)."""
+    import refnlos.transport.backend as old_b
+    import refnlos.transport.resources as old_r
+
+    assert old_b is B and old_r is R

@@ -10,7 +10,19 @@
 - :func:`render_fluence`: track-length fluence pictures of free-emitter scenes.
 
 Import drjit only through :mod:`refnlos.runtime.backend`.
+
+``refnlos.transport.backend`` and ``refnlos.transport.resources`` are the former homes of
+:mod:`refnlos.runtime.backend` and :mod:`refnlos.runtime.resources`; they remain importable as
+aliases of those modules (the same module objects) for existing code. New code imports
+``refnlos.runtime`` (imaging must: it never imports transport).
 """
+import sys as _sys
+
+from ..runtime import backend as _runtime_backend
+from ..runtime import resources as _runtime_resources
+
+_sys.modules.setdefault(__name__ + ".backend", _runtime_backend)
+_sys.modules.setdefault(__name__ + ".resources", _runtime_resources)
 from .render import render, render_progressive  # noqa: F401
 from .fluence import render_fluence  # noqa: F401
 from .temporal import (DeltaProfile, ExponentialDelay, GateResponse,  # noqa: F401
