@@ -11,6 +11,7 @@ Run time: about 10 s on 2 shared cores (wheel 2 s, venv 4 s, the main job at 2e5
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -50,13 +51,9 @@ def wheel_env(tmp_path_factory):
     dist = base / "dist"
     build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "--disable-pip-version-check",
              "-w", str(dist), str(src)]
-    try:  # offline build when setuptools is at hand; else pip's isolated build (needs PyPI)
-        import setuptools  # noqa: F401
-
-        build.insert(4, "--no-build-isolation")
-    except ImportError:  # pragma: no cover
-        pass
-    subprocess.run(build, check=True, env=_clean_env(), timeout=300)
+    if importlib.util.find_spec("setuptools") is not None:  # offline build with the local
+        build.insert(4, "--no-build-isolation")              # setuptools; else pip's isolated
+    subprocess.run(build, check=True, env=_clean_env(), timeout=300)  # build (needs PyPI)
     wheels = list(dist.glob("refnlos-*.whl"))
     assert len(wheels) == 1, wheels
     venv = base / "venv"

@@ -73,25 +73,6 @@ def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lan
             "(capture.laser_points), or use a smaller batch_size / fewer lanes.")
 
 
-def check_gpu_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
-                            kernel_float64: bool = False,
-                            available: Optional[int] = None) -> int:
-    """Check that the GPU part of a CUDA render fits in the GPU's free memory (before any work):
-    the H of one kernel launch and the per-lane kernel state (the accumulator and the result stay
-    on the host, :func:`check_render_memory`). Same rule as every memory check
-    (:func:`refnlos.runtime.resources.check_memory` with ``device="cuda"``); no check when the
-    free GPU memory is unknown. Raises :class:`TransportError`; returns the GPU bytes."""
-    n = int(n_rows) * int(n_spads) * int(n_bins)
-    kb = 8 if kernel_float64 else 4
-    items = [(f"kernel H (float{8 * kb})", kb * n),
-             (f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes))]
-    return check_memory(
-        items, what=f"capture on the GPU ({mode} H {n_rows} x {n_spads} x {n_bins})",
-        available=available, error=TransportError, device="cuda",
-        fix="Reduce capture.n_bins or the SPAD / laser point count, use a smaller batch_size / "
-            "fewer lanes, or render with backend='llvm'.")
-
-
 def _interrupted(exc: BaseException) -> bool:
     """Whether ``exc`` was caused (directly or through its chain) by a KeyboardInterrupt."""
     seen = set()
@@ -109,6 +90,25 @@ def _version() -> str:
         return __version__
     except Exception:  # pragma: no cover
         return "unknown"
+
+
+def check_gpu_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
+                            kernel_float64: bool = False,
+                            available: Optional[int] = None) -> int:
+    """Check that the GPU part of a CUDA render fits in the GPU's free memory (before any work):
+    the H of one kernel launch and the per-lane kernel state (the accumulator and the result stay
+    on the host, :func:`check_render_memory`). Same rule as every memory check
+    (:func:`refnlos.runtime.resources.check_memory` with ``device="cuda"``); no check when the
+    free GPU memory is unknown. Raises :class:`TransportError`; returns the GPU bytes."""
+    n = int(n_rows) * int(n_spads) * int(n_bins)
+    kb = 8 if kernel_float64 else 4
+    items = [(f"kernel H (float{8 * kb})", kb * n),
+             (f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes))]
+    return check_memory(
+        items, what=f"capture on the GPU ({mode} H {n_rows} x {n_spads} x {n_bins})",
+        available=available, error=TransportError, device="cuda",
+        fix="Reduce capture.n_bins or the SPAD / laser point count, use a smaller batch_size / "
+            "fewer lanes, or render with backend='llvm'.")
 
 
 class _Run:
@@ -163,15 +163,15 @@ class _Run:
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.estimator == "deterministic",
                             kernel_float64=bool(reproducible), available=available_memory)
-        if self.backend == "cuda":
-            check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
-                                    kernel_float64=bool(reproducible))
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
         self.n_spots = n_spots
+        if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
+            check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
+                                    kernel_float64=bool(reproducible))
         self.temporal = build_temporal(
             scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
             scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
