@@ -35,6 +35,17 @@ def _clean_env() -> dict:
     return env
 
 
+def _local_build_backend() -> bool:
+    """Whether the installed setuptools can build a wheel by itself (>= 70.1 has bdist_wheel
+    built in; older ones need the ``wheel`` package)."""
+    if importlib.util.find_spec("setuptools") is None:
+        return False
+    import setuptools
+
+    major, minor = (int(p) for p in setuptools.__version__.split(".")[:2])
+    return (major, minor) >= (70, 1) or importlib.util.find_spec("wheel") is not None
+
+
 @pytest.fixture(scope="module")
 def wheel_env(tmp_path_factory):
     """(wheel path, venv bin folder, run folder) of a wheel installed into a fresh venv."""
@@ -51,9 +62,9 @@ def wheel_env(tmp_path_factory):
     dist = base / "dist"
     build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "--disable-pip-version-check",
              "-w", str(dist), str(src)]
-    if importlib.util.find_spec("setuptools") is not None:  # offline build with the local
-        build.insert(4, "--no-build-isolation")              # setuptools; else pip's isolated
-    subprocess.run(build, check=True, env=_clean_env(), timeout=300)  # build (needs PyPI)
+    if _local_build_backend():  # offline build; else pip's isolated build (needs PyPI)
+        build.insert(4, "--no-build-isolation")
+    subprocess.run(build, check=True, env=_clean_env(), timeout=300)
     wheels = list(dist.glob("refnlos-*.whl"))
     assert len(wheels) == 1, wheels
     venv = base / "venv"
