@@ -351,10 +351,7 @@ def cmd_live(args) -> int:
 
     n = 0
     for rec in progressive(api.render_progressive(scene, **kw), **recon_kw):
-        if overlay is not None:
-            api.save_image(args.output, rec, tone=args.tone, overlay=overlay)
-        else:
-            api.save_image(args.output, rec, tone=args.tone)
+        api.save_image(args.output, rec, tone=args.tone, overlay=overlay)
         n += 1
         print(f"\rbatch {n}: {rec.params.get('samples', '?')} paths -> {args.output}", end="",
               flush=True)
