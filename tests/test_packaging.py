@@ -49,6 +49,8 @@ def _local_build_backend() -> bool:
 @pytest.fixture(scope="module")
 def wheel_env(tmp_path_factory):
     """(wheel path, venv bin folder, run folder) of a wheel installed into a fresh venv."""
+    if importlib.util.find_spec("ensurepip") is None:  # Debian's python3 without python3-venv
+        pytest.skip("the venv module cannot install pip here (no ensurepip)")
     base = tmp_path_factory.mktemp("wheel")
     src = base / "src"
     src.mkdir()
