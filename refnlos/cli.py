@@ -188,6 +188,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_render_options(p)
     _add_recon_options(p)
 
+    p = sub.add_parser("studio", help="edit a scene in the browser and watch it reconstruct live",
+                       description="Serve the studio page on a local port and print its URL: "
+                                   "edit CONFIG (geometry, devices, capture and reconstruction "
+                                   "settings) and see H and the reconstruction after every batch.")
+    p.add_argument("config", nargs="?", default=None,
+                   help="scene: .toml, Flatland .json or built-in name (default: Bunny)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0 = any free)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to listen on (default 127.0.0.1; anything else is warned "
+                        "about: the studio has no login)")
+
     p = sub.add_parser("validate", help="run the validation suite and write its report")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="the fast subset (default)")
@@ -412,6 +423,15 @@ def cmd_scenes(args) -> int:
     return 0
 
 
+def cmd_studio(args) -> int:
+    from .studio import serve  # imports the web stack only for this command
+
+    try:
+        return serve(args.config, host=args.host, port=args.port)
+    except OSError as e:
+        raise CLIError(str(e)) from None
+
+
 def cmd_validate(args) -> int:
     from validation.suite import main as validate_main  # validation/ is a top-level package
 
@@ -426,7 +446,7 @@ def cmd_paper(args) -> int:
 
 COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run,
             "noise": cmd_noise, "show": cmd_show, "info": cmd_info, "scenes": cmd_scenes,
-            "live": cmd_live, "validate": cmd_validate, "paper": cmd_paper}
+            "live": cmd_live, "studio": cmd_studio, "validate": cmd_validate, "paper": cmd_paper}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

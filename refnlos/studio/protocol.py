@@ -1,0 +1,217 @@
+"""Validation of the messages the studio page sends, and the scene <-> message conversion.
+
+Every message is one JSON object with a ``type``; each is checked here before the engine sees it,
+and every failure is a :class:`MessageError` with one line naming the field and the fix (the
+page shows it; the server keeps running). Scenes travel as the dictionary of a refnlos TOML scene
+file (what :func:`refnlos.scene.toml_io.scene_from_dict` reads) and are validated exactly like a
+scene file. The page never names a file on the server: objects that read server files
+(``segments_csv``) are refused, uploads carry their text.
+
+Messages from the page
+----------------------
+``{"type": "scene", "seq": int, "scene": {...}}``  the edited scene (full)
+``{"type": "open", "seq": int, "name": str}``      a built-in scene by name
+``{"type": "upload", "seq": int, "filename": str, "text": str}``  a .toml or Flatland .json
+``{"type": "view", "fluence": bool, "phase": bool}``  what the frames carry besides H and image
+``{"type": "stop"}``                                stop the running render
+"""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from typing import Any, Dict
+
+from ..scene import builtin_names, dumps_toml
+from ..scene.errors import SceneError
+from ..scene.flatland_json import loads_flatland_json
+from ..scene.model import Scene
+from ..scene.toml_io import scene_from_dict
+
+__all__ = ["MessageError", "studio_builtins", "MAX_MESSAGE_BYTES", "MAX_SAMPLES_STUDIO", "parse_message",
+           "scene_to_message", "scene_from_message", "scene_from_upload"]
+
+#: Largest message accepted (bytes of the JSON text): a scene of ~400 000 segments.
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Largest ``capture.samples`` the studio renders (paths per laser spot; the CLI has no cap, but
+#: a browser session should end on its own).
+MAX_SAMPLES_STUDIO = 10 ** 10
+
+_TYPES = {
+    "scene": {"type", "seq", "scene"},
+    "open": {"type", "seq", "name"},
+    "upload": {"type", "seq", "filename", "text"},
+    "view": {"type", "fluence", "phase"},
+    "stop": {"type"},
+}
+_SERVER_FILE_TYPES = ("segments_csv",)
+
+
+class MessageError(ValueError):
+    """A malformed, oversized or out-of-range message (one line naming the field)."""
+
+
+def studio_builtins() -> list:
+    """The built-in scenes the studio opens: those with a relay wall (NLOS)."""
+    from ..scene import builtin_scene
+
+    return [n for n in builtin_names() if builtin_scene(n).is_nlos]
+
+
+def _reject_server_files(data: Dict[str, Any], where: str) -> None:
+    objs = data.get("objects", [])
+    if not isinstance(objs, list):
+        return  # scene_from_dict names the type error
+    for i, o in enumerate(objs):
+        if isinstance(o, dict) and str(o.get("type", "")).lower() in _SERVER_FILE_TYPES:
+            raise MessageError(
+                f"{where}: objects[{i}].type = \"{o['type']}\" reads a file on the server, "
+                "which the studio does not allow: list the segments inline "
+                "(type = \"segments\", segments = [[x1, y1, x2, y2], ...])")
+
+
+def _check_samples(scene: Scene, where: str) -> Scene:
+    if scene.capture.samples > MAX_SAMPLES_STUDIO:
+        raise MessageError(f"{where}: capture.samples = {scene.capture.samples} is more than the "
+                           f"studio renders ({MAX_SAMPLES_STUDIO:.0e} paths per spot): lower it")
+    if not scene.is_nlos:
+        raise MessageError(f"{where}: the scene has no relay wall (wall = false); the studio "
+                           "shows NLOS captures: add a [wall]")
+    return scene
+
+
+def _seq(msg: dict) -> int:
+    seq = msg.get("seq", 0)
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2 ** 53:
+        raise MessageError(f"seq: {seq!r} must be a non-negative integer")
+    return seq
+
+
+def parse_message(text: Any) -> dict:
+    """Parse and check one message from the page.
+
+    Parameters
+    ----------
+    text : str or bytes, the websocket message.
+
+    Returns
+    -------
+    dict with ``type`` and, per type: ``seq`` (int) and ``scene`` (:class:`Scene`) for
+    ``scene``/``open``/``upload``; ``fluence``/``phase`` (bool) for ``view``.
+
+    Raises
+    ------
+    MessageError : one line naming the field and the fix.
+    """
+    if isinstance(text, (bytes, bytearray)):
+        if len(text) > MAX_MESSAGE_BYTES:
+            raise MessageError(f"message: {len(text)} bytes is more than the limit of "
+                               f"{MAX_MESSAGE_BYTES} bytes: send a smaller scene")
+        try:
+            text = bytes(text).decode("utf-8")
+        except UnicodeDecodeError:
+            raise MessageError("message: is not UTF-8 JSON text") from None
+    if not isinstance(text, str):
+        raise MessageError(f"message: must be JSON text, not {type(text).__name__}")
+    if len(text) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"message: {len(text)} characters is more than the limit of "
+                           f"{MAX_MESSAGE_BYTES}: send a smaller scene")
+
+    def _no_constants(name):
+        raise MessageError(f"message: {name} is not a number (use finite numbers)")
+
+    try:
+        msg = json.loads(text, parse_constant=_no_constants)
+    except json.JSONDecodeError as e:
+        raise MessageError(f"message: JSON syntax error: {e.msg} (column {e.colno})") from None
+    except RecursionError:
+        raise MessageError("message: nested too deeply") from None
+    if not isinstance(msg, dict):
+        raise MessageError("message: must be a JSON object with a \"type\"")
+    kind = msg.get("type")
+    if kind not in _TYPES:
+        raise MessageError(f"type: {kind!r} is not one of {', '.join(sorted(_TYPES))}")
+    extra = sorted(set(msg) - _TYPES[kind])
+    if extra:
+        raise MessageError(f"{kind}.{extra[0]}: unknown field (allowed: "
+                           f"{', '.join(sorted(_TYPES[kind]))})")
+    out: dict = {"type": kind}
+    if kind in ("scene", "open", "upload"):
+        out["seq"] = _seq(msg)
+    if kind == "scene":
+        out["scene"] = scene_from_message(msg.get("scene"))
+    elif kind == "open":
+        name = msg.get("name")
+        names = studio_builtins()
+        if name not in names:
+            raise MessageError(f"open.name: {name!r} is not a built-in NLOS scene (one of "
+                               f"{', '.join(names)})")
+        from ..scene import builtin_scene
+
+        out["scene"] = builtin_scene(name)
+    elif kind == "upload":
+        out["scene"] = scene_from_upload(msg.get("filename"), msg.get("text"))
+    elif kind == "view":
+        for key in ("fluence", "phase"):
+            v = msg.get(key, False)
+            if not isinstance(v, bool):
+                raise MessageError(f"view.{key}: {v!r} must be true or false")
+            out[key] = v
+    return out
+
+
+def scene_from_message(data: Any) -> Scene:
+    """A :class:`Scene` from the page's scene dictionary (validated like a TOML scene file)."""
+    if not isinstance(data, dict):
+        raise MessageError("scene: must be an object (a refnlos TOML scene as JSON)")
+    _reject_server_files(data, "scene")
+    try:
+        scene = scene_from_dict(data, source="scene")
+    except SceneError as e:
+        raise MessageError(str(e)) from None
+    return _check_samples(scene, "scene")
+
+
+def scene_from_upload(filename: Any, text: Any) -> Scene:
+    """A :class:`Scene` from an uploaded file's name and text (``.toml`` or Flatland ``.json``)."""
+    if not isinstance(filename, str) or not filename:
+        raise MessageError("upload.filename: must be the file's name (ending in .toml or .json)")
+    if not isinstance(text, str):
+        raise MessageError("upload.text: must be the file's text")
+    name = filename.replace("\\", "/").rsplit("/", 1)[-1][:200]
+    low = name.lower()
+    try:
+        if low.endswith(".json"):
+            scene = loads_flatland_json(text, source=name)
+        elif low.endswith(".toml"):
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as e:
+                raise MessageError(f"{name}: TOML syntax error: {e}") from None
+            except (RecursionError, ValueError, TypeError, OverflowError) as e:
+                raise MessageError(f"{name}: TOML syntax error: {e}") from None
+            _reject_server_files(data, name)
+            stem = name.rsplit(".", 1)[0] or "scene"
+            scene = scene_from_dict(data, source=name, default_name=stem)
+        else:
+            raise MessageError(f"upload.filename: {name!r} must end in .toml (refnlos) or "
+                               ".json (Flatland)")
+    except SceneError as e:
+        raise MessageError(str(e)) from None
+    return _check_samples(scene, name)
+
+
+def _finite(obj):
+    """Replace non-finite floats (none expected) so that the JSON stays standard."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise MessageError(f"scene: non-finite number {obj!r} cannot be sent")
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def scene_to_message(scene: Scene) -> dict:
+    """The scene as the page edits it: the dictionary of its refnlos TOML text."""
+    return _finite(tomllib.loads(dumps_toml(scene)))

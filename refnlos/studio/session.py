@@ -1,0 +1,317 @@
+"""One studio session (one browser tab): a worker thread that renders the tab's scene batch by
+batch through the public API and hands each batch's H and reconstruction to the page.
+
+The worker owns the running :func:`refnlos.api.render_progressive` generator. An edit that
+changes what is rendered (geometry, devices, capture settings) closes it and starts a new one
+before the next batch; an edit of the reconstruction settings only (camera, filter, λ, σ, grid,
+extent, gate time) re-images the running H at once and the render goes on. Sessions share the
+engine: one batch (or one reconstruction) runs at a time (``ENGINE_LOCK``), so several tabs
+interleave batch by batch. Frames are "latest wins": a slow page skips frames, never queues them.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+import traceback
+from typing import Callable, Optional
+
+import numpy as np
+
+from .. import api
+from ..scene.model import ReconstructionSettings, Scene
+
+__all__ = ["Session", "ENGINE_LOCK", "encode_frame", "decode_frame", "render_key",
+           "H_DISPLAY_COLUMNS", "TARGET_BATCH_S"]
+
+#: One engine call at a time over all sessions (Dr.Jit kernels use every core anyway).
+ENGINE_LOCK = threading.Lock()
+#: The time axis of H is summed into at most this many columns for display (the downloads keep
+#: every bin).
+H_DISPLAY_COLUMNS = 640
+#: Wanted duration of one batch (s): the batch size follows the session's measured paths/s.
+TARGET_BATCH_S = 0.08
+#: First batch size (paths per laser spot) of a session, before any rate is known.
+FIRST_BATCH = 2000
+#: Fluence picture: pixels and paths per refinement; refined this many times per render.
+FLUENCE_RESOLUTION = (320, 180)
+FLUENCE_SAMPLES = 100_000
+FLUENCE_ROUNDS = 4
+
+_MAGIC = b"RNS1"
+
+
+def render_key(scene: Scene) -> Scene:
+    """What decides the rendered H: the scene without its reconstruction settings."""
+    return scene.replace(reconstruction=ReconstructionSettings(), name="", description="")
+
+
+def encode_frame(header: dict, arrays: dict) -> bytes:
+    """One binary websocket frame: ``RNS1``, uint32 header length, the JSON header (padded to
+    4 bytes; ``header["arrays"]`` lists name, shape and byte offset of each array), then the
+    float32 arrays."""
+    parts, meta, off = [], [], 0
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a, dtype=np.float32)
+        meta.append({"name": name, "shape": list(a.shape), "offset": off})
+        parts.append(a.tobytes())
+        off += a.nbytes
+    h = dict(header, arrays=meta)
+    hb = json.dumps(h, allow_nan=False).encode("utf-8")
+    hb += b" " * (-len(hb) % 4)
+    return _MAGIC + len(hb).to_bytes(4, "little") + hb + b"".join(parts)
+
+
+def decode_frame(data: bytes):
+    """(header, {name: float32 array}) of a frame written by :func:`encode_frame`."""
+    if data[:4] != _MAGIC:
+        raise ValueError("not a studio frame")
+    n = int.from_bytes(data[4:8], "little")
+    header = json.loads(data[8:8 + n].decode("utf-8"))
+    body = memoryview(data)[8 + n:]
+    out = {}
+    for m in header["arrays"]:
+        count = int(np.prod(m["shape"])) if m["shape"] else 1
+        out[m["name"]] = np.frombuffer(body, np.float32, count, m["offset"]).reshape(m["shape"])
+    return header, out
+
+
+def _finite_or_none(x):
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def h_display(H: np.ndarray, columns: int = H_DISPLAY_COLUMNS):
+    """(H summed over groups of k bins, k): at most ``columns`` time columns for display."""
+    H = np.asarray(H, dtype=np.float32)
+    if H.ndim == 3:  # exhaustive: show the first laser row
+        H = H[0]
+    n = H.shape[-1]
+    k = max(1, -(-n // columns))
+    pad = (-n) % k
+    if pad:
+        H = np.concatenate([H, np.zeros(H.shape[:-1] + (pad,), np.float32)], axis=-1)
+    return H.reshape(H.shape[0], -1, k).sum(axis=-1), k
+
+
+class Session:
+    """A tab's render loop.
+
+    Parameters
+    ----------
+    sid : str, the session token (also names its downloads).
+    emit_json : callable(dict), thread-safe: sends a text message to the page (never dropped).
+    emit_frame : callable(bytes), thread-safe: sends a frame (latest wins).
+    scene : the first scene.
+    """
+
+    def __init__(self, sid: str, emit_json: Callable[[dict], None],
+                 emit_frame: Callable[[bytes], None], scene: Scene):
+        self.sid = sid
+        self._emit_json = emit_json
+        self._emit_frame = emit_frame
+        self._cond = threading.Condition()
+        self._pending: Optional[tuple] = (0, scene, time.perf_counter())
+        self._closed = False
+        self._stop = False
+        self.fluence_on = False
+        self.phase_on = False
+        self._view_dirty = False
+        self.scene: Scene = scene
+        self.capture = None
+        self.recon = None
+        self.seq = 0
+        self.render_id = 0
+        self.batches = 0
+        self._rate: Optional[float] = None
+        self._fluence = None
+        self._fluence_rounds = 0
+        self._thread = threading.Thread(target=self._loop, name=f"studio-{sid[:6]}",
+                                        daemon=True)
+        self._thread.start()
+
+    # -- called from the event loop -----------------------------------------------------
+    def submit_scene(self, seq: int, scene: Scene) -> None:
+        """A new scene (edit, open, upload): the worker picks it up before its next batch."""
+        with self._cond:
+            self._pending = (seq, scene, time.perf_counter())
+            self._cond.notify()
+
+    def set_view(self, fluence: bool, phase: bool) -> None:
+        with self._cond:
+            self.fluence_on, self.phase_on = bool(fluence), bool(phase)
+            self._view_dirty = True
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """Stop the running render (the last frame stays)."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the render and end the worker (the tab closed)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # -- the worker -----------------------------------------------------------------------
+    def _loop(self) -> None:
+        gen = None
+        t_edit = None
+        try:
+            while True:
+                with self._cond:
+                    while not (self._closed or self._pending or self._stop or self._view_dirty
+                               or gen is not None or self._fluence_due()):
+                        self._cond.wait()
+                    if self._closed:
+                        break
+                    pending, self._pending = self._pending, None
+                    stop, self._stop = self._stop, False
+                    view_dirty, self._view_dirty = self._view_dirty, False
+                if stop and gen is not None:
+                    gen.close()
+                    gen = None
+                    self._emit_json({"type": "status", "state": "stopped", "seq": self.seq})
+                if pending is not None:
+                    seq, scene, t_edit = pending
+                    same = self.capture is not None and render_key(scene) == render_key(self.scene)
+                    self.scene, self.seq = scene, seq
+                    if same:   # reconstruction settings only: re-image the running H
+                        self._send(t_edit, gen is None)
+                        t_edit = None
+                        continue
+                    if gen is not None:
+                        gen.close()
+                    gen = self._start(scene)
+                    if gen is None:
+                        continue
+                elif view_dirty and self.recon is not None and gen is None:
+                    self._send(None, True)
+                if gen is not None:
+                    try:
+                        with ENGINE_LOCK:
+                            cap = next(gen)
+                    except StopIteration:
+                        gen = None
+                        self._emit_json({"type": "status", "state": "done", "seq": self.seq,
+                                         "samples": int(self.capture.samples)
+                                         if self.capture is not None else 0})
+                        continue
+                    except Exception as e:  # noqa: BLE001 - shown in the page, render stops
+                        gen = None
+                        self._error(e)
+                        continue
+                    self.capture = cap
+                    self.batches += 1
+                    el = cap.metadata.get("elapsed_s") or 0.0
+                    if el > 0:
+                        self._rate = cap.samples / el
+                    self._send(t_edit, False)
+                    t_edit = None
+                    if self._fluence_due():   # refined between batches, shown with the next
+                        self._refine_fluence()
+                elif self._fluence_due():
+                    self._refine_fluence()
+                    self._send(None, True)
+        except Exception as e:  # noqa: BLE001 - the worker must report, not die silently
+            self._error(e)
+        finally:
+            if gen is not None:
+                gen.close()
+
+    def _start(self, scene: Scene):
+        self.render_id += 1
+        self.capture = None
+        self.recon = None
+        self.batches = 0
+        self._fluence = None
+        self._fluence_rounds = 0
+        n_max = max(1, (1 << 20) // max(1, scene.spads.n_spads))
+        bs = FIRST_BATCH if self._rate is None else int(self._rate * TARGET_BATCH_S)
+        bs = int(min(max(bs, 500), n_max, scene.capture.samples))
+        try:
+            # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
+            # geometry edit; the BVH finds the same closest hits (render's docstring).
+            return api.render_progressive(scene, batch_size=bs, cells=False)
+        except Exception as e:  # noqa: BLE001
+            self._error(e)
+            return None
+
+    def _fluence_due(self) -> bool:
+        return (self.fluence_on and self.capture is not None
+                and self._fluence_rounds < FLUENCE_ROUNDS)
+
+    def _refine_fluence(self) -> None:
+        try:
+            with ENGINE_LOCK:
+                img = api.render_fluence(self.scene, resolution=FLUENCE_RESOLUTION,
+                                         samples=FLUENCE_SAMPLES,
+                                         seed=self.scene.capture.seed + 7919 * self._fluence_rounds)
+        except Exception as e:  # noqa: BLE001
+            self._fluence_rounds = FLUENCE_ROUNDS
+            self._error(e)
+            return
+        k = self._fluence_rounds
+        self._fluence = img if self._fluence is None else (self._fluence * k + img) / (k + 1)
+        self._fluence_rounds += 1
+
+    def _reconstruct(self):
+        kw = api.reconstruction_kwargs(self.scene.reconstruction)
+        with ENGINE_LOCK:
+            return api.reconstruct(self.capture, **kw)
+
+    def _send(self, t_edit: Optional[float], final: bool) -> None:
+        if self.capture is None:
+            return
+        try:
+            rec = self._reconstruct()
+        except Exception as e:  # noqa: BLE001 - e.g. a grid over the memory limit
+            self._error(e)
+            return
+        self.recon = rec
+        cap = self.capture
+        md = cap.metadata
+        total = int(self.scene.capture.samples)
+        rate = md.get("paths_per_second")
+        el = float(md.get("elapsed_s") or 0.0)
+        per_spot = cap.samples / el if el > 0 else None
+        eta = (total - cap.samples) / per_spot if per_spot else None
+        Hd, k = h_display(cap.H)
+        arrays = {"image": rec.image, "H": Hd}
+        if self.phase_on and rec.phase is not None:
+            arrays["phase"] = rec.phase
+        if self.fluence_on and self._fluence is not None:
+            arrays["fluence"] = self._fluence
+        b = self.scene.bounds
+        header = {
+            "type": "frame", "seq": self.seq, "render": self.render_id, "batches": self.batches,
+            "samples": int(cap.samples), "total": total,
+            "paths_per_s": _finite_or_none(rate), "elapsed_s": el,
+            "eta_s": _finite_or_none(eta), "final": bool(final),
+            "edit_to_frame_s": None if t_edit is None else time.perf_counter() - t_edit,
+            "extent": [float(v) for v in rec.extent], "camera": rec.camera,
+            "filter": rec.filter, "peak": list(rec.peak()),
+            "H_bins_per_column": k, "delta_t_m": cap.delta_t_m, "t_start_m": cap.t_start_m,
+            "H_max": float(np.max(cap.H)) if cap.H.size else 0.0,
+            "fluence_extent": [b.center[0] - b.half_size[0], b.center[0] + b.half_size[0],
+                               b.center[1] - b.half_size[1], b.center[1] + b.half_size[1]],
+            "fluence_rounds": self._fluence_rounds,
+        }
+        self._emit_frame(encode_frame(header, arrays))
+
+    def _error(self, e: BaseException) -> None:
+        from ..scene.errors import SceneError
+        from ..transport.scene_data import TransportError
+
+        if not isinstance(e, (SceneError, TransportError, ValueError, MemoryError)):
+            traceback.print_exception(e, file=sys.stderr)
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        self._emit_json({"type": "error", "seq": self.seq, "message": msg})

@@ -1,0 +1,146 @@
+"""Message validation of the studio (no browser, no server): every malformed, oversized or
+out-of-range message is a one-line MessageError naming the field; valid scenes round-trip
+exactly."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from refnlos import api
+from refnlos.studio.protocol import (MAX_MESSAGE_BYTES, MessageError, parse_message,
+                                     scene_from_message, scene_to_message)
+from refnlos.studio.session import decode_frame, encode_frame, h_display, render_key
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name", ["Bunny", "Line", "Two boxes", "Infinity mirror", "Circle"])
+def test_scene_round_trip_is_exact(name):
+    # The page edits the TOML dictionary of a scene; sending it back unchanged must give the
+    # scene the loader built (dataclass equality: every coordinate, material and setting).
+    scene = api.load_scene(name)
+    msg = json.dumps({"type": "scene", "seq": 3, "scene": scene_to_message(scene)})
+    out = parse_message(msg)
+    assert out["seq"] == 3
+    assert out["scene"] == scene
+
+
+def _scene_msg(mutate=None, name="Line"):
+    d = scene_to_message(api.load_scene(name))
+    if mutate:
+        mutate(d)
+    return json.dumps({"type": "scene", "seq": 1, "scene": d})
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d["capture"].update(delta_t_m=-0.003), "capture.delta_t_m"),
+    (lambda d: d["capture"].update(n_bins=0), "capture.n_bins"),
+    (lambda d: d["capture"].update(mode="sideways"), "capture.mode"),
+    (lambda d: d["reconstruction"].update(resolution=[0, 10]), "reconstruction.resolution"),
+    (lambda d: d["reconstruction"].update(extent=[1, 0, -1, 1]), "reconstruction.extent"),
+    (lambda d: d["objects"][0].update(p1=d["objects"][0]["p0"]), "objects[0]"),
+    (lambda d: d["objects"][0].update(p0=[1e300, 0.0]), "objects[0].p0"),
+    (lambda d: d["objects"][0].update(material={"type": "diffuse", "albedo": 7}),
+     "objects[0].material"),
+    (lambda d: d["objects"][0].update(type="blob"), "objects[0].type"),
+    (lambda d: d.update(colour="red"), "colour"),
+    (lambda d: d["spads"].update(count=-4), "spads.count"),
+    (lambda d: d["capture"].update(samples=10 ** 12), "capture.samples"),
+])
+def test_out_of_range_scene_names_the_field(mutate, field):
+    with pytest.raises(MessageError) as e:
+        parse_message(_scene_msg(mutate))
+    msg = str(e.value)
+    assert field in msg and "\n" not in msg
+
+
+def test_server_files_are_refused():
+    # A scene may not make the server read a file: segments_csv names a path on the server.
+    def mutate(d):
+        d["objects"].append({"type": "segments_csv", "path": "/etc/passwd"})
+    with pytest.raises(MessageError, match=r"objects\[1\].type.*server"):
+        parse_message(_scene_msg(mutate))
+    toml = '[[objects]]\ntype = "segments_csv"\npath = "../../secret.csv"\n'
+    with pytest.raises(MessageError, match="server"):
+        parse_message(json.dumps({"type": "upload", "seq": 1, "filename": "x.toml",
+                                  "text": toml}))
+
+
+@pytest.mark.parametrize("raw, needle", [
+    ("not json", "JSON syntax"),
+    ("[1, 2]", "JSON object"),
+    ('{"type": "rm -rf"}', "type"),
+    ('{"type": "scene", "seq": 1}', "scene: must be an object"),
+    ('{"type": "scene", "seq": -1, "scene": {}}', "seq"),
+    ('{"type": "scene", "seq": true, "scene": {}}', "seq"),
+    ('{"type": "view", "fluence": "yes", "phase": false}', "view.fluence"),
+    ('{"type": "view", "fluence": true, "phase": false, "x": 1}', "view.x"),
+    ('{"type": "open", "seq": 1, "name": "../../etc/passwd"}', "open.name"),
+    ('{"type": "open", "seq": 1, "name": "Lenses"}', "NLOS"),
+    ('{"type": "upload", "seq": 1, "filename": "a.exe", "text": ""}', "upload.filename"),
+    ('{"type": "upload", "seq": 1, "filename": "a.toml", "text": 5}', "upload.text"),
+    ('{"type": "upload", "seq": 1, "filename": "a.toml", "text": "x = = 1"}', "TOML syntax"),
+    ('{"type": "upload", "seq": 1, "filename": "a.json", "text": "{\\"scene\\": 1"}',
+     "JSON syntax"),
+    ('{"type": "scene", "seq": 1, "scene": {"capture": {"delta_t_m": NaN}}}', "NaN"),
+    (b"\xff\xfe", "UTF-8"),
+    ("[" * 100_000 + "]" * 100_000, "nested"),
+])
+def test_malformed_messages(raw, needle):
+    with pytest.raises(MessageError) as e:
+        parse_message(raw)
+    assert needle in str(e.value)
+
+
+def test_oversized_message_is_refused_before_parsing():
+    big = '{"type": "upload", "seq": 1, "filename": "a.toml", "text": "' + \
+        "#" * MAX_MESSAGE_BYTES + '"}'
+    with pytest.raises(MessageError, match="limit"):
+        parse_message(big)
+    with pytest.raises(MessageError, match="limit"):
+        parse_message(big.encode())
+
+
+def test_upload_flatland_json_matches_the_loader():
+    p = ROOT / "scenes/flatland/article_scenes/fig7/Confocal camera.json"
+    out = parse_message(json.dumps({"type": "upload", "seq": 2, "filename": p.name,
+                                    "text": p.read_text(encoding="utf-8-sig")}))
+    ref = api.load_scene(str(p))
+    # the same scene; its description names the upload, not a path on the server
+    assert out["scene"] == ref.replace(description=out["scene"].description)
+    assert str(ROOT) not in out["scene"].description
+
+
+def test_upload_toml_matches_the_loader():
+    p = ROOT / "scenes/two_boxes.toml"
+    out = parse_message(json.dumps({"type": "upload", "seq": 2, "filename": "C:\\x\\" + p.name,
+                                    "text": p.read_text()}))
+    assert out["scene"] == api.load_scene(str(p))
+
+
+def test_frame_round_trip_and_h_display_conserves_the_sum():
+    rng = np.random.default_rng(1)
+    H = rng.random((64, 3333)).astype(np.float32)
+    Hd, k = h_display(H, 640)
+    # 3333 bins in groups of k = ceil(3333/640) = 6: 556 columns, same total (float32 sums).
+    assert k == 6 and Hd.shape == (64, 556)
+    assert abs(Hd.sum(dtype=np.float64) - H.sum(dtype=np.float64)) < 1e-5 * H.sum()
+    img = rng.random((144, 256)).astype(np.float32)
+    header, arrays = decode_frame(encode_frame({"seq": 7}, {"image": img, "H": Hd}))
+    assert header["seq"] == 7
+    np.testing.assert_array_equal(arrays["image"], img)
+    np.testing.assert_array_equal(arrays["H"], Hd)
+
+
+def test_render_key_ignores_only_the_reconstruction():
+    s = api.load_scene("Line")
+    rs = s.reconstruction
+    import dataclasses
+
+    s2 = s.replace(reconstruction=dataclasses.replace(rs, gate_time_m=0.5, camera="time-gated"))
+    assert render_key(s2) == render_key(s)
+    s3 = s.with_capture(n_bins=100)
+    assert render_key(s3) != render_key(s)
