@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from typing import Any, Dict
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 from ..scene import builtin_names, dumps_toml
 from ..scene.errors import SceneError

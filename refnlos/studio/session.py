@@ -122,6 +122,7 @@ class Session:
         self.capture = None
         self.recon = None
         self.seq = 0
+        self._edit_latency: Optional[float] = None
         self.render_id = 0
         self.batches = 0
         self._rate: Optional[float] = None
@@ -182,6 +183,7 @@ class Session:
                     self._emit_json({"type": "status", "state": "stopped", "seq": self.seq})
                 if pending is not None:
                     seq, scene, t_edit = pending
+                    self._edit_latency = None
                     same = self.capture is not None and render_key(scene) == render_key(self.scene)
                     self.scene, self.seq = scene, seq
                     if same:   # reconstruction settings only: re-image the running H
@@ -305,6 +307,11 @@ class Session:
                                b.center[1] - b.half_size[1], b.center[1] + b.half_size[1]],
             "fluence_rounds": self._fluence_rounds,
         }
+        if t_edit is not None:
+            self._edit_latency = header["edit_to_frame_s"]
+        # every frame of one edit carries the latency of its first frame (a slow page may skip
+        # that one: frames are latest-wins)
+        header["edit_to_frame_s"] = self._edit_latency
         self._emit_frame(encode_frame(header, arrays))
 
     def _error(self, e: BaseException) -> None:

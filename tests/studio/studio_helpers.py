@@ -1,4 +1,4 @@
-"""Fixtures of the studio tests: a studio server in a thread, headless Debian chromium."""
+"""Helpers of the studio tests and benchmark: headless Debian chromium, waiting."""
 from __future__ import annotations
 
 import shutil
@@ -12,16 +12,6 @@ def chromium_paths():
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     driver = shutil.which("chromedriver")
     return (browser, driver) if browser and driver else None
-
-
-@pytest.fixture(scope="module")
-def studio_server():
-    from refnlos import api
-    from refnlos.studio import StudioServer
-
-    srv = StudioServer(api.load_scene("Bunny"), "127.0.0.1", 0).start()
-    yield srv
-    srv.stop()
 
 
 def make_driver(width=1500, height=1100):
@@ -40,13 +30,6 @@ def make_driver(width=1500, height=1100):
               "--no-first-run", "--disable-background-networking"):
         opts.add_argument(a)
     return webdriver.Chrome(service=Service(paths[1]), options=opts)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    d = make_driver()
-    yield d
-    d.quit()
 
 
 def wait_for(pred, timeout=60.0, what="condition"):

@@ -1,0 +1,158 @@
+"""The studio in a real headless browser (Debian's chromium driven by selenium/chromium-driver).
+
+Each test asserts on the data the page itself received (``window.studio``: the last frame's
+float32 image and header), not on the server's state.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import pytest
+
+from refnlos import api
+
+from studio_helpers import make_driver, wait_for
+
+pytest.importorskip("selenium")
+
+
+def _seg_dist(p, a, b):
+    ax, ay = a
+    bx, by = b
+    dx, dy = bx - ax, by - ay
+    t = max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(p[0] - ax - t * dx, p[1] - ay - t * dy)
+
+
+@pytest.fixture(scope="module")
+def server():
+    from refnlos.studio import StudioServer
+
+    bunny = api.load_scene("Bunny")
+    bunny = bunny.replace(reconstruction=dataclasses.replace(bunny.reconstruction,
+                                                             resolution=(256, 144)))
+    srv = StudioServer(bunny, "127.0.0.1", 0).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(server):
+    d = make_driver()
+    d.get(server.url)
+    yield d
+    d.quit()
+
+
+def frame_header(d):
+    return d.execute_script("return studio.lastFrame && studio.lastFrame.header")
+
+
+def wait_frames(d, min_samples=1, seq=None, timeout=60):
+    """Wait until the page got a frame of the current edit (``seq``) with enough paths."""
+    def ok():
+        h = frame_header(d)
+        want = d.execute_script("return studio.seq") if seq is None else seq
+        return h if h and h["seq"] == want and h["samples"] >= min_samples else None
+    return wait_for(ok, timeout, f"a frame with >= {min_samples} paths")
+
+
+def test_page_loads_the_bunny_and_shows_a_reconstruction(page):
+    h = wait_frames(page, min_samples=10_000)
+    assert page.execute_script("return studio.scene.name") == "Bunny"
+    shape = page.execute_script("return studio.lastFrame.arrays.image.shape")
+    assert shape == [144, 256]
+    assert page.execute_script("return studio.imageMax()") > 0
+    # the brightest voxel the page received lies on the bunny or on its mirror image behind
+    # the relay wall (x = 1.2; backprojection of a single capture cannot tell them apart),
+    # within 3 voxels (3 x 3.56 m / 256 = 0.042 m) plus the phasor wavelength 0.03 m
+    x, y = page.execute_script("return studio.peak()")
+    segs = api.load_scene("Bunny").objects
+    d_direct = min(_seg_dist((x, y), s.p0, s.p1) for s in segs)
+    d_mirror = min(_seg_dist((2 * 1.2 - x, y), s.p0, s.p1) for s in segs)
+    assert min(d_direct, d_mirror) < 0.072, (x, y, d_direct, d_mirror)
+    # progress as the page shows it
+    assert h["total"] == 1_000_000 and h["paths_per_s"] > 0
+    assert "paths/s" in page.find_element("id", "stats").text
+
+
+def test_dragging_a_segment_moves_the_brightest_region(page):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.support.ui import Select
+
+    Select(page.find_element("id", "builtin")).select_by_visible_text("Line")
+    wait_for(lambda: page.execute_script("return studio.scene.name") == "Line", 30, "Line")
+    page.execute_script("""studio.scene.reconstruction.resolution = [256, 144];""")
+    page.find_element("id", "grid")  # the grid menu follows the scene
+    page.execute_script("document.getElementById('grid').value = '256x144';"
+                        "document.getElementById('grid').dispatchEvent(new Event('change'));")
+    wait_frames(page, min_samples=20_000)
+    old = page.execute_script("return studio.peak()")
+    seg0 = page.execute_script("return studio.scene.objects[0]")
+    assert _seg_dist(old, seg0["p0"], seg0["p1"]) < 0.06    # the Line itself, before
+    k = page.execute_script("return VIEW.k")                # SVG pixels per metre
+    el = page.find_element("css selector", 'line.shape[data-idx="0"]')
+    dx_m, dy_m = -0.5, 0.3
+    chain = ActionChains(page).move_to_element(el).click_and_hold()
+    for _ in range(5):   # a drag in steps, as a hand does
+        chain.move_by_offset(round(dx_m * k / 5), round(-dy_m * k / 5))
+    chain.release().perform()
+    seg1 = page.execute_script("return studio.scene.objects[0]")
+    moved = (seg1["p0"][0] - seg0["p0"][0], seg1["p0"][1] - seg0["p0"][1])
+    assert abs(moved[0] - dx_m) < 3 / k and abs(moved[1] - dy_m) < 3 / k, moved
+    wait_frames(page, min_samples=20_000)
+    new = page.execute_script("return studio.peak()")
+    # the brightest region follows the segment: close to its new place, far from the old one
+    assert _seg_dist(new, seg1["p0"], seg1["p1"]) < 0.06, (old, new, seg1)
+    assert _seg_dist(new, seg0["p0"], seg0["p1"]) > 0.3
+    # undo puts it back
+    page.find_element("id", "undo").click()
+    assert page.execute_script("return studio.scene.objects[0]")["p0"] == seg0["p0"]
+
+
+def test_a_malformed_upload_shows_an_error_and_the_studio_keeps_working(page, tmp_path):
+    bad = tmp_path / "broken.toml"
+    bad.write_text('name = "x"\n[capture]\ndelta_t_m = -0.003\n')
+    seq0 = page.execute_script("return studio.seq")
+    page.find_element("id", "upload").send_keys(str(bad))
+    err = wait_for(lambda: page.find_element("id", "error-text").text, 30, "the error")
+    assert "broken.toml" in err and "capture.delta_t_m" in err
+    assert page.find_element("id", "error").is_displayed()
+    assert page.execute_script("return studio.scene.name") == "Line"   # scene unchanged
+    # still working: an edit (32 SPADs) renders
+    page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='32']").click()
+    h = wait_frames(page, min_samples=1)
+    assert h["seq"] > seq0
+    assert page.execute_script("return studio.lastFrame.arrays.H.shape")[0] == 32
+
+
+def test_two_tabs_render_independently_and_closing_one_stops_its_render(page, server):
+    first = page.current_window_handle
+    before = set(server.sessions)
+    page.switch_to.new_window("tab")
+    page.get(server.url)
+    wait_frames(page, min_samples=1)
+    assert page.execute_script("return studio.scene.name") == "Bunny"
+    two = set(server.sessions) - before
+    assert len(two) == 1
+    sid2 = two.pop()
+    s2 = server.sessions[sid2]
+    page.switch_to.window(first)
+    # tab 1 (Line) edits and renders on its own: tab 2's session is not touched
+    render2 = s2.render_id
+    page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='64']").click()
+    wait_frames(page, min_samples=1)
+    assert page.execute_script("return studio.lastFrame.arrays.H.shape")[0] == 64
+    assert page.execute_script("return studio.scene.name") == "Line"
+    assert s2.render_id == render2 and s2.scene.name == "Bunny"
+    # close tab 2 mid-render (the Bunny has 1e6 paths to go): its session ends
+    page.switch_to.window([w for w in page.window_handles if w != first][0])
+    assert s2.alive and frame_header(page)["samples"] < 1_000_000
+    page.close()
+    page.switch_to.window(first)
+    wait_for(lambda: not s2.alive and sid2 not in server.sessions, 20, "tab 2's session to end")
+    page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='16']").click()
+    wait_frames(page, min_samples=1)   # the server survived: tab 1 still renders
+    assert page.execute_script("return studio.lastFrame.arrays.H.shape")[0] == 16
