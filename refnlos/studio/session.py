@@ -32,7 +32,9 @@ ENGINE_LOCK = threading.Lock()
 #: every bin).
 H_DISPLAY_COLUMNS = 640
 #: Wanted duration of one batch (s): the batch size follows the session's measured paths/s.
-TARGET_BATCH_S = 0.08
+TARGET_BATCH_S = 0.035
+#: Wanted duration of the first batches after an edit (s): a first image fast.
+FIRST_BATCH_S = 0.02
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -95,6 +97,70 @@ def h_display(H: np.ndarray, columns: int = H_DISPLAY_COLUMNS):
     return H.reshape(H.shape[0], -1, k).sum(axis=-1), k
 
 
+class _Render:
+    """The render of one scene: the running estimate of H after every batch.
+
+    It runs as (at most) two :func:`refnlos.api.render_progressive` runs: the first with small
+    batches (about ``FIRST_BATCH_S``: a first image fast after an edit); once the batch time is
+    measured, the rest with batches of about ``TARGET_BATCH_S`` (fewer per-batch costs). The
+    second run starts at the first's next batch index, so its random streams are new; the
+    running estimate is the path-weighted mean of the two (both are normalised per path, as
+    :func:`refnlos.imaging.progressive` combines independent batches).
+    """
+
+    def __init__(self, scene: Scene, batch_size: int):
+        self.scene = scene
+        self.total = int(scene.capture.samples)
+        self.n_max = max(1, (1 << 20) // max(1, scene.spads.n_spads))
+        self.bs = int(min(max(batch_size, 200), self.n_max, self.total))
+        self.base = None          # (H·paths float64, paths, elapsed_s) of the first run
+        self.relaunched = False
+        self.batch_s = None
+        self.batch_paths = self.bs
+        # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
+        # geometry edit; the BVH finds the same closest hits (render's docstring).
+        self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False)
+
+    def close(self) -> None:
+        self.gen.close()
+
+    def next(self, target_s: float = TARGET_BATCH_S):
+        """The running capture after one more batch (StopIteration when done); ``target_s`` is
+        the wanted batch time of the second run."""
+        t0 = time.perf_counter()
+        cap = next(self.gen)
+        # the batch alone (the run's elapsed_s also counts the time spent imaging between
+        # batches, while the generator waits)
+        self.batch_s = time.perf_counter() - t0
+        done = int(cap.metadata.get("batches_done", 1))
+        self.batch_paths = self.bs        # the batch size that took batch_s
+        out = self._combined(cap)
+        remaining = self.total - out.samples
+        if (not self.relaunched and done >= 2 and self.batch_s > 0
+                and self.batch_s < target_s / 2 and remaining > 4 * self.bs):
+            bs = int(min(self.bs * target_s / self.batch_s, self.n_max, remaining))
+            self.gen.close()
+            self.base = (out.H.astype(np.float64) * out.samples, out.samples,
+                         float(out.metadata.get("elapsed_s") or 0.0))
+            first = int(cap.metadata.get("first_batch", 0)) + done
+            self.relaunched = True
+            self.bs = bs
+            self.gen = api.render_progressive(self.scene, samples=remaining, batch_size=bs,
+                                              first_batch=first, cells=False)
+        return out
+
+    def _combined(self, cap):
+        if self.base is None:
+            return cap
+        H0, n0, el0 = self.base
+        n = n0 + cap.samples
+        H = ((H0 + cap.H.astype(np.float64) * cap.samples) / n).astype(np.float32)
+        el = el0 + float(cap.metadata.get("elapsed_s") or 0.0)
+        md = dict(cap.metadata, samples=int(n), elapsed_s=el)
+        md["paths_per_second"] = n * len(cap.laser_points) / el if el > 0 else float("nan")
+        return cap.replace(H=H, samples=int(n), metadata=md)
+
+
 class Session:
     """A tab's render loop.
 
@@ -123,6 +189,7 @@ class Session:
         self.recon = None
         self.seq = 0
         self._edit_latency: Optional[float] = None
+        self._frame_s = 0.0          # time to image + encode one frame (s), last measured
         self.render_id = 0
         self.batches = 0
         self._rate: Optional[float] = None
@@ -200,7 +267,10 @@ class Session:
                 if gen is not None:
                     try:
                         with ENGINE_LOCK:
-                            cap = next(gen)
+                            # on large grids a batch should take about as long as imaging
+                            # and sending its frame, so that half the time traces paths
+                            cap = gen.next(TARGET_BATCH_S if self._frame_s < 0.1
+                                           else self._frame_s)
                     except StopIteration:
                         gen = None
                         self._emit_json({"type": "status", "state": "done", "seq": self.seq,
@@ -213,9 +283,8 @@ class Session:
                         continue
                     self.capture = cap
                     self.batches += 1
-                    el = cap.metadata.get("elapsed_s") or 0.0
-                    if el > 0:
-                        self._rate = cap.samples / el
+                    if gen.batch_s and gen.batch_s > 0 and self.batches > 1:
+                        self._rate = gen.batch_paths / gen.batch_s   # paths per spot per second
                     self._send(t_edit, False)
                     t_edit = None
                     if self._fluence_due():   # refined between batches, shown with the next
@@ -236,13 +305,9 @@ class Session:
         self.batches = 0
         self._fluence = None
         self._fluence_rounds = 0
-        n_max = max(1, (1 << 20) // max(1, scene.spads.n_spads))
-        bs = FIRST_BATCH if self._rate is None else int(self._rate * TARGET_BATCH_S)
-        bs = int(min(max(bs, 500), n_max, scene.capture.samples))
+        bs = FIRST_BATCH if self._rate is None else int(self._rate * FIRST_BATCH_S)
         try:
-            # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
-            # geometry edit; the BVH finds the same closest hits (render's docstring).
-            return api.render_progressive(scene, batch_size=bs, cells=False)
+            return _Render(scene, bs)
         except Exception as e:  # noqa: BLE001
             self._error(e)
             return None
@@ -273,6 +338,7 @@ class Session:
     def _send(self, t_edit: Optional[float], final: bool) -> None:
         if self.capture is None:
             return
+        t0 = time.perf_counter()
         try:
             rec = self._reconstruct()
         except Exception as e:  # noqa: BLE001 - e.g. a grid over the memory limit
@@ -313,6 +379,7 @@ class Session:
         # that one: frames are latest-wins)
         header["edit_to_frame_s"] = self._edit_latency
         self._emit_frame(encode_frame(header, arrays))
+        self._frame_s = time.perf_counter() - t0
 
     def _error(self, e: BaseException) -> None:
         from ..scene.errors import SceneError

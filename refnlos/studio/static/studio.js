@@ -149,7 +149,7 @@ function paint(canvas, arr, opts) {
   off.width = nx; off.height = ny;
   const ctx = off.getContext("2d");
   const img = ctx.createImageData(nx, ny);
-  const v = opts.phase ? arr.data : toneMap(arr.data, S.tone);
+  const v = opts.phase ? arr.data : toneMap(arr.data, opts.tone || S.tone);
   for (let iy = 0; iy < ny; iy++) {
     const row = opts.rowsDown ? iy : ny - 1 - iy;
     for (let ix = 0; ix < nx; ix++) {
@@ -233,7 +233,8 @@ S.imageMax = function () {
 };
 
 function fluenceURL(arr) {
-  const c = paint(null, arr, { rowsDown: true, returnCanvas: true });   // row 0 = top (y max)
+  // the fluence spans decades (the laser beam vs. the hidden scene): always log-toned
+  const c = paint(null, arr, { rowsDown: true, returnCanvas: true, tone: "log" });   // row 0 = top
   return c.toDataURL("image/png");
 }
 

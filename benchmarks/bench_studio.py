@@ -1,0 +1,212 @@
+"""Studio latency benchmark, driven through a real browser (not a timed test: run it by hand).
+
+    python3 benchmarks/bench_studio.py [--edits 15] [--seconds 8] [--json out.json]
+
+Starts the studio in this process, opens it in headless Debian chromium (selenium +
+chromium-driver) and measures, as the page sees it:
+
+1. **edit → first updated reconstruction** on the Bunny at 256×144: the Bunny (one 779-segment
+   object) is moved by 1 cm per edit through the page's own edit path (the same code a drag
+   runs); the time from the page sending the edited scene to the page receiving the first frame
+   of that edit (page clock), and the server's part (edit received → frame sent). Goal ≤ 0.5 s.
+   One real mouse drag (selenium pointer actions) is measured the same way.
+2. **kernel compilations per geometry edit**: Dr.Jit's kernel history (``JitFlag.KernelHistory``)
+   over each edit: kernels launched, in-memory cache hits, compiled (not in the cache). Goal:
+   0 compiled after the first render.
+3. **updates per second on the Line** at 256×144: frames the page receives per second of a
+   steady render, and while an edit arrives every 50 ms (a continuous drag). Goal ≥ 10/s.
+
+Prints a table (medians with the 10–90 % range) and optionally writes JSON. The machine's other
+load changes the figures: quote them with the machine's state.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "studio"))
+
+
+def _q(xs, q):
+    xs = sorted(xs)
+    if not xs:
+        return float("nan")
+    i = min(len(xs) - 1, max(0, round(q * (len(xs) - 1))))
+    return xs[i]
+
+
+def _summ(xs):
+    return {"median": statistics.median(xs), "p10": _q(xs, 0.1), "p90": _q(xs, 0.9),
+            "n": len(xs)}
+
+
+class _KernelLog:
+    """Dr.Jit's kernel history of the studio's engine calls.
+
+    The history (and the flag that turns it on) is per thread, and the studio runs the engine
+    in a worker thread per tab; so the session module's ``api`` is wrapped: each call turns the
+    history on in the calling thread and, after it (after each batch of a progressive render),
+    appends (render number, JIT kernels launched, in-memory cache hits) to ``records``.
+    """
+
+    def __init__(self, dr, api):
+        self.dr, self.api, self.records, self.renders = dr, api, [], 0
+
+    def _drain(self, render):
+        dr = self.dr
+        h = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+        self.records.append((render, len(h), sum(1 for k in h if k.get("cache_hit"))))
+
+    def render_progressive(self, scene, **kw):
+        self.renders += 1
+        r = self.renders
+        self.dr.set_flag(self.dr.JitFlag.KernelHistory, True)
+        self.dr.kernel_history()      # drop what came before
+        for cap in self.api.render_progressive(scene, **kw):
+            self._drain(r)
+            yield cap
+
+    def reconstruct(self, cap, **kw):
+        self.dr.set_flag(self.dr.JitFlag.KernelHistory, True)
+        out = self.api.reconstruct(cap, **kw)
+        self._drain(0)
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.api, name)
+
+    def summary(self, since_render):
+        """(renders, launched, hits, compiled) of the renders numbered > since_render (their
+        batches; imaging is recorded as render 0 and counted separately)."""
+        rs = [r for r in self.records if r[0] > since_render]
+        n = sum(r[1] for r in rs)
+        h = sum(r[2] for r in rs)
+        return len({r[0] for r in rs}), n, h, n - h
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--edits", type=int, default=15, help="geometry edits on the Bunny")
+    ap.add_argument("--seconds", type=float, default=8.0, help="window of the updates/s count")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+
+    import drjit as dr
+    from selenium.webdriver.common.action_chains import ActionChains
+    from studio_helpers import make_driver, wait_for
+
+    from refnlos import api
+    from refnlos.studio import StudioServer
+    from refnlos.studio import session as session_module
+
+    klog = _KernelLog(dr, api)
+    session_module.api = klog
+    bunny = api.load_scene("Bunny")
+    bunny = bunny.replace(reconstruction=dataclasses.replace(bunny.reconstruction,
+                                                             resolution=(256, 144)))
+    srv = StudioServer(bunny, "127.0.0.1", 0).start()
+    d = make_driver()
+    res: dict = {"machine": "shared 2-core CPU (other jobs running)", "grid": [256, 144]}
+    try:
+        d.get(srv.url)
+
+        def first_frame_of_current(timeout=60):
+            return wait_for(lambda: d.execute_script(
+                "return (studio.seq in studio.firstFrameOf) && studio.lastFrame.header.seq "
+                ">= studio.seq ? studio.latency[0] : null"), timeout, "the edit's first frame")
+
+        wait_for(lambda: d.execute_script("return studio.frames >= 3"), 120, "first frames")
+        first_render = klog.summary(0)
+        res["bunny_first_render_kernels"] = dict(zip(("renders", "launched", "cache_hits",
+                                                      "compiled"), first_render))
+        page_s, server_s = [], []
+        for i in range(args.edits):
+            time.sleep(0.3)          # the render runs between edits, as when a user edits
+            d.execute_script("edit((sc) => translate(sc.objects[0], 0.01, 0));")
+            lat = first_frame_of_current()
+            page_s.append(lat["page_s"])
+            server_s.append(lat["server_s"])
+        time.sleep(0.3)
+        res["bunny_edit_to_first_image_page_s"] = _summ(page_s)
+        res["bunny_edit_to_first_image_server_s"] = _summ(server_s)
+        res["bunny_kernels_after_geometry_edits"] = dict(zip(
+            ("renders", "launched", "cache_hits", "compiled"), klog.summary(1)))
+        # one real mouse drag of the Bunny by 40 px
+        el = d.find_element("css selector", 'path.shape[data-idx="0"]')
+        before = klog.renders
+        ActionChains(d).move_to_element(el).click_and_hold().move_by_offset(-20, 0) \
+            .move_by_offset(-20, 0).release().perform()
+        lat = first_frame_of_current()
+        res["bunny_mouse_drag_last_edit_to_first_image_page_s"] = lat["page_s"]
+        res["bunny_mouse_drag_kernels_compiled"] = klog.summary(before)[3]
+
+        # updates per second on the Line
+        d.execute_script("studio.seq += 1; studio.sentAt[studio.seq] = performance.now();"
+                         "send({type: 'open', seq: studio.seq, name: 'Line'});")
+        wait_for(lambda: d.execute_script("return studio.scene.name") == "Line", 30, "Line")
+        d.execute_script("edit((sc) => { sc.reconstruction.resolution = [256, 144]; "
+                         "sc.capture.samples = 100000000; });")
+        first_frame_of_current()
+        time.sleep(1.0)
+        f0 = d.execute_script("return studio.frames")
+        t0 = time.perf_counter()
+        time.sleep(args.seconds)
+        f1 = d.execute_script("return studio.frames")
+        res["line_updates_per_s_steady"] = (f1 - f0) / (time.perf_counter() - t0)
+        # a continuous drag: an edit every 50 ms; count frames and distinct edits shown
+        d.execute_script("""
+            studio._dragFrames = 0; studio._dragSeqs = new Set();
+            const f0 = studio.frames;
+            studio._timer = setInterval(() => {
+              edit((sc) => translate(sc.objects[0], 0.002 * Math.sin(performance.now() / 300), 0), false);
+            }, 50);
+            studio._seen = setInterval(() => { if (studio.lastFrame) studio._dragSeqs.add(studio.lastFrame.header.seq); }, 5);
+            studio._f0 = f0;""")
+        t0 = time.perf_counter()
+        time.sleep(args.seconds)
+        out = d.execute_script("clearInterval(studio._timer); clearInterval(studio._seen);"
+                               "return [studio.frames - studio._f0, studio._dragSeqs.size];")
+        el = time.perf_counter() - t0
+        res["line_updates_per_s_while_dragging"] = out[0] / el
+        res["line_distinct_edits_shown_per_s_while_dragging"] = out[1] / el
+        res["browser_errors"] = [l["message"] for l in d.get_log("browser")
+                                 if l["level"] == "SEVERE"]
+    finally:
+        d.quit()
+        srv.stop()
+
+    def fmt(s):
+        return f"{s['median']:.3f} s (10-90 %: {s['p10']:.3f}-{s['p90']:.3f}, n={s['n']})"
+    print("studio benchmark (headless chromium, this machine: shared, other jobs running)")
+    print(f"  Bunny 256x144 edit -> first updated image, page : "
+          f"{fmt(res['bunny_edit_to_first_image_page_s'])}   goal <= 0.5 s")
+    print(f"  Bunny 256x144 edit -> first updated image, server: "
+          f"{fmt(res['bunny_edit_to_first_image_server_s'])}")
+    k0, k = res["bunny_first_render_kernels"], res["bunny_kernels_after_geometry_edits"]
+    print(f"  Dr.Jit JIT kernels of the renders (imaging not counted): first render launched "
+          f"{k0['launched']}, compiled {k0['compiled']}; the {k['renders']} renders after "
+          f"geometry edits launched {k['launched']}, cache hits {k['cache_hits']}, compiled "
+          f"{k['compiled']}   goal 0")
+    print(f"  Bunny real mouse drag: last edit -> first image "
+          f"{res['bunny_mouse_drag_last_edit_to_first_image_page_s']:.3f} s, kernels compiled "
+          f"{res['bunny_mouse_drag_kernels_compiled']}")
+    print(f"  Line 256x144 updates/s: steady {res['line_updates_per_s_steady']:.1f}, while "
+          f"dragging {res['line_updates_per_s_while_dragging']:.1f} "
+          f"({res['line_distinct_edits_shown_per_s_while_dragging']:.1f} distinct edits/s)   "
+          "goal >= 10/s")
+    if res["browser_errors"]:
+        print("  browser errors:", res["browser_errors"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

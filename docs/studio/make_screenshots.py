@@ -1,0 +1,78 @@
+"""Screenshots of the studio in headless chromium (Debian's chromium + chromium-driver).
+
+    python3 docs/studio/make_screenshots.py        # writes docs/studio/*.png
+
+Renders on the local CPU (a few seconds per view).
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "studio"))
+
+from studio_helpers import make_driver, wait_for  # noqa: E402
+
+from refnlos import api  # noqa: E402
+from refnlos.studio import StudioServer  # noqa: E402
+
+OUT = Path(__file__).resolve().parent
+
+
+def wait_samples(d, n, timeout=120):
+    wait_for(lambda: d.execute_script(
+        "const h = studio.lastFrame && studio.lastFrame.header;"
+        f"return h && h.seq === studio.seq && h.samples >= {n};"), timeout, f"{n} paths")
+
+
+def main() -> int:
+    bunny = api.load_scene("Bunny")
+    bunny = bunny.replace(reconstruction=dataclasses.replace(
+        bunny.reconstruction, resolution=(455, 256), extent=(-0.2, 1.4, -0.6, 0.6)))
+    srv = StudioServer(bunny, "127.0.0.1", 0).start()
+    d = make_driver(1320, 980)
+    try:
+        d.get(srv.url)
+        wait_samples(d, 300_000)
+        d.find_element("id", "fluence").click()
+        wait_for(lambda: d.execute_script("return !!studio.fluenceURL"), 60, "fluence")
+        time.sleep(1.5)
+        d.save_screenshot(str(OUT / "studio_bunny.png"))
+        print("wrote", OUT / "studio_bunny.png")
+        # editing: select a shape of the Line scene, add a mirror box, time-gated camera, phase
+        from selenium.webdriver.support.ui import Select
+
+        Select(d.find_element("id", "builtin")).select_by_visible_text("Three segments")
+        wait_for(lambda: d.execute_script("return studio.scene.name") == "Three segments", 30,
+                 "scene")
+        d.find_element("css selector", "[data-add='box']").click()
+        Select(d.find_element("id", "mat-type")).select_by_value("mirror")
+        Select(d.find_element("css selector", "[data-path='reconstruction.camera']")) \
+            .select_by_visible_text("time-gated")
+        d.execute_script("const g = document.getElementById('gate'); g.value = 2.4;"
+                         "g.dispatchEvent(new Event('input'));")
+        Select(d.find_element("id", "tone")).select_by_visible_text("sqrt")
+        wait_samples(d, 100_000)
+        time.sleep(1.0)
+        d.save_screenshot(str(OUT / "studio_editing.png"))
+        print("wrote", OUT / "studio_editing.png")
+        Select(d.find_element("id", "show")).select_by_value("phase")
+        wait_for(lambda: d.execute_script("return !!studio.lastFrame.arrays.phase"), 30, "phase")
+        time.sleep(0.5)
+        d.save_screenshot(str(OUT / "studio_phase.png"))
+        print("wrote", OUT / "studio_phase.png")
+        logs = [l for l in d.get_log("browser") if l["level"] == "SEVERE"]
+        for l in logs:
+            print("browser:", l["message"])
+    finally:
+        d.quit()
+        srv.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
