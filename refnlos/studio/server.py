@@ -252,6 +252,7 @@ class StudioServer:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             self.sock.bind((host, int(port)))
+            self.sock.listen(128)   # connections wait for the server from now on
         except OSError as e:
             self.sock.close()
             raise OSError(f"--port {port}: cannot listen on {host}:{port} ({e.strerror or e}); "

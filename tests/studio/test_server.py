@@ -85,6 +85,12 @@ def test_session_frames_edits_errors_downloads(line_server):
         bad["capture"]["delta_t_m"] = -1
         ws.send(json.dumps({"type": "scene", "seq": 1, "scene": bad}))
         assert "capture.delta_t_m" in _next(ws, "error")["message"]
+        # oversized: refused with the limit named (the connection stays open)
+        from refnlos.studio.protocol import MAX_MESSAGE_BYTES
+
+        ws.send('{"type": "upload", "seq": 1, "filename": "big.toml", "text": "' +
+                "#" * (MAX_MESSAGE_BYTES + 10) + '"}')
+        assert "limit" in _next(ws, "error")["message"]
         h, _ = _next(ws, "frame")
         assert h["seq"] == 0
 
@@ -129,6 +135,33 @@ def test_session_frames_edits_errors_downloads(line_server):
         assert r.status == 200 and r.read()[:4] == b"\x89PNG"
         c.request("GET", "/download/nosuchsession/scene.toml")
         assert c.getresponse().status == 404
+
+
+def test_memory_limits_are_those_of_the_cli(line_server):
+    # A capture or a grid too large for this machine is refused before any allocation, with
+    # the API's message (the same check as `refnlos render` / `reconstruct`), and the session
+    # goes on with the next edit.
+    with _connect(line_server) as ws:
+        hello = json.loads(ws.recv(timeout=30))
+        d = hello["scene"]
+        d["spads"]["count"] = 65536
+        d["capture"]["capture_radius_m"] = 1e-6     # <= half the SPAD spacing (7.6 µm)
+        d["capture"]["n_bins"] = 10_000_000
+        ws.send(json.dumps({"type": "scene", "seq": 1, "scene": d}))
+        m = _next(ws, "error", pred=lambda m: m.get("seq") == 1)
+        assert "memory" in m["message"].lower() and "\n" not in m["message"]
+        d = hello["scene"]
+        d["spads"]["count"] = 64
+        d["capture"]["n_bins"] = 3333
+        d["capture"]["capture_radius_m"] = 0.0035
+        d["reconstruction"]["resolution"] = [65536, 65536]
+        ws.send(json.dumps({"type": "scene", "seq": 2, "scene": d}))
+        m = _next(ws, "error", pred=lambda m: m.get("seq") == 2)
+        assert "memory" in m["message"].lower() or "GiB" in m["message"]
+        d["reconstruction"]["resolution"] = [64, 36]
+        ws.send(json.dumps({"type": "scene", "seq": 3, "scene": d}))
+        h, arr = _next(ws, "frame", pred=lambda f: f[0]["seq"] == 3)
+        assert arr["image"].shape == (36, 64)
 
 
 def test_disconnect_mid_render_ends_the_session(line_server):
