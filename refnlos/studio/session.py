@@ -358,8 +358,21 @@ class Session:
             arrays["phase"] = rec.phase
         if self.fluence_on and self._fluence is not None:
             arrays["fluence"] = self._fluence
+        if rec.filter == "phasor":   # the virtual illumination kernel, for its plot
+            from ..imaging.filters import phasor_kernel
+
+            r = self.scene.reconstruction
+            k_t = phasor_kernel(cap.delta_t_m, r.wavelength_m, r.sigma_m)
+            kernel_half_m = (len(k_t) - 1) / 2 * cap.delta_t_m
+            if len(k_t) > 2048:   # display only: every j-th sample
+                k_t = k_t[::-(-len(k_t) // 2048)]
+            arrays["kernel_re"] = k_t.real
+            arrays["kernel_im"] = k_t.imag
+        else:
+            kernel_half_m = None
         b = self.scene.bounds
         header = {
+            "kernel_half_m": kernel_half_m,
             "type": "frame", "seq": self.seq, "render": self.render_id, "batches": self.batches,
             "samples": int(cap.samples), "total": total,
             "paths_per_s": _finite_or_none(rate), "elapsed_s": el,

@@ -77,6 +77,13 @@ def test_session_frames_edits_errors_downloads(line_server):
         # The H the page gets sums the capture's time bins in groups: its total is the total of
         # the running estimate, which is a per-path mean (so it does not grow with samples).
         assert arr["H"].shape[0] == 64
+        # the kernel plot's data is the imaging layer's phasor kernel (float32 on the wire)
+        from refnlos.imaging.filters import phasor_kernel
+
+        k = phasor_kernel(0.003, 0.03, 0.03)
+        np.testing.assert_allclose(arr["kernel_re"], k.real, atol=1e-7)
+        np.testing.assert_allclose(arr["kernel_im"], k.imag, atol=1e-7)
+        assert h["kernel_half_m"] == pytest.approx((len(k) - 1) / 2 * 0.003)
 
         # malformed and out-of-range input: one-line errors, the session keeps rendering
         ws.send("{not json")

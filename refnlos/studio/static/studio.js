@@ -108,7 +108,7 @@ function onFrame(buf) {
     }
     if (!h.final) hideErrorIfStale();
   }
-  drawRecon(); drawH(); drawStats();
+  drawRecon(); drawH(); drawStats(); drawKernel();
   if (f.arrays.fluence) { S.fluenceURL = fluenceURL(f.arrays.fluence); drawScene(); }
 }
 
@@ -189,6 +189,25 @@ function drawH() {
   const h = f.header;
   $("h-caption").textContent = `${f.arrays.H.shape[0]} SPADs × ${f.arrays.H.shape[1]} columns ` +
     `(${h.H_bins_per_column} bins of Δt = ${h.delta_t_m} m each), max ${h.H_max.toExponential(3)}`;
+}
+
+function drawKernel() {
+  const f = S.lastFrame, c = $("kernel"), g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  if (!f || !f.arrays.kernel_re) { g.fillStyle = "#777"; g.fillText("(phasor filter only)", 8, 38); return; }
+  const re = f.arrays.kernel_re.data, im = f.arrays.kernel_im.data, n = re.length;
+  const X = (i) => 4 + (c.width - 8) * i / Math.max(1, n - 1), Y = (v) => c.height / 2 - v * (c.height / 2 - 4);
+  const line = (vals, col) => {
+    g.strokeStyle = col; g.beginPath();
+    for (let i = 0; i < n; i++) { const y = Y(vals(i)); i ? g.lineTo(X(i), y) : g.moveTo(X(i), y); }
+    g.stroke();
+  };
+  g.strokeStyle = "#333"; g.beginPath(); g.moveTo(0, c.height / 2); g.lineTo(c.width, c.height / 2); g.stroke();
+  line((i) => Math.hypot(re[i], im[i]), "#aaa");
+  line((i) => re[i], "#ff9f40");
+  line((i) => im[i], "#5fb0ff");
+  const half = f.header.kernel_half_m || 0;
+  g.fillStyle = "#888"; g.fillText(`t = ±${half.toFixed(3)} m`, c.width - 80, c.height - 4);
 }
 
 function fmtInt(n) { return Number(n).toLocaleString("en-US"); }
