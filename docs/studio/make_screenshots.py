@@ -65,6 +65,14 @@ def main() -> int:
         time.sleep(0.5)
         d.save_screenshot(str(OUT / "studio_phase.png"))
         print("wrote", OUT / "studio_phase.png")
+        # a scene without a relay wall: its fluence only
+        Select(d.find_element("id", "builtin")).select_by_visible_text("Lenses")
+        wait_for(lambda: d.execute_script(
+            "return studio.scene.name === 'Lenses' && studio.lastFrame.header.seq === studio.seq"
+            " && studio.lastFrame.header.fluence_rounds >= 3"), 120, "Lenses fluence")
+        time.sleep(0.5)
+        d.save_screenshot(str(OUT / "studio_lenses.png"))
+        print("wrote", OUT / "studio_lenses.png")
         logs = [l for l in d.get_log("browser") if l["level"] == "SEVERE"]
         for l in logs:
             print("browser:", l["message"])

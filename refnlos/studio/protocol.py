@@ -56,10 +56,9 @@ class MessageError(ValueError):
 
 
 def studio_builtins() -> list:
-    """The built-in scenes the studio opens: those with a relay wall (NLOS)."""
-    from ..scene import builtin_scene
-
-    return [n for n in builtin_names() if builtin_scene(n).is_nlos]
+    """The built-in scenes the studio opens (all: scenes without a relay wall show their
+    fluence only)."""
+    return list(builtin_names())
 
 
 def _reject_server_files(data: Dict[str, Any], where: str) -> None:
@@ -78,9 +77,6 @@ def _check_samples(scene: Scene, where: str) -> Scene:
     if scene.capture.samples > MAX_SAMPLES_STUDIO:
         raise MessageError(f"{where}: capture.samples = {scene.capture.samples} is more than the "
                            f"studio renders ({MAX_SAMPLES_STUDIO:.0e} paths per spot): lower it")
-    if not scene.is_nlos:
-        raise MessageError(f"{where}: the scene has no relay wall (wall = false); the studio "
-                           "shows NLOS captures: add a [wall]")
     return scene
 
 
@@ -148,7 +144,7 @@ def parse_message(text: Any) -> dict:
         name = msg.get("name")
         names = studio_builtins()
         if name not in names:
-            raise MessageError(f"open.name: {name!r} is not a built-in NLOS scene (one of "
+            raise MessageError(f"open.name: {name!r} is not a built-in scene (one of "
                                f"{', '.join(names)})")
         from ..scene import builtin_scene
 

@@ -261,7 +261,8 @@ class Session:
                         gen.close()
                     gen = self._start(scene)
                     if gen is None:
-                        continue
+                        self._t_edit_fluence = t_edit   # fluence-only scenes time their
+                        continue                        # first picture instead
                 elif view_dirty and self.recon is not None and gen is None:
                     self._send(None, True)
                 if gen is not None:
@@ -291,7 +292,10 @@ class Session:
                         self._refine_fluence()
                 elif self._fluence_due():
                     self._refine_fluence()
-                    self._send(None, True)
+                    if self.scene.is_nlos:
+                        self._send(None, True)
+                    else:
+                        self._send_fluence_only()
         except Exception as e:  # noqa: BLE001 - the worker must report, not die silently
             self._error(e)
         finally:
@@ -305,6 +309,8 @@ class Session:
         self.batches = 0
         self._fluence = None
         self._fluence_rounds = 0
+        if not scene.is_nlos:   # no relay wall, no H: the fluence picture is the render
+            return None
         bs = FIRST_BATCH if self._rate is None else int(self._rate * FIRST_BATCH_S)
         try:
             return _Render(scene, bs)
@@ -313,8 +319,35 @@ class Session:
             return None
 
     def _fluence_due(self) -> bool:
+        if not self.scene.is_nlos:
+            return self._fluence_rounds < self._fluence_only_rounds()
         return (self.fluence_on and self.capture is not None
                 and self._fluence_rounds < FLUENCE_ROUNDS)
+
+    def _fluence_only_rounds(self) -> int:
+        """Refinements of a scene without a relay wall: its capture.samples paths in all,
+        at most 200 rounds."""
+        return int(min(200, max(1, -(-self.scene.capture.samples // FLUENCE_SAMPLES))))
+
+    def _send_fluence_only(self) -> None:
+        if self._fluence is None:
+            return
+        n = self._fluence_rounds * FLUENCE_SAMPLES
+        t_edit = getattr(self, "_t_edit_fluence", None)
+        self._t_edit_fluence = None
+        b = self.scene.bounds
+        header = {
+            "type": "frame", "seq": self.seq, "render": self.render_id,
+            "batches": self._fluence_rounds, "samples": n,
+            "total": self._fluence_only_rounds() * FLUENCE_SAMPLES, "paths_per_s": None,
+            "elapsed_s": None, "eta_s": None,
+            "final": self._fluence_rounds >= self._fluence_only_rounds(),
+            "edit_to_frame_s": None if t_edit is None else time.perf_counter() - t_edit,
+            "fluence_only": True, "fluence_rounds": self._fluence_rounds,
+            "fluence_extent": [b.center[0] - b.half_size[0], b.center[0] + b.half_size[0],
+                               b.center[1] - b.half_size[1], b.center[1] + b.half_size[1]],
+        }
+        self._emit_frame(encode_frame(header, {"fluence": self._fluence}))
 
     def _refine_fluence(self) -> None:
         try:

@@ -17,7 +17,7 @@ from refnlos.studio.session import decode_frame, encode_frame, h_display, render
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("name", ["Bunny", "Line", "Two boxes", "Infinity mirror", "Circle"])
+@pytest.mark.parametrize("name", ["Bunny", "Line", "Two boxes", "Infinity mirror", "Lenses", "Cornell box"])
 def test_scene_round_trip_is_exact(name):
     # The page edits the TOML dictionary of a scene; sending it back unchanged must give the
     # scene the loader built (dataclass equality: every coordinate, material and setting).
@@ -79,7 +79,6 @@ def test_server_files_are_refused():
     ('{"type": "view", "fluence": "yes", "phase": false}', "view.fluence"),
     ('{"type": "view", "fluence": true, "phase": false, "x": 1}', "view.x"),
     ('{"type": "open", "seq": 1, "name": "../../etc/passwd"}', "open.name"),
-    ('{"type": "open", "seq": 1, "name": "Lenses"}', "NLOS"),
     ('{"type": "upload", "seq": 1, "filename": "a.exe", "text": ""}', "upload.filename"),
     ('{"type": "upload", "seq": 1, "filename": "a.toml", "text": 5}', "upload.text"),
     ('{"type": "upload", "seq": 1, "filename": "a.toml", "text": "x = = 1"}', "TOML syntax"),

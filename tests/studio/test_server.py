@@ -186,3 +186,22 @@ def test_disconnect_mid_render_ends_the_session(line_server):
         assert json.loads(ws2.recv(timeout=30))["type"] == "hello"
         h, arr = _next(ws2, "frame")
         assert arr["image"].max() > 0
+
+
+def test_a_scene_without_relay_wall_shows_its_fluence(line_server):
+    # Lenses (Tantalum-style, a collimated beam, no wall): no H; the frames carry the fluence
+    # picture, whose first refinement is the API's render_fluence with the same seed.
+    from refnlos.studio import session as sm
+
+    with _connect(line_server) as ws:
+        json.loads(ws.recv(timeout=30))
+        ws.send(json.dumps({"type": "open", "seq": 1, "name": "Lenses"}))
+        assert _next(ws, "scene")["scene"]["wall"] is False
+        h, arr = _next(ws, "frame", timeout=120, pred=lambda f: f[0]["seq"] == 1)
+        assert h["fluence_only"] and "image" not in arr and h["fluence_rounds"] == 1
+        scene = api.load_scene("Lenses")
+        ref = api.render_fluence(scene, resolution=sm.FLUENCE_RESOLUTION,
+                                 samples=sm.FLUENCE_SAMPLES, seed=scene.capture.seed)
+        assert arr["fluence"].shape == ref.shape
+        # float32 atomic deposits: the same paths summed in another order (relative 1e-5)
+        assert abs(arr["fluence"].sum(dtype=np.float64) / ref.sum(dtype=np.float64) - 1) < 1e-5

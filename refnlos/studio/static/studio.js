@@ -108,7 +108,8 @@ function onFrame(buf) {
     }
     if (!h.final) hideErrorIfStale();
   }
-  drawRecon(); drawH(); drawStats(); drawKernel();
+  if (f.arrays.image) { drawRecon(); drawH(); drawKernel(); } else noCapture();
+  drawStats();
   if (f.arrays.fluence) { S.fluenceURL = fluenceURL(f.arrays.fluence); drawScene(); }
 }
 
@@ -182,6 +183,18 @@ function drawRecon() {
     (S.show === "phase" && !f.arrays.phase ? " — no phase for this filter" : "") : "";
 }
 
+function noCapture() {   // a scene without a relay wall: its fluence is the whole render
+  for (const id of ["recon", "H"]) {
+    const c = $(id), g = c.getContext("2d");
+    g.fillStyle = "#000"; g.fillRect(0, 0, c.width, c.height);
+    g.fillStyle = "#999"; g.font = "14px sans-serif";
+    g.fillText("no relay wall: this scene shows its fluence only (scene view)", 12, 24);
+  }
+  $("peak").textContent = "";
+  $("h-caption").textContent = "";
+  const k = $("kernel"); k.getContext("2d").clearRect(0, 0, k.width, k.height);
+}
+
 function drawH() {
   const f = S.lastFrame;
   if (!f) return;
@@ -216,6 +229,10 @@ function drawStats() {
   const h = S.lastFrame.header;
   $("progress").value = h.total ? h.samples / h.total : 0;
   const eta = h.eta_s == null ? "–" : `${h.eta_s.toFixed(1)} s`;
+  if (h.fluence_only) {
+    $("stats").textContent = `fluence: ${fmtInt(h.samples)} / ${fmtInt(h.total)} paths · round ${h.batches}`;
+    return;
+  }
   $("stats").textContent = `${fmtInt(h.samples)} / ${fmtInt(h.total)} paths per spot · ` +
     `${h.paths_per_s ? fmtInt(Math.round(h.paths_per_s)) : "–"} paths/s · ` +
     `${(100 * h.samples / h.total).toFixed(1)} % · ETA ${eta} · batch ${h.batches}`;
@@ -252,8 +269,10 @@ S.imageMax = function () {
 };
 
 function fluenceURL(arr) {
-  // the fluence spans decades (the laser beam vs. the hidden scene): always log-toned
-  const c = paint(null, arr, { rowsDown: true, returnCanvas: true, tone: "log" });   // row 0 = top
+  // NLOS scenes: the laser beam outshines the hidden scene by decades, so log-toned; scenes
+  // without a relay wall follow the tone menu
+  const nlos = S.scene && S.scene.wall && S.scene.wall.p0;
+  const c = paint(null, arr, { rowsDown: true, returnCanvas: true, tone: nlos ? "log" : S.tone });
   return c.toDataURL("image/png");
 }
 
@@ -371,7 +390,7 @@ function drawScene() {
   const b = sc.bounds || { center: [0, 0], half_size: [1.79, 1.0] };
   const bx0 = b.center[0] - b.half_size[0], bx1 = b.center[0] + b.half_size[0];
   const by0 = b.center[1] - b.half_size[1], by1 = b.center[1] + b.half_size[1];
-  if (S.fluence && S.fluenceURL)
+  if ((S.fluence || !(sc.wall && sc.wall.p0)) && S.fluenceURL)
     el("image", { href: S.fluenceURL, x: px(bx0), y: py(by1), width: px(bx1) - px(bx0),
       height: py(by0) - py(by1), preserveAspectRatio: "none" }, svg);
   // axes: ticks every 0.25 m, labels every 0.5 m
@@ -406,12 +425,34 @@ function drawScene() {
       handle(svg, sc.spads.end, "#7dff7d", { kind: "spad-end", key: "end" }, "SPAD end");
     }
   }
+  (sc.emitters || []).forEach((em, i) => drawEmitter(svg, em, i));
+  if (!(sc.wall && sc.wall.p0)) return;   // no NLOS devices without a relay wall
   const L = sc.laser, sn = sc.sensor;
   el("line", { x1: px(L.origin[0]), y1: py(L.origin[1]), x2: px(L.target[0]), y2: py(L.target[1]),
     stroke: "#ff4040", "stroke-dasharray": "3 3" }, svg);
   handle(svg, L.target, "#ff4040", { kind: "laser-target" }, "laser spot", 4);
   handle(svg, sn.origin, "#40ff80", { kind: "sensor" }, "sensor device", 7, "rect");
   handle(svg, L.origin, "#ff4040", { kind: "laser" }, "laser device", 6);
+}
+
+function drawEmitter(svg, em, i) {
+  const col = "#ffe14a";
+  if (em.type === "area") {
+    el("line", { x1: px(em.p0[0]), y1: py(em.p0[1]), x2: px(em.p1[0]), y2: py(em.p1[1]), stroke: col, "stroke-width": 3 }, svg);
+    handle(svg, em.p0, col, { kind: "emitter-end", idx: i, key: "p0" }, `emitter ${i} (area) p0`);
+    handle(svg, em.p1, col, { kind: "emitter-end", idx: i, key: "p1" }, `emitter ${i} (area) p1`);
+    return;
+  }
+  const p = em.position;
+  if (em.direction_deg !== undefined) {
+    const a = em.direction_deg * Math.PI / 180, r = 0.15;
+    el("line", { x1: px(p[0]), y1: py(p[1]), x2: px(p[0] + r * Math.cos(a)), y2: py(p[1] + r * Math.sin(a)), stroke: col, "stroke-width": 2 }, svg);
+    if (em.type === "beam") {
+      const w = em.width_m / 2, nx = -Math.sin(a), ny = Math.cos(a);
+      el("line", { x1: px(p[0] - w * nx), y1: py(p[1] - w * ny), x2: px(p[0] + w * nx), y2: py(p[1] + w * ny), stroke: col, "stroke-dasharray": "3 2" }, svg);
+    }
+  }
+  handle(svg, p, col, { kind: "emitter", idx: i }, `emitter ${i} (${em.type})`, 6);
 }
 
 function drawShape(svg, o, i) {
@@ -485,7 +526,7 @@ function onDragMove(e) {
   if (!drag.moved && Math.hypot(dx, dy) * VIEW.k < 1) return;
   if (!drag.moved) { S.undo.push(drag.snapshot); S.redo = []; drag.moved = true; }
   drag.last = p;
-  const o = t.idx !== undefined ? sc.objects[t.idx] : null;
+  const o = t.idx !== undefined && !t.kind.startsWith("emitter") ? sc.objects[t.idx] : null;
   switch (t.kind) {
     case "shape": translate(o, dx, dy); break;
     case "point": o[t.key] = p; break;
@@ -508,6 +549,8 @@ function onDragMove(e) {
     case "laser": sc.laser.origin = p; break;
     case "laser-target": sc.laser.target = projectOnWall(p); break;
     case "sensor": sc.sensor.origin = p; break;
+    case "emitter": sc.emitters[t.idx].position = p; break;
+    case "emitter-end": sc.emitters[t.idx][t.key] = p; break;
   }
   drawScene();
   sendSceneThrottled();
@@ -717,7 +760,11 @@ function init() {
     send({ type: "upload", seq: S.seq, filename: f.name, text });
     $("upload").value = "";
   });
-  $("tone").addEventListener("change", () => { S.tone = $("tone").value; drawRecon(); drawH(); });
+  $("tone").addEventListener("change", () => {
+    S.tone = $("tone").value;
+    if (S.lastFrame && S.lastFrame.arrays.image) { drawRecon(); drawH(); }
+    if (S.lastFrame && S.lastFrame.arrays.fluence) { S.fluenceURL = fluenceURL(S.lastFrame.arrays.fluence); drawScene(); }
+  });
   $("show").addEventListener("change", () => { S.show = $("show").value; sendView(); drawRecon(); });
   $("fluence").addEventListener("change", () => { S.fluence = $("fluence").checked; sendView(); drawScene(); });
   $("schematic").addEventListener("change", drawScene);
