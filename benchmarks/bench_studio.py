@@ -91,12 +91,45 @@ class _KernelLog:
         return len({r[0] for r in rs}), n, h, n - h
 
 
+def _recompile_repro() -> int:
+    import dataclasses as dc
+
+    import drjit as dr
+
+    from refnlos import api
+
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    sc = api.load_scene("Bunny")
+    print("render  shift_m  batch  tracer kernel: operations, cache hit")
+    for k in range(8):
+        dx = 0.01 * (k % 2)
+        s2 = sc.replace(objects=tuple(dc.replace(o, p0=(o.p0[0] + dx, o.p0[1]),
+                                                 p1=(o.p1[0] + dx, o.p1[1]))
+                                      for o in sc.objects))
+        bs = 5000 if k % 3 == 0 else 2000
+        dr.kernel_history()
+        for _ in api.render_progressive(s2, batch_size=bs, cells=False, samples=bs):
+            pass
+        jit = [e for e in dr.kernel_history() if e.get("type") == dr.KernelType.JIT]
+        main_k = max(jit, key=lambda e: e.get("operation_count", 0))
+        print(f"{k:6d}  {dx:7.2f}  {bs:5d}  {main_k.get('operation_count')}, "
+              f"{bool(main_k.get('cache_hit'))}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--edits", type=int, default=15, help="geometry edits on the Bunny")
     ap.add_argument("--seconds", type=float, default=8.0, help="window of the updates/s count")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--recompile-repro", action="store_true",
+                    help="only the API-level reproduction of the kernel recompilations (no "
+                         "browser): render_progressive on the Bunny shifted by 0-1 cm, twice "
+                         "each, printing each render's tracer-kernel operation count and "
+                         "whether it was a cache hit")
     args = ap.parse_args(argv)
+    if args.recompile_repro:
+        return _recompile_repro()
 
     import drjit as dr
     from selenium.webdriver.common.action_chains import ActionChains

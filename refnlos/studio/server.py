@@ -161,14 +161,17 @@ def create_app(initial_scene: Scene, *, loopback_only: bool = True):
         sessions[sid] = session
 
         async def sender():
-            while True:
-                await wake.wait()
-                wake.clear()
-                while texts:
-                    await websocket.send_json(texts.popleft())
-                f, latest["frame"] = latest["frame"], None
-                if f is not None:
-                    await websocket.send_bytes(f)
+            try:
+                while True:
+                    await wake.wait()
+                    wake.clear()
+                    while texts:
+                        await websocket.send_json(texts.popleft())
+                    f, latest["frame"] = latest["frame"], None
+                    if f is not None:
+                        await websocket.send_bytes(f)
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                pass   # the tab went away mid-send: the receive loop ends the session
 
         task = asyncio.create_task(sender())
         try:
