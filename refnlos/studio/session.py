@@ -428,10 +428,10 @@ class Session:
         self._frame_s = time.perf_counter() - t0
 
     def _error(self, e: BaseException) -> None:
-        from ..scene.errors import SceneError
-        from ..transport.scene_data import TransportError
-
-        if not isinstance(e, (SceneError, TransportError, ValueError, MemoryError)):
+        # the API's user errors (SceneError, TransportError, ...) are ValueErrors with a
+        # one-line message naming the field; anything else is a bug: its traceback goes to
+        # the server's stderr too
+        if not isinstance(e, (ValueError, MemoryError)):
             traceback.print_exception(e, file=sys.stderr)
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         self._emit_json({"type": "error", "seq": self.seq, "message": msg})

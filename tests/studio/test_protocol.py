@@ -11,7 +11,7 @@ import pytest
 
 from refnlos import api
 from refnlos.studio.protocol import (MAX_MESSAGE_BYTES, MessageError, parse_message,
-                                     scene_from_message, scene_to_message)
+                                     scene_to_message)
 from refnlos.studio.session import decode_frame, encode_frame, h_display, render_key
 
 ROOT = Path(__file__).resolve().parents[2]
