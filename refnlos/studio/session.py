@@ -33,8 +33,9 @@ ENGINE_LOCK = threading.Lock()
 H_DISPLAY_COLUMNS = 640
 #: Wanted duration of one batch (s): the batch size follows the session's measured paths/s.
 TARGET_BATCH_S = 0.035
-#: Wanted duration of the first batches after an edit (s): a first image fast.
-FIRST_BATCH_S = 0.02
+#: A render whose batches take less than this fraction of the wanted time relaunches with
+#: larger batches (the first render of a session, or a much cheaper scene than the last).
+RELAUNCH_BELOW = 0.3
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -100,10 +101,11 @@ def h_display(H: np.ndarray, columns: int = H_DISPLAY_COLUMNS):
 class _Render:
     """The render of one scene: the running estimate of H after every batch.
 
-    It runs as (at most) two :func:`refnlos.api.render_progressive` runs: the first with small
-    batches (about ``FIRST_BATCH_S``: a first image fast after an edit); once the batch time is
-    measured, the rest with batches of about ``TARGET_BATCH_S`` (fewer per-batch costs). The
-    second run starts at the first's next batch index, so its random streams are new; the
+    The batch size comes from the session's last measured paths/s (``FIRST_BATCH`` before any
+    is known), aiming at batches of ``TARGET_BATCH_S``. When the batches turn out much shorter
+    (below ``RELAUNCH_BELOW`` of that: the first render of a session, or a much cheaper scene),
+    it runs as two :func:`refnlos.api.render_progressive` runs: the rest of the paths with
+    batches of about ``TARGET_BATCH_S`` (fewer per-batch costs). The second run starts at the first's next batch index, so its random streams are new; the
     running estimate is the path-weighted mean of the two (both are normalised per path, as
     :func:`refnlos.imaging.progressive` combines independent batches).
     """
@@ -137,7 +139,7 @@ class _Render:
         out = self._combined(cap)
         remaining = self.total - out.samples
         if (not self.relaunched and done >= 2 and self.batch_s > 0
-                and self.batch_s < target_s / 2 and remaining > 4 * self.bs):
+                and self.batch_s < RELAUNCH_BELOW * target_s and remaining > 4 * self.bs):
             bs = int(min(self.bs * target_s / self.batch_s, self.n_max, remaining))
             self.gen.close()
             self.base = (out.H.astype(np.float64) * out.samples, out.samples,
@@ -311,7 +313,10 @@ class Session:
         self._fluence_rounds = 0
         if not scene.is_nlos:   # no relay wall, no H: the fluence picture is the render
             return None
-        bs = FIRST_BATCH if self._rate is None else int(self._rate * FIRST_BATCH_S)
+        # the batch size from the paths/s of the session's last render (a relaunch, with its
+        # second set-up and possibly a second kernel compilation, only when far off)
+        target = TARGET_BATCH_S if self._frame_s < 0.1 else self._frame_s
+        bs = FIRST_BATCH if self._rate is None else int(self._rate * target)
         try:
             return _Render(scene, bs)
         except Exception as e:  # noqa: BLE001
