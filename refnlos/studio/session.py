@@ -36,6 +36,11 @@ TARGET_BATCH_S = 0.035
 #: A render whose batches take less than this fraction of the wanted time relaunches with
 #: larger batches (the first render of a session, or a much cheaper scene than the last).
 RELAUNCH_BELOW = 0.3
+#: How long a connect render runs without the occluder lists before it builds them (s): an
+#: edit within this time never waits for the ~0.8 s build (Bunny).
+QUICK_PHASE_S = 1.5
+#: Wanted duration of a quick-phase batch (s): short, so that an edit preempts it soon.
+QUICK_BATCH_S = 0.03
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -101,34 +106,51 @@ def h_display(H: np.ndarray, columns: int = H_DISPLAY_COLUMNS):
 class _Render:
     """The render of one scene: the running estimate of H after every batch.
 
-    The batch size comes from the session's last measured paths/s (``FIRST_BATCH`` before any
-    is known), aiming at batches of ``TARGET_BATCH_S``. When the batches turn out much shorter
-    (below ``RELAUNCH_BELOW`` of that: the first render of a session, or a much cheaper scene),
-    it runs as two :func:`refnlos.api.render_progressive` runs: the rest of the paths with
-    batches of about ``TARGET_BATCH_S`` (fewer per-batch costs). The second run starts at the first's next batch index, so its random streams are new; the
-    running estimate is the path-weighted mean of the two (both are normalised per path, as
-    :func:`refnlos.imaging.progressive` combines independent batches).
+    It runs as one or two :func:`refnlos.api.render_progressive` runs (the second starts at the
+    first's next batch index, so its random streams are new; the running estimate is the
+    path-weighted mean of the two, both normalised per path, as
+    :func:`refnlos.imaging.progressive` combines independent batches):
+
+    - ``connect`` estimator: a *quick* run first, without the shadow-ray occluder lists
+      (``occluder_lists=False``: the same exact visibility through the BVH). Building the lists
+      costs ~0.8 s per geometry for the Bunny (780 segments × 64 SPADs × 780 segments) and
+      would delay the first image of every edit; the quick run's batches are slower, but a
+      first image comes at once. After ``QUICK_PHASE_S`` without a new edit, the rest of the
+      paths run with the lists (full speed).
+    - otherwise, or when the quick phase is over: batches of about ``target_s``; a run whose
+      batches are far shorter (``RELAUNCH_BELOW``) relaunches once with larger ones.
+
+    ``phase`` names the run of the last batch (``"quick"`` or ``"main"``) so that the session
+    keeps one paths/s figure per kernel.
     """
 
-    def __init__(self, scene: Scene, batch_size: int):
+    def __init__(self, scene: Scene, bs_quick: int, bs_main: int):
         self.scene = scene
         self.total = int(scene.capture.samples)
         self.n_max = max(1, (1 << 20) // max(1, scene.spads.n_spads))
-        self.bs = int(min(max(batch_size, 200), self.n_max, self.total))
+        self.bs_main = self._clamp(bs_main)
+        self.quick = scene.capture.estimator == "connect"
+        self.bs = self._clamp(bs_quick) if self.quick else self.bs_main
+        self.phase = "quick" if self.quick else "main"
         self.base = None          # (H·paths float64, paths, elapsed_s) of the first run
         self.relaunched = False
         self.batch_s = None
         self.batch_paths = self.bs
+        self.t_start = time.perf_counter()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
-        self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False)
+        self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,
+                                          **({"occluder_lists": False} if self.quick else {}))
+
+    def _clamp(self, bs) -> int:
+        return int(min(max(int(bs), 200), self.n_max, self.total))
 
     def close(self) -> None:
         self.gen.close()
 
     def next(self, target_s: float = TARGET_BATCH_S):
         """The running capture after one more batch (StopIteration when done); ``target_s`` is
-        the wanted batch time of the second run."""
+        the wanted batch time of the main run."""
         t0 = time.perf_counter()
         cap = next(self.gen)
         # the batch alone (the run's elapsed_s also counts the time spent imaging between
@@ -136,20 +158,29 @@ class _Render:
         self.batch_s = time.perf_counter() - t0
         done = int(cap.metadata.get("batches_done", 1))
         self.batch_paths = self.bs        # the batch size that took batch_s
+        self.batch_phase = self.phase
         out = self._combined(cap)
         remaining = self.total - out.samples
-        if (not self.relaunched and done >= 2 and self.batch_s > 0
-                and self.batch_s < RELAUNCH_BELOW * target_s and remaining > 4 * self.bs):
-            bs = int(min(self.bs * target_s / self.batch_s, self.n_max, remaining))
-            self.gen.close()
-            self.base = (out.H.astype(np.float64) * out.samples, out.samples,
-                         float(out.metadata.get("elapsed_s") or 0.0))
-            first = int(cap.metadata.get("first_batch", 0)) + done
-            self.relaunched = True
-            self.bs = bs
-            self.gen = api.render_progressive(self.scene, samples=remaining, batch_size=bs,
-                                              first_batch=first, cells=False)
+        if self.relaunched or remaining <= 0:
+            return out
+        if self.quick and time.perf_counter() - self.t_start > QUICK_PHASE_S:
+            self._relaunch(out, cap, done, self.bs_main, "main", remaining)
+        elif (not self.quick and done >= 2 and 0 < self.batch_s < RELAUNCH_BELOW * target_s
+                and remaining > 4 * self.bs):
+            self._relaunch(out, cap, done, self.bs * target_s / self.batch_s, "main",
+                           remaining)
         return out
+
+    def _relaunch(self, out, cap, done, bs, phase, remaining):
+        self.gen.close()
+        self.base = (out.H.astype(np.float64) * out.samples, out.samples,
+                     float(out.metadata.get("elapsed_s") or 0.0))
+        first = int(cap.metadata.get("first_batch", 0)) + done
+        self.relaunched = True
+        self.bs = int(min(self._clamp(bs), remaining))
+        self.phase = phase
+        self.gen = api.render_progressive(self.scene, samples=remaining, batch_size=self.bs,
+                                          first_batch=first, cells=False)
 
     def _combined(self, cap):
         if self.base is None:
@@ -194,7 +225,7 @@ class Session:
         self._frame_s = 0.0          # time to image + encode one frame (s), last measured
         self.render_id = 0
         self.batches = 0
-        self._rate: Optional[float] = None
+        self._rates: dict = {}      # measured paths/s per spot: "quick" and "main" kernels
         self._fluence = None
         self._fluence_rounds = 0
         self._thread = threading.Thread(target=self._loop, name=f"studio-{sid[:6]}",
@@ -287,7 +318,9 @@ class Session:
                     self.capture = cap
                     self.batches += 1
                     if gen.batch_s and gen.batch_s > 0 and self.batches > 1:
-                        self._rate = gen.batch_paths / gen.batch_s   # paths per spot per second
+                        # paths per spot per second, per kernel (the first batch of a run
+                        # also pays its set-up)
+                        self._rates[gen.batch_phase] = gen.batch_paths / gen.batch_s
                     self._send(t_edit, False)
                     t_edit = None
                     if self._fluence_due():   # refined between batches, shown with the next
@@ -316,9 +349,11 @@ class Session:
         # the batch size from the paths/s of the session's last render (a relaunch, with its
         # second set-up and possibly a second kernel compilation, only when far off)
         target = TARGET_BATCH_S if self._frame_s < 0.1 else self._frame_s
-        bs = FIRST_BATCH if self._rate is None else int(self._rate * target)
+        rq, rm = self._rates.get("quick"), self._rates.get("main")
+        bs_quick = FIRST_BATCH if rq is None else rq * QUICK_BATCH_S
+        bs_main = (4 * FIRST_BATCH if rm is None else rm * target)
         try:
-            return _Render(scene, bs)
+            return _Render(scene, bs_quick, bs_main)
         except Exception as e:  # noqa: BLE001
             self._error(e)
             return None
