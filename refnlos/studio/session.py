@@ -41,6 +41,10 @@ RELAUNCH_BELOW = 0.3
 QUICK_PHASE_S = 1.5
 #: Wanted duration of a quick-phase batch (s): short, so that an edit preempts it soon.
 QUICK_BATCH_S = 0.03
+#: Imaging + sending a frame slower than this (s; large grids): batches grow to as long, so
+#: that at least half the time traces paths. Below it, batches stay at TARGET_BATCH_S (the
+#: update rate matters more).
+FRAME_S_LARGE = 0.25
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -303,7 +307,7 @@ class Session:
                         with ENGINE_LOCK:
                             # on large grids a batch should take about as long as imaging
                             # and sending its frame, so that half the time traces paths
-                            cap = gen.next(TARGET_BATCH_S if self._frame_s < 0.1
+                            cap = gen.next(TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE
                                            else self._frame_s)
                     except StopIteration:
                         gen = None
@@ -348,7 +352,7 @@ class Session:
             return None
         # the batch size from the paths/s of the session's last render (a relaunch, with its
         # second set-up and possibly a second kernel compilation, only when far off)
-        target = TARGET_BATCH_S if self._frame_s < 0.1 else self._frame_s
+        target = TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE else self._frame_s
         rq, rm = self._rates.get("quick"), self._rates.get("main")
         bs_quick = FIRST_BATCH if rq is None else rq * QUICK_BATCH_S
         bs_main = (4 * FIRST_BATCH if rm is None else rm * target)
