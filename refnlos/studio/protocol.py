@@ -32,11 +32,14 @@ from ..scene.flatland_json import loads_flatland_json
 from ..scene.model import Scene
 from ..scene.toml_io import scene_from_dict
 
-__all__ = ["MessageError", "studio_builtins", "MAX_MESSAGE_BYTES", "MAX_SAMPLES_STUDIO", "parse_message",
+__all__ = ["MessageError", "studio_builtins", "message_type", "MAX_MESSAGE_BYTES", "MAX_SAMPLES_STUDIO", "parse_message",
            "scene_to_message", "scene_from_message", "scene_from_upload"]
 
 #: Largest message accepted (bytes of the JSON text): a scene of ~400 000 segments.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Messages up to this size are peeked at (type only) in the event loop, larger ones only in a
+#: worker thread.
+PEEK_BYTES = 1 << 20
 #: Largest ``capture.samples`` the studio renders (paths per laser spot; the CLI has no cap, but
 #: a browser session should end on its own).
 MAX_SAMPLES_STUDIO = 10 ** 10
@@ -85,6 +88,19 @@ def _seq(msg: dict) -> int:
     if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2 ** 53:
         raise MessageError(f"seq: {seq!r} must be a non-negative integer")
     return seq
+
+
+def message_type(text: Any):
+    """The ``type`` of a message up to ``PEEK_BYTES`` that is a JSON object, else None (cheap
+    enough for the event loop: JSON decoding only; :func:`parse_message` validates)."""
+    if not isinstance(text, (str, bytes, bytearray)) or len(text) > PEEK_BYTES:
+        return None
+    try:
+        msg = json.loads(text)
+    except (ValueError, RecursionError):
+        return None
+    t = msg.get("type") if isinstance(msg, dict) else None
+    return t if isinstance(t, str) else None
 
 
 def parse_message(text: Any) -> dict:

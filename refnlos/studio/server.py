@@ -25,6 +25,7 @@ import socket
 import sys
 import tempfile
 import threading
+import time
 from collections import deque
 from pathlib import Path
 from typing import Dict, Optional
@@ -32,8 +33,8 @@ from typing import Dict, Optional
 from .. import api
 from ..scene import dumps_toml
 from ..scene.model import Scene
-from .protocol import (MAX_MESSAGE_BYTES, MessageError, parse_message, scene_to_message,
-                       studio_builtins)
+from .protocol import (MAX_MESSAGE_BYTES, MessageError, message_type, parse_message,
+                       scene_to_message, studio_builtins)
 from .session import Session
 
 __all__ = ["create_app", "StudioServer", "is_loopback", "STATIC_DIR"]
@@ -173,32 +174,53 @@ def create_app(initial_scene: Scene, *, loopback_only: bool = True):
             except (WebSocketDisconnect, RuntimeError, OSError):
                 pass   # the tab went away mid-send: the receive loop ends the session
 
+        inbox: deque = deque()          # (raw message, perf_counter at arrival)
+        got = asyncio.Event()
+
+        async def handler():
+            """Validate and apply the messages in order; of several queued scene edits only
+            the last is validated (a drag sends faster than a large scene validates)."""
+            while True:
+                await got.wait()
+                got.clear()
+                batch = list(inbox)
+                inbox.clear()
+                kinds = [message_type(raw) for raw, _ in batch]
+                last_scene = max((i for i, k in enumerate(kinds) if k == "scene"), default=-1)
+                for i, (raw, received_at) in enumerate(batch):
+                    if kinds[i] == "scene" and i != last_scene:
+                        continue   # superseded by a later edit in the queue
+                    try:
+                        msg = await asyncio.to_thread(parse_message, raw)
+                    except MessageError as e:
+                        _push_json({"type": "error", "message": str(e)})
+                        continue
+                    kind = msg["type"]
+                    if kind in ("scene", "open", "upload"):
+                        if kind != "scene":   # the page takes the loaded scene as its own
+                            d = await asyncio.to_thread(scene_to_message, msg["scene"])
+                            _push_json({"type": "scene", "seq": msg["seq"], "scene": d})
+                        session.submit_scene(msg["seq"], msg["scene"], received_at)
+                    elif kind == "view":
+                        session.set_view(msg["fluence"], msg["phase"])
+                    elif kind == "stop":
+                        session.stop()
+
         task = asyncio.create_task(sender())
+        htask = asyncio.create_task(handler())
         try:
             while True:
                 m = await websocket.receive()
                 if m["type"] == "websocket.disconnect":
                     break
                 raw = m.get("text") if m.get("text") is not None else m.get("bytes")
-                try:
-                    msg = await asyncio.to_thread(parse_message, raw)
-                except MessageError as e:
-                    _push_json({"type": "error", "message": str(e)})
-                    continue
-                kind = msg["type"]
-                if kind in ("scene", "open", "upload"):
-                    if kind != "scene":   # the page takes the loaded scene as its own
-                        d = await asyncio.to_thread(scene_to_message, msg["scene"])
-                        _push_json({"type": "scene", "seq": msg["seq"], "scene": d})
-                    session.submit_scene(msg["seq"], msg["scene"])
-                elif kind == "view":
-                    session.set_view(msg["fluence"], msg["phase"])
-                elif kind == "stop":
-                    session.stop()
+                inbox.append((raw, time.perf_counter()))
+                got.set()
         except WebSocketDisconnect:
             pass
         finally:
             task.cancel()
+            htask.cancel()
             sessions.pop(sid, None)
             await asyncio.to_thread(session.close)
 
@@ -286,8 +308,6 @@ class StudioServer:
         self._thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                         daemon=True, name="studio-server")
         self._thread.start()
-        import time
-
         t0 = time.monotonic()
         while not self.server.started:
             if not self._thread.is_alive() or time.monotonic() - t0 > 30:

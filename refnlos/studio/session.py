@@ -237,10 +237,13 @@ class Session:
         self._thread.start()
 
     # -- called from the event loop -----------------------------------------------------
-    def submit_scene(self, seq: int, scene: Scene) -> None:
-        """A new scene (edit, open, upload): the worker picks it up before its next batch."""
+    def submit_scene(self, seq: int, scene: Scene, received_at: Optional[float] = None) -> None:
+        """A new scene (edit, open, upload): the worker picks it up before its next batch.
+        ``received_at`` (``time.perf_counter()``) is when its message arrived (default: now);
+        frames report ``edit_to_frame_s`` from then."""
         with self._cond:
-            self._pending = (seq, scene, time.perf_counter())
+            self._pending = (seq, scene, time.perf_counter() if received_at is None
+                             else received_at)
             self._cond.notify()
 
     def set_view(self, fluence: bool, phase: bool) -> None:

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from refnlos import api
-from refnlos.studio.protocol import (MAX_MESSAGE_BYTES, MessageError, parse_message,
-                                     scene_to_message)
+from refnlos.studio.protocol import (MAX_MESSAGE_BYTES, PEEK_BYTES, MessageError,
+                                     message_type, parse_message, scene_to_message)
 from refnlos.studio.session import decode_frame, encode_frame, h_display, render_key
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -143,3 +143,13 @@ def test_render_key_ignores_only_the_reconstruction():
     assert render_key(s2) == render_key(s)
     s3 = s.with_capture(n_bins=100)
     assert render_key(s3) != render_key(s)
+
+
+def test_message_type_peeks_without_validating():
+    # the server drops queued scene edits superseded by a later one; it tells them apart by
+    # this cheap peek, which never raises
+    assert message_type(_scene_msg()) == "scene"
+    assert message_type('{"type": "view", "fluence": 1}') == "view"   # invalid, but a view
+    for raw in ("nope", "[1]", '{"type": 5}', b"\xff", None, "{" * 10_000,
+                '{"type": "scene", "x": "' + "a" * PEEK_BYTES + '"}'):
+        assert message_type(raw) is None
