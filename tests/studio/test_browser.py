@@ -127,6 +127,66 @@ def test_a_malformed_upload_shows_an_error_and_the_studio_keeps_working(page, tm
     assert page.execute_script("return studio.lastFrame.arrays.H.shape")[0] == 32
 
 
+def test_editor_operations_reach_the_server(page):
+    """Add, material, rotate, delete, undo/redo, SPAD count, gate time, fluence: each edit is
+    the scene the server then renders (a frame of that edit, no error)."""
+    from selenium.webdriver.support.ui import Select
+
+    js = page.execute_script
+    n_err = js("return studio.errors.length")
+    n0 = js("return studio.scene.objects.length")
+    page.find_element("css selector", "[data-add='circle']").click()
+    wait_frames(page)
+    assert js("return studio.scene.objects.length") == n0 + 1
+    circ = js("return studio.scene.objects[studio.scene.objects.length - 1]")
+    assert circ["type"] == "circle" and circ["radius_m"] == 0.1
+    Select(page.find_element("id", "mat-type")).select_by_value("dielectric")
+    js("const i = document.getElementById('mat-ior'); i.value = '1.3';"
+       "i.dispatchEvent(new Event('change'));")
+    mat = js("return studio.scene.objects[studio.scene.objects.length-1].material")
+    assert mat == {"type": "dielectric", "ior": 1.3}, mat
+    wait_frames(page)
+    # rotate the Line's segment by 15° about its midpoint (the page's rotation, checked here
+    # against the rotation matrix)
+    js("studio.sel = 0; refresh();")
+    s0 = js("return studio.scene.objects[0]")
+    page.find_element("id", "rot-ccw").click()
+    s1 = js("return studio.scene.objects[0]")
+    cx, cy = (s0["p0"][0] + s0["p1"][0]) / 2, (s0["p0"][1] + s0["p1"][1]) / 2
+    a = math.radians(15)
+    for k in ("p0", "p1"):
+        dx, dy = s0[k][0] - cx, s0[k][1] - cy
+        want = (cx + math.cos(a) * dx - math.sin(a) * dy, cy + math.sin(a) * dx + math.cos(a) * dy)
+        assert math.dist(want, s1[k]) < 1e-12
+    wait_frames(page)
+    page.find_element("id", "delete").click()     # deletes the selected segment
+    assert js("return studio.scene.objects.length") == n0
+    page.find_element("id", "undo").click()
+    assert js("return studio.scene.objects[0]") == s1
+    page.find_element("id", "redo").click()
+    assert js("return studio.scene.objects.length") == n0
+    page.find_element("id", "undo").click()
+    wait_frames(page)
+    # SPADs: 128 rows in the H the page gets
+    page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='128']").click()
+    wait_frames(page)
+    assert js("return studio.lastFrame.arrays.H.shape")[0] == 128
+    # a gate-time scrub re-images the running H: same render, time-gated camera
+    render = frame_header(page)["render"]
+    Select(page.find_element("css selector", "[data-path='reconstruction.camera']")) \
+        .select_by_visible_text("time-gated")
+    js("const g = document.getElementById('gate'); g.value = 1.5;"
+       "g.dispatchEvent(new Event('input'));")
+    h = wait_frames(page)
+    assert h["render"] == render and h["camera"] == "time-gated"
+    assert js("return studio.scene.reconstruction.gate_time_m") == 1.5
+    # the fluence view: frames carry a fluence picture of the scene's bounds
+    page.find_element("id", "fluence").click()
+    wait_for(lambda: js("return !!(studio.lastFrame.arrays.fluence && studio.fluenceURL)"), 60,
+             "a fluence picture")
+    assert js("return studio.errors.length") == n_err
+
+
 def test_two_tabs_render_independently_and_closing_one_stops_its_render(page, server):
     first = page.current_window_handle
     before = set(server.sessions)
