@@ -26,8 +26,31 @@ from ..scene.model import ReconstructionSettings, Scene
 __all__ = ["Session", "ENGINE_LOCK", "encode_frame", "decode_frame", "render_key",
            "H_DISPLAY_COLUMNS", "TARGET_BATCH_S"]
 
-#: One engine call at a time over all sessions (Dr.Jit kernels use every core anyway).
-ENGINE_LOCK = threading.Lock()
+class _TicketLock:
+    """A first-come-first-served lock: tabs waiting for the engine take turns (a plain Lock
+    lets the thread that just released it take it again at once)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._next = 0
+        self._serving = 0
+
+    def __enter__(self):
+        with self._cond:
+            ticket = self._next
+            self._next += 1
+            while ticket != self._serving:
+                self._cond.wait()
+
+    def __exit__(self, *exc):
+        with self._cond:
+            self._serving += 1
+            self._cond.notify_all()
+
+
+#: One engine call at a time over all sessions (Dr.Jit kernels use every core anyway), in
+#: turn: several tabs interleave batch by batch.
+ENGINE_LOCK = _TicketLock()
 #: The time axis of H is summed into at most this many columns for display (the downloads keep
 #: every bin).
 H_DISPLAY_COLUMNS = 640

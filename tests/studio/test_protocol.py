@@ -153,3 +153,30 @@ def test_message_type_peeks_without_validating():
     for raw in ("nope", "[1]", '{"type": 5}', b"\xff", None, "{" * 10_000,
                 '{"type": "scene", "x": "' + "a" * PEEK_BYTES + '"}'):
         assert message_type(raw) is None
+
+
+def test_engine_lock_serves_in_arrival_order():
+    # tabs take turns on the engine: a thread that releases the lock and asks again waits
+    # behind the ones already waiting
+    import threading
+    import time
+
+    from refnlos.studio.session import _TicketLock
+
+    lock, order = _TicketLock(), []
+
+    def worker(name):
+        for _ in range(3):
+            with lock:
+                order.append(name)
+                time.sleep(0.01)
+
+    with lock:
+        ts = [threading.Thread(target=worker, args=(n,)) for n in "ab"]
+        ts[0].start()
+        time.sleep(0.05)
+        ts[1].start()
+        time.sleep(0.05)
+    for t in ts:
+        t.join(10)
+    assert order == list("ababab")
