@@ -201,6 +201,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="docs/paper", help="gallery folder")
     p.add_argument("--samples-scale", type=float, default=1.0,
                    help="multiply every configuration's sample count (e.g. 0.1 for a preview)")
+
+    p = sub.add_parser("compare", help="run a method-comparison study (Dask) and its report",
+                       description="Run every cell (scene x capture x sensor x seed x method) "
+                                   "of a study TOML file (docs/comparison/README.md) on Dask; "
+                                   "write OUTDIR/results.parquet, results.csv and README.md.")
+    p.add_argument("study", nargs="?", default=None, help="study file (.toml)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler, e.g. tcp://127.0.0.1:8786 (default: a "
+                        "LocalCluster)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="LocalCluster worker processes (default: CPU count; 0: no Dask)")
+    p.add_argument("--resume", action="store_true", help="skip the cells already finished")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="render cache folder (default $REFNLOS_CACHE_DIR or "
+                        "~/.cache/refnlos/renders)")
+    p.add_argument("--report-only", action="store_true",
+                   help="only regenerate OUTDIR/README.md and plots from OUTDIR's table")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+
+    p = sub.add_parser("dataset", help="generate captures + ground truth in HDF5 shards",
+                       description="Render N generated scenes (a family of "
+                                   "refnlos.compare.families) with their ground truth into "
+                                   "OUTDIR/shard-NNNNN.h5 (docs/comparison/README.md).")
+    p.add_argument("spec", help="dataset spec (.toml)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler")
+    p.add_argument("--workers", type=int, default=None, help="LocalCluster workers (0: no Dask)")
+    p.add_argument("--cache", default=None, metavar="DIR", help="render cache folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
     return ap
 
 
@@ -424,9 +454,42 @@ def cmd_paper(args) -> int:
     return paper_main(figures=args.figure, output=args.output, samples_scale=args.samples_scale)
 
 
+def cmd_compare(args) -> int:
+    from . import compare
+
+    if args.report_only:
+        from .compare.report import write_report
+
+        print(f"wrote {write_report(args.output)}")
+        return 0
+    if not args.study:
+        raise CLIError("study: give a study file (or --report-only to rebuild a report)")
+    study = compare.load_study(args.study)   # every error before any work
+    r = compare.run_study(study, args.output, scheduler=args.scheduler, workers=args.workers,
+                          resume=args.resume, cache_dir=args.cache,
+                          progress=not args.no_progress,
+                          command="refnlos " + " ".join(sys.argv[1:]))
+    print(f"compare: {r['cells']} cells ({r['computed']} computed, {r['skipped']} resumed, "
+          f"{r['errors']} failed) in {r['elapsed_s']:.1f} s; wrote {r['table']} and "
+          f"{Path(args.output) / 'README.md'}")
+    return 0
+
+
+def cmd_dataset(args) -> int:
+    from .compare.dataset import load_dataset_spec, write_dataset
+
+    spec = load_dataset_spec(args.spec)
+    r = write_dataset(spec, args.output, scheduler=args.scheduler, workers=args.workers,
+                      cache_dir=args.cache, progress=not args.no_progress)
+    print(f"dataset: {r['scenes']} scenes in {r['shards']} shards ({r['written']} written) "
+          f"in {r['elapsed_s']:.1f} s under {args.output}")
+    return 0
+
+
 COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run,
             "noise": cmd_noise, "show": cmd_show, "info": cmd_info, "scenes": cmd_scenes,
-            "live": cmd_live, "validate": cmd_validate, "paper": cmd_paper}
+            "live": cmd_live, "validate": cmd_validate, "paper": cmd_paper,
+            "compare": cmd_compare, "dataset": cmd_dataset}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

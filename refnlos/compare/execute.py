@@ -1,0 +1,441 @@
+"""Running a study on Dask distributed.
+
+Task graph: one *render* task per distinct capture (:func:`refnlos.compare.cache.cached_render`,
+content-hash cached on disk), one *ground-truth* task per (scene, capture geometry, grid), and one
+*cell* task per (capture, sensor condition, noise seed, method): noise → method → metrics. The
+client writes each finished cell to ``OUT/cells/<cell id>.json`` atomically as it arrives, so a
+study interrupted at any point keeps every finished cell; ``resume=True`` skips the cells whose
+file holds a successful result (failed cells are recomputed). A cell whose method (or render)
+raises records ``status = "error"`` and the message, and the study goes on. Lost workers: Dask
+recomputes their tasks elsewhere (``retries``).
+
+Execution back-ends: a ``LocalCluster`` (``workers`` processes, one thread each; default: the
+CPU count), an existing scheduler (``scheduler="tcp://HOST:PORT"``), or ``workers=0``: in this
+process without Dask (debugging).
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import time
+import threading
+import uuid
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from .cache import cached_render, default_cache_dir, render_key
+from .metrics import IMAGE_METRICS, score
+from .methods import call_method, resolve_method
+from .spec import Study, digest, scene_for
+
+CELL_DIR = "cells"
+IMAGE_DIR = "images"
+
+
+# -- worker-side functions (plain data in, plain data out) -----------------------------------
+def render_task(scene, cache_dir: str, threads: Optional[int] = None) -> str:
+    """Render (or find in the cache) the capture of ``scene``; returns its file path."""
+    return cached_render(scene, cache_dir, threads=threads)
+
+
+def ground_truth_task(scene, x_m, y_m, mode, info):
+    from .groundtruth import ground_truth
+
+    return ground_truth(scene, x_m, y_m, mode=mode, info=info)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_capture(path: str):
+    from .. import api
+
+    return api.load_capture(path)
+
+
+def _image_only_metrics(img, threshold):
+    from .metrics import normalise
+
+    I = normalise(img)
+    m = I.mean()
+    return {"peak_to_mean": float(1.0 / m) if m > 0 else float("nan"),
+            "detected_fraction": float((I >= threshold).mean())}
+
+
+class _PeakRSS:
+    """Peak growth of the process's resident set during a ``with`` block (bytes), sampled every
+    millisecond from /proc/self/statm by a thread (NaN where /proc is missing). It counts every
+    allocation of the call, Dr.Jit's buffers included; allocations shorter than the sampling
+    interval can be missed. (tracemalloc is not used: it crashes Dr.Jit's worker threads.)"""
+
+    def __init__(self, interval_s: float = 1e-3):
+        self.interval_s = interval_s
+        self.peak_bytes = float("nan")
+
+    @staticmethod
+    def _rss():
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def __enter__(self):
+        self._base = self._rss()
+        self._max = self._base
+        self._stop = threading.Event()
+        if self._base is not None:
+            self._t = threading.Thread(target=self._watch, daemon=True)
+            self._t.start()
+        return self
+
+    def _watch(self):
+        while not self._stop.wait(self.interval_s):
+            r = self._rss()
+            if r is not None and r > self._max:
+                self._max = r
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._base is not None:
+            self._t.join()
+            r = self._rss()
+            self._max = max(self._max, r or 0)
+            self.peak_bytes = float(self._max - self._base)
+        return False
+
+
+def cell_task(capture_path: str, gt, cell: dict) -> dict:
+    """Noise → method → metrics for one cell. Never raises for a failing method: returns
+    ``{"status": "error", "error": "..."}``."""
+    from .. import api
+    from .external import flatland_weighting
+
+    try:
+        cap = _load_capture(capture_path)
+        if cell["weighting"] == "flatland":
+            cap = flatland_weighting(cap)
+        s = cell["sensor"]
+        if s["photons"] is not None or s["jitter_ps"] > 0 or s["dark_counts_per_bin"] > 0:
+            cap = api.add_noise(cap, photons=s["photons"], jitter_fwhm_ps=s["jitter_ps"] or None,
+                                dark_counts_per_bin=s["dark_counts_per_bin"], seed=cell["seed"])
+        fn = resolve_method(cell["method"]["target"])
+        from .methods import VoxelGrid
+
+        grid = VoxelGrid(tuple(cell["grid"]["resolution"]), tuple(cell["grid"]["extent"]))
+        params = {k: (tuple(v) if isinstance(v, list) else v)
+                  for k, v in cell["method"]["params"]}
+        with _PeakRSS() as mem:
+            t0 = time.perf_counter()
+            img = call_method(fn, cap, grid, params)
+            runtime = time.perf_counter() - t0
+        peak = mem.peak_bytes
+        if not np.all(np.isfinite(img)):
+            raise ValueError("the method returned NaN or inf voxels")
+        wanted = cell["metrics"]
+        out: Dict[str, float] = {}
+        if gt is not None:
+            names = [m for m in wanted if m in IMAGE_METRICS and
+                     (m != "two_point_contrast" or gt.info.get("targets"))]
+            out.update(score(img, gt, metrics=names, **cell["metric_options"]))
+        else:
+            out.update(_image_only_metrics(img, cell["metric_options"]["threshold"]))
+        if "runtime_s" in wanted:
+            out["runtime_s"] = float(runtime)
+        if "peak_memory_mib" in wanted:
+            out["peak_memory_mib"] = float(peak / 2**20)
+        image = img.astype(np.float32) if cell["save_image"] else None
+        return {"status": "ok", "error": "", "metrics": out, "image": image}
+    except Exception as e:  # a failing cell is a result, not the end of the study
+        msg = f"{type(e).__name__}: {e}".replace("\n", " ")
+        return {"status": "error", "error": msg[:2000], "metrics": {}, "image": None}
+
+
+def git_commit() -> str:
+    """The commit of the refnlos checkout (``-dirty`` when it has uncommitted changes to
+    tracked files), or ``unknown``."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (sha or "unknown") + ("-dirty" if sha and dirty else "")
+
+
+# -- planning ---------------------------------------------------------------------------------
+def plan(study: Study, cache_dir) -> tuple:
+    """(renders, truths, cells) of a study: dicts key → task arguments and the list of cell
+    descriptors (plain dicts; ``cell["id"]`` is a content hash of everything that determines
+    its result, so re-planning the same study gives the same ids)."""
+    from .. import api
+
+    renders, truths, cells = {}, {}, []
+    grid = study.grid
+    gdict = {"resolution": list(grid.resolution), "extent": list(grid.extent)}
+    x_m, y_m = grid.x_m, grid.y_m
+    for item in study.scenes:
+        if item.capture_file:
+            data = Path(item.capture_file).read_bytes()
+            import hashlib
+
+            rkey = "file-" + hashlib.sha256(data).hexdigest()[:24]
+            renders[rkey] = ("file", item.capture_file)
+            mode = api.load_capture(item.capture_file).mode
+            conds = [(None, rkey, mode, item.scene)]
+        else:
+            conds = []
+            for cond in study.captures:
+                sc = scene_for(item, cond).with_capture(seed=study.render_seed)
+                rkey = render_key(sc)
+                renders[rkey] = ("render", sc)
+                conds.append((cond, rkey, cond.mode, sc))
+        for cond, rkey, mode, sc in conds:
+            gkey = None
+            if sc is not None:
+                gkey = digest([rkey, gdict, mode, item.info])
+                truths[gkey] = (sc, x_m, y_m, mode, item.info)
+            for sensor in study.sensors:
+                for seed in study.seeds:
+                    for m in study.methods:
+                        desc = dict(
+                            render=rkey, truth=gkey, sensor=asdict(sensor), seed=seed,
+                            method=dict(label=m.label, target=m.target,
+                                        params=[list(p) for p in m.params]),
+                            grid=gdict, metrics=list(study.metrics),
+                            metric_options=study.metric_options(),
+                            weighting=cond.weighting if cond else "refnlos")
+                        cid = digest(desc)
+                        desc.update(
+                            id=cid, scene=item.id, kind=item.kind, family=item.family,
+                            scene_params=item.params, condition=asdict(cond) if cond else {},
+                            mode=mode, save_image=(seed == study.mosaic_seed))
+                        cells.append(desc)
+    return renders, truths, cells
+
+
+# -- results on disk --------------------------------------------------------------------------
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp.write_text(json.dumps(obj, default=_json_default), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(repr(o))
+
+
+def finished_cells(out_dir) -> Dict[str, dict]:
+    """Cell id → stored record of the cells finished (successfully or not) in ``out_dir``."""
+    d = Path(out_dir) / CELL_DIR
+    out = {}
+    if d.is_dir():
+        for p in d.glob("*.json"):
+            try:
+                rec = json.loads(p.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            out[rec["cell"]["id"]] = rec
+    return out
+
+
+def _store(out_dir: Path, cell: dict, result: dict) -> dict:
+    image = ""
+    if result.get("image") is not None:
+        (out_dir / IMAGE_DIR).mkdir(exist_ok=True)
+        image = f"{IMAGE_DIR}/{cell['id']}.npy"
+        tmp = out_dir / IMAGE_DIR / f".{cell['id']}.{uuid.uuid4().hex}.npy"
+        img = np.asarray(result["image"], np.float64)
+        scale = float(np.max(np.abs(img))) if img.size else 0.0
+        np.save(tmp, (img / scale if scale > 0 else img).astype(np.float16))  # display only
+        os.replace(tmp, out_dir / image)
+    rec = {"cell": cell, "status": result["status"], "error": result["error"],
+           "metrics": result["metrics"], "image": image, "finished_at": time.time()}
+    _write_json_atomic(out_dir / CELL_DIR / f"{cell['id']}.json", rec)
+    return rec
+
+
+# -- executors --------------------------------------------------------------------------------
+class _Serial:
+    """In-process stand-in for a Dask client (``workers=0``)."""
+
+    class _F:
+        def __init__(self, fn, args):
+            self.fn, self.args, self._done, self._exc = fn, args, False, None
+
+        def result(self):
+            if not self._done:
+                args = [a.result() if isinstance(a, _Serial._F) else a for a in self.args]
+                try:
+                    self._value = self.fn(*args)
+                except Exception as e:  # noqa: BLE001
+                    self._exc = e
+                self._done = True
+            if self._exc is not None:
+                raise self._exc
+            return self._value
+
+    def submit(self, fn, *args, **_):
+        return _Serial._F(fn, args)
+
+    def as_completed(self, futures):
+        for f in futures:
+            try:
+                f.result()
+            except Exception:  # noqa: BLE001
+                pass
+            yield f
+
+    def close(self):
+        pass
+
+
+class _Progress:
+    def __init__(self, total, enabled, stream=sys.stderr):
+        self.total, self.enabled, self.stream = total, enabled, stream
+        self.done = self.errors = 0
+        self.t0 = time.time()
+        self.last = 0.0
+
+    def step(self, ok: bool):
+        self.done += 1
+        self.errors += 0 if ok else 1
+        now = time.time()
+        if self.enabled and (now - self.last > 1.0 or self.done == self.total):
+            el = now - self.t0
+            eta = el / self.done * (self.total - self.done)
+            print(f"compare: {self.done}/{self.total} cells ({self.errors} errors), "
+                  f"{el:.0f} s elapsed, ~{eta:.0f} s left", file=self.stream, flush=True)
+            self.last = now
+
+
+def _client(scheduler, workers):
+    if workers == 0 and scheduler is None:
+        return _Serial(), None
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None
+    n = int(workers) if workers else (os.cpu_count() or 1)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_study(study: Study, out_dir, *, scheduler: Optional[str] = None,
+              workers: Optional[int] = None, resume: bool = False, cache_dir=None,
+              progress: bool = True, report: bool = True,
+              on_cell: Optional[Callable[[dict], None]] = None,
+              command: Optional[str] = None) -> dict:
+    """Run every cell of ``study`` and write ``out_dir/results.{parquet,csv}`` and the report.
+
+    Parameters
+    ----------
+    study : a validated :class:`~refnlos.compare.spec.Study`.
+    out_dir : output folder (created). Without ``resume`` it must not hold cells already.
+    scheduler : address of a running Dask scheduler (``tcp://HOST:PORT``); default: a
+        LocalCluster of ``workers`` processes.
+    workers : LocalCluster size (default: CPU count); 0 runs in this process without Dask.
+    resume : skip the cells already finished successfully in ``out_dir``.
+    cache_dir : render cache folder (default :func:`default_cache_dir`).
+    progress : print progress lines to stderr.
+    report : write the Markdown report after the table.
+    on_cell : called with each stored cell record (tests, GUIs).
+    command : the command line to record in the report's provenance line.
+
+    Returns
+    -------
+    dict with ``cells`` (total), ``computed`` (this run), ``skipped``, ``errors``,
+    ``elapsed_s`` and ``table`` (path of the Parquet table).
+    """
+    from .results import write_table
+
+    out_dir = Path(out_dir)
+    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+    t0 = time.time()
+    renders, truths, cells = plan(study, cache_dir)
+    done = finished_cells(out_dir)
+    if done and not resume:
+        raise ValueError(f"output: {out_dir} already holds {len(done)} finished cells; use "
+                         "--resume to continue that study or choose a new folder")
+    (out_dir / CELL_DIR).mkdir(parents=True, exist_ok=True)
+    _write_json_atomic(out_dir / "study.json", {
+        "name": study.name, "path": study.path, "n_cells": len(cells),
+        "grid": {"resolution": list(study.grid.resolution),
+                 "extent": list(study.grid.extent)},
+        "resolution_dip": study.resolution_dip, "mosaic_seed": study.mosaic_seed})
+    todo = [c for c in cells if not (c["id"] in done and done[c["id"]]["status"] == "ok")]
+    computed = 0
+    errors = 0
+    if todo:
+        client, cluster = _client(scheduler, workers)
+        try:
+            rfut, gfut = {}, {}
+            for c in todo:
+                rk = c["render"]
+                if rk not in rfut:
+                    kind, arg = renders[rk]
+                    rfut[rk] = arg if kind == "file" else client.submit(
+                        render_task, arg, str(cache_dir), key=f"render-{rk}", retries=3,
+                        pure=False)
+                gk = c["truth"]
+                if gk is not None and gk not in gfut:
+                    gfut[gk] = client.submit(ground_truth_task, *truths[gk], key=f"gt-{gk}",
+                                             retries=3, pure=False)
+            futs = {}
+            for c in todo:
+                f = client.submit(cell_task, rfut[c["render"]],
+                                  gfut[c["truth"]] if c["truth"] else None, c,
+                                  key=f"cell-{c['id']}", retries=3, pure=False)
+                futs[f] = c
+            prog = _Progress(len(todo), progress)
+            it = (client.as_completed(list(futs)) if isinstance(client, _Serial) else
+                  __import__("distributed").as_completed(list(futs)))
+            for f in it:
+                c = futs[f]
+                try:
+                    res = f.result()
+                except Exception as e:  # noqa: BLE001 - a render / ground-truth failure
+                    res = {"status": "error", "error": f"{type(e).__name__}: {e}"[:2000],
+                           "metrics": {}, "image": None}
+                rec = _store(out_dir, c, res)
+                computed += 1
+                errors += res["status"] != "ok"
+                prog.step(res["status"] == "ok")
+                if on_cell is not None:
+                    on_cell(rec)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    ids = {c["id"] for c in cells}
+    records = [r for k, r in finished_cells(out_dir).items() if k in ids]
+    table = write_table(records, out_dir)
+    meta = json.loads((out_dir / "study.json").read_text(encoding="utf-8"))
+    meta["provenance"] = dict(commit=git_commit(), command=command or "run_study(...)",
+                              elapsed_s=time.time() - t0, computed=computed,
+                              workers=(workers if workers is not None else
+                                       ("scheduler" if scheduler else os.cpu_count())),
+                              machine=f"{os.cpu_count()} CPU cores")
+    _write_json_atomic(out_dir / "study.json", meta)
+    if report:
+        from .report import write_report
+
+        write_report(out_dir)
+    return {"cells": len(cells), "computed": computed, "skipped": len(cells) - len(todo),
+            "errors": sum(r["status"] != "ok" for r in records), "elapsed_s": time.time() - t0,
+            "table": str(table)}

@@ -1,0 +1,541 @@
+"""Study files: a TOML description of a method comparison, validated before any work starts.
+
+Format (every list-valued field of ``[capture]`` and ``[sensor]`` spans a grid; a scalar is a
+list of one; lengths in metres, jitter in picoseconds)::
+
+    [study]
+    name = "my study"
+    seeds = [0, 1, 2]              # noise seeds (Poisson draws), one cell per seed
+    render_seed = 1                # seed of every render
+    [grid]                         # the reconstruction / ground-truth grid
+    resolution = [64, 64]          # (nx, ny) voxels
+    extent = [0.1, 1.15, -0.6, 0.6]
+    [[scenes]]                     # one table per scene (or scene family)
+    name = "bunny"
+    builtin = "Bunny"              # or  file = "path.toml" / "path.json"
+    [[scenes]]
+    name = "target"
+    family = "resolution_target"   # random_segments | resolution_target | letter
+    separation_m = [0.1, 0.2]      # list-valued family parameters give one scene per value
+    seeds = [0]                    # family seeds
+    [[scenes]]
+    name = "measured"
+    capture = "capture.h5"         # a tal HDF5 capture (image-only metrics unless
+    ground_truth_scene = "s.toml"  #  this scene file gives its hidden geometry)
+    [capture]
+    spads = [32]                   # SPAD count
+    aperture_m = [1.0]             # SPAD array length, centred where the scene's array is
+    delta_t_m = [0.006]
+    n_bins = [500]
+    t_start_m = [0.0]
+    mode = ["confocal"]            # single | confocal | exhaustive
+    bounces = [[3, 3]]             # [bounce_min, bounce_max]
+    estimator = ["connect"]        # vicinity | connect | deterministic
+    samples = [20000]              # paths per laser spot
+    weighting = ["refnlos"]        # refnlos | flatland (× cos θ_s per SPAD, see external.py)
+    [sensor]                       # the sensor model of `refnlos noise`
+    photons = ["none", 5e6, 5e5, 5e4]   # total photon budget M_p; "none" = noise-free
+    jitter_ps = [0, 160]           # jitter FWHM (ps)
+    dark_counts_per_bin = [0.0]
+    [[methods]]
+    name = "bp-phasor"             # label in the table
+    method = "backprojection"      # built-in, "package.module:function" or an entry point
+    camera = "confocal"            # every other key is a keyword parameter of the method
+    filter = "phasor"
+    wavelength_m = 0.06
+    [metrics]
+    names = ["chamfer_m", ...]     # default: all (refnlos.compare.metrics.ALL_METRICS)
+    threshold = 0.5
+    detector = "threshold"         # threshold | ridge
+    tolerance_m = 0.04             # default 2 voxels
+    resolution_dip = 0.2
+    [report]
+    mosaic_seed = 0                # images are kept for this seed (report mosaics)
+
+:func:`load_study` returns a :class:`Study`; every problem raises :class:`StudyError` naming the
+file, the table and field, the bad value and what is allowed.
+"""
+from __future__ import annotations
+
+import difflib
+import hashlib
+import itertools
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+from . import families as _fam
+from .metrics import ALL_METRICS, DETECTORS
+from .methods import BUILTIN_METHODS, METHOD_MODES, MethodError, VoxelGrid, resolve_method
+
+try:
+    import tomllib
+except ImportError:  # pragma: no cover
+    import tomli as tomllib
+
+
+class StudyError(ValueError):
+    """A study file that cannot be run (the message names the field and the fix)."""
+
+
+MODES = ("single", "confocal", "exhaustive")
+ESTIMATORS = ("vicinity", "connect", "deterministic")
+WEIGHTINGS = ("refnlos", "flatland")
+_TABLES = {"study", "grid", "scenes", "capture", "sensor", "methods", "metrics", "report"}
+_STUDY_KEYS = {"name", "seeds", "render_seed", "description"}
+_GRID_KEYS = {"resolution", "extent"}
+_CAPTURE_KEYS = {"spads", "aperture_m", "delta_t_m", "n_bins", "t_start_m", "mode", "bounces",
+                 "estimator", "samples", "weighting"}
+_SENSOR_KEYS = {"photons", "jitter_ps", "dark_counts_per_bin"}
+_METRIC_KEYS = {"names", "threshold", "detector", "tolerance_m", "resolution_dip"}
+_REPORT_KEYS = {"mosaic_seed"}
+_SCENE_KEYS = {"name", "builtin", "file", "family", "capture", "ground_truth_scene", "seeds"}
+
+
+@dataclass(frozen=True)
+class CaptureCondition:
+    """One point of the capture grid (units in the names)."""
+
+    spads: int
+    aperture_m: float
+    delta_t_m: float
+    n_bins: int
+    t_start_m: float
+    mode: str
+    bounce_min: int
+    bounce_max: int
+    estimator: str
+    samples: int
+    weighting: str = "refnlos"
+
+
+@dataclass(frozen=True)
+class SensorCondition:
+    """One point of the sensor grid: photon budget M_p (None = noise-free), jitter FWHM (ps),
+    dark counts per bin."""
+
+    photons: Optional[float]
+    jitter_ps: float
+    dark_counts_per_bin: float
+
+    @property
+    def label(self) -> str:
+        return "noise-free" if self.photons is None else f"{self.photons:.0e}"
+
+
+@dataclass(frozen=True)
+class MethodItem:
+    """A method of the study: its label, target name and parameters."""
+
+    label: str
+    target: str
+    params: Tuple[Tuple[str, Any], ...] = ()
+
+    @property
+    def kwargs(self) -> dict:
+        return {k: (tuple(v) if isinstance(v, list) else v) for k, v in self.params}
+
+
+@dataclass
+class SceneItem:
+    """A concrete scene of the study (families expanded).
+
+    ``scene`` is the plain-data Scene (None for an imported capture without ground truth),
+    ``capture_file`` an imported tal capture (None for rendered scenes), ``info`` the family's
+    numbers (e.g. ``targets``), ``params`` the family parameters that vary (for the table).
+    """
+
+    id: str
+    kind: str                      # builtin | file | family | capture
+    scene: Any = None
+    capture_file: Optional[str] = None
+    family: str = ""
+    params: Dict[str, Any] = field(default_factory=dict)
+    info: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Study:
+    """A validated study (see the module docstring)."""
+
+    name: str
+    path: Optional[str]
+    scenes: List[SceneItem]
+    captures: List[CaptureCondition]
+    sensors: List[SensorCondition]
+    methods: List[MethodItem]
+    metrics: Tuple[str, ...]
+    grid: VoxelGrid
+    seeds: Tuple[int, ...]
+    render_seed: int = 1
+    threshold: float = 0.5
+    detector: str = "threshold"
+    tolerance_m: Optional[float] = None
+    resolution_dip: float = 0.2
+    mosaic_seed: int = 0
+
+    @property
+    def n_cells(self) -> int:
+        n_r = sum(1 if s.capture_file else len(self.captures) for s in self.scenes)
+        return n_r * len(self.sensors) * len(self.seeds) * len(self.methods)
+
+    def metric_options(self) -> dict:
+        return dict(threshold=self.threshold, detector=self.detector,
+                    tolerance_m=self.tolerance_m)
+
+
+# ---------------------------------------------------------------------------------------------
+def _err(where: str, msg: str) -> StudyError:
+    return StudyError(f"{where}: {msg}")
+
+
+def _unknown_keys(d: dict, allowed, where: str):
+    for k in d:
+        if k not in allowed:
+            guess = difflib.get_close_matches(k, sorted(allowed), n=1)
+            hint = f" (did you mean {guess[0]!r}?)" if guess else ""
+            raise _err(where, f"unknown field {k!r}{hint}; allowed: {sorted(allowed)}")
+
+
+def _as_list(v):
+    return list(v) if isinstance(v, (list, tuple)) else [v]
+
+
+def _num(v, where, *, positive=False, nonneg=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _err(where, f"{v!r} must be a number")
+    if not math.isfinite(v):
+        raise _err(where, f"{v!r} must be finite")
+    if integer and int(v) != v:
+        raise _err(where, f"{v!r} must be an integer")
+    if positive and not v > 0:
+        raise _err(where, f"{v!r} must be > 0")
+    if nonneg and not v >= 0:
+        raise _err(where, f"{v!r} must be >= 0")
+    return int(v) if integer else float(v)
+
+
+def _choice(v, allowed, where):
+    if v not in allowed:
+        guess = difflib.get_close_matches(str(v), allowed, n=1)
+        hint = f" (did you mean {guess[0]!r}?)" if guess else ""
+        raise _err(where, f"{v!r} is not one of {list(allowed)}{hint}")
+    return v
+
+
+def _resolve_path(p: str, base: Optional[Path]) -> Path:
+    q = Path(os.path.expanduser(p))
+    if not q.is_absolute() and base is not None and not q.exists():
+        q = base / q
+    return q
+
+
+def _load_scene_source(value, where, base):
+    from ..scene import SceneError, load_scene
+
+    src = value
+    if str(value).lower().endswith((".toml", ".json")):
+        p = _resolve_path(str(value), base)
+        if not p.is_file():
+            raise _err(where, f"scene file {str(p)!r} does not exist")
+        src = str(p)
+    try:
+        return load_scene(src)
+    except SceneError as e:
+        raise _err(where, str(e)) from None
+
+
+def _scene_items(tables, base) -> List[SceneItem]:
+    if not isinstance(tables, list) or not tables:
+        raise _err("[[scenes]]", "the study needs at least one [[scenes]] table")
+    items: List[SceneItem] = []
+    for i, t in enumerate(tables):
+        where = f"[[scenes]] #{i + 1}"
+        if not isinstance(t, dict):
+            raise _err(where, "must be a table")
+        fam_name = t.get("family")
+        allowed = set(_SCENE_KEYS)
+        if fam_name is not None:
+            _choice(fam_name, _fam.FAMILIES, f"{where} family")
+            allowed |= set(_fam.family_params(fam_name))
+        _unknown_keys(t, allowed, where)
+        sources = [k for k in ("builtin", "file", "family", "capture") if k in t]
+        if len(sources) != 1:
+            raise _err(where, f"give exactly one of builtin, file, family, capture (got "
+                              f"{sources or 'none'})")
+        kind = sources[0]
+        name = t.get("name")
+        if name is not None and (not isinstance(name, str) or not name.strip()):
+            raise _err(f"{where} name", f"{name!r} must be a non-empty string")
+        where = f"[[scenes]] {name or '#' + str(i + 1)}"
+        if kind in ("builtin", "file"):
+            if not isinstance(t[kind], str):
+                raise _err(f"{where} {kind}", f"{t[kind]!r} must be a string")
+            if kind == "builtin" and str(t[kind]).lower().endswith((".toml", ".json")):
+                raise _err(f"{where} builtin", "names a file; use file = ...")
+            sc = _load_scene_source(t[kind], f"{where} {kind}", base)
+            items.append(SceneItem(name or sc.name, kind, scene=sc))
+        elif kind == "capture":
+            p = _resolve_path(str(t["capture"]), base)
+            if not p.is_file():
+                raise _err(f"{where} capture", f"capture file {str(p)!r} does not exist")
+            gts = t.get("ground_truth_scene")
+            sc = _load_scene_source(gts, f"{where} ground_truth_scene", base) if gts else None
+            items.append(SceneItem(name or p.stem, "capture", scene=sc, capture_file=str(p)))
+        else:
+            params = {k: v for k, v in t.items() if k not in _SCENE_KEYS}
+            seeds = [_num(s, f"{where} seeds", integer=True) for s in _as_list(t.get("seeds",
+                                                                                    [0]))]
+            varying = [k for k, v in params.items() if isinstance(v, list) and
+                       not (k in ("region", "length_m", "center") and
+                            not any(isinstance(x, list) for x in v))]
+            combos = itertools.product(*[params[k] for k in varying]) if varying else [()]
+            for combo in combos:
+                p = dict(params)
+                p.update(dict(zip(varying, combo)))
+                for seed in seeds:
+                    suffix = "".join(f" {k}={p[k]}" for k in varying)
+                    sid = (name or fam_name) + suffix + (f" seed={seed}" if len(seeds) > 1 or
+                                                         fam_name == "random_segments" else "")
+                    try:
+                        sc, info = _fam.build_family(fam_name, sid, **p, seed=seed)
+                    except (TypeError, ValueError) as e:
+                        raise _err(where, str(e)) from None
+                    items.append(SceneItem(sid, "family", scene=sc, family=fam_name,
+                                           params={**{k: p[k] for k in varying}, "seed": seed},
+                                           info=info))
+    ids = [s.id for s in items]
+    dup = sorted({x for x in ids if ids.count(x) > 1})
+    if dup:
+        raise _err("[[scenes]] name", f"scene names must be unique; repeated: {dup}")
+    return items
+
+
+def _captures(t) -> List[CaptureCondition]:
+    where = "[capture]"
+    if not isinstance(t, dict):
+        raise _err(where, "must be a table")
+    _unknown_keys(t, _CAPTURE_KEYS, where)
+    g = lambda k, d: _as_list(t.get(k, d))  # noqa: E731
+    spads = [_num(v, f"{where} spads", integer=True, positive=True) for v in g("spads", 32)]
+    for v in spads:
+        if v < 2:
+            raise _err(f"{where} spads", f"{v} must be >= 2 SPADs")
+    ap = [_num(v, f"{where} aperture_m", positive=True) for v in g("aperture_m", 1.0)]
+    dt = [_num(v, f"{where} delta_t_m", positive=True) for v in g("delta_t_m", 0.006)]
+    nb = [_num(v, f"{where} n_bins", integer=True, positive=True) for v in g("n_bins", 500)]
+    t0 = [_num(v, f"{where} t_start_m", nonneg=True) for v in g("t_start_m", 0.0)]
+    modes = [_choice(v, MODES, f"{where} mode") for v in g("mode", "confocal")]
+    bounces_raw = t.get("bounces", [[3, 3]])
+    if isinstance(bounces_raw, list) and bounces_raw and not isinstance(bounces_raw[0], list):
+        bounces_raw = [bounces_raw]
+    bounces = []
+    for b in _as_list(bounces_raw):
+        if not (isinstance(b, list) and len(b) == 2):
+            raise _err(f"{where} bounces", f"{b!r} must be [bounce_min, bounce_max]")
+        lo, hi = (_num(v, f"{where} bounces", integer=True) for v in b)
+        if not 1 <= lo <= hi:
+            raise _err(f"{where} bounces", f"{b!r} must satisfy 1 <= bounce_min <= bounce_max")
+        bounces.append((lo, hi))
+    est = [_choice(v, ESTIMATORS, f"{where} estimator") for v in g("estimator", "connect")]
+    samples = [_num(v, f"{where} samples", integer=True, positive=True)
+               for v in g("samples", 20000)]
+    wts = [_choice(v, WEIGHTINGS, f"{where} weighting") for v in g("weighting", "refnlos")]
+    out = []
+    for (s, a, d, n, ts, m, (lo, hi), e, k, w) in itertools.product(
+            spads, ap, dt, nb, t0, modes, bounces, est, samples, wts):
+        out.append(CaptureCondition(s, a, d, n, ts, m, lo, hi, e, k, w))
+    return out
+
+
+def _sensors(t) -> List[SensorCondition]:
+    where = "[sensor]"
+    if not isinstance(t, dict):
+        raise _err(where, "must be a table")
+    _unknown_keys(t, _SENSOR_KEYS, where)
+    photons = []
+    for v in _as_list(t.get("photons", ["none"])):
+        if isinstance(v, str) and v.lower() in ("none", "noise-free", "inf"):
+            photons.append(None)
+        else:
+            photons.append(_num(v, f"{where} photons", positive=True))
+    jit = [_num(v, f"{where} jitter_ps", nonneg=True) for v in _as_list(t.get("jitter_ps", 0))]
+    dark = [_num(v, f"{where} dark_counts_per_bin", nonneg=True)
+            for v in _as_list(t.get("dark_counts_per_bin", 0.0))]
+    return [SensorCondition(p, j, d) for p, j, d in itertools.product(photons, jit, dark)]
+
+
+def _methods(tables, modes) -> List[MethodItem]:
+    if not isinstance(tables, list) or not tables:
+        raise _err("[[methods]]", "the study needs at least one [[methods]] table")
+    out = []
+    for i, t in enumerate(tables):
+        where = f"[[methods]] #{i + 1}"
+        if not isinstance(t, dict) or "method" not in t:
+            raise _err(where, f"needs method = one of {list(BUILTIN_METHODS)} or "
+                              "'package.module:function'")
+        target = t["method"]
+        label = t.get("name", target)
+        where = f"[[methods]] {label}"
+        try:
+            fn = resolve_method(target)
+        except MethodError as e:
+            raise _err(where, str(e)) from None
+        params = tuple(sorted((k, v) for k, v in t.items() if k not in ("name", "method")))
+        if target in METHOD_MODES:
+            bad = sorted(set(modes) - set(METHOD_MODES[target]))
+            if bad:
+                raise _err(f"{where} method", f"{target!r} needs a capture mode in "
+                           f"{METHOD_MODES[target]}, but [capture] mode includes {bad}")
+        if target == "backprojection":
+            _check_bp_params(dict(params), where)
+        elif target in METHOD_MODES:
+            import inspect
+
+            allowed = set(inspect.signature(
+                getattr(__import__("refnlos.imaging", fromlist=["x"]),
+                        f"reconstruct_{target}")).parameters) - {"capture"}
+            _unknown_keys(dict(params), allowed, where)
+        _ = fn
+        out.append(MethodItem(str(label), target, params))
+    labels = [m.label for m in out]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise _err("[[methods]] name", f"method names must be unique; repeated: {dup}")
+    return out
+
+
+def _check_bp_params(params, where):
+    import inspect
+
+    from ..imaging import reconstruct
+
+    allowed = set(inspect.signature(reconstruct).parameters) - {"capture", "resolution",
+                                                                "extent"}
+    _unknown_keys(params, allowed, where)
+    from ..imaging import CAMERAS, FILTERS
+
+    if "camera" in params:
+        _choice(params["camera"], CAMERAS, f"{where} camera")
+    if "filter" in params:
+        _choice(params["filter"], FILTERS, f"{where} filter")
+
+
+def _grid(t) -> VoxelGrid:
+    where = "[grid]"
+    if not isinstance(t, dict):
+        raise _err(where, "the study needs a [grid] table with resolution and extent")
+    _unknown_keys(t, _GRID_KEYS, where)
+    res = t.get("resolution", [64, 64])
+    ext = t.get("extent", [0.1, 1.15, -0.6, 0.6])
+    if not (isinstance(res, list) and len(res) == 2):
+        raise _err(f"{where} resolution", f"{res!r} must be [nx, ny]")
+    nx, ny = (_num(v, f"{where} resolution", integer=True) for v in res)
+    if nx < 2 or ny < 2:
+        raise _err(f"{where} resolution", f"{res!r}: need at least 2 x 2 voxels")
+    if nx * ny > 4_000_000:
+        raise _err(f"{where} resolution", f"{res!r}: {nx * ny} voxels is more than 4e6 per "
+                                          "image; use a coarser grid")
+    if not (isinstance(ext, list) and len(ext) == 4):
+        raise _err(f"{where} extent", f"{ext!r} must be [x0, x1, y0, y1] in metres")
+    x0, x1, y0, y1 = (_num(v, f"{where} extent") for v in ext)
+    if not (x1 > x0 and y1 > y0):
+        raise _err(f"{where} extent", f"{ext!r} must have x1 > x0 and y1 > y0")
+    return VoxelGrid((nx, ny), (x0, x1, y0, y1))
+
+
+def parse_study(data: dict, path: Optional[str] = None) -> Study:
+    """Validate a parsed study (the dict of a TOML file); ``path`` resolves relative files."""
+    base = Path(path).parent if path else None
+    if not isinstance(data, dict):
+        raise StudyError("study: must be a TOML table")
+    _unknown_keys(data, _TABLES, "study file")
+    st = data.get("study", {})
+    _unknown_keys(st, _STUDY_KEYS, "[study]")
+    seeds = tuple(_num(v, "[study] seeds", integer=True, nonneg=True)
+                  for v in _as_list(st.get("seeds", [0])))
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise _err("[study] seeds", f"{list(seeds)!r} must be distinct integers (>= 1 seed)")
+    render_seed = _num(st.get("render_seed", 1), "[study] render_seed", integer=True,
+                       nonneg=True)
+    grid = _grid(data.get("grid"))
+    captures = _captures(data.get("capture", {}))
+    sensors = _sensors(data.get("sensor", {}))
+    methods = _methods(data.get("methods"), sorted({c.mode for c in captures}))
+    scenes = _scene_items(data.get("scenes"), base)
+    mt = data.get("metrics", {})
+    _unknown_keys(mt, _METRIC_KEYS, "[metrics]")
+    names = tuple(_choice(v, ALL_METRICS, "[metrics] names")
+                  for v in _as_list(mt.get("names", list(ALL_METRICS))))
+    threshold = _num(mt.get("threshold", 0.5), "[metrics] threshold", positive=True)
+    if threshold > 1:
+        raise _err("[metrics] threshold", f"{threshold} must be in (0, 1] (fraction of max)")
+    detector = _choice(mt.get("detector", "threshold"), DETECTORS, "[metrics] detector")
+    tol = mt.get("tolerance_m")
+    tol = None if tol is None else _num(tol, "[metrics] tolerance_m", positive=True)
+    dip = _num(mt.get("resolution_dip", 0.2), "[metrics] resolution_dip", positive=True)
+    rp = data.get("report", {})
+    _unknown_keys(rp, _REPORT_KEYS, "[report]")
+    mosaic_seed = _num(rp.get("mosaic_seed", seeds[0]), "[report] mosaic_seed", integer=True)
+    if mosaic_seed not in seeds:
+        raise _err("[report] mosaic_seed", f"{mosaic_seed} is not one of the seeds {seeds}")
+    return Study(name=str(st.get("name", Path(path).stem if path else "study")), path=path,
+                 scenes=scenes, captures=captures, sensors=sensors, methods=methods,
+                 metrics=names, grid=grid, seeds=seeds, render_seed=render_seed,
+                 threshold=threshold, detector=detector, tolerance_m=tol,
+                 resolution_dip=dip, mosaic_seed=mosaic_seed)
+
+
+def load_study(path) -> Study:
+    """Read and validate a study TOML file (module docstring). Raises :class:`StudyError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise StudyError(f"{p}: study file does not exist")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise StudyError(f"{p}: not valid TOML ({e})") from None
+    try:
+        return parse_study(data, str(p))
+    except StudyError as e:
+        raise StudyError(f"{p}: {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+def scene_for(item: SceneItem, cond: CaptureCondition):
+    """The scene of ``item`` with the capture condition applied: ``cond.spads`` SPADs over an
+    aperture of ``cond.aperture_m`` centred on the scene's SPAD array (same direction), and the
+    capture settings (mode, Δt, bins, bounce window, estimator, samples)."""
+    import numpy as np
+
+    from ..scene.model import SpadArray
+
+    sc = item.scene
+    a, b = np.asarray(sc.spads.start, float), np.asarray(sc.spads.end, float)
+    if sc.spads.points is not None:
+        pts = np.asarray(sc.spads.points, float)
+        a, b = pts[0], pts[-1]
+    c, u = (a + b) / 2, (b - a) / max(np.linalg.norm(b - a), 1e-12)
+    half = cond.aperture_m / 2
+    spads = SpadArray(count=cond.spads, start=tuple(map(float, c - half * u)),
+                      end=tuple(map(float, c + half * u)))
+    sc = sc.replace(spads=spads)
+    return sc.with_capture(mode=cond.mode, delta_t_m=cond.delta_t_m, n_bins=cond.n_bins,
+                           t_start_m=cond.t_start_m, bounce_min=cond.bounce_min,
+                           bounce_max=cond.bounce_max, estimator=cond.estimator,
+                           samples=cond.samples, laser_points=None,
+                           capture_radius_m=min(sc.capture.capture_radius_m,
+                                                0.5 * cond.aperture_m / cond.spads))
+
+
+def digest(obj) -> str:
+    """A short stable content hash (sha256 of the canonical JSON) of ``obj``."""
+    txt = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(txt.encode()).hexdigest()[:24]
+
+
+def condition_dict(cond) -> dict:
+    return asdict(cond)
