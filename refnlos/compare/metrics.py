@@ -9,7 +9,8 @@ sample, S_vis the visible surface samples, τ the detection ``threshold`` (defau
 Detected points D (``detector``):
   ``threshold``: voxels with I⁺ ≥ τ;
   ``ridge``: voxels with I⁺ ≥ τ that are a maximum along at least one of the four grid directions
-  (horizontal, vertical, two diagonals), I⁺(v) ≥ I⁺(v ± e) (non-maximum suppression).
+  (horizontal, vertical, two diagonals), I⁺(v) ≥ I⁺(v ± e) with at least one strict inequality
+  (non-maximum suppression; a plateau along a direction is no maximum along it).
 
 Metrics (units in the names; NaN when undefined, e.g. no detection):
   localisation_mean_m  = mean_{v∈D} d(v)
@@ -84,7 +85,7 @@ def detect(image: np.ndarray, threshold: float = 0.5, detector: str = "threshold
         for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
             a = P[1 + dy:P.shape[0] - 1 + dy, 1 + dx:P.shape[1] - 1 + dx]
             b = P[1 - dy:P.shape[0] - 1 - dy, 1 - dx:P.shape[1] - 1 - dx]
-            ridge |= (c >= a) & (c >= b)
+            ridge |= (c >= a) & (c >= b) & ((c > a) | (c > b))
         mask &= ridge
     return mask
 

@@ -1,0 +1,132 @@
+"""Studies in-process (workers=0): user methods, failing cells, cache reuse, Flatland
+weighting, datasets."""
+import json
+
+import numpy as np
+import pytest
+
+from compare_helpers import TINY, quality_rows
+from refnlos.compare import load_study, read_table, run_study
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    p = d / "tiny.toml"
+    p.write_text(TINY)
+    out, cache = d / "out", d / "cache"
+    summary = run_study(load_study(p), out, workers=0, cache_dir=cache, progress=False)
+    return summary, out, cache, p
+
+
+def test_user_method_equals_builtin(tiny_run):
+    """A user method named module:function is called exactly like a built-in: the same
+    reconstruction through the public API gives identical metrics."""
+    summary, out, _, _ = tiny_run
+    assert summary["errors"] == 0 and summary["cells"] == 24
+    df = read_table(out)
+    q = df[~df.metric.isin(["runtime_s", "peak_memory_mib"])]
+    a = q[q.method == "bp-phasor"].set_index(["scene", "sensor", "seed", "metric"]).value
+    b = q[q.method == "user"].set_index(["scene", "sensor", "seed", "metric"]).value
+    assert len(a) > 0
+    assert np.array_equal(a.sort_index().values, b.sort_index().values, equal_nan=True)
+    # one row per cell x metric; the resolution target has a two-point contrast, the segment not
+    assert set(df[df.scene == "target"].metric) >= {"two_point_contrast", "chamfer_m"}
+    assert "two_point_contrast" not in set(df[df.scene == "seg"].metric)
+    assert (out / "results.csv").is_file() and (out / "README.md").is_file()
+
+
+def test_noise_free_localises_the_segment(tiny_run):
+    """Sanity against the scene: noise-free phasor backprojection of the Rotated segment finds
+    it within 2 voxels (h = 4.4 cm) and completely."""
+    df = read_table(tiny_run[1])
+    d = df[(df.scene == "seg") & (df.method == "bp-phasor") & (df.sensor == "noise-free") &
+           ~df.metric.isin(["runtime_s", "peak_memory_mib"])]
+    assert d.groupby("metric").value.nunique().max() == 1   # noise-free: seeds agree
+    v = d.groupby("metric").value.first()
+    assert v["localisation_mean_m"] < 2 * 1.05 / 24
+    assert v["completeness"] > 0.9
+
+
+def test_failing_cells_are_recorded_and_the_study_goes_on(tmp_path):
+    txt = TINY + '\n[[methods]]\nname = "bad"\nmethod = "user_methods:broken"\n' \
+                 '[[methods]]\nname = "shape"\nmethod = "user_methods:wrong_shape"\n'
+    p = tmp_path / "s.toml"
+    p.write_text(txt)
+    s = run_study(load_study(p), tmp_path / "out", workers=0, cache_dir=tmp_path / "c",
+                  progress=False)
+    df = read_table(tmp_path / "out")
+    bad = df[df.method == "bad"]
+    assert (bad.status == "error").all() and (bad.metric == "error").all()
+    assert bad.error.str.contains("RuntimeError: this method always fails", regex=False).all()
+    assert df[df.method == "shape"].error.str.contains("shape (3, 3)", regex=False).all()
+    assert (df[df.method == "fk"].status == "ok").all()
+    assert s["errors"] == 16 and s["cells"] == 40
+
+
+def test_second_study_reuses_cached_renders(tiny_run, tmp_path, monkeypatch):
+    _, _, cache, p = tiny_run
+    files = sorted(cache.glob("*.h5"))
+    assert len(files) == 2                              # one render per scene x capture
+    import refnlos.api
+
+    def no_render(*a, **k):
+        raise AssertionError("render called although the capture is cached")
+
+    monkeypatch.setattr(refnlos.api, "render", no_render)
+    txt = TINY.replace('photons = ["none", 5e4]', 'photons = [5e5]')   # other noise, same H
+    q = tmp_path / "other.toml"
+    q.write_text(txt)
+    s = run_study(load_study(q), tmp_path / "o2", workers=0, cache_dir=cache, progress=False)
+    assert s["errors"] == 0 and sorted(cache.glob("*.h5")) == files
+
+
+def test_flatland_weighting_is_cos_theta_toward_the_sensor(tiny_run):
+    import refnlos
+    from refnlos.compare import flatland_weighting
+
+    cap = refnlos.load_capture(sorted(tiny_run[2].glob("*.h5"))[0])
+    w = flatland_weighting(cap)
+    # wall normal (-1, 0) at x = 1.2, sensor at (0, -0.6): cos θ_s = 1.2 / |x_s0 - x_s|
+    s = cap.spad_points
+    cos = 1.2 / np.hypot(s[:, 0] - 0.0, s[:, 1] + 0.6)
+    np.testing.assert_allclose(w.H, (cap.H.astype(np.float64) * cos[:, None]).astype(
+        np.float32), rtol=1e-6)
+    assert w.metadata["deposit_weighting"] == "flatland"
+
+
+def test_dataset_shards_hold_captures_and_ground_truth(tmp_path):
+    import h5py
+
+    from refnlos.cli import main
+    from refnlos.compare.families import build_family
+    from refnlos.compare.groundtruth import ground_truth
+
+    spec = tmp_path / "ds.toml"
+    spec.write_text("""
+[dataset]
+family = "random_segments"
+count = 3
+shard_size = 2
+seed = 7
+[family]
+count = 2
+[capture]
+spads = 8
+n_bins = 200
+delta_t_m = 0.012
+t_start_m = 2.8
+samples = 1000
+[grid]
+resolution = [20, 16]
+""")
+    out = tmp_path / "ds"
+    assert main(["dataset", str(spec), "-o", str(out), "--workers", "0", "--cache",
+                 str(tmp_path / "c"), "--no-progress"]) == 0
+    with h5py.File(out / "shard-00001.h5") as f:
+        assert f["H"].shape == (1, 8, 200) and f["distance_m"].shape == (1, 16, 20)
+        assert list(f["scene_seed"][:]) == [9]
+        sc, _ = build_family("random_segments", "x", count=2, seed=9)
+        gt = ground_truth(sc, f["x_m"][:], f["y_m"][:], mode="confocal")
+        np.testing.assert_allclose(f["distance_m"][0], gt.distance_m, rtol=1e-6)
+    assert (out / "shard-00000.h5").is_file()

@@ -1,0 +1,71 @@
+"""Bad study files get one clear error naming the field, before any work starts."""
+import time
+
+import pytest
+
+from compare_helpers import TINY
+from refnlos.compare import StudyError, load_study, parse_study
+from refnlos.compare.spec import tomllib
+
+
+def _bad(tmp_path, old, new):
+    assert old in TINY
+    p = tmp_path / "s.toml"
+    p.write_text(TINY.replace(old, new, 1))
+    return p
+
+
+@pytest.mark.parametrize("old,new,needle", [
+    ('method = "fk"', 'method = "fkk"', "[[methods]] fkk: method: 'fkk' is not a built-in"),
+    ('method = "fk"', 'method = "no_such_pkg.mod:f"', "cannot import module 'no_such_pkg.mod'"),
+    ('method = "fk"', 'method = "user_methods:nope"', "has no attribute 'nope'"),
+    ('builtin = "Rotated segment"', 'builtin = "Rotated segmnt"', "did you mean 'Rotated segment'"),
+    ('builtin = "Rotated segment"', 'file = "missing.toml"', "scene file"),
+    ("resolution = [24, 24]", "resolution = [24]", "[grid] resolution: [24] must be [nx, ny]"),
+    ("resolution = [24, 24]", "resolution = [24, 1]", "need at least 2 x 2 voxels"),
+    ("extent = [0.1, 1.15, -0.6, 0.6]", "extent = [1.15, 0.1, -0.6, 0.6]", "x1 > x0"),
+    ("spads = 8", "spads = -8", "[capture] spads: -8 must be > 0"),
+    ("spads = 8", "spadz = 8", "unknown field 'spadz' (did you mean 'spads'?)"),
+    ('photons = ["none", 5e4]', 'photons = ["none", -5]', "[sensor] photons: -5 must be > 0"),
+    ("delta_t_m = 0.012", 'delta_t_m = "fast"', "[capture] delta_t_m: 'fast' must be a number"),
+    ('filter = "phasor"', 'filter = "phasr"', "did you mean 'phasor'"),
+    ("n_bins = 220", 'n_bins = 220\nmode = "single"',
+     "'fk' needs a capture mode in ('confocal',)"),
+    ("separation_m = 0.3", "separation_m = 0.3\npatch_m = 0.5", "patch_m: 0.5 m must be smaller"),
+    ("seeds = [0, 1]", "seeds = [0, 0]", "[study] seeds"),
+])
+def test_bad_study_files(tmp_path, old, new, needle):
+    p = _bad(tmp_path, old, new)
+    t = time.perf_counter()
+    with pytest.raises(StudyError) as e:
+        load_study(p)
+    msg = str(e.value)
+    assert needle in msg, msg
+    assert str(p) in msg and "\n" not in msg
+    assert time.perf_counter() - t < 5.0   # validation only: nothing is rendered
+
+
+def test_valid_study_counts_cells(tiny_study):
+    st = load_study(tiny_study)
+    # 2 scenes x 1 capture x 2 budgets x 1 jitter x 2 seeds x 3 methods
+    assert st.n_cells == 24
+    assert [s.id for s in st.scenes] == ["seg", "target"]
+    assert st.scenes[1].info["targets"] == [(0.6, -0.15), (0.6, 0.15)]
+
+
+def test_list_valued_family_parameters_expand(tmp_path):
+    data = tomllib.loads(TINY.replace("separation_m = 0.3", "separation_m = [0.1, 0.2, 0.3]"))
+    st = parse_study(data)
+    assert [s.id for s in st.scenes][1:] == ["target separation_m=0.1",
+                                             "target separation_m=0.2",
+                                             "target separation_m=0.3"]
+
+
+def test_cli_reports_study_errors(tmp_path, capsys):
+    from refnlos.cli import main
+
+    p = _bad(tmp_path, 'method = "fk"', 'method = "fkk"')
+    assert main(["compare", str(p), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "refnlos compare: error:" in err and "'fkk'" in err
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,21 @@
+"""User methods for the tests: plugged into studies as ``user_methods:name`` (tests/compare on
+PYTHONPATH)."""
+import numpy as np
+
+import refnlos
+
+
+def phasor_bp(capture, grid, wavelength_m=0.1):
+    """The built-in phasor backprojection, called through the public API (same numbers)."""
+    rec = refnlos.reconstruct(capture, camera="confocal", filter="phasor",
+                              wavelength_m=wavelength_m, resolution=grid.resolution,
+                              extent=grid.extent)
+    return rec.image
+
+
+def broken(capture, grid):
+    raise RuntimeError("this method always fails")
+
+
+def wrong_shape(capture, grid):
+    return np.zeros((3, 3))
