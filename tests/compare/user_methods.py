@@ -19,3 +19,11 @@ def broken(capture, grid):
 
 def wrong_shape(capture, grid):
     return np.zeros((3, 3))
+
+
+def slow_phasor(capture, grid, wavelength_m=0.1, sleep_s=0.15):
+    """phasor_bp that takes at least ``sleep_s`` (to interrupt a study mid-way in tests)."""
+    import time
+
+    time.sleep(sleep_s)
+    return phasor_bp(capture, grid, wavelength_m)
