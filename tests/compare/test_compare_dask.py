@@ -64,25 +64,17 @@ def loopback_cluster(tmp_path_factory):
         _wait_for(two_workers, 60, "two dask workers did not connect")
         yield addr, procs
     finally:
-        for p in procs:
+        for p in procs[:0:-1] + procs[:1]:       # workers first, then the scheduler
             if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
                 p.kill()
+            p.wait(10)
         for f in logs:
             f.close()
 
 
 @pytest.fixture(scope="module")
-def serial_reference(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ref")
-    p = d / "tiny.toml"
-    p.write_text(TINY)
-    run_study(load_study(p), d / "out", workers=0, cache_dir=d / "cache", progress=False)
-    return quality_rows(read_table(d / "out"))
+def serial_reference(tiny_run):
+    return quality_rows(read_table(tiny_run[1]))
 
 
 def test_scheduler_and_two_workers_equal_local_cluster(loopback_cluster, serial_reference,

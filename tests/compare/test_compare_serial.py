@@ -9,16 +9,6 @@ from compare_helpers import TINY, quality_rows
 from refnlos.compare import load_study, read_table, run_study
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tiny")
-    p = d / "tiny.toml"
-    p.write_text(TINY)
-    out, cache = d / "out", d / "cache"
-    summary = run_study(load_study(p), out, workers=0, cache_dir=cache, progress=False)
-    return summary, out, cache, p
-
-
 def test_user_method_equals_builtin(tiny_run):
     """A user method named module:function is called exactly like a built-in: the same
     reconstruction through the public API gives identical metrics."""
