@@ -255,7 +255,8 @@ def _conclusions(df, sensors, jit, res):
     if res is not None and len(res):
         r = res[(res.sensor == sensors[-1]) & (res.jitter_ps == jit[0])].dropna()
         if len(r):
-            b = r.loc[r.separation_m.idxmin()]
+            best = r.separation_m.min()
+            who = ", ".join(f"`{m}`" for m in sorted(r[r.separation_m == best].method))
             out.append(f"- Finest two-point resolution at M_p = {sensors[-1]}, jitter "
-                       f"{jit[0]:g} ps: `{b.method}` resolves {b.separation_m * 100:.1f} cm.")
+                       f"{jit[0]:g} ps: {best * 100:.1f} cm, resolved by {who}.")
     return out or ["- (no successful cells)"]
