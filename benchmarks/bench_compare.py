@@ -40,8 +40,8 @@ separation_m = [0.1, 0.2]
 [capture]
 spads = 32
 delta_t_m = 0.006
-n_bins = 450
-t_start_m = 2.8
+n_bins = 800
+t_start_m = 0.6
 samples = 50000
 [sensor]
 photons = ["none", 5e6, 5e5, 5e4]
