@@ -23,6 +23,10 @@ import tempfile
 import time
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+if __name__ == "__main__" and str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))      # the checkout this script belongs to
+
 STUDY = """
 [study]
 name = "bench"
