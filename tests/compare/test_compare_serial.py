@@ -120,3 +120,71 @@ resolution = [20, 16]
         gt = ground_truth(sc, f["x_m"][:], f["y_m"][:], mode="confocal")
         np.testing.assert_allclose(f["distance_m"][0], gt.distance_m, rtol=1e-6)
     assert (out / "shard-00000.h5").is_file()
+
+
+def test_report_is_regenerated_from_the_table(tiny_run, tmp_path):
+    """--report-only rebuilds README.md from the table alone, and the conclusions' numbers are
+    the table's medians."""
+    import re
+    import shutil
+
+    from refnlos.cli import main
+
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_run[1], out)
+    first = (out / "README.md").read_text()
+    (out / "README.md").unlink()
+    shutil.rmtree(out / "plots")
+    assert main(["compare", "--report-only", "-o", str(out)]) == 0
+    again = (out / "README.md").read_text()
+    assert again == first
+    assert (out / "plots" / "chamfer_m.png").is_file()
+    df = read_table(out)
+    d = df[(df.metric == "chamfer_m") & (df.sensor == "noise-free") & (df.jitter_ps == 0)]
+    med = d.groupby("method").value.median()
+    m = re.search(r"chamfer_m at M_p = noise-free, jitter 0 ps: best `([^`]+)` \(([\d.]+) cm\)",
+                  again)
+    assert m and m.group(1) == med.idxmin()
+    assert float(m.group(2)) == pytest.approx(med.min() * 100, abs=0.005)
+
+
+def test_imported_tal_capture_enters_a_study(tiny_run, tmp_path):
+    """A tal HDF5 file enters a study: image-only metrics without ground truth; with its scene
+    as ground truth it scores exactly like the rendered capture it came from."""
+    import refnlos
+    from refnlos.compare.cache import render_key
+    from refnlos.compare.spec import scene_for
+
+    st = load_study(tiny_run[3])
+    sc = scene_for(st.scenes[0], st.captures[0]).with_capture(seed=st.render_seed)
+    src = tiny_run[2] / f"{render_key(sc)}.h5"          # the 'seg' capture of the tiny study
+    assert src.is_file()
+    scene_file = tmp_path / "seg.toml"
+    from refnlos.scene import dumps_toml
+
+    scene_file.write_text(dumps_toml(sc))
+    txt = TINY.split("[[scenes]]")[0] + f"""
+[[scenes]]
+name = "imported"
+capture = "{src}"
+[[scenes]]
+name = "imported-gt"
+capture = "{src}"
+ground_truth_scene = "{scene_file}"
+[capture]
+""" + TINY.split("[capture]")[1]
+    p = tmp_path / "imp.toml"
+    p.write_text(txt)
+    s = run_study(load_study(p), tmp_path / "out", workers=0, cache_dir=tmp_path / "c",
+                  progress=False)
+    assert s["errors"] == 0
+    df = read_table(tmp_path / "out")
+    assert set(df[df.scene == "imported"].metric) == {"peak_to_mean", "detected_fraction",
+                                                      "runtime_s", "peak_memory_mib"}
+    ref = read_table(tiny_run[1])
+    key = ["method", "sensor", "seed", "metric"]
+    q = lambda d: d[~d.metric.isin(["runtime_s", "peak_memory_mib"])].set_index(key) \
+        .value.sort_index()  # noqa: E731
+    np.testing.assert_array_equal(q(df[df.scene == "imported-gt"]).values,
+                                  q(ref[ref.scene == "seg"]).values)
+    assert refnlos.load_capture(src).mode == "confocal"
