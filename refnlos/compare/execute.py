@@ -329,7 +329,12 @@ def _client(scheduler, workers):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler, timeout="30s"), None
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError, ValueError) as e:
+            raise ValueError(f"scheduler: cannot connect to {scheduler!r} ({e}); start one with "
+                             "`dask scheduler` and give its address, e.g. "
+                             "tcp://127.0.0.1:8786") from None
     n = int(workers) if workers else (os.cpu_count() or 1)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address=None, silence_logs=logging.ERROR)
@@ -366,23 +371,28 @@ def run_study(study: Study, out_dir, *, scheduler: Optional[str] = None,
 
     out_dir = Path(out_dir)
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+    if workers is not None and (int(workers) != workers or workers < 0):
+        raise ValueError(f"workers: {workers!r} must be an integer >= 0 (0: no Dask)")
+    if scheduler is not None and workers:
+        raise ValueError("workers: give either --scheduler (its workers run the study) or "
+                         "--workers (a LocalCluster), not both")
     t0 = time.time()
     renders, truths, cells = plan(study, cache_dir)
     done = finished_cells(out_dir)
     if done and not resume:
         raise ValueError(f"output: {out_dir} already holds {len(done)} finished cells; use "
                          "--resume to continue that study or choose a new folder")
+    todo = [c for c in cells if not (c["id"] in done and done[c["id"]]["status"] == "ok")]
+    client, cluster = _client(scheduler, workers) if todo else (None, None)
     (out_dir / CELL_DIR).mkdir(parents=True, exist_ok=True)
     _write_json_atomic(out_dir / "study.json", {
         "name": study.name, "path": study.path, "n_cells": len(cells),
         "grid": {"resolution": list(study.grid.resolution),
                  "extent": list(study.grid.extent)},
         "resolution_dip": study.resolution_dip, "mosaic_seed": study.mosaic_seed})
-    todo = [c for c in cells if not (c["id"] in done and done[c["id"]]["status"] == "ok")]
     computed = 0
     errors = 0
     if todo:
-        client, cluster = _client(scheduler, workers)
         try:
             rfut, gfut = {}, {}
             for c in todo:
