@@ -1,6 +1,4 @@
 """Bad study files get one clear error naming the field, before any work starts."""
-import time
-
 import pytest
 
 from compare_helpers import TINY
@@ -34,15 +32,20 @@ def _bad(tmp_path, old, new):
     ("separation_m = 0.3", "separation_m = 0.3\npatch_m = 0.5", "patch_m: 0.5 m must be smaller"),
     ("seeds = [0, 1]", "seeds = [0, 0]", "[study] seeds"),
 ])
-def test_bad_study_files(tmp_path, old, new, needle):
+def test_bad_study_files(tmp_path, old, new, needle, monkeypatch):
+    import refnlos.api
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the study file was validated")
+
+    monkeypatch.setattr(refnlos.api, "render", no_work)
+    monkeypatch.setattr(refnlos.api, "reconstruct", no_work)
     p = _bad(tmp_path, old, new)
-    t = time.perf_counter()
     with pytest.raises(StudyError) as e:
         load_study(p)
     msg = str(e.value)
     assert needle in msg, msg
     assert str(p) in msg and "\n" not in msg
-    assert time.perf_counter() - t < 5.0   # validation only: nothing is rendered
 
 
 def test_valid_study_counts_cells(tiny_study):
@@ -69,3 +72,20 @@ def test_cli_reports_study_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "refnlos compare: error:" in err and "'fkk'" in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('[dataset]\nfamily = "blobs"\ncount = 3\n', "[dataset] family: 'blobs' is not one of"),
+    ('[dataset]\nfamily = "letter"\ncount = 0\n', "[dataset] count: 0 must be > 0"),
+    ('[dataset]\nfamily = "letter"\ncount = 2\n[family]\nletter = "Q"\n', "letter: 'Q'"),
+    ('[dataset]\nfamily = "letter"\ncount = 2\n[capture]\nspads = [8, 16]\n',
+     "one capture condition"),
+])
+def test_bad_dataset_specs(tmp_path, text, needle):
+    from refnlos.compare.dataset import load_dataset_spec
+
+    p = tmp_path / "d.toml"
+    p.write_text(text)
+    with pytest.raises(StudyError) as e:
+        load_dataset_spec(p)
+    assert needle in str(e.value), str(e.value)
