@@ -337,7 +337,7 @@ def _client(scheduler, workers):
                              "tcp://127.0.0.1:8786") from None
     n = int(workers) if workers else (os.cpu_count() or 1)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+                           dashboard_address=None, silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
 
