@@ -31,9 +31,7 @@ float32, ``x_m`` (nx,), ``y_m`` (ny,), ``spad_points`` (n_spads, 2), ``scene_see
 from __future__ import annotations
 
 import json
-import os
 import time
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional

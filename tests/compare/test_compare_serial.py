@@ -1,11 +1,10 @@
 """Studies in-process (workers=0): user methods, failing cells, cache reuse, Flatland
 weighting, datasets."""
-import json
 
 import numpy as np
 import pytest
 
-from compare_helpers import TINY, quality_rows
+from compare_helpers import TINY
 from refnlos.compare import load_study, read_table, run_study
 
 
