@@ -465,10 +465,15 @@ def cmd_compare(args) -> int:
     if not args.study:
         raise CLIError("study: give a study file (or --report-only to rebuild a report)")
     study = compare.load_study(args.study)   # every error before any work
-    r = compare.run_study(study, args.output, scheduler=args.scheduler, workers=args.workers,
-                          resume=args.resume, cache_dir=args.cache,
-                          progress=not args.no_progress,
-                          command="refnlos " + " ".join(sys.argv[1:]))
+    try:
+        r = compare.run_study(study, args.output, scheduler=args.scheduler,
+                              workers=args.workers, resume=args.resume, cache_dir=args.cache,
+                              progress=not args.no_progress,
+                              command="refnlos " + " ".join(sys.argv[1:]))
+    except KeyboardInterrupt:
+        print(f"refnlos compare: interrupted; the finished cells are kept in "
+              f"{Path(args.output) / 'cells'}: continue with --resume", file=sys.stderr)
+        return 130
     print(f"compare: {r['cells']} cells ({r['computed']} computed, {r['skipped']} resumed, "
           f"{r['errors']} failed) in {r['elapsed_s']:.1f} s; wrote {r['table']} and "
           f"{Path(args.output) / 'README.md'}")
