@@ -17,9 +17,10 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from ..capture import Capture
-from ..scene.model import CAPTURE_MODES, Scene
-from . import backend as _backend
-from .resources import check_memory
+from ..options import CaptureMode, Estimator
+from ..scene.model import Scene
+from ..runtime import backend as _backend
+from ..runtime.resources import check_memory
 from .scene_data import TransportError, prepare
 from .temporal import build_temporal
 from .tracer import Kernel
@@ -91,6 +92,25 @@ def _version() -> str:
         return "unknown"
 
 
+def check_gpu_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
+                            kernel_float64: bool = False,
+                            available: Optional[int] = None) -> int:
+    """Check that the GPU part of a CUDA render fits in the GPU's free memory (before any work):
+    the H of one kernel launch and the per-lane kernel state (the accumulator and the result stay
+    on the host, :func:`check_render_memory`). Same rule as every memory check
+    (:func:`refnlos.runtime.resources.check_memory` with ``device="cuda"``); no check when the
+    free GPU memory is unknown. Raises :class:`TransportError`; returns the GPU bytes."""
+    n = int(n_rows) * int(n_spads) * int(n_bins)
+    kb = 8 if kernel_float64 else 4
+    items = [(f"kernel H (float{8 * kb})", kb * n),
+             (f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes))]
+    return check_memory(
+        items, what=f"capture on the GPU ({mode} H {n_rows} x {n_spads} x {n_bins})",
+        available=available, error=TransportError, device="cuda",
+        fix="Reduce capture.n_bins or the SPAD / laser point count, use a smaller batch_size / "
+            "fewer lanes, or render with backend='llvm'.")
+
+
 class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
@@ -103,14 +123,8 @@ class _Run:
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
         self.scene = scene
-        self.mode = mode or cap.mode
-        if self.mode not in CAPTURE_MODES:
-            raise TransportError(f"mode: {self.mode!r} is not one of {CAPTURE_MODES}")
-        self.estimator = estimator or cap.estimator
-        if self.estimator not in ("vicinity", "connect", "deterministic"):
-            raise TransportError(
-                f"estimator: {self.estimator!r} is not one of 'vicinity', 'connect', "
-                "'deterministic'")
+        self.mode = CaptureMode.canonical(mode or cap.mode, error=TransportError)
+        self.estimator = Estimator.canonical(estimator or cap.estimator, error=TransportError)
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
@@ -155,6 +169,9 @@ class _Run:
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
         self.n_spots = n_spots
+        if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
+            check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
+                                    kernel_float64=bool(reproducible))
         self.temporal = build_temporal(
             scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
             scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
