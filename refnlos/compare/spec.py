@@ -226,6 +226,14 @@ def _choice(v, allowed, where):
     return v
 
 
+def _option(cls, v, where):
+    """The canonical name of option ``v`` (refnlos.options: every alias accepted anywhere)."""
+    c = cls.lookup(v)
+    if c is None:
+        _choice(v, cls.values(), where)
+    return c
+
+
 def _resolve_path(p: str, base: Optional[Path]) -> Path:
     q = Path(os.path.expanduser(p))
     if not q.is_absolute() and base is not None and not q.exists():
@@ -328,7 +336,9 @@ def _captures(t) -> List[CaptureCondition]:
     dt = [_num(v, f"{where} delta_t_m", positive=True) for v in g("delta_t_m", 0.006)]
     nb = [_num(v, f"{where} n_bins", integer=True, positive=True) for v in g("n_bins", 500)]
     t0 = [_num(v, f"{where} t_start_m", nonneg=True) for v in g("t_start_m", 0.0)]
-    modes = [_choice(v, MODES, f"{where} mode") for v in g("mode", "confocal")]
+    from ..options import CaptureMode, Estimator
+
+    modes = [_option(CaptureMode, v, f"{where} mode") for v in g("mode", "confocal")]
     bounces_raw = t.get("bounces", [[3, 3]])
     if isinstance(bounces_raw, list) and bounces_raw and not isinstance(bounces_raw[0], list):
         bounces_raw = [bounces_raw]
@@ -340,7 +350,7 @@ def _captures(t) -> List[CaptureCondition]:
         if not 1 <= lo <= hi:
             raise _err(f"{where} bounces", f"{b!r} must satisfy 1 <= bounce_min <= bounce_max")
         bounces.append((lo, hi))
-    est = [_choice(v, ESTIMATORS, f"{where} estimator") for v in g("estimator", "connect")]
+    est = [_option(Estimator, v, f"{where} estimator") for v in g("estimator", "connect")]
     samples = [_num(v, f"{where} samples", integer=True, positive=True)
                for v in g("samples", 20000)]
     wts = [_choice(v, WEIGHTINGS, f"{where} weighting") for v in g("weighting", "refnlos")]
@@ -384,15 +394,16 @@ def _methods(tables, modes) -> List[MethodItem]:
             fn = resolve_method(target)
         except MethodError as e:
             raise _err(where, str(e)) from None
-        params = tuple(sorted((k, v) for k, v in t.items() if k not in ("name", "method")))
+        kw = {k: v for k, v in t.items() if k not in ("name", "method")}
+        if target == "backprojection":
+            kw = _check_bp_params(kw, where)
+        params = tuple(sorted(kw.items()))
         if target in METHOD_MODES:
             bad = sorted(set(modes) - set(METHOD_MODES[target]))
             if bad:
                 raise _err(f"{where} method", f"{target!r} needs a capture mode in "
                            f"{METHOD_MODES[target]}, but [capture] mode includes {bad}")
-        if target == "backprojection":
-            _check_bp_params(dict(params), where)
-        elif target in METHOD_MODES:
+        if target in METHOD_MODES and target != "backprojection":
             import inspect
 
             allowed = set(inspect.signature(
@@ -416,12 +427,14 @@ def _check_bp_params(params, where):
     allowed = set(inspect.signature(reconstruct).parameters) - {"capture", "resolution",
                                                                 "extent"}
     _unknown_keys(params, allowed, where)
-    from ..imaging import CAMERAS, FILTERS
+    from ..options import Camera, Filter
 
+    params = dict(params)
     if "camera" in params:
-        _choice(params["camera"], CAMERAS, f"{where} camera")
+        params["camera"] = _option(Camera, params["camera"], f"{where} camera")
     if "filter" in params:
-        _choice(params["filter"], FILTERS, f"{where} filter")
+        params["filter"] = _option(Filter, params["filter"], f"{where} filter")
+    return params
 
 
 def _grid(t) -> VoxelGrid:

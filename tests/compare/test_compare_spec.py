@@ -89,3 +89,14 @@ def test_bad_dataset_specs(tmp_path, text, needle):
     with pytest.raises(StudyError) as e:
         load_dataset_spec(p)
     assert needle in str(e.value), str(e.value)
+
+
+def test_option_aliases_are_accepted_and_canonicalised(tmp_path):
+    """Every spelling refnlos.options accepts elsewhere is accepted here, stored canonically
+    (so the cell ids do not depend on the spelling)."""
+    txt = TINY.replace('filter = "phasor"', 'filter = "Phasor fields"\ncamera = "Confocal"')
+    txt = txt.replace("n_bins = 220", 'n_bins = 220\nmode = "CONFOCAL"\nestimator = "Connect"')
+    st = parse_study(tomllib.loads(txt))
+    bp = dict(st.methods[0].params)
+    assert bp["filter"] == "phasor" and bp["camera"] == "confocal"
+    assert st.captures[0].mode == "confocal" and st.captures[0].estimator == "connect"
