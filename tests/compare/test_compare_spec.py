@@ -100,3 +100,23 @@ def test_option_aliases_are_accepted_and_canonicalised(tmp_path):
     bp = dict(st.methods[0].params)
     assert bp["filter"] == "phasor" and bp["camera"] == "confocal"
     assert st.captures[0].mode == "confocal" and st.captures[0].estimator == "connect"
+
+
+def test_entry_point_methods_resolve(monkeypatch):
+    """A method named by an entry point of the group refnlos.methods resolves to its object;
+    an unknown name lists the installed entry points."""
+    import importlib.metadata as md
+
+    import user_methods
+    from refnlos.compare.methods import MethodError, resolve_method
+
+    ep = md.EntryPoint(name="my-bp", value="user_methods:phasor_bp", group="refnlos.methods")
+
+    def fake(**kw):
+        assert kw == {"group": "refnlos.methods"}
+        return [ep]
+
+    monkeypatch.setattr(md, "entry_points", fake)
+    assert resolve_method("my-bp") is user_methods.phasor_bp
+    with pytest.raises(MethodError, match=r"installed: \['my-bp'\]"):
+        resolve_method("other")
