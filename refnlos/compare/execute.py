@@ -5,7 +5,7 @@ content-hash cached on disk), one *ground-truth* task per (scene, capture geomet
 *cell* task per (capture, sensor condition, noise seed, method): noise → method → metrics. The
 client writes each finished cell to ``OUT/cells/<cell id>.json`` atomically as it arrives, so a
 study interrupted at any point keeps every finished cell; ``resume=True`` skips the cells whose
-file holds a successful result (failed cells are recomputed). A cell whose method (or render)
+file holds a successful result (failed cells are recomputed). Noise seeds: :func:`noise_seed`. A cell whose method (or render)
 raises records ``status = "error"`` and the message, and the study goes on. Lost workers: Dask
 recomputes their tasks elsewhere (``retries``).
 
@@ -121,7 +121,8 @@ def cell_task(capture_path: str, gt, cell: dict) -> dict:
         s = cell["sensor"]
         if s["photons"] is not None or s["jitter_ps"] > 0 or s["dark_counts_per_bin"] > 0:
             cap = api.add_noise(cap, photons=s["photons"], jitter_fwhm_ps=s["jitter_ps"] or None,
-                                dark_counts_per_bin=s["dark_counts_per_bin"], seed=cell["seed"])
+                                dark_counts_per_bin=s["dark_counts_per_bin"],
+                                seed=cell["noise_seed"])
         fn = resolve_method(cell["method"]["target"])
         from .methods import VoxelGrid
 
@@ -171,6 +172,13 @@ def git_commit() -> str:
     return (sha or "unknown") + ("-dirty" if sha and dirty else "")
 
 
+def noise_seed(seed: int, render_key: str) -> int:
+    """The numpy seed of a cell's sensor noise: a 63-bit hash of (study seed, capture key).
+    The same for every method and sensor condition of a capture (paired comparisons: all
+    methods see the same draws), independent between captures."""
+    return int(digest([int(seed), render_key]), 16) & ((1 << 63) - 1)
+
+
 # -- planning ---------------------------------------------------------------------------------
 def plan(study: Study, cache_dir) -> tuple:
     """(renders, truths, cells) of a study: dicts key → task arguments and the list of cell
@@ -208,6 +216,7 @@ def plan(study: Study, cache_dir) -> tuple:
                     for m in study.methods:
                         desc = dict(
                             render=rkey, truth=gkey, sensor=asdict(sensor), seed=seed,
+                            noise_seed=noise_seed(seed, rkey),
                             method=dict(label=m.label, target=m.target,
                                         params=[list(p) for p in m.params]),
                             grid=gdict, metrics=list(study.metrics),

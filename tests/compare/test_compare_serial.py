@@ -182,8 +182,24 @@ ground_truth_scene = "{scene_file}"
                                                       "runtime_s", "peak_memory_mib"}
     ref = read_table(tiny_run[1])
     key = ["method", "sensor", "seed", "metric"]
-    q = lambda d: d[~d.metric.isin(["runtime_s", "peak_memory_mib"])].set_index(key) \
-        .value.sort_index()  # noqa: E731
+    # noise-free cells: the noise draws of an imported file differ from those of the rendered
+    # capture (the noise seed hashes the capture's key), noise-free images must not
+    q = lambda d: d[~d.metric.isin(["runtime_s", "peak_memory_mib"]) &
+                    (d.sensor == "noise-free")].set_index(key).value.sort_index()  # noqa: E731
+    assert len(q(ref[ref.scene == "seg"])) > 0
     np.testing.assert_array_equal(q(df[df.scene == "imported-gt"]).values,
                                   q(ref[ref.scene == "seg"]).values)
     assert refnlos.load_capture(src).mode == "confocal"
+
+
+def test_noise_is_paired_across_methods_and_independent_across_captures(tiny_run):
+    import json
+
+    recs = [json.loads(p.read_text()) for p in (tiny_run[1] / "cells").glob("*.json")]
+    by = {}
+    for r in recs:
+        c = r["cell"]
+        by.setdefault((c["render"], c["seed"]), set()).add(c["noise_seed"])
+    assert all(len(v) == 1 for v in by.values())          # one stream per capture and seed
+    seeds = [next(iter(v)) for v in by.values()]
+    assert len(set(seeds)) == len(seeds) == 4              # 2 captures x 2 seeds, all distinct
