@@ -333,9 +333,9 @@ def _to_2d(r: _Reader, xyz: np.ndarray, name: str, normals: bool, z_notes: list)
     return xy
 
 
-def _read_H(r: _Reader, h_format: str,
-            allow_nonfinite: bool) -> Tuple[np.ndarray, Tuple[int, ...]]:
-    """H with the time axis last: (S, T) or (L, S, T); also the file's shape."""
+def _declared_H(r: _Reader, h_format: str):
+    """The H dataset and its shape in refnlos order ((S, T) or (L, S, T)), checked without
+    reading any data."""
     import h5py
 
     if "H" not in r.f:
@@ -353,6 +353,34 @@ def _read_H(r: _Reader, h_format: str,
         raise r.error("H", f"has dtype {ds.dtype}; expected real numbers (float32)")
     if 0 in ds.shape:
         raise r.error("H", f"has shape {ds.shape} (an empty axis)")
+    sh = tuple(int(v) for v in ds.shape)
+    T = sh[0]
+    if h_format == "T_Si":
+        shape = (sh[1], T)
+    elif h_format == "T_Sx_Sy":
+        shape = (sh[1] * sh[2], T)
+    elif h_format == "T_Li_Si":
+        shape = (sh[1], sh[2], T)
+    else:
+        shape = (sh[1] * sh[2], sh[3] * sh[4], T)
+    return ds, shape
+
+
+def H_read_bytes(ds, shape) -> list:
+    """The allocations of reading dataset ``ds`` as a refnlos float32 H of ``shape``: the
+    result, the whole dataset in its own dtype (2-D and grid formats) or one block
+    (``T_Li_Si``), and the finite-value mask."""
+    n = int(np.prod(shape, dtype=np.int64))
+    item = int(ds.dtype.itemsize)
+    raw = n * item if len(shape) == 2 or len(ds.shape) == 5 else min(n * item, 2 * _BLOCK_BYTES)
+    return [("H (float32)", 4 * n), (f"H as stored ({ds.dtype})", raw),
+            ("finite-value mask", n)]
+
+
+def _read_H(r: _Reader, h_format: str,
+            allow_nonfinite: bool) -> Tuple[np.ndarray, Tuple[int, ...]]:
+    """H with the time axis last: (S, T) or (L, S, T); also the file's shape."""
+    ds, _ = _declared_H(r, h_format)
     T = ds.shape[0]
     try:
         if h_format in ("T_Si", "T_Sx_Sy"):
@@ -407,7 +435,8 @@ def _scene_info(r: _Reader) -> Tuple[Optional[dict], Optional[str]]:
     return (parsed if isinstance(parsed, dict) else None), text
 
 
-def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
+def read_capture(path: PathLike, *, allow_nonfinite: bool = False,
+                 header_only: bool = False) -> Capture:
     """Read a capture from a tal-format HDF5 file (written by refnlos, tal or another tool).
 
     The result has H with the time axis last (``H[s, t]`` or ``H[l, s, t]``) and 2-D points. For
@@ -419,6 +448,11 @@ def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
 
     ``allow_nonfinite=True`` accepts NaN / infinite values in H (with a warning) instead of
     raising, to inspect a damaged render.
+
+    The declared shape of H is checked against the grids and its reading against the
+    available memory (every copy counted, :func:`H_read_bytes`) before any of it is read.
+    ``header_only=True`` reads everything but H: the result's H is a read-only array of zeros
+    of the declared shape that takes no memory (what ``refnlos info`` uses).
 
     Raises
     ------
@@ -440,7 +474,7 @@ def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
         raise CaptureFileError(p, None, f"is not a readable HDF5 file ({e})") from None
     try:
         with f:
-            return _read(_Reader(f, p), allow_nonfinite)
+            return _read(_Reader(f, p), allow_nonfinite, header_only)
     except CaptureFileError:
         raise
     except OSError as e:  # anything h5py raises that a dataset read did not catch
@@ -454,14 +488,56 @@ def read_capture(path: PathLike, *, allow_nonfinite: bool = False) -> Capture:
                                f"{type(e).__name__}: {e}") from None
 
 
-def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
+def H_stats(path: PathLike, max_bytes: int = 1 << 30) -> Optional[dict]:
+    """Sum (float64), maximum and non-finite count of the stored H, read in blocks of bounded
+    size, or None when the stored H is larger than ``max_bytes``."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        ds = f["H"]
+        if ds.size * ds.dtype.itemsize > max_bytes:
+            return None
+        total, vmax, bad = 0.0, -np.inf, 0
+        step = max(1, _BLOCK_BYTES // max(1, int(np.prod(ds.shape[1:])) * ds.dtype.itemsize))
+        for t0 in range(0, ds.shape[0], step):
+            blk = np.asarray(ds[t0:t0 + step], dtype=np.float64)
+            fin = np.isfinite(blk)
+            bad += int(blk.size - np.count_nonzero(fin))
+            total += float(blk[fin].sum())
+            if fin.any():
+                vmax = max(vmax, float(blk[fin].max()))
+        return {"H_sum": total, "H_max": vmax if np.isfinite(vmax) else 0.0,
+                "H_nonfinite": bad}
+
+
+def _read(r: _Reader, allow_nonfinite: bool = False, header_only: bool = False) -> Capture:
     h_format = r.enum("H_format", _H_NAMES, required=True)
-    H, file_shape = _read_H(r, h_format, allow_nonfinite)
+    ds, declared = _declared_H(r, h_format)
+    file_shape = tuple(ds.shape)
 
     s_fmt = _grid_format(r, "sensor_grid_format", "sensor_grid_xyz")
     l_fmt = _grid_format(r, "laser_grid_format", "laser_grid_xyz")
     s_xyz = r.points("sensor_grid_xyz", s_fmt)
     l_xyz = r.points("laser_grid_xyz", l_fmt)
+    # Shapes and memory from the declared shape, before reading any of H (a small file can
+    # declare a huge, compressed or unallocated H).
+    if declared[-2] != len(s_xyz):
+        raise r.error("H", f"has shape {file_shape}: {declared[-2]} sensor points but "
+                      f"sensor_grid_xyz has {len(s_xyz)}")
+    if len(declared) == 3 and declared[0] != len(l_xyz):
+        raise r.error("H", f"has shape {file_shape}: {declared[0]} laser points but "
+                      f"laser_grid_xyz has {len(l_xyz)}")
+    if header_only:
+        H = np.broadcast_to(np.float32(0.0), declared)
+    else:
+        from ..transport.resources import InsufficientMemoryError, check_memory
+
+        try:
+            check_memory(H_read_bytes(ds, declared), what=f"reading H of shape {file_shape}",
+                         fix="Read it on a machine with more memory.")
+        except InsufficientMemoryError as e:
+            raise r.error("H", str(e)) from None
+        H, file_shape = _read_H(r, h_format, allow_nonfinite)
     s_n = r.points("sensor_grid_normals", s_fmt, required=False)
     l_n = r.points("laser_grid_normals", l_fmt, required=False)
     for name, grid, ref in (("sensor_grid_normals", s_n, s_xyz),
@@ -583,5 +659,5 @@ def _read(r: _Reader, allow_nonfinite: bool = False) -> Capture:
         raise CaptureFileError(r.path, None, f"inconsistent capture: {e}") from None
 
 
-__all__ = ["write_capture", "read_capture", "CaptureFileError", "CaptureFileWarning",
+__all__ = ["write_capture", "read_capture", "H_stats", "H_read_bytes", "CaptureFileError", "CaptureFileWarning",
            "H_FORMATS", "GRID_FORMATS", "scene_info_for"]

@@ -9,8 +9,11 @@ batch size.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 import time
+import warnings
 from types import SimpleNamespace
 from typing import Callable, Iterator, Optional
 
@@ -48,14 +51,24 @@ def batch_seed(seed: int, batch: int):
 LANE_STATE_BYTES = 256
 
 
+#: Bytes of the bounded blocks in which H is transposed when written (refnlos.io.hdf5).
+WRITE_BLOCK_BYTES = 64 << 20
+#: Largest --threads / threads= accepted (more worker threads than this is a typo).
+MAX_THREADS = 1024
+
+
 def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
                         deterministic: bool = False, kernel_float64: bool = False,
-                        available: Optional[int] = None) -> int:
+                        available: Optional[int] = None, extra=()) -> int:
     """Check that a render's large allocations fit in the available memory (before any work).
 
     Counted: the float64 H accumulator, the float32 result, the H of one kernel launch (float32,
-    float64 with ``kernel_float64``) and its host copy, the bounce-3 quadrature H (``deterministic``, float64) and the per-lane
-    kernel state. Raises :class:`TransportError` naming the sizes and the fix. Returns the total.
+    float64 with ``kernel_float64``) and its host copy, the bounce-3 quadrature H
+    (``deterministic``, float64), the per-lane kernel state, the block in which H is transposed
+    when it is written, and the ``extra`` (label, bytes) items of the caller (e.g. the previous
+    part of a resumed render). The available memory respects cgroup and ``ulimit -v`` limits
+    (:func:`refnlos.transport.resources.available_memory_bytes`). Raises
+    :class:`TransportError` naming the sizes and the fix. Returns the total.
     """
     n = int(n_rows) * int(n_spads) * int(n_bins)
     shape = f"{mode} H {n_rows} x {n_spads} x {n_bins}" if mode == "exhaustive" else (
@@ -66,21 +79,101 @@ def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lan
     if deterministic:
         items.append(("bounce-3 quadrature H (float64)", 8 * n))
     items.append((f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes)))
+    items.append(("H written (transposed block)", min(4 * n, WRITE_BLOCK_BYTES)))
+    items.extend((str(label), int(b)) for label, b in extra)
     return check_memory(
         items, what=f"capture ({shape})", available=available, error=TransportError,
         fix="Reduce capture.n_bins, the SPAD count (spads.count) or the laser points "
             "(capture.laser_points), or use a smaller batch_size / fewer lanes.")
 
 
-def _interrupted(exc: BaseException) -> bool:
-    """Whether ``exc`` was caused (directly or through its chain) by a KeyboardInterrupt."""
+#: A scene whose relay wall midpoint is farther than this from the origin (metres) is traced
+#: relative to that midpoint (see :func:`scene_offset`).
+SHIFT_THRESHOLD_M = 100.0
+#: Coordinates (after any shift) whose float32 spacing exceeds this fraction of a time bin
+#: (or of the capture radius) give a PrecisionWarning.
+PRECISION_FRACTION = 1.0 / 50.0
+
+_POINT_FIELDS = ("p0", "p1", "center", "position", "start", "end", "origin", "target")
+
+
+class PrecisionWarning(UserWarning):
+    """The scene's coordinates are too large for float32 positions at its time resolution."""
+
+
+def scene_offset(scene: Scene) -> tuple:
+    """(x, y) the scene is traced relative to: the relay wall's midpoint when it lies more
+    than :data:`SHIFT_THRESHOLD_M` from the origin, else (0, 0) (nothing changes)."""
+    w = scene.wall
+    if w is None:
+        return (0.0, 0.0)
+    cx = 0.5 * (float(w.p0[0]) + float(w.p1[0]))
+    cy = 0.5 * (float(w.p0[1]) + float(w.p1[1]))
+    if math.hypot(cx, cy) <= SHIFT_THRESHOLD_M:
+        return (0.0, 0.0)
+    return (cx, cy)
+
+
+def _shift(obj, dx: float, dy: float):
+    if isinstance(obj, (list, tuple)) and not (len(obj) == 2 and all(
+            isinstance(v, (int, float)) for v in obj)):
+        return type(obj)(_shift(o, dx, dy) for o in obj)
+    if not dataclasses.is_dataclass(obj) or isinstance(obj, type):
+        return obj
+    changes = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if f.name in _POINT_FIELDS and isinstance(v, (tuple, list)) and len(v) == 2:
+            changes[f.name] = (float(v[0]) + dx, float(v[1]) + dy)
+        elif f.name in ("points", "laser_points") and v is not None:
+            changes[f.name] = tuple((float(p[0]) + dx, float(p[1]) + dy) for p in v)
+        elif f.name in ("x_min", "x_max"):
+            changes[f.name] = float(v) + dx
+        elif f.name in ("y_min", "y_max"):
+            changes[f.name] = float(v) + dy
+        elif f.name in ("objects", "emitters") or dataclasses.is_dataclass(v):
+            if f.name not in ("material", "reconstruction"):
+                changes[f.name] = _shift(v, dx, dy)
+    return dataclasses.replace(obj, **changes) if changes else obj
+
+
+def translate_scene(scene: Scene, dx: float, dy: float) -> Scene:
+    """The scene moved by (dx, dy) metres (every shape, emitter, the wall, SPADs, laser and
+    sensor devices, laser points and bounds), in float64. The reconstruction grid is left."""
+    return _shift(scene, float(dx), float(dy))
+
+
+def check_precision(scene: Scene) -> None:
+    """Warn when the largest coordinate's float32 spacing exceeds
+    :data:`PRECISION_FRACTION` of the time bin or the capture radius."""
+    from ..scene.geometry import flatten_scene
+
+    soup = flatten_scene(scene)
+    pts = [np.abs(soup.p0).max() if len(soup) else 0.0,
+           np.abs(soup.p1).max() if len(soup) else 0.0]
+    for d in (scene.laser.origin, scene.sensor.origin):
+        pts.append(max(abs(float(d[0])), abs(float(d[1]))))
+    big = float(max(pts))
+    ulp = float(np.spacing(np.float32(big))) if big > 0 else 0.0
+    res = min(scene.capture.delta_t_m, scene.capture.capture_radius_m)
+    if ulp > PRECISION_FRACTION * res:
+        warnings.warn(
+            f"scene: coordinates up to {big:.3g} m from the relay wall give float32 positions "
+            f"spaced {ulp:.2g} m, more than {PRECISION_FRACTION:.2g} of the time bin / capture "
+            f"radius ({res:.3g} m): times will be off by up to a few bins; make the scene "
+            "smaller or the bins wider", PrecisionWarning, stacklevel=4)
+
+
+def _interrupted(exc: BaseException):
+    """The KeyboardInterrupt (or subclass, e.g. a SIGTERM's) that caused ``exc`` directly or
+    through its chain, or None."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 def _version() -> str:
@@ -98,7 +191,7 @@ class _Run:
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
-                 sensor_profile=None, scattering_delays=None, cells=True):
+                 sensor_profile=None, scattering_delays=None, cells=True, extra_memory=()):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -128,11 +221,22 @@ class _Run:
         if not cap.capture_radius_m > 0:
             raise TransportError(
                 f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(
+                threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS):
+            raise TransportError(f"threads: {threads!r} must be an integer in [1, {MAX_THREADS}] "
+                                 f"(CPU worker threads; this machine has {os.cpu_count()} cores)")
         self.backend = _backend.resolve_backend(backend)
         self.T = _backend.types(self.backend)
         _backend.set_threads(threads)
         self.threads = threads
-        self.sd = prepare(scene, self.mode, bvh=bvh)
+        # Far from the origin, float32 positions in the kernel lose the time resolution:
+        # trace the scene shifted to its relay wall (float64 shift, exact for path lengths)
+        # and shift the capture's points back. Scenes near the origin are not touched.
+        self.offset = scene_offset(scene)
+        traced = translate_scene(scene, -self.offset[0], -self.offset[1]) \
+            if self.offset != (0.0, 0.0) else scene
+        check_precision(traced)
+        self.sd = prepare(traced, self.mode, bvh=bvh)
         n_spots = len(self.sd.laser_spots)
         n_rows = n_spots if self.mode == "exhaustive" else 1
         self.first_batch = int(first_batch)
@@ -148,7 +252,8 @@ class _Run:
         n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.estimator == "deterministic",
-                            kernel_float64=bool(reproducible), available=available_memory)
+                            kernel_float64=bool(reproducible), available=available_memory,
+                            extra=extra_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
         self.batch_size = int(batch_size)
@@ -193,8 +298,9 @@ class _Run:
             except RuntimeError as e:
                 # Ctrl-C while Dr.Jit traces the loop body arrives wrapped in a RuntimeError
                 # ("dr.while_loop(): encountered an exception"): hand it on as what it is.
-                if _interrupted(e):
-                    raise KeyboardInterrupt from None
+                stop = _interrupted(e)
+                if stop is not None:
+                    raise stop.with_traceback(None) from None
                 raise
             self.backhits += self.kernel.last_backhits
             if self.kernel.last_flux is not None:
@@ -214,6 +320,12 @@ class _Run:
         if self.mode != "exhaustive":
             H = H[0]
         n_l = len(sd.laser_spots)
+        shifted = self.offset != (0.0, 0.0)
+        off = np.asarray(self.offset, np.float64)
+
+        def back(pts):  # points of the traced (shifted) scene -> scene coordinates
+            return np.asarray(pts, np.float64) + off if shifted else pts
+
         meta = dict(
             estimator=self.estimator, seed=self.seed, samples=int(paths),
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, backend=self.backend,
@@ -231,11 +343,16 @@ class _Run:
             # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
             meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
             meta["inside_hits"] = int(self.backhits)
+        if self.offset != (0.0, 0.0):
+            meta["traced_offset_m"] = list(self.offset)
         return Capture(
-            H=H, mode=self.mode, spad_points=sd.spads,
-            spad_normals=sd.spad_normals, laser_points=sd.laser_spots,
-            laser_normals=np.tile(sd.wall_n, (n_l, 1)), laser_origin=sd.laser_origin,
-            sensor_origin=sd.sensor_origin, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+            H=H, mode=self.mode, spad_points=back(sd.spads),
+            spad_normals=sd.spad_normals,
+            laser_points=back(sd.laser_spots),
+            laser_normals=np.tile(sd.wall_n, (n_l, 1)),
+            laser_origin=back(sd.laser_origin),
+            sensor_origin=back(sd.sensor_origin),
+            delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
             first_and_last=cap.first_and_last, samples=int(paths), metadata=meta)
 
 
@@ -419,11 +536,19 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
                                           run.kernel.n_bins)),
                           paths=0, vertices=0, done=0, elapsed=0.0)
     interrupted = False
+    signum = None
     t0 = time.perf_counter()
     try:
         for acc in _accumulate(run, progress, callback):
             pass
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         interrupted = True
-    return run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
-                       interrupted, batches_done=acc.done)
+        signum = getattr(e, "signum", None)
+    cap = run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
+                      interrupted, batches_done=acc.done)
+    if interrupted:
+        import signal as _signal
+
+        cap.metadata["partial"] = True
+        cap.metadata["interrupted_by"] = _signal.Signals(signum or _signal.SIGINT).name
+    return cap

@@ -2,7 +2,10 @@
 
 :func:`available_memory_bytes` reads ``MemAvailable`` from ``/proc/meminfo`` (the kernel's
 estimate of what can be allocated without swapping) and falls back to
-``os.sysconf('SC_AVPHYS_PAGES') * SC_PAGE_SIZE`` (free pages) elsewhere. :func:`check_memory`
+``os.sysconf('SC_AVPHYS_PAGES') * SC_PAGE_SIZE`` (free pages) elsewhere; it then takes the
+smallest of that and the limits that apply to this process: the cgroup's ``memory.max`` (v2)
+or ``memory.limit_in_bytes`` (v1) minus what the cgroup uses, and ``RLIMIT_AS`` (``ulimit -v``)
+minus the address space already mapped (``VmSize``). :func:`check_memory`
 compares a named list of planned allocations with it and raises an error that lists every
 item, the total, what is available and how to fix it, *before* any long work starts.
 
@@ -21,8 +24,97 @@ class InsufficientMemoryError(MemoryError):
     """The planned allocations do not fit in the available memory."""
 
 
+def _read_int(path: str) -> Optional[int]:
+    try:
+        with open(path) as fh:
+            text = fh.read().strip()
+    except OSError:
+        return None
+    if not text or text == "max":
+        return None
+    try:
+        return int(text.split()[0])
+    except ValueError:
+        return None
+
+
+def _cgroup_dirs(root: str = "/sys/fs/cgroup") -> list:
+    """(version, folder) of this process's memory cgroup(s) from ``/proc/self/cgroup``."""
+    out = []
+    try:
+        with open("/proc/self/cgroup") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, rel = parts
+        rel = rel.lstrip("/")
+        if controllers == "":  # v2 unified hierarchy
+            for base in (os.path.join(root, rel), root, os.path.join(root, "unified", rel)):
+                if os.path.exists(os.path.join(base, "memory.max")):
+                    out.append((2, base))
+                    break
+        elif "memory" in controllers.split(","):
+            for base in (os.path.join(root, "memory", rel), os.path.join(root, "memory")):
+                if os.path.exists(os.path.join(base, "memory.limit_in_bytes")):
+                    out.append((1, base))
+                    break
+    return out
+
+
+def cgroup_memory_left_bytes(root: str = "/sys/fs/cgroup") -> Optional[int]:
+    """Bytes this process's cgroup may still allocate (limit minus usage), or None."""
+    best = None
+    for version, base in _cgroup_dirs(root):
+        if version == 2:
+            limit = _read_int(os.path.join(base, "memory.max"))
+            used = _read_int(os.path.join(base, "memory.current"))
+        else:
+            limit = _read_int(os.path.join(base, "memory.limit_in_bytes"))
+            used = _read_int(os.path.join(base, "memory.usage_in_bytes"))
+            if limit is not None and limit >= 1 << 60:  # v1's "no limit"
+                limit = None
+        if limit is None:
+            continue
+        left = max(0, limit - (used or 0))
+        best = left if best is None else min(best, left)
+    return best
+
+
+def rlimit_as_left_bytes() -> Optional[int]:
+    """Address space left under ``RLIMIT_AS`` (``ulimit -v``), or None when unlimited."""
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError):
+        return None
+    if soft in (resource.RLIM_INFINITY, -1) or soft < 0:
+        return None
+    used = 0
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmSize:"):
+                    used = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError):
+        pass
+    return max(0, int(soft) - used)
+
+
 def available_memory_bytes() -> Optional[int]:
-    """Bytes that can be allocated now without swapping, or None when unknown."""
+    """Bytes that can be allocated now without swapping and within this process's cgroup and
+    ``RLIMIT_AS`` limits, or None when unknown."""
+    limits = [v for v in (_system_available_bytes(), cgroup_memory_left_bytes(),
+                          rlimit_as_left_bytes()) if v is not None]
+    return min(limits) if limits else None
+
+
+def _system_available_bytes() -> Optional[int]:
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
