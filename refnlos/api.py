@@ -85,7 +85,9 @@ def add_noise(capture: Capture, **kwargs) -> Capture:
 def reconstruct(capture: Capture, **kwargs):
     """Image the hidden scene from a capture (see :func:`refnlos.imaging.reconstruct`)."""
     from .imaging import reconstruct as _rec
+    from .scene.validate import validate_reconstruction_kwargs
 
+    validate_reconstruction_kwargs(kwargs)  # the scene file's rules and messages
     return _rec(capture, **kwargs)
 
 

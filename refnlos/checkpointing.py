@@ -166,11 +166,20 @@ def render_hash(fingerprint: dict) -> str:
 
 
 def merge_captures(a: Capture, b: Capture) -> Capture:
-    """The estimate over the paths of both ``a`` and ``b`` (weighted by ``samples``)."""
+    """The estimate over the paths of both ``a`` and ``b`` (weighted by ``samples``).
+
+    Computed in float64 in bounded blocks (memory: the float32 result plus one block)."""
     if a.H.shape != b.H.shape:
         raise ResumeError(f"cannot merge captures of shapes {a.H.shape} and {b.H.shape}")
     n = a.samples + b.samples
-    H = (a.H.astype(np.float64) * a.samples + b.H.astype(np.float64) * b.samples) / max(n, 1)
+    wa, wb = a.samples / max(n, 1), b.samples / max(n, 1)
+    H = np.empty(a.H.shape, np.float32)
+    fa, fb, fo = a.H.reshape(-1), b.H.reshape(-1), H.reshape(-1)
+    step = 1 << 22
+    for i in range(0, fo.size, step):
+        blk = fa[i:i + step].astype(np.float64) * wa
+        blk += fb[i:i + step].astype(np.float64) * wb
+        fo[i:i + step] = blk
     meta = dict(b.metadata)
     meta["batches_done"] = a.metadata.get("batches_done", 0) + b.metadata.get("batches_done", 0)
     meta["elapsed_s"] = a.metadata.get("elapsed_s", 0.0) + b.metadata.get("elapsed_s", 0.0)
@@ -180,7 +189,7 @@ def merge_captures(a: Capture, b: Capture) -> Capture:
     el = meta["elapsed_s"]
     if "paths_per_second" in meta and el > 0:
         meta["paths_per_second"] = float(n * max(1, len(b.laser_points)) / el)
-    return b.replace(H=H.astype(np.float32), samples=n, metadata=meta)
+    return b.replace(H=H, samples=n, metadata=meta)
 
 
 def render_to_file(scene, path, *, scene_text: Optional[str] = None,
@@ -257,7 +266,7 @@ def _check_resume(path, previous, scene, render_kwargs, fingerprint, digest) -> 
 def _render_to_file(scene, path, scene_text, scene_format, checkpoint_s, resume,
                     render_kwargs) -> Capture:
     from .io.hdf5 import read_capture, write_capture
-    from .transport import render_progressive
+    from .transport.render import _accumulate, _Run
 
     previous = None
     samples = render_kwargs.get("samples") or scene.capture.samples
@@ -288,15 +297,34 @@ def _render_to_file(scene, path, scene_text, scene_format, checkpoint_s, resume,
             out.metadata.pop("interrupted_by", None)
         return out
 
-    last = None
+    progress = bool(render_kwargs.pop("progress", False))
+    callback = render_kwargs.pop("callback", None)
+    # Memory: besides the render's own arrays, the capture built at a checkpoint and, when
+    # resuming, the previous part and the merged result (float32 each).
+    n = int(scene.capture.n_bins) * max(1, scene.spads.n_spads)
+    if (render_kwargs.get("mode") or scene.capture.mode) == "exhaustive":
+        n *= max(1, len(scene.capture.laser_points or ()) or scene.spads.n_spads)
+    extra = [("checkpoint capture (float32)", 4 * n)]
+    if previous is not None:
+        extra += [("resumed part (float32)", 4 * n), ("merged result (float32)", 4 * n)]
+    run = _Run(scene, render_kwargs.pop("samples", None), render_kwargs.pop("seed", None),
+               render_kwargs.pop("estimator", None), render_kwargs.pop("mode", None),
+               render_kwargs.pop("backend", None), render_kwargs.pop("batch_size", None),
+               render_kwargs.pop("threads", None), extra_memory=extra, **render_kwargs)
+    acc = None
     stopped_by = None
+    t0 = time.perf_counter()
     last_write = time.monotonic()
+
+    def snapshot():
+        return run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
+                           batches_done=acc.done)
+
     try:
-        for cap in render_progressive(scene, **render_kwargs):
-            last = cap
+        for acc in _accumulate(run, progress, callback):
             if checkpoint_s and time.monotonic() - last_write >= checkpoint_s:
                 try:
-                    write_capture(path, combined(cap, True, "checkpoint"))
+                    write_capture(path, combined(snapshot(), True, "checkpoint"))
                 except (OSError, ValueError) as e:  # disk full, ...: keep rendering
                     warnings.warn(f"checkpoint not written ({e}); the render goes on and "
                                   "retries at the next checkpoint", CheckpointWarning,
@@ -304,12 +332,13 @@ def _render_to_file(scene, path, scene_text, scene_format, checkpoint_s, resume,
                 last_write = time.monotonic()
     except KeyboardInterrupt as e:
         signum = getattr(e, "signum", signal.SIGINT)
-        if last is None:
+        if acc is None or acc.done == 0:
             raise RenderInterrupted(signum) from None
         stopped_by = signal.Signals(signum).name
-    if last is None:
+    if acc is None or acc.done == 0:
         raise RuntimeError("render produced no batch")
     with stop_signals_deferred():
+        last = snapshot()
         if stopped_by:
             last.metadata["interrupted"] = True
             final = combined(last, True, stopped_by)

@@ -45,10 +45,43 @@ def _grid(text: str):
     return (w, h)
 
 
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    if v != v or v in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number")
+    return v
+
+
+def _seconds(text: str) -> float:
+    v = _finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number of seconds >= 0 (0 "
+                                         "disables checkpoints)")
+    return v
+
+
+#: Seeds are unsigned 64-bit integers everywhere (scene files, API, command line).
+_SEED_MAX = (1 << 64) - 1
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+    if not 0 <= v <= _SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative 64-bit integer "
+                                         f"(0 .. {_SEED_MAX})")
+    return v
+
+
 def _positive_int(text: str) -> int:
     try:
         v = int(float(text)) if "e" in text.lower() else int(text)
-    except ValueError:
+    except (ValueError, OverflowError):
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
     if v < 1:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
@@ -58,7 +91,8 @@ def _positive_int(text: str) -> int:
 def _add_render_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=_positive_int, default=None,
                    help="light paths traced per laser spot (default: the scene's capture.samples)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default: the scene's)")
+    p.add_argument("--seed", type=_seed, default=None,
+                   help="random seed, 0 .. 2^64-1 (default: the scene's)")
     p.add_argument("--estimator", choices=["vicinity", "connect", "deterministic"], default=None,
                    help="vicinity: Flatland's capture disc of radius capture_radius_m (biased, "
                         "O(r)); connect: deterministic connection of every hidden vertex to every "
@@ -92,14 +126,14 @@ def _add_recon_options(p: argparse.ArgumentParser) -> None:
                    help="phasor virtual wavelength in metres (default 0.03)")
     p.add_argument("--sigma-m", type=_positive_float, default=None,
                    help="phasor Gaussian envelope sigma in metres (default 0.03)")
-    p.add_argument("--cycles", type=float, default=None,
+    p.add_argument("--cycles", type=_positive_float, default=None,
                    help="phasor envelope in cycles as tal defines it: sigma = cycles*wavelength/6 "
                         "(overrides --sigma-m)")
     p.add_argument("--grid", type=_grid, default=None,
                    help="voxel grid WIDTHxHEIGHT (default 910x512)")
-    p.add_argument("--extent", type=float, nargs=4, metavar=("X0", "X1", "Y0", "Y1"),
+    p.add_argument("--extent", type=_finite_float, nargs=4, metavar=("X0", "X1", "Y0", "Y1"),
                    default=None, help="grid extent in metres (default -1.78 1.78 -1 1)")
-    p.add_argument("--gate-time-m", type=float, default=None,
+    p.add_argument("--gate-time-m", type=_finite_float, default=None,
                    help="time-gated camera gate t_g (OPL metres, default 0)")
     p.add_argument("--interpolation", choices=["linear", "nearest"], default="linear",
                    help="reading H between bins: linear (default) or nearest (Flatland)")
@@ -120,13 +154,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="trace light paths and write the capture H (tal HDF5)",
                        description="Render the NLOS capture of CONFIG (a refnlos .toml, a "
                                    "Flatland .json or a built-in scene name) into a tal-format "
-                                   "HDF5 file. Ctrl-C stops and keeps the correctly normalised "
-                                   "result so far.")
+                                   "HDF5 file. Ctrl-C, SIGTERM or SIGHUP stops after the running "
+                                   "batch and keeps the correctly normalised result so far, "
+                                   "marked \"interrupted\": true (exit status 128 + the "
+                                   "signal: 130, 143, 129). A scene without a relay wall has "
+                                   "no capture: give only --fluence.")
     p.add_argument("config", help="scene: .toml, Flatland .json or built-in name (see "
                                   "`refnlos scenes`)")
-    p.add_argument("-o", "--output", required=True, help="output capture file (.h5)")
+    p.add_argument("-o", "--output", default=None,
+                   help="output capture file (.h5); required unless the scene has no relay "
+                        "wall and only --fluence is written")
     _add_render_options(p)
-    p.add_argument("--checkpoint-s", type=float, default=60.0,
+    p.add_argument("--checkpoint-s", type=_seconds, default=60.0,
                    help="write the running estimate to OUTPUT every this many seconds (default "
                         "60; 0 disables)")
     p.add_argument("--resume", action="store_true",
@@ -159,17 +198,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", help="capture file (.h5)")
     p.add_argument("-o", "--output", required=True, help="output capture file (.h5)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--jitter-fwhm-m", type=float, default=None,
+    g.add_argument("--jitter-fwhm-m", type=_finite_float, default=None,
                    help="Gaussian time jitter FWHM in OPL metres (0.05 m = 167 ps)")
-    g.add_argument("--jitter-fwhm-ps", type=float, default=None,
+    g.add_argument("--jitter-fwhm-ps", type=_finite_float, default=None,
                    help="Gaussian time jitter FWHM in picoseconds")
-    p.add_argument("--photons", type=float, default=None,
+    p.add_argument("--photons", type=_finite_float, default=None,
                    help="total photon budget M_p: counts = Poisson(M_p * H / sum H)")
-    p.add_argument("--dark-counts", type=float, default=0.0,
+    p.add_argument("--dark-counts", type=_finite_float, default=0.0,
                    help="mean dark/ambient counts per bin per SPAD (Poisson)")
-    p.add_argument("--pileup-cycles", type=float, default=None,
+    p.add_argument("--pileup-cycles", type=_finite_float, default=None,
                    help="laser cycles for the first-photon pile-up model (default: no pile-up)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed, 0 .. 2^64-1")
 
     p = sub.add_parser("show", help="draw a scene (geometry, wall, SPADs, devices) to a PNG")
     p.add_argument("config", help="scene: .toml, Flatland .json or built-in name")
@@ -219,6 +258,59 @@ def _render_kwargs(args) -> dict:
     return {k: v for k, v in kw.items() if v is not None}
 
 
+#: Scene-model field of each command-line option (for messages naming the option).
+_FIELD_OPTIONS = {
+    "capture.samples": "--samples", "capture.seed": "--seed", "capture.estimator": "--estimator",
+    "capture.mode": "--mode", "reconstruction.camera": "--camera",
+    "reconstruction.filter": "--filter", "reconstruction.wavelength_m": "--wavelength-m",
+    "reconstruction.sigma_m": "--sigma-m", "reconstruction.resolution": "--grid",
+    "reconstruction.extent": "--extent", "reconstruction.gate_time_m": "--gate-time-m",
+}
+
+
+def _recon_overrides(args) -> dict:
+    over = dict(camera=getattr(args, "camera", None), filter=getattr(args, "filter", None),
+                wavelength_m=getattr(args, "wavelength_m", None),
+                sigma_m=getattr(args, "sigma_m", None),
+                resolution=tuple(args.grid) if getattr(args, "grid", None) else None,
+                extent=tuple(args.extent) if getattr(args, "extent", None) else None,
+                gate_time_m=getattr(args, "gate_time_m", None))
+    return {k: v for k, v in over.items() if v is not None}
+
+
+def _validated_overrides(scene, args):
+    """``scene`` with the command-line overrides applied to its model, checked by the scene
+    validator (the same rules and messages as in a scene file); raises CLIError naming the
+    option."""
+    import dataclasses
+
+    from .scene.errors import SceneError
+    from .scene.model import ReconstructionSettings, Scene
+    from .scene.validate import validate_reconstruction, validate_scene
+
+    cap_over = {k: getattr(args, k, None) for k in ("samples", "seed", "estimator", "mode")}
+    cap_over = {k: v for k, v in cap_over.items() if v is not None}
+    rec_over = _recon_overrides(args)
+    try:
+        if isinstance(scene, Scene):
+            new = dataclasses.replace(
+                scene, capture=dataclasses.replace(scene.capture, **cap_over),
+                reconstruction=dataclasses.replace(scene.reconstruction, **rec_over))
+            validate_scene(new, check_objects=False)
+            return new
+        rec = dataclasses.replace(scene or ReconstructionSettings(), **rec_over)
+        validate_reconstruction(rec)
+        return rec
+    except SceneError as e:
+        e.file = None
+        e.args = (e._render(),)
+        opt = _FIELD_OPTIONS.get(e.field or "")
+        key = (e.field or "").split(".")[-1]
+        if opt is not None and key in {**cap_over, **rec_over}:
+            raise CLIError(f"{opt}: {e}") from None
+        raise
+
+
 def _recon_kwargs(args, scene=None) -> dict:
     from . import api
 
@@ -254,11 +346,26 @@ def _scene_from_capture(capture):
         return None
 
 
+def _input_file(config) -> Optional[str]:
+    """``config`` when it names an existing file (not a built-in scene name)."""
+    return str(config) if config is not None and Path(config).is_file() else None
+
+
+def _check_finite_image(rec, what: str = "reconstruction") -> None:
+    import numpy as np
+
+    img = np.asarray(rec.image)
+    bad = int(img.size - np.count_nonzero(np.isfinite(img)))
+    if bad:
+        raise CLIError(f"the {what} has {bad} of {img.size} NaN or infinite voxels (nothing "
+                       "written); check --extent / --grid / --wavelength-m against the capture")
+
+
 def _write_images(paths: List[str], rec, tone: str, overlay_scene=None) -> None:
     from . import api
 
+    _check_finite_image(rec)
     for out in paths:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
         kw = {"tone": tone} if out.lower().endswith(".png") else {}
         if overlay_scene is not None and out.lower().endswith(".png"):
             kw["overlay"] = overlay_scene
@@ -266,29 +373,92 @@ def _write_images(paths: List[str], rec, tone: str, overlay_scene=None) -> None:
         print(f"wrote {out}")
 
 
+def _locks(paths):
+    """One ExitStack holding the writer lock of every path."""
+    import contextlib
+
+    from .io._atomic import output_lock
+
+    stack = contextlib.ExitStack()
+    try:
+        for p in paths:
+            stack.enter_context(output_lock(p))
+    except BaseException:
+        stack.close()
+        raise
+    return stack
+
+
+def _interrupted_status(meta) -> int:
+    import signal
+
+    from .checkpointing import exit_status_for
+
+    name = meta.get("interrupted_by") or "SIGINT"
+    try:
+        return exit_status_for(getattr(signal, name))
+    except (AttributeError, TypeError):
+        return 130
+
+
 def cmd_render(args) -> int:
     from . import api
     from .checkpointing import render_to_file
+    from .io.paths import CAPTURE_SUFFIXES, FLUENCE_SUFFIXES, check_output_file
 
+    source = _input_file(args.config)
     scene = api.load_scene(args.config)
-    text, fmt = api.scene_source_text(args.config)
-    cap = render_to_file(scene, args.output, scene_text=text, scene_format=fmt,
-                         checkpoint_s=args.checkpoint_s, resume=args.resume,
-                         **_render_kwargs(args))
-    state = " (interrupted: partial result)" if cap.metadata.get("interrupted") else ""
-    print(f"wrote {args.output}: H {cap.H.shape}, {cap.samples} paths per laser spot{state}")
+    _validated_overrides(scene, args)
+    if scene.wall is None:
+        if args.output is not None or not args.fluence:
+            raise CLIError(
+                f"scene {scene.name!r} has no relay wall (it is not an NLOS scene): there is "
+                f"no capture to render; draw its light with `refnlos render "
+                f"\"{args.config}\" --fluence picture.png` (or .gif/.mp4 for time gates)")
+    elif args.output is None:
+        raise CLIError("-o/--output is required: the capture file (.h5) to write")
+    if args.output is not None:
+        check_output_file(args.output, suffixes=CAPTURE_SUFFIXES, what="a capture",
+                          inputs=[source])
     if args.fluence:
-        _write_fluence(scene, args)
-    return 130 if cap.metadata.get("interrupted") else 0
+        check_output_file(args.fluence, suffixes=FLUENCE_SUFFIXES,
+                          what="a fluence picture (.png) or time-gated frames",
+                          inputs=[source, args.output], option="--fluence")
+    status = 0
+    if args.output is not None:
+        text, fmt = api.scene_source_text(args.config)
+        cap = render_to_file(scene, args.output, scene_text=text, scene_format=fmt,
+                             checkpoint_s=args.checkpoint_s, resume=args.resume,
+                             **_render_kwargs(args))
+        done = cap.metadata.get("interrupted") and cap.metadata.get("partial", True)
+        state = (f" (interrupted by {cap.metadata.get('interrupted_by', 'SIGINT')}: partial "
+                 f"result of {cap.samples} of {cap.metadata.get('samples_requested', '?')} "
+                 "paths; continue with --resume)") if done else ""
+        print(f"wrote {args.output}: H {cap.H.shape}, {cap.samples} paths per laser spot{state}")
+        if done:
+            return _interrupted_status(cap.metadata)
+    if args.fluence:
+        with _locks([args.fluence]):
+            _write_fluence(scene, args)
+    return status
 
 
 def _write_fluence(scene, args) -> None:
+    import numpy as np
+
     from . import api
 
     out = args.fluence
     video = out.lower().endswith((".gif", ".mp4"))
-    fl = api.render_fluence(scene, samples=args.samples, seed=args.seed, backend=args.backend,
-                            time_gates=64 if video else None)
+    kw = {k: v for k, v in dict(samples=args.samples, seed=args.seed, backend=args.backend,
+                                threads=args.threads).items() if v is not None}
+    if video:
+        c = scene.capture
+        kw["time_gates"] = np.linspace(c.t_start_m, c.t_start_m + c.n_bins * c.delta_t_m, 64,
+                                       endpoint=False)
+    fl = api.render_fluence(scene, **kw)
+    if not np.all(np.isfinite(fl)):
+        raise CLIError("--fluence: the fluence picture is not finite (nothing written)")
     if video:
         from .io.images import save_video
 
@@ -300,75 +470,148 @@ def _write_fluence(scene, args) -> None:
 
 def cmd_reconstruct(args) -> int:
     from . import api
+    from .io.paths import IMAGE_SUFFIXES, check_output_file
 
-    cap = api.load_capture(args.input)
-    scene = _scene_from_capture(cap)
-    rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
-    overlay = api.load_scene(args.overlay) if args.overlay else None
-    _write_images(args.output, rec, args.tone, overlay)
+    for out in args.output:
+        check_output_file(out, suffixes=IMAGE_SUFFIXES, what="an image",
+                          inputs=[args.input, args.overlay])
+    if len(set(map(str, args.output))) != len(args.output):
+        raise CLIError("-o: the same output file is given twice")
+    _validated_overrides(None, args)
+    with _locks(args.output):
+        cap = api.load_capture(args.input)
+        scene = _scene_from_capture(cap)
+        overlay = api.load_scene(args.overlay) if args.overlay else None
+        rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
+        _write_images(args.output, rec, args.tone, overlay)
     return 0
 
 
 def cmd_run(args) -> int:
     from . import api
+    from .checkpointing import stop_signals_raise
+    from .io.paths import check_output_folder
     from .plot.scene import save_scene_png
 
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    source = _input_file(args.config)
     scene = api.load_scene(args.config)
-    text, fmt = api.scene_source_text(args.config)
-    save_scene_png(scene, out / "scene.png")
-    print(f"wrote {out / 'scene.png'}")
-    cap = api.render(scene, **_render_kwargs(args))
-    cap.metadata.update(scene_text=text, scene_format=fmt)
-    api.save_capture(out / "capture.h5", cap)
-    print(f"wrote {out / 'capture.h5'}: H {cap.H.shape}, {cap.samples} paths per laser spot, "
-          f"{cap.metadata.get('elapsed_s', float('nan')):.2f} s")
-    rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
-    _write_images([str(out / "image.npz"), str(out / "image.png")], rec, args.tone,
-                  api.load_scene(args.overlay) if args.overlay else None)
+    if scene.wall is None:
+        raise CLIError(f"scene {scene.name!r} has no relay wall (it is not an NLOS scene): "
+                       f"nothing to capture or reconstruct; draw its light with `refnlos "
+                       f"render \"{args.config}\" --fluence picture.png`")
+    _validated_overrides(scene, args)
+    out = check_output_folder(args.output, inputs=[source])
+    overlay = api.load_scene(args.overlay) if args.overlay else None
+    with _locks([out / "capture.h5"]):
+        text, fmt = api.scene_source_text(args.config)
+        save_scene_png(scene, out / "scene.png")
+        print(f"wrote {out / 'scene.png'}")
+        with stop_signals_raise():
+            cap = api.render(scene, **_render_kwargs(args))
+        cap.metadata.update(scene_text=text, scene_format=fmt)
+        partial = bool(cap.metadata.get("interrupted"))
+        if partial and cap.samples == 0:
+            raise KeyboardInterrupt  # stopped before the first batch: nothing to keep
+        api.save_capture(out / "capture.h5", cap)
+        note = (f" (interrupted by {cap.metadata.get('interrupted_by', 'SIGINT')}: partial "
+                "result)") if partial else ""
+        print(f"wrote {out / 'capture.h5'}: H {cap.H.shape}, {cap.samples} paths per laser "
+              f"spot, {cap.metadata.get('elapsed_s', float('nan')):.2f} s{note}")
+        rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
+        _write_images([str(out / "image.npz"), str(out / "image.png")], rec, args.tone,
+                      overlay)
+    if partial:
+        print(f"refnlos run: interrupted: {out} holds a partial result ({cap.samples} paths "
+              "per laser spot)", file=sys.stderr)
+        return _interrupted_status(cap.metadata)
     return 0
 
 
 def cmd_live(args) -> int:
     from . import api
+    from .io.paths import IMAGE_SUFFIXES, check_output_file
 
+    source = _input_file(args.config)
+    check_output_file(args.output, suffixes=IMAGE_SUFFIXES, what="an image", inputs=[source])
     scene = api.load_scene(args.config)
+    _validated_overrides(scene, args)
     kw = _render_kwargs(args)
     kw["progress"] = False
     recon_kw = _recon_kwargs(args, scene)
     from .imaging import progressive
 
     n = 0
-    for rec in progressive(api.render_progressive(scene, **kw), **recon_kw):
-        api.save_image(args.output, rec, tone=args.tone)
-        n += 1
-        print(f"\rbatch {n}: {rec.params.get('samples', '?')} paths -> {args.output}", end="",
-              flush=True)
+    with _locks([args.output]):
+        for rec in progressive(api.render_progressive(scene, **kw), **recon_kw):
+            _check_finite_image(rec)
+            api.save_image(args.output, rec, tone=args.tone)
+            n += 1
+            print(f"\rbatch {n}: {rec.params.get('samples', '?')} paths -> {args.output}",
+                  end="", flush=True)
     print()
     return 0
 
 
-def cmd_noise(args) -> int:
-    from . import api
+#: noise: library parameter name -> command-line option.
+_NOISE_OPTIONS = {"jitter_fwhm_m": "--jitter-fwhm-m", "jitter_fwhm_ps": "--jitter-fwhm-ps",
+                  "photons": "--photons", "dark_counts_per_bin": "--dark-counts",
+                  "pileup_cycles": "--pileup-cycles", "seed": "--seed"}
+#: Largest mean count per bin accepted by noise (beyond it Poisson sampling overflows).
+_MAX_COUNTS = 1e15
 
-    cap = api.load_capture(args.input)
-    noisy = api.add_noise(cap, jitter_fwhm_m=args.jitter_fwhm_m,
-                          jitter_fwhm_ps=args.jitter_fwhm_ps, photons=args.photons,
-                          dark_counts_per_bin=args.dark_counts,
-                          pileup_cycles=args.pileup_cycles, seed=args.seed)
-    api.save_capture(args.output, noisy)
+
+def cmd_noise(args) -> int:
+    import re
+
+    import numpy as np
+
+    from . import api
+    from .io.paths import CAPTURE_SUFFIXES, check_output_file
+
+    for name, opt, hi in (("jitter_fwhm_m", "--jitter-fwhm-m", 1e6),
+                          ("jitter_fwhm_ps", "--jitter-fwhm-ps", 1e12),
+                          ("photons", "--photons", _MAX_COUNTS),
+                          ("dark_counts", "--dark-counts", _MAX_COUNTS),
+                          ("pileup_cycles", "--pileup-cycles", 1e12)):
+        v = getattr(args, name)
+        if v is not None and not 0 <= v <= hi:
+            raise CLIError(f"{opt} {v:g}: must be a number in [0, {hi:g}]")
+    if args.pileup_cycles is not None and (args.pileup_cycles < 1
+                                           or args.pileup_cycles != int(args.pileup_cycles)):
+        raise CLIError(f"--pileup-cycles {args.pileup_cycles:g}: must be an integer >= 1")
+    check_output_file(args.output, suffixes=CAPTURE_SUFFIXES, what="a capture",
+                      inputs=[args.input])
+    with _locks([args.output]):
+        cap = api.load_capture(args.input)
+        try:
+            noisy = api.add_noise(cap, jitter_fwhm_m=args.jitter_fwhm_m,
+                                  jitter_fwhm_ps=args.jitter_fwhm_ps, photons=args.photons,
+                                  dark_counts_per_bin=args.dark_counts,
+                                  pileup_cycles=args.pileup_cycles, seed=args.seed)
+        except ValueError as e:
+            msg = str(e)
+            for name, opt in _NOISE_OPTIONS.items():
+                msg = re.sub(rf"^{name}\b", opt, msg)
+            raise CLIError(msg) from None
+        if not np.all(np.isfinite(noisy.H)):
+            raise CLIError("the noisy capture has NaN or infinite counts (nothing written); "
+                           "lower --photons / --dark-counts")
+        api.save_capture(args.output, noisy)
     print(f"wrote {args.output}")
     return 0
 
 
 def cmd_show(args) -> int:
     from . import api
+    from .io.paths import check_output_file
     from .plot.scene import save_scene_png
 
+    source = _input_file(args.config)
+    check_output_file(args.output, suffixes=(".png", ".pdf", ".svg", ".jpg", ".jpeg"),
+                      what="a scene picture", inputs=[source])
     scene = api.load_scene(args.config)
-    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    save_scene_png(scene, args.output)
+    with _locks([args.output]):
+        save_scene_png(scene, args.output)
     print(f"wrote {args.output}")
     return 0
 
@@ -378,18 +621,26 @@ def cmd_info(args) -> int:
 
     path = Path(args.file)
     if path.suffix.lower() in (".h5", ".hdf5"):
-        cap = api.load_capture(path)
+        from .io.hdf5 import H_stats, read_capture
+
+        cap = read_capture(path, header_only=True)
         H = cap.H
         info = {
             "file": str(path), "mode": cap.mode, "H_shape": list(H.shape),
             "n_spads": cap.n_spads, "n_lasers": cap.n_lasers, "n_bins": cap.n_bins,
             "delta_t_m": cap.delta_t_m, "t_start_m": cap.t_start_m,
             "t_end_m": cap.t_start_m + cap.n_bins * cap.delta_t_m,
-            "first_and_last": cap.first_and_last, "samples": cap.samples,
-            "H_sum": float(H.astype("float64").sum()), "H_max": float(H.max()) if H.size else 0.0,
+            "first_and_last": cap.first_and_last,
             "laser_origin": cap.laser_origin.tolist(), "sensor_origin": cap.sensor_origin.tolist(),
         }
-        info.update({k: v for k, v in cap.metadata.items() if k != "scene_text"})
+        info.update({k: v for k, v in cap.metadata.items()
+                     if k not in ("scene_text", "render_fingerprint")})
+        info["samples"] = cap.samples  # the file's total (also after --resume)
+        stats = H_stats(path)
+        if stats is None:
+            info["H_sum"] = info["H_max"] = "not computed (H is larger than 1 GiB)"
+        else:
+            info.update(stats)
     else:
         scene = api.load_scene(args.file)
         from .scene.geometry import flatten_scene
@@ -401,6 +652,7 @@ def cmd_info(args) -> int:
                 "capture": {k: v for k, v in scene.capture.__dict__.items()},
                 "reconstruction": scene.reconstruction.__dict__}
     print(json.dumps(info, indent=2, default=str))
+    sys.stdout.flush()
     return 0
 
 
@@ -440,6 +692,28 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
+    return _run_command(args)
+
+
+def _one_line_warnings(command: str) -> None:
+    """Warnings as one line each: ``refnlos COMMAND: warning: MESSAGE``."""
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).replace("\n", " ")
+        print(f"refnlos {command}: warning: {text}", file=sys.stderr)
+
+    warnings.showwarning = show
+
+
+def _run_command(args) -> int:
+    """Run one command; every failure a user can cause or meet (bad values, files, folders,
+    a full disk, missing memory, a closed pipe, signals) ends in one line on stderr and a
+    documented exit status: 2 user error, 1 environment problem, 128 + signal when a render
+    was stopped (its partial result kept), 141 for a closed output pipe."""
+    import errno
+
+    from .checkpointing import RenderInterrupted, exit_status_for
     from .scene.errors import SceneError
     from .transport.backend import BackendError
 
@@ -450,18 +724,60 @@ def main(argv: Optional[List[str]] = None) -> int:
         known.append(CaptureFileError)
     except ImportError:
         pass
+    import warnings
+
+    name = f"refnlos {args.command}"
+    saved = warnings.showwarning
+    _one_line_warnings(args.command)
     try:
         return COMMANDS[args.command](args)
+    except BrokenPipeError:
+        # `refnlos info x.h5 | head`: the reader went away; say nothing more.
+        import os
+
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
     except tuple(known) as e:
-        print(f"refnlos {args.command}: error: {e}", file=sys.stderr)
+        print(f"{name}: error: {e}", file=sys.stderr)
         return 2
     except ValueError as e:  # parameter validation errors name the parameter
-        print(f"refnlos {args.command}: error: {e}", file=sys.stderr)
+        print(f"{name}: error: {e}", file=sys.stderr)
         return 2
+    except MemoryError as e:
+        print(f"{name}: error: out of memory{': ' + str(e) if str(e) else ''}",
+              file=sys.stderr)
+        return 1
+    except RenderInterrupted as e:
+        print(f"{name}: interrupted by {signal_name(e.signum)} before the first batch "
+              "finished: nothing to keep", file=sys.stderr)
+        return exit_status_for(e.signum)
     except KeyboardInterrupt:
-        print(f"refnlos {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:  # the environment: read-only folder, full disk, a lock, ...
+        what = e.strerror or str(e)
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        hint = {errno.ENOSPC: "; free some space or write elsewhere",
+                errno.EROFS: "; choose a writable folder",
+                errno.EACCES: "; choose a writable folder",
+                errno.EDQUOT: "; free some space or write elsewhere"}.get(e.errno, "")
+        print(f"{name}: error: {what}{where}{hint}", file=sys.stderr)
+        return 1
+    finally:
+        warnings.showwarning = saved
 
+
+def signal_name(signum: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -199,8 +199,13 @@ def _write_H(f, H: np.ndarray, mode: str, compression_level: int) -> None:
     """H[..., t] → dataset with time first, transposed in bounded blocks."""
     kw = {"compression": "gzip", "compression_opts": compression_level} if compression_level \
         else {}
-    if mode != "exhaustive":  # (S, T) → (T, S)
-        f.create_dataset("H", data=np.ascontiguousarray(H.T), dtype=np.float32, **kw)
+    if mode != "exhaustive":  # (S, T) → (T, S), in blocks of time bins (no full copy of H)
+        S, T = H.shape
+        ds = f.create_dataset("H", shape=(T, S), dtype=np.float32, **kw)
+        step = max(1, _BLOCK_BYTES // max(1, S * 4))
+        for t0 in range(0, T, step):
+            t1 = min(T, t0 + step)
+            ds[t0:t1, :] = np.ascontiguousarray(H[:, t0:t1].T, dtype=np.float32)
         return
     L, S, T = H.shape
     ds = f.create_dataset("H", shape=(T, L, S), dtype=np.float32, **kw)

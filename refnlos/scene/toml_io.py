@@ -149,9 +149,14 @@ class _Table:
             if default is MISSING:
                 raise self._missing(key, what)
             return default
+        if isinstance(v, float) and not isinstance(v, bool):
+            raise SceneError(f"must be {what}, a whole number (got the fractional number "
+                             f"{v!r})" if math.isfinite(v) and v != int(v) else
+                             f"must be {what}, written without a decimal point (got {v!r})",
+                             field=self.p(key), value=v)
         if isinstance(v, bool) or not isinstance(v, int):
             raise SceneError(f"must be {what} (got {_type_name(v)})", field=self.p(key), value=v)
-        if not -(1 << 63) <= v < (1 << 63):
+        if not -(1 << 63) <= v < (1 << 64):
             raise SceneError(f"must be {what} within the 64-bit range", field=self.p(key),
                              value=v)
         return v

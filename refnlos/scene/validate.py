@@ -30,6 +30,10 @@ MAX_BINS = 10_000_000
 MAX_SAMPLES = 10 ** 15
 MAX_BOUNCES = 1000
 MAX_POINTS = 1_000_000
+#: Largest reconstruction grid: width and height, and voxels in all.
+MAX_RESOLUTION = 1 << 16
+MAX_VOXELS = 1 << 26
+MAX_VOXELS_TEXT = "8192 x 8192"
 #: SPAD and laser points must lie this close to the relay wall segment.
 ON_WALL_TOLERANCE_M = 1e-6
 #: Wall materials the capture estimators support (REFERENCE §4).
@@ -347,9 +351,9 @@ def validate_capture(c, path: str = "capture") -> None:
     check_int(c.n_bins, f"{path}.n_bins", lo=1, hi=MAX_BINS,
               what=f"a number of time bins in [1, {MAX_BINS}]", example="3333")
     check_int(c.bounce_min, f"{path}.bounce_min", lo=1, hi=MAX_BOUNCES,
-              what="a bounce index >= 1", example="3")
+              what=f"a bounce index in [1, {MAX_BOUNCES}]", example="3")
     check_int(c.bounce_max, f"{path}.bounce_max", lo=1, hi=MAX_BOUNCES,
-              what="a bounce index >= 1", example="11")
+              what=f"a bounce index in [1, {MAX_BOUNCES}]", example="11")
     if c.bounce_min > c.bounce_max:
         raise _err(f"{path}.bounce_min", c.bounce_min,
                    f"must not exceed bounce_max = {c.bounce_max}")
@@ -375,14 +379,22 @@ def validate_reconstruction(r, path: str = "reconstruction") -> None:
     check_enum(r.filter, f"{path}.filter", FILTERS)
     res = r.resolution
     if (not isinstance(res, (tuple, list)) or len(res) != 2
-            or not all(_is_int(v) and 1 <= v <= 1 << 16 for v in res)):
+            or not all(_is_int(v) and 1 <= v <= MAX_RESOLUTION for v in res)):
         raise _err(f"{path}.resolution", res,
-                   "must be [width, height], two positive integers (e.g. [910, 512])")
+                   f"must be [width, height], two integers in [1, {MAX_RESOLUTION}] "
+                   "(e.g. [910, 512])")
+    if res[0] * res[1] > MAX_VOXELS:
+        raise _err(f"{path}.resolution", res,
+                   f"has {res[0] * res[1]} voxels, more than {MAX_VOXELS} (a {MAX_VOXELS_TEXT} "
+                   "grid); use a coarser grid")
     ext = r.extent
     if (not isinstance(ext, (tuple, list)) or len(ext) != 4
             or not all(_is_number(v) and _finite(v) for v in ext)):
         raise _err(f"{path}.extent", ext,
                    "must be [x0, x1, y0, y1], 4 finite numbers (e.g. [-1.78, 1.78, -1.0, 1.0])")
+    if not all(abs(float(v)) <= MAX_COORDINATE_M for v in ext):
+        raise _err(f"{path}.extent", ext,
+                   f"must have coordinates within ±{MAX_COORDINATE_M:g} m")
     if not (ext[1] > ext[0] and ext[3] > ext[2]):
         raise _err(f"{path}.extent", ext, "needs x1 > x0 and y1 > y0")
     check_number(r.gate_time_m, f"{path}.gate_time_m", lo=0.0,
@@ -476,3 +488,117 @@ def _validate(scene: Scene, check_objects: bool) -> None:
         raise _err("capture.capture_radius_m", r,
                    f"must be at most half the SPAD spacing ({half:.6g} m) so that SPAD discs "
                    f"do not overlap", fix=f"set capture_radius_m <= {half:.6g}")
+
+
+# --------------------------------------------------------------------------------------------
+# Physically suspicious scenes (warnings, not errors)
+# --------------------------------------------------------------------------------------------
+
+#: Distance (metres) within which a hidden segment counts as lying on the relay wall.
+ON_WALL_WARN_M = 1e-5
+
+
+class SceneWarning(UserWarning):
+    """A valid scene that is probably not what was meant (geometry on the wall, a blocked
+    device)."""
+
+
+def _segments_cross(a, b, p, q, eps: float = 1e-9):
+    """Mask (len(a) x len(p)): segment a[i]→b[i] crosses p[j]→q[j] strictly inside both."""
+    a = np.asarray(a, float)[:, None, :]
+    b = np.asarray(b, float)[:, None, :]
+    p = np.asarray(p, float)[None, :, :]
+    q = np.asarray(q, float)[None, :, :]
+    r, s = b - a, q - p
+    den = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
+    ap = p - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (ap[..., 0] * s[..., 1] - ap[..., 1] * s[..., 0]) / den
+        u = (ap[..., 0] * r[..., 1] - ap[..., 1] * r[..., 0]) / den
+    return (np.abs(den) > 1e-300) & (t > eps) & (t < 1 - eps) & (u >= 0) & (u <= 1)
+
+
+def suspicious_scene_notes(scene: Scene, soup, spads, laser_spots, laser_origin,
+                           sensor_origin) -> list:
+    """Messages about a valid but physically suspicious NLOS scene.
+
+    * hidden geometry lying on the relay wall (collinear with it and overlapping it): the
+      estimators treat the wall specially, so such a segment is ignored by ``connect`` and
+      shadows the capture discs of ``vicinity``;
+    * the device legs (laser origin → laser spots, SPADs → sensor origin) cross hidden
+      geometry: those legs are not traced for occlusion (REFERENCE: first and last bounce), so
+      a laser enclosed by a box still lights the wall.
+
+    ``soup``: the hidden segments (:func:`refnlos.scene.geometry.flatten_scene`, without the
+    wall); the points are those of the traced scene (same frame as ``soup``).
+    """
+    notes = []
+    w = scene.wall
+    if w is None or len(soup) == 0:
+        return notes
+    p0 = np.asarray(soup.p0, float)
+    p1 = np.asarray(soup.p1, float)
+    # the wall in the soup's frame: the SPAD points lie on it
+    sp = np.asarray(spads, float).reshape(-1, 2)
+    w0 = np.asarray(w.p0, float)
+    w1 = np.asarray(w.p1, float)
+    shift = sp[0] - _project(sp[0], w0, w1) if len(sp) else np.zeros(2)
+    w0, w1 = w0 + shift, w1 + shift
+    t = w1 - w0
+    L = float(np.hypot(*t))
+    if L > 0:
+        t = t / L
+        n = np.array([-t[1], t[0]])
+        d0 = np.abs((p0 - w0) @ n)
+        d1 = np.abs((p1 - w0) @ n)
+        s0 = (p0 - w0) @ t
+        s1 = (p1 - w0) @ t
+        lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
+        on = (d0 <= ON_WALL_WARN_M) & (d1 <= ON_WALL_WARN_M) & (hi > 1e-9) & (lo < L - 1e-9) \
+            & (hi - lo > 1e-9)
+        if np.any(on):
+            notes.append(f"{int(on.sum())} hidden segment(s) lie on the relay wall (e.g. "
+                         f"{p0[on][0].round(6).tolist()}–{p1[on][0].round(6).tolist()}): the "
+                         "capture estimators treat wall hits specially, so this geometry is "
+                         "ignored or shadows the SPADs; move it off the wall")
+    legs = [("laser", np.repeat(np.asarray(laser_origin, float).reshape(1, 2),
+                                len(laser_spots), 0), np.asarray(laser_spots, float)),
+            ("sensor", np.repeat(np.asarray(sensor_origin, float).reshape(1, 2), len(sp), 0),
+             sp)]
+    for name, a, b in legs:
+        if len(a) == 0:
+            continue
+        step = max(1, 4_000_000 // max(1, len(p0)))
+        blocked = np.zeros(len(a), bool)
+        for i in range(0, len(a), step):
+            blocked[i:i + step] = _segments_cross(a[i:i + step], b[i:i + step], p0, p1).any(1)
+        if blocked.any():
+            notes.append(f"the {name} device's line of sight to {int(blocked.sum())} of "
+                         f"{len(a)} wall point(s) crosses hidden geometry; device legs are not "
+                         f"traced for occlusion, so the capture still counts that light (is "
+                         f"the {name} enclosed?)")
+    return notes
+
+
+def _project(p, a, b):
+    t = b - a
+    L2 = float(t @ t)
+    u = 0.0 if L2 == 0 else float((p - a) @ t) / L2
+    return a + u * t
+
+
+def validate_reconstruction_kwargs(kwargs: dict) -> None:
+    """Check the keyword arguments of :func:`refnlos.reconstruct` that are also scene-file
+    fields (camera, filter, wavelength_m, sigma_m, resolution, extent, gate_time_m,
+    log_size_px, log_sigma_px) with the scene file's rules and messages, and ``cycles``."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(ReconstructionSettings)}
+    given = {k: v for k, v in kwargs.items() if k in names and v is not None}
+    for k in ("resolution", "extent"):
+        if k in given and isinstance(given[k], (list, tuple)):
+            given[k] = tuple(v.item() if hasattr(v, "item") else v for v in given[k])
+    validate_reconstruction(dataclasses.replace(ReconstructionSettings(), **given))
+    if kwargs.get("cycles") is not None:
+        check_positive(kwargs["cycles"], "reconstruction.cycles",
+                       "a positive number of cycles", "4")

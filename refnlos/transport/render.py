@@ -164,6 +164,16 @@ def check_precision(scene: Scene) -> None:
             "smaller or the bins wider", PrecisionWarning, stacklevel=4)
 
 
+def _warn_suspicious(scene: Scene, sd) -> None:
+    """SceneWarnings for geometry on the relay wall and blocked device legs."""
+    from ..scene.geometry import flatten_scene
+    from ..scene.validate import SceneWarning, suspicious_scene_notes
+
+    for note in suspicious_scene_notes(scene, flatten_scene(scene), sd.spads, sd.laser_spots,
+                                       sd.laser_origin, sd.sensor_origin):
+        warnings.warn(f"scene {scene.name!r}: {note}", SceneWarning, stacklevel=4)
+
+
 def _interrupted(exc: BaseException):
     """The KeyboardInterrupt (or subclass, e.g. a SIGTERM's) that caused ``exc`` directly or
     through its chain, or None."""
@@ -237,6 +247,7 @@ class _Run:
             if self.offset != (0.0, 0.0) else scene
         check_precision(traced)
         self.sd = prepare(traced, self.mode, bvh=bvh)
+        _warn_suspicious(traced, self.sd)
         n_spots = len(self.sd.laser_spots)
         n_rows = n_spots if self.mode == "exhaustive" else 1
         self.first_batch = int(first_batch)

@@ -31,7 +31,7 @@ TOML_CASES = [
     ("[capture]\nn_bins = 0\n", "capture.n_bins", "number of time bins"),
     ("[capture]\nn_bins = 3.5\n", "capture.n_bins", "integer"),
     ("[capture]\nbounce_min = 5\nbounce_max = 3\n", "capture.bounce_min", "bounce_max = 3"),
-    ("[capture]\nbounce_min = 0\n", "capture.bounce_min", ">= 1"),
+    ("[capture]\nbounce_min = 0\n", "capture.bounce_min", "in [1, 1000]"),
     ('[capture]\nbounces = [3]\n', "capture.bounces", "[min, max]"),
     ('[capture]\nmode = "confocl"\n', "capture.mode", "did you mean 'confocal'?"),
     ('[capture]\nestimator = "montecarlo"\n', "capture.estimator", "allowed"),
