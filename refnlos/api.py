@@ -88,7 +88,33 @@ def reconstruct(capture: Capture, **kwargs):
     from .scene.validate import validate_reconstruction_kwargs
 
     validate_reconstruction_kwargs(kwargs)  # the scene file's rules and messages
+    _check_phasor_length(capture, kwargs)
     return _rec(capture, **kwargs)
+
+
+def _check_phasor_length(capture, kwargs) -> None:
+    """Refuse a phasor envelope far longer than the capture (its kernel would need memory
+    without bound: ±3σ of σ = 10^6 m is 2·10^9 bins of 3 mm)."""
+    import math
+
+    if kwargs.get("filter", "phasor") != "phasor":
+        return
+    from .imaging.filters import phasor_sigma
+
+    wl = kwargs.get("wavelength_m", 0.03)
+    sigma = phasor_sigma(wl, kwargs.get("sigma_m", 0.03), kwargs.get("cycles"))
+    support = float(kwargs.get("support_sigmas", 3.0))
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma_m: the phasor envelope sigma {sigma!r} must be a positive "
+                         "number of metres")
+    bins = support * sigma / capture.delta_t_m
+    window = capture.n_bins * capture.delta_t_m
+    if bins > 4 * capture.n_bins + 100_000:
+        raise ValueError(
+            f"sigma_m: the phasor envelope (±{support:g} sigma = ±{support * sigma:.4g} m) is "
+            f"far longer than the capture's time window ({window:.4g} m, {capture.n_bins} "
+            f"bins); use sigma_m (or cycles * wavelength_m / 6) below "
+            f"{(4 * capture.n_bins + 100_000) * capture.delta_t_m / support:.4g} m")
 
 
 def reconstruction_kwargs(settings) -> dict:

@@ -47,7 +47,8 @@ def test_memory_check_names_sizes_and_fix():
     # 128 lasers x 128 SPADs x 3333 bins (218 MB of float32) fits in 24 GiB ...
     need = check_render_memory("exhaustive", 128, 128, 3333, 1 << 17, available=24 << 30)
     n = 128 * 128 * 3333
-    assert need == 20 * n + 256 * (1 << 17)
+    # + the block H is transposed in when it is written (64 MiB at most)
+    assert need == 20 * n + 256 * (1 << 17) + min(4 * n, 64 << 20)
     # ... and on this machine.
     check_render_memory("exhaustive", 128, 128, 3333, 1 << 17)
     # 1 GiB available: refused, with the sizes and the fix in the message.
