@@ -322,8 +322,16 @@ class _Run:
     def capture(self, H_sum, paths, vertices, elapsed, interrupted=False,
                 batches_done=0) -> Capture:
         sd, cap = self.sd, self.scene.capture
-        if self.H_det is not None:
+        if self.H_det is not None and self.H_det.size != H_sum.size:
             H = (H_sum / max(paths, 1) + self.H_det).astype(np.float32)
+        elif self.H_det is not None:
+            # (H_sum / paths + H_det) in float64, rounded once to float32, in blocks: the same
+            # values as the whole-array expression without its two float64 temporaries.
+            H = np.empty(H_sum.shape, np.float32)
+            fs, fd, fo = H_sum.reshape(-1), self.H_det.reshape(-1), H.reshape(-1)
+            step = 1 << 22
+            for i in range(0, fo.size, step):
+                fo[i:i + step] = fs[i:i + step] / max(paths, 1) + fd[i:i + step]
         else:
             # Divide in float64, round once to float32, without a float64 temporary.
             H = np.empty(H_sum.shape, np.float32)
