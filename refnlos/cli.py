@@ -556,7 +556,7 @@ def cmd_live(args) -> int:
 _NOISE_OPTIONS = {"jitter_fwhm_m": "--jitter-fwhm-m", "jitter_fwhm_ps": "--jitter-fwhm-ps",
                   "photons": "--photons", "dark_counts_per_bin": "--dark-counts",
                   "pileup_cycles": "--pileup-cycles", "seed": "--seed"}
-#: Largest mean count per bin accepted by noise (beyond it Poisson sampling overflows).
+#: Largest mean count per bin accepted by noise (refnlos.noise.MAX_COUNTS).
 _MAX_COUNTS = 1e15
 
 
@@ -567,6 +567,7 @@ def cmd_noise(args) -> int:
 
     from . import api
     from .io.paths import CAPTURE_SUFFIXES, check_output_file
+    from .noise import MAX_COUNTS as _MAX_COUNTS
 
     for name, opt, hi in (("jitter_fwhm_m", "--jitter-fwhm-m", 1e6),
                           ("jitter_fwhm_ps", "--jitter-fwhm-ps", 1e12),

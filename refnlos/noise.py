@@ -50,6 +50,20 @@ def _nonneg(value, name, hint=""):
     return float(value)
 
 
+#: Largest photon budget / dark count rate per bin accepted (beyond it float32 counts lose
+#: their integer meaning and numpy's Poisson sampler overflows).
+MAX_COUNTS = 1e15
+#: Largest seed (seeds are unsigned 64-bit integers everywhere in refnlos).
+MAX_SEED = (1 << 64) - 1
+
+
+def _bounded(value, name, hi, hint=""):
+    v = _nonneg(value, name, hint)
+    if v is not None and v > hi:
+        raise ValueError(f"{name}: {value!r} must be at most {hi:g}{hint}")
+    return v
+
+
 def ps_to_m(t_ps: float) -> float:
     """Picoseconds to OPL metres (c = 299 792 458 m/s)."""
     return float(t_ps) * 1e-12 * C_M_PER_S
@@ -177,6 +191,12 @@ def add_noise(capture, *, jitter_fwhm_m: Optional[float] = None,
     ``metadata["noise"]`` recording the settings.
     """
     H = _check_H(capture.H, "capture.H")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or \
+            not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"seed: {seed!r} must be a non-negative 64-bit integer "
+                         f"(0 .. {MAX_SEED})")
+    _bounded(photons, "photons", MAX_COUNTS, " (total photon budget M_p, e.g. 5e4)")
+    _bounded(dark_counts_per_bin, "dark_counts_per_bin", MAX_COUNTS)
     rng = np.random.default_rng(seed)
     if jitter_fwhm_m is not None and jitter_fwhm_ps is not None:
         raise ValueError("add_noise: give either jitter_fwhm_m or jitter_fwhm_ps, not both")
@@ -184,6 +204,11 @@ def add_noise(capture, *, jitter_fwhm_m: Optional[float] = None,
     if jitter_fwhm_ps is not None:
         fwhm_m = ps_to_m(_nonneg(jitter_fwhm_ps, "jitter_fwhm_ps"))
     _nonneg(fwhm_m, "jitter_fwhm_m")
+    n_bins = H.shape[-1]
+    if fwhm_m and 5.0 * fwhm_m / FWHM_PER_SIGMA / capture.delta_t_m > 4 * n_bins + 100_000:
+        raise ValueError(f"jitter_fwhm_m: {fwhm_m!r} m is far longer than the capture's time "
+                         f"window ({n_bins * capture.delta_t_m:.4g} m); the jitter kernel would "
+                         "not fit in memory")
     _nonneg(dark_counts_per_bin, "dark_counts_per_bin")
     _nonneg(afterpulse_prob, "afterpulse_prob")
     if pileup_cycles is not None and (int(pileup_cycles) != pileup_cycles or pileup_cycles < 1):
@@ -208,5 +233,9 @@ def add_noise(capture, *, jitter_fwhm_m: Optional[float] = None,
                     afterpulse_prob=float(afterpulse_prob),
                     afterpulse_delay_m=float(afterpulse_delay_m), seed=int(seed))
     new = capture.replace(H=out.astype(np.float32))
+    bad = int(new.H.size - np.count_nonzero(np.isfinite(new.H)))
+    if bad:
+        raise ValueError(f"photons / dark_counts_per_bin: the noisy H has {bad} infinite or NaN "
+                         "bins (counts beyond float32); use a smaller photon budget")
     new.metadata["noise"] = settings
     return new

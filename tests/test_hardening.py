@@ -560,3 +560,22 @@ def test_laser_enclosed_in_a_mirror_box_warns():
     box = Box(ox - 0.05, ox + 0.05, oy - 0.05, oy + 0.05, material=Mirror(1.0))
     with pytest.warns(SceneWarning, match="laser device's line of sight"):
         render(dataclasses.replace(s, objects=s.objects + (box,)), samples=1_000)
+
+
+def test_api_applies_the_same_limits(files):
+    """Seeds, counts and threads from Python meet the command line's rules."""
+    from refnlos.transport.scene_data import TransportError
+
+    d, scene, cap_path = files
+    with pytest.raises(TransportError, match="seed: 18446744073709551616 must be a "
+                                             "non-negative 64-bit integer"):
+        render(_scene(1_000), seed=1 << 64)
+    with pytest.raises(TransportError, match=r"threads: 100000 must be an integer in \[1, 1024\]"):
+        render(_scene(1_000), threads=100_000)
+    cap = read_capture(cap_path)
+    with pytest.raises(ValueError, match="dark_counts_per_bin: 1e\\+300 must be at most 1e\\+15"):
+        api.add_noise(cap, photons=10.0, dark_counts_per_bin=1e300)
+    with pytest.raises(ValueError, match="seed: -1 must be a non-negative 64-bit integer"):
+        api.add_noise(cap, photons=10.0, seed=-1)
+    with pytest.raises(ValueError, match="jitter_fwhm_m: .* far longer than the capture"):
+        api.add_noise(cap, jitter_fwhm_m=1e6)

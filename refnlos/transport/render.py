@@ -217,7 +217,12 @@ class _Run:
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
-        self.seed = int(cap.seed if seed is None else seed)
+        self.seed = cap.seed if seed is None else seed
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or \
+                not 0 <= int(self.seed) <= _MASK64:
+            raise TransportError(f"seed: {self.seed!r} must be a non-negative 64-bit integer "
+                                 f"(0 .. {_MASK64}), as capture.seed in a scene file")
+        self.seed = int(self.seed)
         if not (cap.delta_t_m > 0 and math.isfinite(cap.delta_t_m)):
             raise TransportError(f"capture.delta_t_m: {cap.delta_t_m} must be positive")
         if cap.n_bins < 1:
