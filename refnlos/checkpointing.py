@@ -310,7 +310,8 @@ def _render_to_file(scene, path, scene_text, scene_format, checkpoint_s, resume,
     run = _Run(scene, render_kwargs.pop("samples", None), render_kwargs.pop("seed", None),
                render_kwargs.pop("estimator", None), render_kwargs.pop("mode", None),
                render_kwargs.pop("backend", None), render_kwargs.pop("batch_size", None),
-               render_kwargs.pop("threads", None), extra_memory=extra, **render_kwargs)
+               render_kwargs.pop("threads", None), extra_memory=extra,
+               interruptible=render_kwargs.pop("interruptible", True), **render_kwargs)
     acc = None
     stopped_by = None
     t0 = time.perf_counter()

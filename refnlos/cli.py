@@ -507,7 +507,7 @@ def cmd_run(args) -> int:
         save_scene_png(scene, out / "scene.png")
         print(f"wrote {out / 'scene.png'}")
         with stop_signals_raise():
-            cap = api.render(scene, **_render_kwargs(args))
+            cap = api.render(scene, interruptible=True, **_render_kwargs(args))
         cap.metadata.update(scene_text=text, scene_format=fmt)
         partial = bool(cap.metadata.get("interrupted"))
         if partial and cap.samples == 0:
@@ -693,7 +693,20 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    return _run_command(args)
+    rc = _run_command(args)
+    render = sys.modules.get("refnlos.transport.render")
+    if argv is None and getattr(render, "ABANDONED", False):
+        # An interrupted kernel launch still runs in a worker thread: the result is written,
+        # so end now instead of waiting for the launch at interpreter exit.
+        import os
+
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(rc)
+    return rc
 
 
 def _one_line_warnings(command: str) -> None:

@@ -579,3 +579,30 @@ def test_api_applies_the_same_limits(files):
         api.add_noise(cap, photons=10.0, seed=-1)
     with pytest.raises(ValueError, match="jitter_fwhm_m: .* far longer than the capture"):
         api.add_noise(cap, jitter_fwhm_m=1e6)
+
+
+def test_first_batch_is_interrupted_promptly(tmp_path, slow_scene):
+    """Ctrl-C inside a long first kernel launch ends the command at once (the launch runs in
+    a worker thread; main waited for the whole launch, 16 s here) and says nothing was kept."""
+    out = tmp_path / "c.h5"
+    proc = _start(["render", slow_scene, "-o", out, "--samples", "100000000", "--batch-size",
+                   "50000000", "--no-progress"])
+    time.sleep(4.0)                      # start-up (~1.5 s) done, inside the first launch
+    assert proc.poll() is None
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    latency = time.perf_counter() - t0
+    assert proc.returncode == 130, stderr
+    assert latency < 3.0, latency
+    assert "before the first batch finished" in stderr and "Traceback" not in stderr
+    assert not out.exists()
+
+
+def test_threaded_launches_give_the_same_bits(tmp_path):
+    """The interruptible (worker-thread) launches of render_to_file trace the same paths:
+    with float64 accumulation the result equals render()'s bit for bit."""
+    a = render_to_file(_scene(200_000), tmp_path / "a.h5", checkpoint_s=0, batch_size=50_000,
+                       reproducible=True)
+    b = render(_scene(200_000), batch_size=50_000, reproducible=True)
+    assert np.array_equal(a.H, b.H)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 import time
 import warnings
 from types import SimpleNamespace
@@ -26,6 +27,11 @@ from .resources import check_memory
 from .scene_data import TransportError, prepare
 from .temporal import build_temporal
 from .tracer import Kernel
+
+#: True once a kernel launch was abandoned by an interruption (its worker thread still runs
+#: in Dr.Jit): the command line then ends the process with ``os._exit`` after writing its
+#: result, instead of waiting for the launch at interpreter exit.
+ABANDONED = False
 
 #: Default number of light paths per batch, summed over the laser spots of the batch.
 DEFAULT_LANES = 1 << 20
@@ -201,7 +207,8 @@ class _Run:
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
-                 sensor_profile=None, scattering_delays=None, cells=True, extra_memory=()):
+                 sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
+                 interruptible=False):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -297,6 +304,8 @@ class _Run:
             temporal=self.temporal, cells=cells)
         self.flux = None
         self.backhits = 0
+        self.interruptible = bool(interruptible)
+        self.abandoned = False
         self.n_batches = -(-self.samples // self.batch_size)
         self.H_det = None
         if det:
@@ -310,7 +319,11 @@ class _Run:
             n = min(self.batch_size, self.samples - i * self.batch_size)
             s, q = batch_seed(self.seed, b)
             try:
-                H, nv = self.kernel.run(n, s, q)
+                if self.interruptible and \
+                        threading.current_thread() is threading.main_thread():
+                    H, nv = self._run_in_thread(n, s, q)
+                else:
+                    H, nv = self.kernel.run(n, s, q)
             except RuntimeError as e:
                 # Ctrl-C while Dr.Jit traces the loop body arrives wrapped in a RuntimeError
                 # ("dr.while_loop(): encountered an exception"): hand it on as what it is.
@@ -323,6 +336,34 @@ class _Run:
                 self.flux = self.kernel.last_flux if self.flux is None else (
                     self.flux + self.kernel.last_flux)
             yield b, n, H, nv
+
+    def _run_in_thread(self, n, s, q):
+        """One kernel launch in a worker thread while the main thread waits in short steps,
+        so that a signal (Ctrl-C, SIGTERM) is handled at once instead of after the launch.
+        On an interruption the launch is abandoned (its paths are not counted; the worker
+        keeps the CPU until the process exits, see :data:`ABANDONED`). Same kernel, same
+        random streams: the result is that of ``self.kernel.run``."""
+        global ABANDONED
+        box = {}
+
+        def work():
+            try:
+                box["result"] = self.kernel.run(n, s, q)
+            except BaseException as e:  # handed to the main thread
+                box["error"] = e
+
+        worker = threading.Thread(target=work, name="refnlos-batch", daemon=True)
+        worker.start()
+        try:
+            while worker.is_alive():
+                worker.join(0.05)
+        except BaseException:
+            self.abandoned = True
+            ABANDONED = True
+            raise
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
 
     def capture(self, H_sum, paths, vertices, elapsed, interrupted=False,
                 batches_done=0) -> Capture:
