@@ -695,7 +695,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     rc = _run_command(args)
     render = sys.modules.get("refnlos.transport.render")
-    if argv is None and getattr(render, "ABANDONED", False):
+    if argv is None and render is not None and render.abandoned_launches():
         # An interrupted kernel launch still runs in a worker thread: the result is written,
         # so end now instead of waiting for the launch at interpreter exit.
         import os

@@ -32,6 +32,13 @@ from .tracer import Kernel
 #: in Dr.Jit): the command line then ends the process with ``os._exit`` after writing its
 #: result, instead of waiting for the launch at interpreter exit.
 ABANDONED = False
+#: Name of the worker threads of interruptible launches.
+WORKER_NAME = "refnlos-batch"
+
+
+def abandoned_launches() -> int:
+    """How many interrupted kernel launches are still running in worker threads."""
+    return sum(1 for t in threading.enumerate() if t.name == WORKER_NAME and t.is_alive())
 
 #: Default number of light paths per batch, summed over the laser spots of the batch.
 DEFAULT_LANES = 1 << 20
@@ -341,7 +348,8 @@ class _Run:
         """One kernel launch in a worker thread while the main thread waits in short steps,
         so that a signal (Ctrl-C, SIGTERM) is handled at once instead of after the launch.
         On an interruption the launch is abandoned (its paths are not counted; the worker
-        keeps the CPU until the process exits, see :data:`ABANDONED`). Same kernel, same
+        keeps the CPU until it ends: the command line exits without waiting for it, a Python
+        program waits for it at exit, see :data:`ABANDONED`). Same kernel, same
         random streams: the result is that of ``self.kernel.run``."""
         global ABANDONED
         box = {}
@@ -352,14 +360,17 @@ class _Run:
             except BaseException as e:  # handed to the main thread
                 box["error"] = e
 
-        worker = threading.Thread(target=work, name="refnlos-batch", daemon=True)
-        worker.start()
+        # Not a daemon: a Python program that goes on after the interruption waits for the
+        # launch at exit (a daemon thread inside Dr.Jit would abort the interpreter's exit).
+        worker = threading.Thread(target=work, name=WORKER_NAME, daemon=False)
         try:
+            worker.start()
             while worker.is_alive():
                 worker.join(0.05)
         except BaseException:
-            self.abandoned = True
-            ABANDONED = True
+            if worker.is_alive():
+                self.abandoned = True
+                ABANDONED = True
             raise
         if "error" in box:
             raise box["error"]
