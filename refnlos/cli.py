@@ -693,7 +693,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    rc = _run_command(args)
+    try:
+        rc = _run_command(args)
+    except BaseException as e:  # Ctrl-C while modules are still being imported
+        if not _caused_by_interrupt(e):
+            raise
+        print(f"refnlos {args.command}: interrupted", file=sys.stderr)
+        rc = 130
     render = sys.modules.get("refnlos.transport.render")
     if argv is None and render is not None and render.abandoned_launches():
         # An interrupted kernel launch still runs in a worker thread: the result is written,
@@ -707,6 +713,18 @@ def main(argv: Optional[List[str]] = None) -> int:
                 pass
         os._exit(rc)
     return rc
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """``exc`` is a KeyboardInterrupt or was raised while handling one (an import that a
+    Ctrl-C broke fails again with another error)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _one_line_warnings(command: str) -> None:

@@ -36,9 +36,15 @@ ABANDONED = False
 WORKER_NAME = "refnlos-batch"
 
 
+_RUNNING = 0
+_RUNNING_LOCK = threading.Lock()
+
+
 def abandoned_launches() -> int:
-    """How many interrupted kernel launches are still running in worker threads."""
-    return sum(1 for t in threading.enumerate() if t.name == WORKER_NAME and t.is_alive())
+    """How many kernel launches are still running in worker threads (after an interruption:
+    the abandoned ones)."""
+    with _RUNNING_LOCK:
+        return _RUNNING
 
 #: Default number of light paths per batch, summed over the laser spots of the batch.
 DEFAULT_LANES = 1 << 20
@@ -353,22 +359,40 @@ class _Run:
         random streams: the result is that of ``self.kernel.run``."""
         global ABANDONED
         box = {}
+        done = threading.Event()
 
         def work():
+            global _RUNNING
             try:
                 box["result"] = self.kernel.run(n, s, q)
             except BaseException as e:  # handed to the main thread
                 box["error"] = e
+            finally:
+                with _RUNNING_LOCK:
+                    _RUNNING -= 1
+                done.set()
 
         # Not a daemon: a Python program that goes on after the interruption waits for the
         # launch at exit (a daemon thread inside Dr.Jit would abort the interpreter's exit).
+        # The wait uses an Event, not Thread.join: a KeyboardInterrupt inside join() can mark
+        # a running thread as stopped (CPython's bpo-45274 handling), and the interpreter
+        # would then exit under it.
         worker = threading.Thread(target=work, name=WORKER_NAME, daemon=False)
+        with _RUNNING_LOCK:
+            global _RUNNING
+            _RUNNING += 1
         try:
             worker.start()
-            while worker.is_alive():
-                worker.join(0.05)
         except BaseException:
-            if worker.is_alive():
+            if not worker.ident:  # never started
+                with _RUNNING_LOCK:
+                    _RUNNING -= 1
+            raise
+        try:
+            while not done.wait(0.05):
+                pass
+        except BaseException:
+            if not done.is_set():
                 self.abandoned = True
                 ABANDONED = True
             raise
