@@ -11,8 +11,10 @@ Hardening (issue 14):
 
 * the output is locked for the whole render (:func:`refnlos.io._atomic.output_lock`): a second
   process writing the same file is refused at once instead of both failing;
-* SIGINT, SIGTERM and SIGHUP stop the render after the running batch and keep the correctly
-  normalised result so far, marked ``"interrupted": true`` and ``"partial": true`` (with
+* SIGINT, SIGTERM and SIGHUP stop the render at once (the kernel launches run in a worker
+  thread, :meth:`refnlos.transport.render._Run._run_in_thread`; the running launch is
+  abandoned, a Python program waits for it at exit, the command line does not) and keep the
+  correctly normalised result of the finished batches, marked ``"interrupted": true`` and ``"partial": true`` (with
   ``"interrupted_by"``); every checkpoint is marked partial too, so a file left by SIGKILL never
   looks complete;
 * a checkpoint write that fails (disk full, ...) warns (:class:`CheckpointWarning`) and the

@@ -581,19 +581,21 @@ def test_api_applies_the_same_limits(files):
         api.add_noise(cap, jitter_fwhm_m=1e6)
 
 
-def test_first_batch_is_interrupted_promptly(tmp_path, slow_scene):
-    """Ctrl-C inside a long first kernel launch ends the command at once (the launch runs in
-    a worker thread; main waited for the whole launch, 16 s here) and says nothing was kept."""
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_first_batch_is_interrupted_promptly(tmp_path, slow_scene, sig, status):
+    """Ctrl-C (or SIGTERM) inside a long first kernel launch ends the command at once (the
+    launch runs in a worker thread; main waited for the whole launch, 16 s here) and says
+    nothing was kept."""
     out = tmp_path / "c.h5"
     proc = _start(["render", slow_scene, "-o", out, "--samples", "100000000", "--batch-size",
                    "50000000", "--no-progress"])
     time.sleep(4.0)                      # start-up (~1.5 s) done, inside the first launch
     assert proc.poll() is None
     t0 = time.perf_counter()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=120)
     latency = time.perf_counter() - t0
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == status, stderr
     assert latency < 3.0, latency
     assert "before the first batch finished" in stderr and "Traceback" not in stderr
     assert not out.exists()
