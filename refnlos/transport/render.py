@@ -9,8 +9,12 @@ batch size.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
+import threading
 import time
+import warnings
 from types import SimpleNamespace
 from typing import Callable, Iterator, Optional
 
@@ -24,6 +28,24 @@ from ..runtime.resources import check_memory
 from .scene_data import TransportError, prepare
 from .temporal import build_temporal
 from .tracer import Kernel
+
+#: True once a kernel launch was abandoned by an interruption (its worker thread still runs
+#: in Dr.Jit): the command line then ends the process with ``os._exit`` after writing its
+#: result, instead of waiting for the launch at interpreter exit.
+ABANDONED = False
+#: Name of the worker threads of interruptible launches.
+WORKER_NAME = "refnlos-batch"
+
+
+_RUNNING = 0
+_RUNNING_LOCK = threading.Lock()
+
+
+def abandoned_launches() -> int:
+    """How many kernel launches are still running in worker threads (after an interruption:
+    the abandoned ones)."""
+    with _RUNNING_LOCK:
+        return _RUNNING
 
 #: Default number of light paths per batch, summed over the laser spots of the batch.
 DEFAULT_LANES = 1 << 20
@@ -49,14 +71,24 @@ def batch_seed(seed: int, batch: int):
 LANE_STATE_BYTES = 256
 
 
+#: Bytes of the bounded blocks in which H is transposed when written (refnlos.io.hdf5).
+WRITE_BLOCK_BYTES = 64 << 20
+#: Largest --threads / threads= accepted (more worker threads than this is a typo).
+MAX_THREADS = 1024
+
+
 def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
                         deterministic: bool = False, kernel_float64: bool = False,
-                        available: Optional[int] = None) -> int:
+                        available: Optional[int] = None, extra=()) -> int:
     """Check that a render's large allocations fit in the available memory (before any work).
 
     Counted: the float64 H accumulator, the float32 result, the H of one kernel launch (float32,
-    float64 with ``kernel_float64``) and its host copy, the bounce-3 quadrature H (``deterministic``, float64) and the per-lane
-    kernel state. Raises :class:`TransportError` naming the sizes and the fix. Returns the total.
+    float64 with ``kernel_float64``) and its host copy, the bounce-3 quadrature H
+    (``deterministic``, float64), the per-lane kernel state, the block in which H is transposed
+    when it is written, and the ``extra`` (label, bytes) items of the caller (e.g. the previous
+    part of a resumed render). The available memory respects cgroup and ``ulimit -v`` limits
+    (:func:`refnlos.runtime.resources.available_memory_bytes`). Raises
+    :class:`TransportError` naming the sizes and the fix. Returns the total.
     """
     n = int(n_rows) * int(n_spads) * int(n_bins)
     shape = f"{mode} H {n_rows} x {n_spads} x {n_bins}" if mode == "exhaustive" else (
@@ -67,21 +99,111 @@ def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lan
     if deterministic:
         items.append(("bounce-3 quadrature H (float64)", 8 * n))
     items.append((f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes)))
+    items.append(("H written (transposed block)", min(4 * n, WRITE_BLOCK_BYTES)))
+    items.extend((str(label), int(b)) for label, b in extra)
     return check_memory(
         items, what=f"capture ({shape})", available=available, error=TransportError,
         fix="Reduce capture.n_bins, the SPAD count (spads.count) or the laser points "
             "(capture.laser_points), or use a smaller batch_size / fewer lanes.")
 
 
-def _interrupted(exc: BaseException) -> bool:
-    """Whether ``exc`` was caused (directly or through its chain) by a KeyboardInterrupt."""
+#: A scene whose relay wall midpoint is farther than this from the origin (metres) is traced
+#: relative to that midpoint (see :func:`scene_offset`).
+SHIFT_THRESHOLD_M = 100.0
+#: Coordinates (after any shift) whose float32 spacing exceeds this fraction of a time bin
+#: (or of the capture radius) give a PrecisionWarning.
+PRECISION_FRACTION = 1.0 / 50.0
+
+_POINT_FIELDS = ("p0", "p1", "center", "position", "start", "end", "origin", "target")
+
+
+class PrecisionWarning(UserWarning):
+    """The scene's coordinates are too large for float32 positions at its time resolution."""
+
+
+def scene_offset(scene: Scene) -> tuple:
+    """(x, y) the scene is traced relative to: the relay wall's midpoint when it lies more
+    than :data:`SHIFT_THRESHOLD_M` from the origin, else (0, 0) (nothing changes)."""
+    w = scene.wall
+    if w is None:
+        return (0.0, 0.0)
+    cx = 0.5 * (float(w.p0[0]) + float(w.p1[0]))
+    cy = 0.5 * (float(w.p0[1]) + float(w.p1[1]))
+    if math.hypot(cx, cy) <= SHIFT_THRESHOLD_M:
+        return (0.0, 0.0)
+    return (cx, cy)
+
+
+def _shift(obj, dx: float, dy: float):
+    if isinstance(obj, (list, tuple)) and not (len(obj) == 2 and all(
+            isinstance(v, (int, float)) for v in obj)):
+        return type(obj)(_shift(o, dx, dy) for o in obj)
+    if not dataclasses.is_dataclass(obj) or isinstance(obj, type):
+        return obj
+    changes = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if f.name in _POINT_FIELDS and isinstance(v, (tuple, list)) and len(v) == 2:
+            changes[f.name] = (float(v[0]) + dx, float(v[1]) + dy)
+        elif f.name in ("points", "laser_points") and v is not None:
+            changes[f.name] = tuple((float(p[0]) + dx, float(p[1]) + dy) for p in v)
+        elif f.name in ("x_min", "x_max"):
+            changes[f.name] = float(v) + dx
+        elif f.name in ("y_min", "y_max"):
+            changes[f.name] = float(v) + dy
+        elif f.name in ("objects", "emitters") or dataclasses.is_dataclass(v):
+            if f.name not in ("material", "reconstruction"):
+                changes[f.name] = _shift(v, dx, dy)
+    return dataclasses.replace(obj, **changes) if changes else obj
+
+
+def translate_scene(scene: Scene, dx: float, dy: float) -> Scene:
+    """The scene moved by (dx, dy) metres (every shape, emitter, the wall, SPADs, laser and
+    sensor devices, laser points and bounds), in float64. The reconstruction grid is left."""
+    return _shift(scene, float(dx), float(dy))
+
+
+def check_precision(scene: Scene) -> None:
+    """Warn when the largest coordinate's float32 spacing exceeds
+    :data:`PRECISION_FRACTION` of the time bin or the capture radius."""
+    from ..scene.geometry import flatten_scene
+
+    soup = flatten_scene(scene)
+    pts = [np.abs(soup.p0).max() if len(soup) else 0.0,
+           np.abs(soup.p1).max() if len(soup) else 0.0]
+    for d in (scene.laser.origin, scene.sensor.origin):
+        pts.append(max(abs(float(d[0])), abs(float(d[1]))))
+    big = float(max(pts))
+    ulp = float(np.spacing(np.float32(big))) if big > 0 else 0.0
+    res = min(scene.capture.delta_t_m, scene.capture.capture_radius_m)
+    if ulp > PRECISION_FRACTION * res:
+        warnings.warn(
+            f"scene: coordinates up to {big:.3g} m from the relay wall give float32 positions "
+            f"spaced {ulp:.2g} m, more than {PRECISION_FRACTION:.2g} of the time bin / capture "
+            f"radius ({res:.3g} m): times will be off by up to a few bins; make the scene "
+            "smaller or the bins wider", PrecisionWarning, stacklevel=4)
+
+
+def _warn_suspicious(scene: Scene, sd) -> None:
+    """SceneWarnings for geometry on the relay wall and blocked device legs."""
+    from ..scene.geometry import flatten_scene
+    from ..scene.validate import SceneWarning, suspicious_scene_notes
+
+    for note in suspicious_scene_notes(scene, flatten_scene(scene), sd.spads, sd.laser_spots,
+                                       sd.laser_origin, sd.sensor_origin):
+        warnings.warn(f"scene {scene.name!r}: {note}", SceneWarning, stacklevel=4)
+
+
+def _interrupted(exc: BaseException):
+    """The KeyboardInterrupt (or subclass, e.g. a SIGTERM's) that caused ``exc`` directly or
+    through its chain, or None."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 def _version() -> str:
@@ -118,7 +240,8 @@ class _Run:
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
-                 sensor_profile=None, scattering_delays=None, cells=True):
+                 sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
+                 interruptible=False):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -128,7 +251,12 @@ class _Run:
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
-        self.seed = int(cap.seed if seed is None else seed)
+        self.seed = cap.seed if seed is None else seed
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or \
+                not 0 <= int(self.seed) <= _MASK64:
+            raise TransportError(f"seed: {self.seed!r} must be a non-negative 64-bit integer "
+                                 f"(0 .. {_MASK64}), as capture.seed in a scene file")
+        self.seed = int(self.seed)
         if not (cap.delta_t_m > 0 and math.isfinite(cap.delta_t_m)):
             raise TransportError(f"capture.delta_t_m: {cap.delta_t_m} must be positive")
         if cap.n_bins < 1:
@@ -142,11 +270,23 @@ class _Run:
         if not cap.capture_radius_m > 0:
             raise TransportError(
                 f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(
+                threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS):
+            raise TransportError(f"threads: {threads!r} must be an integer in [1, {MAX_THREADS}] "
+                                 f"(CPU worker threads; this machine has {os.cpu_count()} cores)")
         self.backend = _backend.resolve_backend(backend)
         self.T = _backend.types(self.backend)
         _backend.set_threads(threads)
         self.threads = threads
-        self.sd = prepare(scene, self.mode, bvh=bvh)
+        # Far from the origin, float32 positions in the kernel lose the time resolution:
+        # trace the scene shifted to its relay wall (float64 shift, exact for path lengths)
+        # and shift the capture's points back. Scenes near the origin are not touched.
+        self.offset = scene_offset(scene)
+        traced = translate_scene(scene, -self.offset[0], -self.offset[1]) \
+            if self.offset != (0.0, 0.0) else scene
+        check_precision(traced)
+        self.sd = prepare(traced, self.mode, bvh=bvh)
+        _warn_suspicious(traced, self.sd)
         n_spots = len(self.sd.laser_spots)
         n_rows = n_spots if self.mode == "exhaustive" else 1
         self.first_batch = int(first_batch)
@@ -162,7 +302,8 @@ class _Run:
         n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.estimator == "deterministic",
-                            kernel_float64=bool(reproducible), available=available_memory)
+                            kernel_float64=bool(reproducible), available=available_memory,
+                            extra=extra_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
         self.batch_size = int(batch_size)
@@ -193,6 +334,8 @@ class _Run:
             temporal=self.temporal, cells=cells)
         self.flux = None
         self.backhits = 0
+        self.interruptible = bool(interruptible)
+        self.abandoned = False
         self.n_batches = -(-self.samples // self.batch_size)
         self.H_det = None
         if det:
@@ -206,12 +349,17 @@ class _Run:
             n = min(self.batch_size, self.samples - i * self.batch_size)
             s, q = batch_seed(self.seed, b)
             try:
-                H, nv = self.kernel.run(n, s, q)
+                if self.interruptible and \
+                        threading.current_thread() is threading.main_thread():
+                    H, nv = self._run_in_thread(n, s, q)
+                else:
+                    H, nv = self.kernel.run(n, s, q)
             except RuntimeError as e:
                 # Ctrl-C while Dr.Jit traces the loop body arrives wrapped in a RuntimeError
                 # ("dr.while_loop(): encountered an exception"): hand it on as what it is.
-                if _interrupted(e):
-                    raise KeyboardInterrupt from None
+                stop = _interrupted(e)
+                if stop is not None:
+                    raise stop.with_traceback(None) from None
                 raise
             self.backhits += self.kernel.last_backhits
             if self.kernel.last_flux is not None:
@@ -219,11 +367,69 @@ class _Run:
                     self.flux + self.kernel.last_flux)
             yield b, n, H, nv
 
+    def _run_in_thread(self, n, s, q):
+        """One kernel launch in a worker thread while the main thread waits in short steps,
+        so that a signal (Ctrl-C, SIGTERM) is handled at once instead of after the launch.
+        On an interruption the launch is abandoned (its paths are not counted; the worker
+        keeps the CPU until it ends: the command line exits without waiting for it, a Python
+        program waits for it at exit, see :data:`ABANDONED`). Same kernel, same
+        random streams: the result is that of ``self.kernel.run``."""
+        global ABANDONED
+        box = {}
+        done = threading.Event()
+
+        def work():
+            global _RUNNING
+            try:
+                box["result"] = self.kernel.run(n, s, q)
+            except BaseException as e:  # handed to the main thread
+                box["error"] = e
+            finally:
+                with _RUNNING_LOCK:
+                    _RUNNING -= 1
+                done.set()
+
+        # Not a daemon: a Python program that goes on after the interruption waits for the
+        # launch at exit (a daemon thread inside Dr.Jit would abort the interpreter's exit).
+        # The wait uses an Event, not Thread.join: a KeyboardInterrupt inside join() can mark
+        # a running thread as stopped (CPython's bpo-45274 handling), and the interpreter
+        # would then exit under it.
+        worker = threading.Thread(target=work, name=WORKER_NAME, daemon=False)
+        with _RUNNING_LOCK:
+            global _RUNNING
+            _RUNNING += 1
+        try:
+            worker.start()
+        except BaseException:
+            if not worker.ident:  # never started
+                with _RUNNING_LOCK:
+                    _RUNNING -= 1
+            raise
+        try:
+            while not done.wait(0.05):
+                pass
+        except BaseException:
+            if not done.is_set():
+                self.abandoned = True
+                ABANDONED = True
+            raise
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
     def capture(self, H_sum, paths, vertices, elapsed, interrupted=False,
                 batches_done=0) -> Capture:
         sd, cap = self.sd, self.scene.capture
-        if self.H_det is not None:
+        if self.H_det is not None and self.H_det.size != H_sum.size:
             H = (H_sum / max(paths, 1) + self.H_det).astype(np.float32)
+        elif self.H_det is not None:
+            # (H_sum / paths + H_det) in float64, rounded once to float32, in blocks: the same
+            # values as the whole-array expression without its two float64 temporaries.
+            H = np.empty(H_sum.shape, np.float32)
+            fs, fd, fo = H_sum.reshape(-1), self.H_det.reshape(-1), H.reshape(-1)
+            step = 1 << 22
+            for i in range(0, fo.size, step):
+                fo[i:i + step] = fs[i:i + step] / max(paths, 1) + fd[i:i + step]
         else:
             # Divide in float64, round once to float32, without a float64 temporary.
             H = np.empty(H_sum.shape, np.float32)
@@ -231,6 +437,12 @@ class _Run:
         if self.mode != "exhaustive":
             H = H[0]
         n_l = len(sd.laser_spots)
+        shifted = self.offset != (0.0, 0.0)
+        off = np.asarray(self.offset, np.float64)
+
+        def back(pts):  # points of the traced (shifted) scene -> scene coordinates
+            return np.asarray(pts, np.float64) + off if shifted else pts
+
         meta = dict(
             estimator=self.estimator, seed=self.seed, samples=int(paths),
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, backend=self.backend,
@@ -248,11 +460,16 @@ class _Run:
             # Diagnostic: flux arriving at vertex k (index k), per path and laser spot.
             meta["flux_per_bounce"] = (self.flux / max(paths * n_l, 1)).tolist()
             meta["inside_hits"] = int(self.backhits)
+        if self.offset != (0.0, 0.0):
+            meta["traced_offset_m"] = list(self.offset)
         return Capture(
-            H=H, mode=self.mode, spad_points=sd.spads,
-            spad_normals=sd.spad_normals, laser_points=sd.laser_spots,
-            laser_normals=np.tile(sd.wall_n, (n_l, 1)), laser_origin=sd.laser_origin,
-            sensor_origin=sd.sensor_origin, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+            H=H, mode=self.mode, spad_points=back(sd.spads),
+            spad_normals=sd.spad_normals,
+            laser_points=back(sd.laser_spots),
+            laser_normals=np.tile(sd.wall_n, (n_l, 1)),
+            laser_origin=back(sd.laser_origin),
+            sensor_origin=back(sd.sensor_origin),
+            delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
             first_and_last=cap.first_and_last, samples=int(paths), metadata=meta)
 
 
@@ -436,11 +653,19 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
                                           run.kernel.n_bins)),
                           paths=0, vertices=0, done=0, elapsed=0.0)
     interrupted = False
+    signum = None
     t0 = time.perf_counter()
     try:
         for acc in _accumulate(run, progress, callback):
             pass
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         interrupted = True
-    return run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
-                       interrupted, batches_done=acc.done)
+        signum = getattr(e, "signum", None)
+    cap = run.capture(acc.H_sum, acc.paths, acc.vertices, time.perf_counter() - t0,
+                      interrupted, batches_done=acc.done)
+    if interrupted:
+        import signal as _signal
+
+        cap.metadata["partial"] = True
+        cap.metadata["interrupted_by"] = _signal.Signals(signum or _signal.SIGINT).name
+    return cap
