@@ -55,7 +55,10 @@ _SERVER_FILE_TYPES = ("segments_csv",)
 
 
 class MessageError(ValueError):
-    """A malformed, oversized or out-of-range message (one line naming the field)."""
+    """A malformed, oversized or out-of-range message (one line naming the field); ``seq`` is
+    the message's sequence number when it was read before the error (else None)."""
+
+    seq = None
 
 
 def studio_builtins() -> list:
@@ -154,6 +157,16 @@ def parse_message(text: Any) -> dict:
     out: dict = {"type": kind}
     if kind in ("scene", "open", "upload"):
         out["seq"] = _seq(msg)
+    try:
+        _parse_body(kind, msg, out)
+    except MessageError as e:
+        e.seq = out.get("seq")
+        raise
+    return out
+
+
+def _parse_body(kind: str, msg: dict, out: dict) -> None:
+    """The type-specific fields of a parsed message, into ``out``."""
     if kind == "scene":
         out["scene"] = scene_from_message(msg.get("scene"))
     elif kind == "open":
@@ -173,7 +186,6 @@ def parse_message(text: Any) -> dict:
             if not isinstance(v, bool):
                 raise MessageError(f"view.{key}: {v!r} must be true or false")
             out[key] = v
-    return out
 
 
 def scene_from_message(data: Any) -> Scene:

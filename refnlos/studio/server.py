@@ -193,7 +193,7 @@ def create_app(initial_scene: Scene, *, loopback_only: bool = True):
                     try:
                         msg = await asyncio.to_thread(parse_message, raw)
                     except MessageError as e:
-                        _push_json({"type": "error", "message": str(e)})
+                        _push_json({"type": "error", "seq": e.seq, "message": str(e)})
                         continue
                     kind = msg["type"]
                     if kind in ("scene", "open", "upload"):

@@ -164,7 +164,8 @@ def test_memory_limits_are_those_of_the_cli(line_server):
         d["reconstruction"]["resolution"] = [65536, 65536]
         ws.send(json.dumps({"type": "scene", "seq": 2, "scene": d}))
         m = _next(ws, "error", pred=lambda m: m.get("seq") == 2)
-        assert "memory" in m["message"].lower() or "GiB" in m["message"]
+        # the scene file's grid limit (2^26 voxels) refuses it before the memory check
+        assert "voxels" in m["message"] and "\n" not in m["message"]
         d["reconstruction"]["resolution"] = [64, 36]
         ws.send(json.dumps({"type": "scene", "seq": 3, "scene": d}))
         h, arr = _next(ws, "frame", pred=lambda f: f[0]["seq"] == 3)
