@@ -1,15 +1,27 @@
 #!/usr/bin/env bash
 # Set up refnlos on a fresh Debian/Ubuntu machine: LLVM >= 17 for Dr.Jit, then the package with
 # its test and validation extras. Idempotent; safe to run again.
+#   bash scripts/setup.sh           the package (main job, validation, benchmarks)
+#   bash scripts/setup.sh --tests   also Debian's chromium + chromium-driver for the studio's
+#                                   browser tests (no browser downloads)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY=${PYTHON:-python3}
+SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+
+# 0. (--tests) the studio's browser tests drive Debian's chromium through chromium-driver.
+if [ "${1:-}" = "--tests" ]; then
+  if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
+    echo "setup: installing Debian's chromium and chromium-driver (studio browser tests)"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium chromium-driver
+  fi
+fi
 
 # 1. Dr.Jit 1.5 aborts on LLVM <= 16: make sure a libLLVM >= 17 exists (Debian: libllvm19).
 if ! "$PY" -c "import runpy,sys; sys.exit(0 if runpy.run_path('refnlos/runtime/backend.py')['find_libllvm']() else 1)"; then
   echo "setup: no libLLVM >= 17 found; installing Debian's libllvm19"
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libllvm19
 fi
