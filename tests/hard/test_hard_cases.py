@@ -22,7 +22,7 @@ def test_hard_case(name):
     failures = []
     for r in results:
         if r.name in KNOWN_BUGS:
-            continue
+            continue  # asserted by test_known_bug (strict xfail)
         assert r.error is None, (r.name, r.error)
         assert np.isfinite(r.measured), (r.name, r.measured)
         if not r.passed:
@@ -31,6 +31,22 @@ def test_hard_case(name):
     assert not failures, "\n".join(failures)
     # every case includes a NaN/inf check
     assert any("finite" in r.name for r in results), name
+
+
+def _case_of(result_name: str) -> str:
+    """hard/<case>/<check> -> <case>"""
+    return result_name.split("/")[1]
+
+
+if KNOWN_BUGS:  # (none today) collected only when there are some, so no empty-parameter skip
+    @pytest.mark.parametrize("result_name", [
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[n]))
+        for n in sorted(KNOWN_BUGS)])
+    def test_known_bug(result_name):
+        """A known engine defect: fails today (xfail strict), so the day it passes is noticed."""
+        res = {r.name: r for r in _run(_case_of(result_name))}
+        r = res[result_name]
+        assert r.error is None and r.passed, f"{r.metric} = {r.measured:.4g} > {r.tolerance:.4g}"
 
 
 def test_vicinity_at_wall_end_is_unbiased():

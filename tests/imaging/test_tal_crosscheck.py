@@ -30,11 +30,9 @@ def test_backprojection_matches_tal_bp(mode):
     rec = reconstruct(cap, filter="none", interpolation="nearest", resolution=res, extent=ext)
     X, Y = np.meshgrid(rec.x_m, rec.y_m, indexing="xy")
     vol = np.stack([X, Y, np.zeros_like(X)], -1).astype(np.float32)       # (ny, nx, 3)
-    try:
-        out = bp.solve(_tal_data(cap), vol.reshape(-1, 3), volume_format=VolumeFormat.N_3,
-                       camera_system=CameraSystem.CONFOCAL_TIME_GATED, progress=False)
-    except Exception as exc:   # pragma: no cover - tal API drift
-        pytest.skip(f"tal.reconstruct.bp could not run on an in-memory capture: {exc!r}")
+    # no try/except: an error in refnlos's conversion or in tal is a failure, not a skip
+    out = bp.solve(_tal_data(cap), vol.reshape(-1, 3), volume_format=VolumeFormat.N_3,
+                   camera_system=CameraSystem.CONFOCAL_TIME_GATED, progress=False)
     out = np.asarray(out)
     if out.size != res[0] * res[1]:   # tal returns all gates for this camera: take t_g = 0
         out = out.reshape(-1, res[0] * res[1])[0]
