@@ -21,15 +21,40 @@ def _scene(seg, n_spads=16, radius=0.0035, **cap):
                  capture=CaptureSettings(**kw))
 
 
-def _check(est, cap_, ref_ss, ref_H, k_sigma=4.0, rel_l2=0.15):
+def _disc_average(scene, spad_points, radius_m, confocal=False, order=24):
+    """The quantity the vicinity estimator estimates: the analytic H averaged over the disc of
+    radius r along the wall, (1/2r) ∫ H(x_s + u t̂) du (Gauss-Legendre, ``order`` nodes); in
+    confocal mode the laser spot stays at x_s."""
+    P = np.asarray(spad_points, np.float64)
+    tangent = (P[-1] - P[0]) / np.linalg.norm(P[-1] - P[0])
+    u, w = np.polynomial.legendre.leggauss(order)
+    rows = []
+    for p in P:
+        pts = p[None, :] + radius_m * u[:, None] * tangent[None, :]
+        H = third_bounce(scene, laser_spot=tuple(p), spads=pts) if confocal else \
+            third_bounce(scene, spads=pts)
+        rows.append(0.5 * np.tensordot(w, H, 1))
+    return np.array(rows)
+
+
+#: Binned histograms: ||H − H_ref|| may exceed the Monte Carlo noise norm sqrt(Σ var(H̄)) (from
+#: the 16 independent batches) by at most 25 %. The ratio of these norms concentrates at 1 when
+#: H_ref is what the estimator estimates (measured 0.85–1.05 for every case below); with
+#: hundreds of noisy bins its spread is a few per cent, so 1.25 is > 5 spreads, while a
+#: reference the estimator does not estimate (the point value for vicinity r = 1 cm) gives 2.9–5.4.
+MAX_L2_OVER_NOISE = 1.25
+
+
+def _check(est, cap_, ref_ss, ref_H, k_sigma=4.0):
     mean, err = mean_and_stderr(est.sum(-1))
     # Per-SPAD time-integrated values within k standard errors (plus float32 rounding).
     z = np.abs(mean - ref_ss) / (err + 1e-6 * ref_ss)
     assert np.all(z < k_sigma), (z.max(), mean / ref_ss)
-    # Binned shape: relative L2 of the full histogram.
+    # Binned shape: relative L2 of the full histogram against its Monte Carlo noise.
     H = cap_.H.astype(np.float64)
     l2 = np.linalg.norm(H - ref_H) / np.linalg.norm(ref_H)
-    assert l2 < rel_l2, l2
+    noise = np.sqrt(est.var(0, ddof=1).sum() / est.shape[0]) / np.linalg.norm(ref_H)
+    assert l2 <= MAX_L2_OVER_NOISE * noise + 1e-5, (l2, noise)
     return z.max(), l2
 
 
@@ -37,15 +62,16 @@ def _check(est, cap_, ref_ss, ref_H, k_sigma=4.0, rel_l2=0.15):
 def test_connect_single_matches_analytic(seg):
     sc = _scene(seg)
     est, cap = batch_estimates(sc, 400_000, 16, estimator="connect", seed=11)
-    _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.05)
+    _check(est, cap, third_bounce_steady(sc), third_bounce(sc))
 
 
 @pytest.mark.parametrize("seg", [PARALLEL, TILTED], ids=["parallel", "tilted"])
 def test_vicinity_single_matches_analytic(seg):
-    # r = 3.5 mm: bias O(r^2) of the smooth profile is far below the MC error here.
+    # r = 1 cm: the time-integrated bias is O(r^2) (below the MC error here), but the binned
+    # histogram is smeared in time by the disc: compare it with the disc average.
     sc = _scene(seg, n_spads=8, radius=0.01)
     est, cap = batch_estimates(sc, 2_000_000, 16, estimator="vicinity", seed=12)
-    _check(est, cap, third_bounce_steady(sc), third_bounce(sc), rel_l2=0.5)
+    _check(est, cap, third_bounce_steady(sc), _disc_average(sc, cap.spad_points, 0.01))
 
 
 @pytest.mark.parametrize("estimator", ["connect", "vicinity"])
@@ -54,7 +80,9 @@ def test_confocal_matches_analytic(estimator):
     n = 200_000 if estimator == "connect" else 1_000_000
     est, cap = batch_estimates(sc, n, 16, estimator=estimator, mode="confocal", seed=13)
     ref = third_bounce_confocal(sc)
-    _check(est, cap, ref.sum(-1), ref, rel_l2=0.5 if estimator == "vicinity" else 0.1)
+    ref_H = _disc_average(sc, cap.spad_points, 0.01, confocal=True) if estimator == "vicinity" \
+        else ref
+    _check(est, cap, ref.sum(-1), ref_H)
     assert cap.mode == "confocal" and np.allclose(cap.laser_points, cap.spad_points)
 
 
