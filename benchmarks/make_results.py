@@ -133,15 +133,13 @@ def backend_info() -> dict:
     return info
 
 
-def git_state() -> str:
-    try:
-        h = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                           capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        return h + (" (+ uncommitted changes)" if dirty else "")
-    except OSError:
-        return "unknown"
+def git_state(allow_dirty: bool = True) -> str:
+    """``git <sha>`` of the measured code (``+ uncommitted changes`` when dirty and
+    ``allow_dirty``; SystemExit on a dirty tree otherwise), see validation/provenance.py."""
+    sys.path.insert(0, str(ROOT))
+    from validation import provenance as P
+
+    return P.require_clean("benchmarks/RESULTS.md", allow_dirty=allow_dirty)
 
 
 # -- formatting -------------------------------------------------------------------------------
@@ -333,18 +331,26 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     md = []
     mach, ver, be = machine(), versions(), backend_info()
     now = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    git = git_state()
+    git = None
     try:
         run = json.loads((out / "results" / "run.json").read_text())
-        now, git = run.get("date", now), run.get("git", git)
+        now, git = run.get("date", now), run.get("git")
     except (OSError, ValueError):
         pass
-    md.append("# refnlos benchmarks: what accuracy costs in time\n")
+    if git is None:
+        git = git_state(allow_dirty=True)
+    git = git if git.startswith("git ") else f"git {git}"
+    dirty = "uncommitted" in git or "unknown" in git
+    md.append(f"# refnlos benchmarks: what accuracy costs in time ({git})\n")
+    if dirty:
+        md.append("> **Measured on uncommitted code**: every table and figure below is from a "
+                  "tree with uncommitted changes to the measured code; it cannot be reproduced "
+                  "from a commit.\n")
     if smoke:
         md.append("> **SMOKE RUN** (REFNLOS_BENCH_SMOKE=1): tiny sizes, single runs; the numbers "
                   "below only show that the suites execute.\n")
     md.append(f"Generated {now} by `{command}` in {runtime_s / 60:.1f} min "
-              f"(git {git}).\n")
+              f"({git}).\n")
     md.append("Every figure is a median over repeated runs (the count is given per table); "
               "every comparison is a ratio of two medians measured in the same run, on the same "
               "machine, one after the other (A/B runs interleaved where noted). Raw per-run "
@@ -683,8 +689,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "warm-up of the same kind (Dr.Jit, LLVM and the kernel already loaded); "
                   "tracemalloc cannot see Dr.Jit allocations. `getrusage().ru_maxrss` cannot be "
                   "used in a child of the benchmark process: Linux carries the parent's "
-                  "high-water mark across fork + exec (every child reported the parent's 1.2 GB "
-                  "in a first run), so the child resets its own mark after the warm-up "
+                  "high-water mark across fork + exec (every child would report the parent's "
+                  "peak), so the child resets its own mark after the warm-up "
                   "(`/proc/self/clear_refs` ← 5) and reports VmHWM − VmRSS(baseline) from "
                   "/proc/self/status. One run each.\n")
     if mr:
@@ -769,13 +775,14 @@ def analysis(K) -> str:
                     f"{TARGETS['mitransient']:.0f}×{' (extrapolated)' if ex else ''}; refnlos "
                     f"needs {fmt_s(r_t)}. " + (
                         "At a few milliseconds a refnlos call is dominated by fixed costs "
-                        "(scene preparation, kernel set-up, H download, thread wake-up; a "
-                        "1000-path render takes 4-9 ms, with 60-90 ms scheduler spikes on this "
-                        "shared machine), so the ratio at loose targets measures overheads, not "
-                        "tracing; it grows towards the per-path ratio for tighter targets."
+                        "(scene preparation, kernel set-up, H download, thread wake-up, and "
+                        "scheduler spikes on this shared machine; see the smallest-sample "
+                        "points of the curves table), so the ratio at loose targets measures "
+                        "overheads, not tracing; it grows towards the per-path ratio for "
+                        "tighter targets."
                         if (r_t or 1) < 0.05 else
                         "The extruded transient spreads each path's energy over many bins (the "
-                        "random per-segment delays), so refnlos needs ~10× more paths for the "
+                        "random per-segment delays), so refnlos needs more paths for the "
                         "same transient error than in flatland; refnlos's own cost per path "
                         "(connect: one shadow ray per vertex and SPAD) is what remains. A "
                         "bounce-3 quadrature of the extruded transient (like `deterministic` "
@@ -787,9 +794,9 @@ def analysis(K) -> str:
             out.append(
                 f"- **Path vertices/s on {name}**: {v / 1e6:.3g} M/s < "
                 f"{TARGETS[f'vertices_{key}'] / 1e6:g} M/s. " + (
-                    "The path loop's rays already use the direction cells (1.6 list tests "
-                    "per Bunny ray, against 17.7 iterations in the BVH and a 16-lane SIMD packet "
-                    "waiting for its slowest lane, measured in the render); what remains is "
+                    "The path loop's rays already use the direction cells (see the "
+                    "acceleration-structure section for cells against the BVH in this run); "
+                    "what remains is "
                     "the per-vertex work (material gathers, BSDF sampling, the capture-disc "
                     "deposit, path regeneration) and the load of this shared machine — see the "
                     "interleaved A/B of the acceleration-structure section." if key == "bunny" else
@@ -804,8 +811,9 @@ def analysis(K) -> str:
             "work and register pressure in proportion to the BSDF's share of the time. With "
             "the connect estimator on the Bunny most of a vertex's time goes to its 64 "
             "connections (shadow rays through the occluder lists, the same code in both "
-            "kernels), so the general kernel is only slightly slower there; these renders "
-            "take ~0.2 s, and their ratio moves between runs (1.49× in the run before).")
+            "kernels), so the general kernel is only slightly slower there; the spread "
+            "columns of the specialisation table show how much these ratios move between the "
+            "runs of this measurement.")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
@@ -828,9 +836,13 @@ def main(argv=None):
         if meta.exists():
             runtime = json.loads(meta.read_text()).get("runtime_s", 0.0)
     else:
+        # the committed RESULTS.md needs a clean tree; smoke runs and other --out folders are
+        # stamped "uncommitted" when it is dirty (checked before the long run starts)
+        committed = a.out.resolve() == HERE.resolve() and not a.smoke
+        stamp = git_state(allow_dirty=not committed)
         records_path, runtime, failures = run_suites(a.out, a.smoke, a.k)
         (records_path.with_name("run.json")).write_text(json.dumps(
-            dict(runtime_s=runtime, smoke=a.smoke, k=a.k, git=git_state(),
+            dict(runtime_s=runtime, smoke=a.smoke, k=a.k, git=stamp,
                  date=_dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"))))
     records = json.loads(Path(records_path).read_text())
     K = by_kind(records)

@@ -519,23 +519,72 @@ def bunny_feature_contrast(image, x_m, y_m, dist, box, band_m=0.01,
 # ================================================================================================
 # Running a figure
 # ================================================================================================
+#: the three states of a check in the gallery
+HOLDS, REFUTED, DISPLAY = "holds", "refuted", "display-only"
+
+#: checks whose value is noisy enough to need a margin: their figures are re-rendered with
+#: NOISE_SEEDS − 1 further seeds by :func:`noise_margins` (gallery runs only)
+NOISE_SEEDS = 4
+NOISE_K = 3.0
+NOISE_FIGURES = ("fig4", "fig10", "fig11", "fig12", "fig13")
+
+
 @dataclass
 class Check:
-    """One quantitative check: a measured ``value`` against ``threshold`` (``op``: '>' or '<')."""
+    """One quantitative check: a measured ``value`` against ``threshold`` (``op``: '>' or '<').
+
+    ``kind``: ``"claim"`` (a statement of the paper, or a physics prediction, that the
+    measurement either supports or refutes) or ``"display"`` (a property of the displayed
+    picture only, reported, never counted as support). ``expect``: the state this reproduction
+    established (``holds``, or ``refuted`` where the paper's statement does not hold, said so in
+    the findings); :attr:`as_expected` is what the exit status and the tests gate on.
+    ``noisy``: the value moves from seed to seed; ``margin`` = NOISE_K × its seed-to-seed
+    standard deviation ``spread`` (set by :func:`noise_margins`), and the claim holds only
+    beyond ``threshold ± margin``; inside the margin it is not supported (refuted at this noise).
+    """
 
     name: str
     value: float
     op: str
     threshold: float
     rule: str
+    kind: str = "claim"
+    expect: str = HOLDS
+    noisy: bool = False
+    margin: float = 0.0
+    spread: Optional[float] = None
+    n_seeds: int = 1
+
+    @property
+    def state(self) -> str:
+        if self.kind == "display":
+            return DISPLAY
+        v, t, m = self.value, self.threshold, self.margin
+        ok = v > t + m if self.op == ">" else v < t - m
+        return HOLDS if bool(ok) else REFUTED
+
+    @property
+    def as_expected(self) -> bool:
+        return self.state == (DISPLAY if self.kind == "display" else self.expect)
 
     @property
     def passed(self) -> bool:
-        return bool(self.value > self.threshold if self.op == ">" else self.value < self.threshold)
+        """Kept for callers: the claim holds (display-only checks never 'pass')."""
+        return self.state == HOLDS
+
+    def criterion(self) -> str:
+        m = (f" + {self.margin:.3g}" if self.op == ">" else f" − {self.margin:.3g}") \
+            if self.margin else ""
+        noise = ""
+        if self.spread is not None:
+            noise = (f" (margin {NOISE_K:g} × seed-to-seed std {self.spread:.3g} over "
+                     f"{self.n_seeds} seeds)")
+        return f"{self.value:.4g} {self.op} {self.threshold:.4g}{m}{noise}"
 
     def line(self) -> str:
-        return (f"{'PASS' if self.passed else 'FAIL'} {self.name}: {self.value:.4g} {self.op} "
-                f"{self.threshold:.4g}")
+        flag = "" if self.as_expected else " [UNEXPECTED: expected " + (
+            DISPLAY if self.kind == "display" else self.expect) + "]"
+        return f"{self.state.upper()} {self.name}: {self.criterion()}{flag}"
 
 
 @dataclass
@@ -581,10 +630,12 @@ class Runner:
     """Renders (cached per identical capture block and sample count: the loader gives every
     configuration seed 0, so identical blocks give identical captures) and reconstructs."""
 
-    def __init__(self, samples_scale: float = 1.0, resolution=None, log=print):
+    def __init__(self, samples_scale: float = 1.0, resolution=None, log=print, seed: int = 0):
         self.scale = float(samples_scale)
         self.resolution = resolution
         self.log = log
+        #: 0: the configurations' own seed (the gallery); other values: the noise-margin reruns
+        self.seed = int(seed)
         self.cache: Dict[str, Tuple[object, object, str]] = {}
 
     def scene(self, config: str):
@@ -599,7 +650,7 @@ class Runner:
         path = ARTICLE_DIR / config
         scene = scene if scene is not None else refnlos.load_scene(path)
         n = scaled(scene.capture.samples, self.scale) if samples is None else int(samples)
-        key = _capture_key(path, n, mode or "")
+        key = _capture_key(path, n, (mode or "") + (f"|seed{self.seed}" if self.seed else ""))
         if key in self.cache:
             sc, cap, first = self.cache[key]
             return scene, cap, 0.0, key, first
@@ -607,7 +658,7 @@ class Runner:
             scene = dataclasses.replace(scene, capture=dataclasses.replace(scene.capture,
                                                                            mode=mode))
         t0 = time.perf_counter()
-        cap = refnlos.render(scene, samples=n)
+        cap = refnlos.render(scene, samples=n, **({"seed": self.seed} if self.seed else {}))
         dt = time.perf_counter() - t0
         self.log(f"  render {config} ({scene.capture.mode if mode is None else mode}, {n} paths"
                  f"{' per spot' if (mode or scene.capture.mode) != 'single' else ''}): "
@@ -711,7 +762,8 @@ def _run_fig13(spec: FigureSpec, runner: Runner) -> FigureResult:
     captures = {key: (scene, cap)}
     for i, (name, jit, photons) in enumerate(NOISE_LEVELS):
         t0 = time.perf_counter()
-        c = cap if jit is None else add_noise(cap, jitter_fwhm_ps=jit, photons=photons, seed=13)
+        c = cap if jit is None else add_noise(cap, jitter_fwhm_ps=jit, photons=photons,
+                                              seed=13 + runner.seed)
         tn = time.perf_counter() - t0
         rec, rs = runner.reconstruct(c, scene)
         notes = "" if jit is None else (f"jitter FWHM {jit:g} ps" + (
@@ -805,15 +857,17 @@ def checks_fig4(res: FigureResult) -> None:
               "artefacts: the same at 1e5 and 1e6 paths)"),
         Check("fig4 displayed contrast phasor / LoG (display only)", dc[ph] / dc[log_], ">", 1.0,
               "the phasor image is a magnitude (background 0); a signed image-space filter "
-              "leaves the background at its mid-level in Flatland's min–max display"),
+              "leaves the background at its mid-level in Flatland's min–max display",
+              kind="display"),
         Check("fig4 displayed contrast phasor / Laplacian (display only)", dc[ph] / dc[lap], ">",
-              1.0, "as above"),
-        Check("fig4 line width (envelope FWHM) LoG / phasor — the paper's 'sharpest' does NOT "
-              "hold against the LoG", sharp[log_]["fwhm_envelope_m"]
-              / sharp[ph]["fwhm_envelope_m"], "<", 1.0,
-              f"the LoG (σ = 1.5 px = 5.9 mm) acts on a backprojection with 3 mm time bins; the "
-              f"phasor field's envelope is its σ = 3 cm pulse mapped across the line, FWHM ≈ "
-              f"2.355 σ / ⟨|∂τ/∂u|⟩ = {pred_ph * 1000:.0f} mm for this geometry"),
+              1.0, "as above", kind="display"),
+        Check("fig4 the paper's 'the phasor filter gives the sharpest image', against the LoG: "
+              "line width (envelope FWHM) phasor / LoG", sharp[ph]["fwhm_envelope_m"]
+              / sharp[log_]["fwhm_envelope_m"], "<", 1.0,
+              f"REFUTED by this reproduction: the LoG (σ = 1.5 px = 5.9 mm) acts on a "
+              f"backprojection with 3 mm time bins; the phasor field's envelope is its σ = 3 cm "
+              f"pulse mapped across the line, FWHM ≈ 2.355 σ / ⟨|∂τ/∂u|⟩ = "
+              f"{pred_ph * 1000:.0f} mm for this geometry", expect=REFUTED),
         Check("fig4 phasor envelope FWHM / its prediction 2.355 σ / ⟨|∂τ/∂u|⟩, |ratio − 1|",
               abs(sharp[ph]["fwhm_envelope_m"] / pred_ph - 1.0), "<", 0.25,
               "the incoherent-sum estimate ignores the phase variation across SPADs, which "
@@ -1323,7 +1377,7 @@ def _fmt_params(scene, samples, mode, recon_scene=None) -> str:
 def figure_markdown(res: FigureResult) -> str:
     spec = res.spec
     k = spec.key
-    lines = [f"## {spec.title}", "", spec.caption, "", findings_markdown(k), "",
+    lines = [f"## {spec.title}", "", spec.caption, "", findings_markdown(k, res.numbers), "",
              f"![{k}]({k}/{k}.png)", "",
              f"<details><summary>setups and H</summary>\n\n![{k} setup]({k}/{k}_setup.png)\n\n"
              "</details>", "",
@@ -1338,8 +1392,8 @@ def figure_markdown(res: FigureResult) -> str:
         lines.append(f"| {p.label} | `{p.config}` | {params} | {rt} | {p.recon_s:.1f} |")
     lines += ["", f"Figure wall time: {res.wall_s:.1f} s.", "", "Checks:", ""]
     for c in res.checks:
-        lines.append(f"- **{'PASS' if c.passed else 'FAIL'}** {c.name}: {c.value:.4g} "
-                     f"{c.op} {c.threshold:.4g} — {c.rule}.")
+        flag = "" if c.as_expected else " **(unexpected)**"
+        lines.append(f"- **{c.state.upper()}**{flag} {c.name}: {c.criterion()} — {c.rule}.")
     lines += ["", "Numbers: `" + json.dumps(_jsonable(res.numbers), ensure_ascii=False) + "`", ""]
     return "\n".join(lines)
 
@@ -1360,54 +1414,12 @@ def _jsonable(v):
 
 #: What the reproduction shows, per figure (verified on the gallery's pictures and numbers).
 FINDINGS: Dict[str, str] = {
-    "fig4": "As in the paper's picture, the 3×3 Laplacian leaves a low-contrast image with "
-            "ringing arcs and the phasor filter a clean line on a black background. But measured "
-            "fairly — every filter's line as an *envelope* (phasor |field|; the analytic-signal "
-            "magnitude of the signed Laplacian / LoG sections), the measure of sharpness being "
-            "the width of that line-spread profile — the phasor line is the *widest*: envelope "
-            "FWHM 36.7 mm (predicted 2.355 σ / ⟨|∂τ/∂u|⟩ = 41 mm from its σ = 3 cm pulse) vs "
-            "22.8 mm for the LoG (σ = 1.5 px = 5.9 mm) and 9.3 mm for the noise-dominated "
-            "Laplacian. The LoG also wins on energy within 2 cm (0.69 vs 0.42) and on the "
-            "line's signal-to-background ratio (38.7 vs 22.8; the background is deterministic "
-            "backprojection artefacts, the same at 1e5 paths); ridge localisation is a tie "
-            "(RMS 1.1 mm phasor, 1.4 mm LoG, 10.6 mm Laplacian; voxel 3.9 mm). The phasor beats "
-            "the Laplacian on energy, SNR and localisation. **'The phasor filter gives the "
-            "sharpest image' holds against the Laplacian and for the displayed picture "
-            "(Flatland shows the signed LoG min–max, i.e. on a mid-grey background), not for "
-            "sharpness against the LoG.**",
     "fig5": "The vertical and the upper segments are reconstructed; the lower-left segment, "
             "whose normal ray meets the wall below the SPAD aperture, is nearly invisible "
             "(missing cone).",
     "fig6": "Both setups image the wall-facing contour of the Bunny (and its mirror image "
             "behind the planar wall, x > 1.2 m, inherent to backprojection from a line "
             "aperture); the confocal scan adds the upper ear and more of the back contour.",
-    "fig7": "The confocal camera focuses on the segment (x = 0.4 m); its wall–segment "
-            "inter-reflections appear as fainter copies 0.8 m further back each (x = −0.4 m "
-            "at 0.3 % of the peak, log panel). The time-gated camera at t = 0 focuses the laser spot mirrored "
-            "by the segment (x = −0.4 m), the 'infinity mirror' source.",
-    "fig8": "**In the paper's configuration (diffuse Z, 1.54 cm facets) the 4th bounce does "
-            "not image a mirror reflection of the object.** 93 % of its energy lies within 2 cm "
-            "of the faceted geometry (3rd bounce: 86 %): on the vertical segment (71 %) and the "
-            "upper one (22 %) near their shared corner, shifted 8 mm (vertical) and 14 mm "
-            "(upper) behind the surface, i.e. the inter-reflections inside the 1.5 cm V-grooves "
-            "and across the corner, imaged at their last scatterer. No specular path "
-            "l → A → B* → s exists between the three segments' lines (0 of 115 200 tested "
-            "(A, B, SPAD) triples, visibility and lit sides included), so nothing is formed at "
-            "the mirror image of a segment about another: farther than λ = 4 cm from the "
-            "geometry the 4th-bounce energy there is 0.48 × the 3rd-bounce image's at the same "
-            "voxels (counted from 2 cm it is 1.4 ×: the 2–6 cm halo behind the corner). The "
-            "facets do create specular paths: 94 % inside one groove, where the mirror image "
-            "of a facet about its neighbour is the facet continued 0.9–2.9 cm behind the "
-            "segment (below the λ = 4 cm resolution, so indistinguishable from the diffuse "
-            "delay shift), and 6 % between segments (the upper segment seen in the vertical "
-            "segment's 45° facets), whose 4th-bounce energy is 9 × below the 3rd bounce's. "
-            "'All bounces' is dominated by the 3rd bounce. **Variant (4th panel, not in the "
-            "paper):** the same 4th-bounce configuration plus one flat Mirror on a line "
-            "through the laser spot (so |x_l − A| = |x_l − A'| and the confocal camera times "
-            "the mirror world exactly). Its 4th-bounce image peaks 4.0 mm from the analytic "
-            "mirror image of the Z and puts 53 % of its energy within 2 cm of it (paper's "
-            "configuration: 0.02 %): the mechanism behind the paper's statement needs a "
-            "specular second scatterer whose specular point is seen from the aperture.",
     "fig9": "The 1.47 cm facets are resolved only at λ = 2 cm, the 5 cm facets at λ = 2 and "
             "6 cm, none at λ = 10 cm, and the plain segment shows no component at the facet "
             "period: the paper's result.",
@@ -1433,8 +1445,99 @@ FINDINGS: Dict[str, str] = {
 }
 
 
-def findings_markdown(key: str) -> str:
-    """The per-figure findings paragraph of the gallery."""
+def _findings_fig4(n: dict) -> str:
+    f, e, snr, rr = (n["fwhm_envelope_m"], n["energy_within_2cm"], n["snr"], n["ridge_rms_m"])
+    lap, log_, ph = list(f)
+    widest = max(f, key=f.get)
+    word = "*widest*" if widest == ph else ("narrower than the " + widest)
+    return (
+        "As in the paper's picture, the 3×3 Laplacian leaves a low-contrast image with ringing "
+        "arcs and the phasor filter a clean line on a black background. But measured fairly — "
+        "every filter's line as an *envelope* (phasor |field|; the analytic-signal magnitude of "
+        "the signed Laplacian / LoG sections), the measure of sharpness being the width of that "
+        f"line-spread profile — the phasor line is the {word}: envelope FWHM "
+        f"{f[ph] * 1e3:.1f} mm (predicted 2.355 σ / ⟨|∂τ/∂u|⟩ = "
+        f"{n['phasor_envelope_fwhm_predicted_m'] * 1e3:.0f} mm from its σ = 3 cm pulse) vs "
+        f"{f[log_] * 1e3:.1f} mm for the LoG (σ = 1.5 px = 5.9 mm) and {f[lap] * 1e3:.1f} mm "
+        f"for the noise-dominated Laplacian. Energy within 2 cm: LoG {e[log_]:.2f}, phasor "
+        f"{e[ph]:.2f}, Laplacian {e[lap]:.2f}; the line's signal-to-background ratio: LoG "
+        f"{snr[log_]:.1f}, phasor {snr[ph]:.1f}, Laplacian {snr[lap]:.1f} (the background is "
+        f"deterministic backprojection artefacts); ridge RMS: phasor {rr[ph] * 1e3:.1f} mm, LoG "
+        f"{rr[log_] * 1e3:.1f} mm, Laplacian {rr[lap] * 1e3:.1f} mm. The checks below say which "
+        "of the paper's comparisons hold at this noise: **'the phasor filter gives the sharpest "
+        "image' is tested against the Laplacian and against the LoG separately; the displayed "
+        "contrast (Flatland shows the signed LoG min–max, on a mid-grey background) is "
+        "display-only.**")
+
+
+def _findings_fig7(n: dict) -> str:
+    c = n["peaks_along_y0"].get("Confocal camera", [])
+    sec = [(x, v) for x, v in c[1:] if x < 0.2]
+    copy = (f" (x = {sec[0][0]:.2f} m at {sec[0][1] * 100:.2g} % of the peak, log panel)"
+            if sec else "")
+    return ("The confocal camera focuses on the segment (x = 0.4 m); its wall–segment "
+            f"inter-reflections appear as fainter copies 0.8 m further back each{copy}. The "
+            "time-gated camera at t = 0 focuses the laser spot mirrored by the segment "
+            "(x = −0.4 m), the 'infinity mirror' source.")
+
+
+def _findings_fig8(n: dict) -> str:
+    lam = "4 cm"
+    ebd, ps, sp, mv = (n["energy_by_distance_from_geometry"], n["energy_per_segment"],
+                       n["specular_configurations"], n["mirror_variant"])
+    within = {k: ebd["0-1 cm"][k] + ebd["1-2 cm"][k] for k in ("3rd", "4th")}
+    mu = n["energy_on_mirror_images_union"]
+    r4 = {k: v["4th"] / max(v["3rd"], 1e-30) for k, v in mu.items()}
+    far = [k for k in r4 if k != "beyond 2 cm"]
+    far = far[0] if far else "beyond 2 cm"
+    cse = sp["cross_segment_image_energy"]
+    gd = sp["groove_image_depth_behind_segment_line_m"] or [float("nan")] * 2
+    ea = mv["energy_at_mirror_image"]
+    return (
+        "**In the paper's configuration (diffuse Z, 1.54 cm facets) the 4th bounce does "
+        f"not image a mirror reflection of the object.** {within['4th']:.0%} of its energy lies "
+        f"within 2 cm of the faceted geometry (3rd bounce: {within['3rd']:.0%}): on the vertical "
+        f"segment ({ps['vertical']['on_2cm']['4th']:.0%}) and the upper one "
+        f"({ps['upper']['on_2cm']['4th']:.0%}), shifted "
+        f"{-ps['vertical']['offset_toward_wall_m']['4th'] * 1e3:.0f} mm (vertical) and "
+        f"{-ps['upper']['offset_toward_wall_m']['4th'] * 1e3:.0f} mm (upper) behind the surface "
+        "(energy-weighted, within 3 cm), i.e. the inter-reflections inside the V-grooves and "
+        "across the corner, imaged at their last scatterer. Specular paths l → A → B* → s "
+        f"between the three segments' lines: {sp['valid_between_segment_lines']} of "
+        f"{sp['tested_triples_lines']:,} tested (A, B, SPAD) triples (visibility and lit sides "
+        "included). At the mirror images of the segments about each other, farther than "
+        f"λ = {lam} from the geometry, the 4th-bounce energy is {r4[far]:.2g} × the 3rd-bounce "
+        f"image's at the same voxels (counted from 2 cm: {r4.get('beyond 2 cm', float('nan')):.2g}"
+        " ×). The facets do create specular paths: "
+        f"{sp['facet_share_adjacent_facets_same_groove']:.0%} inside one groove, where the "
+        "mirror image of a facet about its neighbour is the facet continued "
+        f"{gd[0] * 100:.1f}–{gd[1] * 100:.1f} cm behind the segment, and "
+        f"{sp['facet_share_between_segments']:.0%} between segments, whose 4th-bounce energy "
+        f"is {cse['4th'] / max(cse['3rd'], 1e-30):.2g} × the 3rd bounce's there. "
+        "**Variant (4th panel, not in the paper):** the same 4th-bounce configuration plus one "
+        "flat Mirror on a line through the laser spot (so |x_l − A| = |x_l − A'| and the "
+        "confocal camera times the mirror world exactly). Its 4th-bounce image peaks "
+        f"{mv['peak_distance_to_mirror_image_m'] * 1e3:.1f} mm from the analytic mirror image of "
+        f"the Z and puts {ea['variant']:.0%} of its energy within 2 cm of it (paper's "
+        f"configuration: {ea['paper 4th']:.2%}): the mechanism behind the paper's statement needs "
+        "a specular second scatterer whose specular point is seen from the aperture.")
+
+
+#: findings whose numbers come from the run itself (res.numbers), never typed in
+FINDINGS_FROM_NUMBERS: Dict[str, Callable[[dict], str]] = {
+    "fig4": _findings_fig4, "fig7": _findings_fig7, "fig8": _findings_fig8}
+
+
+def findings_markdown(key: str, numbers: Optional[dict] = None) -> str:
+    """The per-figure findings paragraph of the gallery; for the figures of
+    FINDINGS_FROM_NUMBERS every number is formatted from ``numbers`` (this run's)."""
+    if key in FINDINGS_FROM_NUMBERS:
+        if numbers is None:
+            return ""
+        try:
+            return f"**Result.** {FINDINGS_FROM_NUMBERS[key](numbers)}"
+        except (KeyError, IndexError, TypeError, ValueError) as e:
+            return f"**Result.** (findings text unavailable: {type(e).__name__} {e})"
     return f"**Result.** {FINDINGS[key]}" if key in FINDINGS else ""
 
 
@@ -1467,10 +1570,21 @@ DIFFERENCES = """\
 """
 
 
+def count_states(results: List[FigureResult]) -> Dict[str, int]:
+    """Checks per state (holds / refuted / display-only) and those not in their expected
+    state."""
+    cs = [c for r in results for c in r.checks]
+    out = {st: sum(c.state == st for c in cs) for st in (HOLDS, REFUTED, DISPLAY)}
+    out["unexpected"] = sum(not c.as_expected for c in cs)
+    out["total"] = len(cs)
+    return out
+
+
 def write_readme(results: List[FigureResult], out: Path, scale: float, total_s: float,
-                 figures_run: List[str]) -> None:
+                 figures_run: List[str], stamp: str = "git unknown (uncommitted)") -> None:
+    dirty = "uncommitted" in stamp
     head = [
-        "# Looking Around Flatland, reproduced with refnlos",
+        f"# Looking Around Flatland, reproduced with refnlos ({stamp})",
         "",
         "Every panel is rendered and reconstructed from the paper's own Flatland configuration "
         "(`data/flatland/article_scenes/<fig>/<name>.json`, loaded with `refnlos.load_scene`) with "
@@ -1492,17 +1606,53 @@ def write_readme(results: List[FigureResult], out: Path, scale: float, total_s: 
         "them bit for bit on the same backend. `metrics.json` holds every number below.",
         "",
     ]
-    n_pass = sum(c.passed for r in results for c in r.checks)
-    n_all = sum(len(r.checks) for r in results)
-    head += [f"Quantitative checks: **{n_pass} / {n_all} pass**.", ""]
+    n = count_states(results)
+    noisy = sorted({r.spec.key for r in results for c in r.checks if c.spread is not None})
+    head += [f"Quantitative checks ({n['total']}): **{n[HOLDS]} hold, {n[REFUTED]} refuted, "
+             f"{n[DISPLAY]} display-only**"
+             + (f"; **{n['unexpected']} not in the state this reproduction expects**"
+                if n["unexpected"] else "") + ". A claim *holds* when its value is beyond the "
+             "threshold by more than its noise margin, *refuted* otherwise (the numbers are in "
+             "each line); display-only checks describe the displayed picture and count as "
+             "neither. " + (f"Noise margins: {NOISE_K:g} × the seed-to-seed standard deviation "
+                            f"of the check's value over {NOISE_SEEDS} renders (the "
+                            f"configuration's seed and {NOISE_SEEDS - 1} more) for "
+                            f"{', '.join(noisy)}; the other figures' values are far from "
+                            "their thresholds and carry no margin." if noisy else
+                            "No noise margins in this run (seed reruns not done)."), ""]
     body = [figure_markdown(r) for r in results]
+    if dirty:
+        body = [b.replace("![fig", "![(uncommitted code) fig") for b in body]
     (out / "README.md").write_text("\n".join(head + body + [DIFFERENCES]), encoding="utf-8")
 
 
+def noise_margins(res: FigureResult, runner: Runner, n_seeds: int = NOISE_SEEDS) -> None:
+    """Re-run figure ``res`` with seeds 1 … n_seeds − 1 (same samples) and set each claim's
+    ``spread`` (sample std of its value over the n_seeds renders, the gallery's included) and
+    ``margin`` = NOISE_K × spread."""
+    vals = {c.name: [c.value] for c in res.checks if c.kind != "display"}
+    for sd in range(1, n_seeds):
+        runner.log(f"  noise margin: {res.spec.key} with seed {sd}")
+        r = run_figure(res.spec.key, Runner(runner.scale, runner.resolution, runner.log,
+                                            seed=sd))
+        for c in r.checks:
+            if c.name in vals:
+                vals[c.name].append(c.value)
+    for c in res.checks:
+        v = np.asarray(vals.get(c.name, []), float)
+        if len(v) > 1 and np.all(np.isfinite(v)):
+            c.spread = float(v.std(ddof=1))
+            c.margin = NOISE_K * c.spread
+            c.n_seeds = len(v)
+
+
 def main(figures: Optional[List[str]] = None, output: str = "docs/paper",
-         samples_scale: float = 1.0) -> int:
+         samples_scale: float = 1.0, noise_seeds: int = NOISE_SEEDS) -> int:
     """Run the figures (all when None), write the gallery to ``output``; exit status 0 when every
-    check passes, 1 otherwise."""
+    check is in its expected state (holds, or refuted where this reproduction established that
+    the paper's statement does not hold), 1 otherwise. ``noise_seeds``: renders per figure of
+    NOISE_FIGURES for the noise margins (1: none). Writing ``docs/paper`` itself needs a clean
+    tree (:mod:`validation.provenance`)."""
     if not (samples_scale > 0 and math.isfinite(samples_scale)):
         print(f"--samples-scale: {samples_scale!r} must be a positive number", file=sys.stderr)
         return 2
@@ -1515,7 +1665,11 @@ def main(figures: Optional[List[str]] = None, output: str = "docs/paper",
         print(f"paper: the Flatland configurations are missing: {ARTICLE_DIR} (set "
               "REFNLOS_FLATLAND_DATA to the folder holding article_scenes/)", file=sys.stderr)
         return 2
+    from . import provenance as P
+
     out = Path(output)
+    committed = out.resolve() == (P.ROOT / "docs" / "paper").resolve()
+    stamp = P.require_clean("docs/paper/README.md", allow_dirty=not committed)
     out.mkdir(parents=True, exist_ok=True)
     runner = Runner(samples_scale)
     results = []
@@ -1530,6 +1684,8 @@ def main(figures: Optional[List[str]] = None, output: str = "docs/paper",
     for k in keys:
         print(f"{k}: {FIGURES[k].title}", flush=True)
         res = run_figure(k, runner)
+        if noise_seeds > 1 and k in NOISE_FIGURES:
+            noise_margins(res, runner, noise_seeds)
         d = out / k
         d.mkdir(exist_ok=True)
         write_figure_png(res, d / f"{k}.png")
@@ -1541,7 +1697,10 @@ def main(figures: Optional[List[str]] = None, output: str = "docs/paper",
         metrics[k] = dict(numbers=_jsonable(res.numbers), wall_s=round(res.wall_s, 2),
                           samples_scale=samples_scale,
                           checks=[dict(name=c.name, value=_jsonable(c.value), op=c.op,
-                                       threshold=c.threshold, passed=c.passed)
+                                       threshold=c.threshold, state=c.state, kind=c.kind,
+                                       expect=c.expect, margin=_jsonable(c.margin),
+                                       spread=_jsonable(c.spread), n_seeds=c.n_seeds,
+                                       as_expected=c.as_expected)
                                   for c in res.checks])
         results.append(res)
         # drop the big captures of finished figures (the exhaustive H is 218 MB)
@@ -1551,9 +1710,11 @@ def main(figures: Optional[List[str]] = None, output: str = "docs/paper",
             laser_normals=c.laser_normals[:1])) for kk, (s, c) in res.captures.items()}
     total = time.perf_counter() - t0
     metrics_path.write_text(json.dumps(metrics, indent=1, ensure_ascii=False))
-    write_readme(results, out, samples_scale, total, keys)
-    print(f"paper: {total / 60:.1f} min; gallery in {out}", flush=True)
-    return 0 if all(c.passed for r in results for c in r.checks) else 1
+    write_readme(results, out, samples_scale, total, keys, stamp=stamp)
+    n = count_states(results)
+    print(f"paper: {total / 60:.1f} min; {n[HOLDS]} hold, {n[REFUTED]} refuted, {n[DISPLAY]} "
+          f"display-only, {n['unexpected']} unexpected; gallery in {out}", flush=True)
+    return 0 if n["unexpected"] == 0 else 1
 
 
 __all__ = ["main", "run_figure", "Runner", "FIGURES", "Check", "FigureResult", "write_figure_png",

@@ -63,15 +63,23 @@ def _fmt(x: float) -> str:
 
 
 def render_markdown(results: List[CaseResult], *, title: str, total_s: float,
-                    mode: str) -> str:
-    lines = [f"# {title}", "",
+                    mode: str, stamp: str = "git unknown (uncommitted)") -> str:
+    """The report text; its first line names the commit (``stamp``, see
+    :func:`validation.provenance.require_clean`), and every figure is captioned "uncommitted"
+    when the stamp says so."""
+    dirty = "uncommitted" in stamp
+    lines = [f"# {title} ({stamp})", "",
              f"Generated {_dt.datetime.now().strftime('%Y-%m-%d %H:%M')} by "
              f"`refnlos validate --{mode}` on {platform.node() or 'this machine'} "
              f"({os.cpu_count()} cores, Python {platform.python_version()}). "
              f"Total wall time {total_s:.1f} s. "
              f"{sum(r.passed for r in results)}/{len(results)} cases pass.", "",
-             "Statistical tolerances are k standard errors, the standard error estimated from "
-             "independent seeds (or the sample variance) of the same run; k is in its column.", "",
+             "Statistical tolerances: where k is given, the threshold is k standard errors "
+             "(normal tail; a t statistic from few seeds is either compared with the Student-t "
+             "critical value of its degrees of freedom, named in its metric, or mapped to the "
+             "normal score of the same tail probability, as its notes say); the standard error "
+             "comes from independent seeds of the same run. Every other tolerance is stated with "
+             "its origin in the case's notes.", "",
              "| case | reference | metric | tolerance | k | measured | pass | time (s) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -87,16 +95,19 @@ def render_markdown(results: List[CaseResult], *, title: str, total_s: float,
             if r.notes:
                 lines += [r.notes, ""]
             for f in r.figures:
-                lines += [f"![{r.name}]({f})", ""]
+                cap = f"{r.name} (uncommitted code)" if dirty else r.name
+                lines += [f"![{cap}]({f})", ""]
     return "\n".join(lines)
 
 
 def write_report(results: List[CaseResult], folder, *, title="refnlos validation report",
-                 total_s: float = 0.0, mode: str = "quick") -> Path:
-    """Write ``folder/README.md`` (atomically) and return its path."""
+                 total_s: float = 0.0, mode: str = "quick",
+                 stamp: str = "git unknown (uncommitted)") -> Path:
+    """Write ``folder/README.md`` (atomically) and return its path. ``stamp``: the commit line
+    from :func:`validation.provenance.require_clean`."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    text = render_markdown(results, title=title, total_s=total_s, mode=mode)
+    text = render_markdown(results, title=title, total_s=total_s, mode=mode, stamp=stamp)
     out = folder / "README.md"
     tmp = out.with_suffix(".md.tmp")
     tmp.write_text(text, encoding="utf-8")

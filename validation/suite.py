@@ -74,11 +74,22 @@ def run_cases(names: Optional[List[str]] = None, *, full: bool = False,
     return results
 
 
-def main(full: bool = False, output="validation/report", cases=None) -> int:
+def main(full: bool = False, output="validation/report", cases=None,
+         allow_dirty: bool = False) -> int:
+    """Run the cases and write the report. Writing the committed report
+    (``validation/report``) needs a clean tree (measured code committed; see
+    :mod:`validation.provenance`); any other output folder, or ``allow_dirty``, is stamped
+    "uncommitted" when the tree is dirty."""
+    from . import provenance as P
+
+    committed = Path(output).resolve() == (P.ROOT / "validation" / "report").resolve()
+    stamp = P.require_clean("validation/report/README.md",
+                            allow_dirty=allow_dirty or not committed)
     t0 = time.perf_counter()
     results = run_cases(cases, full=full, output=Path(output))
     total = time.perf_counter() - t0
-    path = write_report(results, output, total_s=total, mode="full" if full else "quick")
+    path = write_report(results, output, total_s=total, mode="full" if full else "quick",
+                        stamp=stamp)
     n_pass = sum(r.passed for r in results)
     print(f"{n_pass}/{len(results)} cases pass; report: {path}")
     return 0 if n_pass == len(results) else 1

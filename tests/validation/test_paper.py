@@ -21,7 +21,9 @@ pytestmark = pytest.mark.skipif(not paper.ARTICLE_DIR.is_dir(),
 
 
 def _assert_checks(res):
-    bad = [c.line() for c in res.checks if not c.passed]
+    # every check in the state this reproduction established (holds; refuted where the paper's
+    # claim does not hold, e.g. fig4's phasor-vs-LoG sharpness; display-only)
+    bad = [c.line() for c in res.checks if not c.as_expected]
     assert res.checks, "figure produced no checks"
     assert not bad, "\n".join(bad)
 
@@ -225,4 +227,25 @@ def test_main_writes_the_gallery(tmp_path: Path):
         assert (tmp_path / f).stat().st_size > 0, f
     d = np.load(tmp_path / "fig5/fig5.npz")
     assert d["image_0"].shape == (512, 910) and d["H_0"].shape == (64, 3333)
-    assert "PASS" in (tmp_path / "README.md").read_text(encoding="utf-8")
+    text = (tmp_path / "README.md").read_text(encoding="utf-8")
+    assert "**HOLDS**" in text and "refuted" in text
+    # a tmp output folder is never the committed gallery: stamped with the commit, uncommitted
+    # changes labelled
+    assert text.splitlines()[0].startswith("# Looking Around Flatland") and "(git " in \
+        text.splitlines()[0]
+
+
+def test_check_states_count_refuted_and_display_separately():
+    C = paper.Check
+    holds = C("a", 1.3, ">", 1.0, "r")
+    inside_margin = C("b", 1.13, ">", 1.0, "r", margin=3 * 0.05, spread=0.05, n_seeds=4)
+    refuted_expected = C("c", 1.61, "<", 1.0, "r", expect=paper.REFUTED)
+    display = C("d", 1e4, ">", 1.0, "r", kind="display")
+    assert [c.state for c in (holds, inside_margin, refuted_expected, display)] == [
+        paper.HOLDS, paper.REFUTED, paper.REFUTED, paper.DISPLAY]
+    # 1.13 > 1 but within 3 × 0.05 of it: not supported at this noise, and unexpected
+    assert not inside_margin.as_expected and refuted_expected.as_expected and display.as_expected
+    res = paper.FigureResult(spec=None, panels=[], captures={},
+                             checks=[holds, inside_margin, refuted_expected, display])
+    assert paper.count_states([res]) == {paper.HOLDS: 1, paper.REFUTED: 2, paper.DISPLAY: 1,
+                                         "unexpected": 1, "total": 4}
