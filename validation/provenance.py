@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: the engine layers every report measures (scene → transport → capture → noise → imaging)
 ENGINE = ("refnlos/scene", "refnlos/transport", "refnlos/imaging", "refnlos/capture.py",
-          "refnlos/noise.py")
+          "refnlos/noise.py",
+          "refnlos/api.py")   # render / reconstruct / load_scene as the reports call them
 
 #: report file -> the paths it measures (git pathspecs relative to the repository root)
 MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
@@ -35,7 +36,9 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "validation/tal_interop.py", "validation/suite.py", "validation/report.py",
         "validation/plots.py"),
     "docs/paper/README.md": ENGINE + (
-        "validation/paper.py", "scenes/flatland"),
+        "validation/paper.py", "validation/analytic.py",  # laser_spot
+        "refnlos/io/images.py",                         # tone_map of the display-only checks
+        "scenes/flatland"),
     "benchmarks/RESULTS.md": ENGINE + (
         "validation/extruded_mitsuba.py",   # the mitransient peer's scene builder
         "validation/analytic.py",           # accuracy references of bench_accuracy
