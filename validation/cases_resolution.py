@@ -28,9 +28,25 @@ run: γ = 8 cm, w = 0.7 m, z = 0.7 m). The single-patch FWHM and the Rayleigh se
 dip) are reported beside it: neither follows the law with constant 1 (LCT FWHM ≈ 1.3-1.5×,
 Rayleigh ≈ 1.5-1.9×; BP FWHM ≈ 2.2-2.4×), so the law is a Sparrow-type two-point limit.
 
-Pass criterion of ``resolution/psf`` (stated, not statistical): the *scaling* — within each sweep (γ, aperture w,
-depth z, wavelength λ) the ratios measured / §9-law agree to 10 % (max |ratio/mean − 1| ≤ 0.1).
-The ratios themselves (the constants) are reported honestly in the table.
+Pass criteria of ``resolution/psf`` (stated, not statistical), two per sweep:
+
+- *scaling* (``resolution/<sweep>``): within each sweep (γ, aperture w, depth z, wavelength λ)
+  the ratios measured / §9-law agree to 10 % (max |ratio/mean − 1| ≤ 0.1);
+- *absolute constant* (``resolution/<sweep>/constant``): every ratio measured / law against the
+  constant the geometry predicts, max |ratio / predicted − 1| ≤ CONSTANT_TOL = 3 %.
+  Jitter sweeps (:func:`predicted_jitter_constant`): unfiltered confocal backprojection sums, per
+  SPAD s, the patch's pulse (a Gaussian of σ = γ/2.355 in OPL) mapped to the image axis: the
+  round-trip time 2 r_s changes by 2 cos θ_s per metre of depth and 2 sin θ_s per metre laterally,
+  so the PSF along that axis is Σ_s w_s exp(−(a_s u)² / 2σ²) with a_s = 2 cos θ_s (axial) or
+  2 |sin θ_s| (lateral), weighted by the flatland geometry of both legs, w_s = cos⁴θ_s / r_s²
+  (the patch faces the wall: cos θ_s at both ends of both legs, 1/r per leg in 2D); its FWHM
+  divided by the law is the predicted constant (axial ≈ 1.02–1.06, lateral ≈ 2.1–2.4: the law
+  is a separation criterion, the unfiltered FWHM is about twice it). Wavelength sweep: the
+  single-spot phasor PSF is the amplitude sinc of the aperture in sin θ, first zero at
+  λ·√(w² + z²)/A (the small-angle λz/A times √(w² + z²)/z), FWHM 1.207 × that. The 3 % covers
+  what the predictions neglect: the 3 mm bin box (≤ 0.7 % of the width at γ = 3 cm in
+  quadrature), the linear interpolation of the half-maximum crossings on the 2.5–4 mm voxel
+  grid, and the SPAD density, uniform in y rather than in sin θ (wavelength sweep).
 """
 from __future__ import annotations
 
@@ -49,6 +65,9 @@ from .suite import case
 
 WALL_X = 1.2
 SCALING_TOL = 0.10
+#: |measured / predicted constant − 1| allowed for the absolute PSF constants (module docs)
+CONSTANT_TOL = 0.03
+SINC_FWHM = 1.2067          # FWHM / first-zero distance of |sin x / x|
 #: |measured / law − 1| allowed where a measure *is* the §9 quantity (issue #3: 25 %).
 RAYLEIGH_TOL = 0.25
 PATCH_M = 0.002
@@ -120,27 +139,64 @@ def _law_lateral_jitter(w, z, g):
     return math.sqrt(w * w + z * z) * g / (2 * w)
 
 
+def predicted_jitter_constant(axis: str, z: float, w: float, gamma_m: float,
+                              n_spads: int = 64) -> float:
+    """FWHM of Σ_s w_s exp(−(a_s u)² / 2σ²) (module docs) divided by the §9 law: γ/2 (axial) or
+    √(w² + z²)·γ/(2w) (lateral). σ = γ / 2.355 (FWHM γ of the jitter in OPL), SPADs uniform
+    over [−w, w] at the wall, w_s = cos⁴θ_s / r_s², a_s = 2 cos θ_s or 2 |sin θ_s|."""
+    ys = np.linspace(-w, w, n_spads)
+    r = np.hypot(ys, z)
+    cos, sin = z / r, np.abs(ys) / r
+    wt = cos ** 4 / r ** 2
+    a = 2 * cos if axis == "axial" else 2 * sin
+    sig = gamma_m / (2 * math.sqrt(2 * math.log(2)))
+    a_min = max(float(a[a > 0].min()) if np.any(a > 0) else 1.0, 1e-3)
+    u = np.linspace(0.0, 8 * sig / a_min, 200_001)
+    prof = (wt[:, None] * np.exp(-(a[:, None] * u[None, :]) ** 2 / (2 * sig * sig))).sum(0)
+    i = int(np.argmax(prof <= 0.5 * prof[0]))
+    f = prof[i - 1] - prof[i]
+    u_half = u[i - 1] + (u[i] - u[i - 1]) * (prof[i - 1] - 0.5 * prof[0]) / f
+    law = gamma_m / 2 if axis == "axial" else _law_lateral_jitter(w, z, gamma_m)
+    return 2 * u_half / law
+
+
+def predicted_wavelength_constant(z: float, w: float) -> float:
+    """Single-spot phasor PSF FWHM / (λz/A): the sinc's 1.207 times √(w² + z²)/z."""
+    return SINC_FWHM * math.sqrt(w * w + z * z) / z
+
+
 @case("resolution/psf")
 def psf(full: bool, out: Path):
     rows, res = [], []
 
-    def sweep(family, points, measure, law, constant_note):
+    def sweep(family, points, measure, law, constant_note, predicted):
         t0 = time.perf_counter()
-        ratios = []
+        ratios, pred = [], []
         for label, args in points:
             m = measure(*args)
             e = law(*args)
             ratios.append(m / e)
+            pred.append(predicted(*args))
             rows.append((family, label, f"{m * 1e3:.2f}", f"{e * 1e3:.2f}", f"{m / e:.3f}"))
-        r = np.array(ratios)
+        r, pr = np.array(ratios), np.array(pred)
         dev = float(np.max(np.abs(r / r.mean() - 1))) if np.all(np.isfinite(r)) else float("nan")
+        dev_c = float(np.max(np.abs(r / pr - 1))) if np.all(np.isfinite(r)) else float("nan")
+        dt = time.perf_counter() - t0
+        listing = ", ".join(f"{lab}: {x:.3f}" for (lab, _), x in zip(points, r))
         res.append(CaseResult(
             f"resolution/{family}", "REFERENCE §9 law (scaling)",
             "max |ratio / mean ratio − 1| over the sweep", dev, SCALING_TOL,
-            seconds=time.perf_counter() - t0,
-            notes=("measured/law ratios: " + ", ".join(f"{lab}: {x:.3f}" for (lab, _), x in
-                                                       zip(points, r))
+            seconds=dt / 2,
+            notes=("measured/law ratios: " + listing
                    + f"; mean {r.mean():.3f} ({constant_note}).")))
+        res.append(CaseResult(
+            f"resolution/{family}/constant", "REFERENCE §9 law × predicted constant",
+            f"max |ratio / predicted constant − 1| over the sweep (tol {CONSTANT_TOL:.0%})",
+            dev_c, CONSTANT_TOL, seconds=dt / 2,
+            notes=("measured/law vs predicted constant: " + ", ".join(
+                f"{lab}: {x:.3f} vs {p_:.3f}" for (lab, _), x, p_ in zip(points, r, pr))
+                + ". Predicted from the geometry (module docs of validation/cases_resolution)"
+                  "; before this check only the scaling was tested.")))
 
     gammas = (0.03, 0.05, 0.08) if full else (0.03, 0.08)
 
@@ -155,31 +211,38 @@ def psf(full: bool, out: Path):
 
     sweep("axial_jitter", [(f"γ={g * 100:g} cm", (g,)) for g in gammas],
           lambda g: widths(cap_for(1.0, 0.5, "confocal", g), 1.0, 0.15, filter="none")[0],
-          lambda g: g / 2, "expected constant 1: FWHM_z = γ/2")
+          lambda g: g / 2, "expected constant 1: FWHM_z = γ/2",
+          lambda g: predicted_jitter_constant("axial", 1.0, 0.5, g))
     sweep("lateral_jitter", [(f"γ={g * 100:g} cm", (g,)) for g in gammas],
           lambda g: widths(cap_for(1.0, 0.5, "confocal", g), 1.0, 0.25, filter="none")[1],
           lambda g: _law_lateral_jitter(0.5, 1.0, g),
-          "O'Toole's law is a separation criterion; unfiltered BP FWHM constant ≈ 2")
+          "O'Toole's law is a separation criterion; unfiltered BP FWHM constant ≈ 2",
+          lambda g: predicted_jitter_constant("lateral", 1.0, 0.5, g))
     if full:
         sweep("lateral_aperture", [(f"w={w:g} m", (w,)) for w in (0.35, 0.5, 0.7)],
               lambda w: widths(cap_for(1.0, w, "confocal", 0.05), 1.0, 0.25,
                                filter="none")[1],
               lambda w: _law_lateral_jitter(w, 1.0, 0.05),
-              "γ = 5 cm, z = 1 m; constant ≈ 2 as above")
+              "γ = 5 cm, z = 1 m; constant ≈ 2 as above",
+              lambda w: predicted_jitter_constant("lateral", 1.0, w, 0.05))
         sweep("lateral_depth", [(f"z={z:g} m", (z,)) for z in (0.7, 1.0, 1.5)],
               lambda z: widths(cap_for(z, 0.5, "confocal", 0.05), z, 0.25, filter="none")[1],
               lambda z: _law_lateral_jitter(0.5, z, 0.05),
-              "γ = 5 cm, w = 0.5 m; constant ≈ 2 as above")
+              "γ = 5 cm, w = 0.5 m; constant ≈ 2 as above",
+              lambda z: predicted_jitter_constant("lateral", z, 0.5, 0.05))
         sweep("axial_depth", [(f"z={z:g} m", (z,)) for z in (0.7, 1.0, 1.5)],
               lambda z: widths(cap_for(z, 0.5, "confocal", 0.05), z, 0.15, filter="none")[0],
-              lambda z: 0.05 / 2, "γ = 5 cm: axial FWHM independent of depth, constant 1")
+              lambda z: 0.05 / 2, "γ = 5 cm: axial FWHM independent of depth, constant 1",
+              lambda z: predicted_jitter_constant("axial", z, 0.5, 0.05))
     lams = (0.03, 0.05, 0.08) if full else (0.03, 0.08)
     z_l = 1.5
     sweep("lateral_wavelength", [(f"λ={lam * 100:g} cm", (lam,)) for lam in lams],
           lambda lam: widths(cap_for(z_l, 0.5, "single", None), z_l, 0.25, n=161,
                              filter="phasor", wavelength_m=lam, sigma_m=lam)[1],
           lambda lam: lam * z_l / 1.0,
-          "law λz/A with A = 2w = 1 m, z = 1.5 m; expected FWHM constant 1.207 (sinc)")
+          "law λz/A with A = 2w = 1 m, z = 1.5 m; expected FWHM constant 1.207 (sinc) × "
+          "√(w² + z²)/z",
+          lambda lam: predicted_wavelength_constant(z_l, 0.5))
     # The diffraction limit λz/A is the Rayleigh distance (PSF peak to first zero of the
     # aperture's sinc); measured as such it is compared with the law itself, not its scaling.
     t0 = time.perf_counter()
