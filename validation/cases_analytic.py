@@ -3,13 +3,16 @@
 
 Statistics
 ----------
-Every Monte Carlo estimate is rendered with ``N_SEEDS = 8`` independent seeds. Per SPAD the
-time-integrated value S_s = Σ_n H[s, n] of each seed gives the mean and its standard error
-SE_s = std_s / √8. t_s = (mean_s − ref_s) / SE_s is Student-t with 7 degrees of freedom (the SE
-is estimated from 8 values), so it is mapped to the normal score with the same tail probability,
-z_s = Φ⁻¹(F_t(t_s; 7)) (:func:`t_to_z`); the case passes when max_s |z_s| ≤ k = 4 (for 64
-independent SPADs P(max > 4) ≈ 0.4 %; comparing raw t with 4 would fail 28 % of unbiased
-vicinity runs, which is what the first full run showed). The fraction within 3 is reported too.
+Every Monte Carlo estimate is rendered with ``N_SEEDS = 32`` independent seeds, each with a
+quarter of the paths the earlier 8-seed runs used (the same total cost; :func:`per_seed`). Per
+SPAD the time-integrated value S_s = Σ_n H[s, n] of each seed gives the mean and its standard
+error SE_s = std_s / √32, and t_s = (mean_s − ref_s) / SE_s is Student-t with 31 degrees of
+freedom. The test, as printed in the report's metric: max_s |t_s| ≤ t₃₁,crit, the Student-t
+critical value with the two-sided tail probability of k = 4 normal standard errors
+(2Φ(−4) = 6.3e-5; :func:`t_threshold`: t₃₁ = 4.62), so that for 64 independent SPADs an unbiased
+run fails with P ≈ 0.4 %. (With 8 seeds the same tail sits at |t₇| ≈ 8.5: a bias of several
+standard errors passed; with 31 dof the threshold is within 25 % of the normal one.) The
+fraction of SPADs with normal-equivalent |z| ≤ 3 is reported too (:func:`t_to_z`).
 The binned shape is compared by the relative L2 of the seed-mean histogram beyond the seed
 noise, √(L2² − L2_noise²) with L2 = ‖H̄ − H_ref‖ / ‖H_ref‖ and L2_noise = √(Σ SE²_bin) / ‖H_ref‖
 (E L2² = bias² + noise²), against the 1 % target; both raw values are in the notes.
@@ -46,7 +49,9 @@ from . import plots
 from .report import CaseResult
 from .suite import case
 
-N_SEEDS = 8
+N_SEEDS = 32
+#: the per-seed path counts below were set for 8 seeds; N_SEEDS seeds take 8 / N_SEEDS of them
+SEED_SPLIT = N_SEEDS // 8
 K_SIGMA = 4.0
 L2_TARGET = 0.01
 DISC_NODES = 24
@@ -87,6 +92,19 @@ def v_pair_scene(n_spads: int, bounce_min=4, bounce_max=4) -> Scene:
 
 
 # -- statistics helpers (shared with the other case modules) --------------------------------------
+
+
+def per_seed(n_at_8_seeds: int) -> int:
+    """Paths per seed for N_SEEDS seeds at the total cost of 8 seeds × ``n_at_8_seeds``."""
+    return max(1, int(n_at_8_seeds) // SEED_SPLIT)
+
+
+def t_threshold(k: float, dof) -> float:
+    """The Student-t critical value with the two-sided tail probability of k normal standard
+    errors, 2Φ(−k): the threshold on |t| with ``dof`` degrees of freedom."""
+    from scipy import stats
+
+    return float(stats.t.isf(stats.norm.sf(k), dof)) if np.isfinite(dof) else float(k)
 
 
 def seed_runs(scene: Scene, *, estimator: str, samples: int, n_seeds: int = N_SEEDS,
@@ -149,6 +167,10 @@ def z_scores(mean, se, ref, rel_floor=1e-6, dof=None):
     return z if dof is None else t_to_z(z, dof)
 
 
+def _norm_sf(k: float) -> float:
+    return 0.5 * math.erfc(k / math.sqrt(2))
+
+
 def excess_l2(l2: float, l2_noise: float) -> float:
     """The relative L2 that is not seed noise: √(max(L2² − L2_noise², 0)).
 
@@ -173,8 +195,10 @@ def compare_runs(name: str, runs: np.ndarray, H_ref: np.ndarray, *, out: Path, d
     ss_ref = H_ref.sum(-1) if steady_ref is None else np.asarray(steady_ref, float).reshape(-1)
     m_s, se_s = seed_stats(R.sum(-1))
     t_raw = z_scores(m_s, se_s, ss_ref)
-    z = t_to_z(t_raw, R.shape[0] - 1)
-    zmax = float(np.max(np.abs(z)))
+    dof = R.shape[0] - 1
+    z = t_to_z(t_raw, dof)
+    tmax = float(np.max(np.abs(t_raw)))
+    t_crit = t_threshold(k, dof)
     within3 = float(np.mean(np.abs(z) <= 3))
     m_H, se_H = seed_stats(R)
     norm = np.linalg.norm(l2_ref)
@@ -187,14 +211,18 @@ def compare_runs(name: str, runs: np.ndarray, H_ref: np.ndarray, *, out: Path, d
         figs.append(plots.compare_H(out, name, l2_ref, m_H, delta_t_m=delta_t_m,
                                     t_start_m=t_start_m, steady_ref=ss_ref, steady_est=m_s,
                                     steady_se=se_s))
-    stat = (f"{notes} {R.shape[1]} rows (SPADs). z = normal-equivalent score of the t "
-            f"statistic with {R.shape[0] - 1} dof (max |t| {float(np.max(np.abs(t_raw))):.2f})."
+    stat = (f"{notes} {R.shape[1]} rows (SPADs). Test: max |t| ≤ {t_crit:.3f} = the "
+            f"Student-t critical value for {dof} dof at the two-sided tail of {k:g} normal SE "
+            f"({2 * _norm_sf(k):.2g}); max normal-equivalent |z| "
+            f"{float(np.max(np.abs(z))):.2f}."
             f" Time-integrated: fraction of |z| ≤ 3: "
             f"{within3:.3f}; median |rel. diff| {np.nanmedian(np.abs(rel)):.2e}, median rel. SE "
             f"{np.nanmedian(se_s / np.abs(ss_ref + 1e-300)):.2e}. Binned L2 {l2:.3e}, "
             f"noise-predicted L2 {l2_noise:.3e}. {H_ref_binned_note}")
     return [
-        CaseResult(name, reference, "max over SPADs of |z| (time-integrated H)", zmax, k, k=k,
+        CaseResult(name, reference,
+                   f"max over SPADs of |t| (time-integrated H; Student t, {dof} dof, "
+                   f"threshold = {k:g}σ normal tail)", tmax, t_crit, k=k,
                    figures=figs, notes=stat.strip()),
         CaseResult(f"{name}/l2", reference,
                    f"rel. L2 of binned H beyond seed noise (Δt = {delta_t_m * 1e3:g} mm)",
@@ -326,7 +354,7 @@ def _third_bounce_case(geom: str, full: bool, out: Path, estimators) -> List[Cas
                        f"{tol:.2e} (h = {cap.delta_t_m / 8 * 1e3:.3g} mm), not statistical. "
                        f"{bins}, {sc.spads.count} SPADs."))
         else:
-            n = _counts(full, est)
+            n = per_seed(_counts(full, est))
             runs, _ = seed_runs(sc, estimator=est, samples=n)
             notes = (f"{sc.spads.count} SPADs, {bins}, bounce 3, "
                      f"{N_SEEDS} seeds × {n:.2g} paths; analytic reference {t_ref:.1f} s.")
@@ -395,7 +423,7 @@ def confocal(full: bool, out: Path):
     bins = f"{sc.capture.delta_t_m * 1e3:g} mm bins"
     res = []
     for est in (("connect", "vicinity") if full else ("connect",)):
-        n = _counts(full, est) // 2
+        n = per_seed(_counts(full, est) // 2)
         t0 = time.perf_counter()
         runs, _ = seed_runs(sc, estimator=est, samples=n, mode="confocal")
         notes = (f"16 SPADs confocal, {bins}, bounce 3, {N_SEEDS} seeds × {n:.2g} paths "
@@ -422,7 +450,7 @@ def exhaustive(full: bool, out: Path):
         bounce_min=3, bounce_max=3, delta_t_m=0.01, n_bins=1000)
     t0 = time.perf_counter()
     H_ref = A.third_bounce_exhaustive(sc)
-    n = 400_000
+    n = per_seed(400_000)
     runs, _ = seed_runs(sc, estimator="connect", samples=n, mode="exhaustive")
     rs = compare_runs("analytic/exhaustive/connect", runs, H_ref, out=out, delta_t_m=0.01,
                       reference="analytic quadrature",
@@ -456,13 +484,13 @@ def fourth_bounce(full: bool, out: Path):
         notes = (f"V pair, {n_spads} SPADs, 1 cm bins × 1000; analytic fourth bounce with "
                  f"{cells} outer cells per unit u ({t_ref:.1f} s, bins ~1e-3 of the peak bin).")
         if est == "connect":
-            n = 4_000_000 if full else 1_000_000
+            n = per_seed(4_000_000 if full else 1_000_000)
             runs, _ = seed_runs(sc, estimator=est, samples=n)
             rs = compare_runs(name, runs, H4, out=out, delta_t_m=0.01,
                               reference="analytic 4th bounce",
                               notes=notes + f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths.")
         elif est == "vicinity":
-            n = 250_000_000
+            n = per_seed(250_000_000)
             r = sc.capture.capture_radius_m
             runs, _ = seed_runs(sc, estimator=est, samples=n)
             spads = np.asarray(sc.spads.positions(), float)
@@ -481,7 +509,7 @@ def fourth_bounce(full: bool, out: Path):
         else:
             sc34 = v_pair_scene(n_spads, 3, 4)
             H3 = A.third_bounce(sc34)
-            n = 4_000_000 if full else 1_000_000
+            n = per_seed(4_000_000 if full else 1_000_000)
             runs, _ = seed_runs(sc34, estimator="deterministic", samples=n)
             rs = compare_runs(name, runs, H3 + H4, out=out, delta_t_m=0.01,
                               reference="analytic 3rd + 4th bounce",

@@ -34,7 +34,7 @@ Cases (the reference of each in brackets):
 - ``hard/mirror_corridor``: ~700 mirror reflections, OPL up to 8 m [closed-form arrival-time
   distribution in float64].
 - ``hard/albedo1_room``: a closed albedo-1 room [flux conserved exactly at every bounce; per-bounce
-  radiance → 1/(2P), P the perimeter; bounded total].
+  radiance → 1/(2P), P the perimeter; bounces 10..30 sum to 21/(2P) in a window that holds them].
 - ``hard/exhaustive_128``: a 128 × 128 exhaustive capture [a stack of single captures].
 """
 from __future__ import annotations
@@ -307,8 +307,11 @@ def hard_spad_wall_ends(full: bool) -> List[CaseResult]:
     m, e = steady_stats(est)
     res.append(z_result("hard/spad_wall_ends/vicinity", "analytic averaged over the on-wall "
                         "part of the capture disc", m, e, disc_on_wall_average(sc, 0.01),
-                        notes="Known engine bias: the vicinity estimator divides by 2r even "
-                              "where half the disc is off the wall (factor 1/2 at the ends)."))
+                        notes="At a wall end the engine's vicinity estimator divides by the "
+                              "length of wall inside the capture disc (r here, not 2r), so it "
+                              "estimates the average of H over the on-wall part of the disc: "
+                              "the reference of this case. (An earlier note said it divides by "
+                              "2r; it does not.)"))
     return res
 
 
@@ -633,12 +636,28 @@ def hard_albedo1_room(full: bool) -> List[CaseResult]:
                       0.01 + K_SIGMA * float(np.max(e * 2 * P)),
                       notes=f"H·2P = {np.round(m * 2 * P, 4).tolist()}"),
            finite_result("hard/albedo1_room/finite", cap.H)]
+    # Bounces 10..30 in one render: each bounce's radiance is the uniform 1/(2P) (the room is
+    # closed and lossless, and bounce 10 is already uniform to the 1 % of uniform_radiance), so
+    # the time-integrated sum is (K − 9)/(2P) exactly, given a time window that holds every
+    # path of ≤ K bounces: K segments of at most the room's diagonal (2.97 m) → 100 m window.
     K = 30
-    cap = batches(room_scene(3, K), n // 4, estimator="connect", seed=41)[1]
-    total = float(cap.H.astype(np.float64).sum(-1).max() * 2 * P)
-    res.append(CaseResult("hard/albedo1_room/bounded_total", "bounce cap bound",
-                          "max_s ΣH(bounces 3..30)·2P / 28 (≤ 1.5: 28 bounces of ≤ 1.5/(2P))",
-                          total / (K - 2), 1.5, notes=f"ΣH·2P = {total:.3f}"))
+    diag = math.hypot(2.2, 2.0)
+    nb, dt = 1000, 0.1
+    assert nb * dt > K * diag
+    est, cap = batches(room_scene(10, K, n_bins=nb, dt=dt), n // 4, estimator="connect",
+                       seed=41)
+    m, e = steady_stats(est)
+    per = m * 2 * P / (K - 9)
+    err = e * 2 * P / (K - 9)
+    res.append(CaseResult(
+        "hard/albedo1_room/bounded_total", "sum rule: (K − 9) bounces of uniform radiance",
+        f"max_s |ΣH(bounces 10..{K})·2P / {K - 9} − 1|", float(np.max(np.abs(per - 1))),
+        0.01 + K_SIGMA * float(np.max(err)), k=K_SIGMA,
+        notes=(f"ΣH·2P / {K - 9} = {np.round(per, 4).tolist()} (SE {float(np.max(err)):.1e}, "
+               f"16 batches); window {nb * dt:g} m > {K} × {diag:.2f} m, so no path of ≤ {K} "
+               "bounces leaves it. Tolerance: the 1 % uniformity of bounce 10 (case "
+               "uniform_radiance) + 4 SE. Before: max_s ΣH(3..30)·2P / 28 ≤ 1.5, with a 40 m "
+               "window that cut late bounces off (measured 0.77).")))
     res.append(finite_result("hard/albedo1_room/finite_30", cap.H))
     return res
 

@@ -2,7 +2,7 @@
 (extruded) 3D scene (:mod:`validation.extruded_mitsuba`, REFERENCE §7).
 
 (a) Steady state, absolute value, no fitted scale. Per SPAD the time-integrated refnlos H
-    (connect, 8 seeds, SE from the seeds) times the finite-height factor κ_s = H_Z / H_∞ of the
+    (connect, N_SEEDS = 32 seeds, SE from the seeds) times the finite-height factor κ_s = H_Z / H_∞ of the
     analytic third bounce (the extruded scene is ±Z = 10 m tall; κ from
     :func:`validation.extruded_mitsuba.third_bounce_steady_finite_height`) is compared with
     (π/2) × mitransient's steady measurement (SE from its independent passes):
@@ -17,9 +17,12 @@
     strip is 2 cm wide (its O(w²) error is below 1e-4 here, see the notes) to make the
     strip-through-mirror paths, which Mitsuba finds only by BSDF sampling, less noisy.
 (b) Transient: refnlos's ``extruded=True`` mode (3D line-source delays, REFERENCE §7) vs the
-    mitransient transient on 1 cm bins, relative L2 against the 3 % target, with the L2 that the
-    two renders' seed noise predicts in the notes. Skipped with a clear error when the installed
-    refnlos has no extruded mode.
+    mitransient transient on 1 cm bins: the relative L2 *beyond both renders' Monte Carlo
+    noise*, √(L2² − L2_noise²) with L2_noise² = Σ (SE_rn² + SE_mi²) / ‖H_mi‖² (each SE from the
+    render's own independent seeds; E L2² = bias² + noise²), against the 1 % bias target
+    (L2_TARGET_TRANSIENT). Before, the raw L2 was compared with 3 % while the noise alone was
+    ~1.8 %, so a ~2.4 % bias passed. Raw L2 and both noise terms are in the notes. Skipped with a
+    clear error when the installed refnlos has no extruded mode.
 
 Mitsuba is optional: without mitsuba/mitransient every case returns an error saying so.
 """
@@ -37,13 +40,24 @@ from refnlos.scene.model import CaptureSettings, LaserDevice, Mirror, Scene, Seg
 
 from . import analytic as A
 from . import plots
-from .cases_analytic import K_SIGMA, N_SEEDS, seed_runs, seed_stats, t_to_z, welch_dof
+from .cases_analytic import (K_SIGMA, N_SEEDS, excess_l2, per_seed, seed_runs, seed_stats,
+                             t_threshold, t_to_z, welch_dof)
 from .report import CaseResult
 from .suite import case
 
 HALF_HEIGHT_M = 10.0
 MEDIAN_TARGET = 0.01
-L2_TARGET_TRANSIENT = 0.03
+L2_TARGET_TRANSIENT = 0.01     # bias beyond both renders' noise
+
+
+def _test_note(dof) -> str:
+    """The statistical test of the steady cases, as printed in the report."""
+    d = np.asarray(dof, float)
+    return (f"Test: per SPAD the Welch t statistic, (m_mi − κ m_rn) / √(SE_mi² + κ² SE_rn²), "
+            f"with Welch–Satterthwaite dof {d.min():.1f} … {d.max():.1f} (mitransient passes "
+            f"and {N_SEEDS} refnlos seeds), mapped to the normal score of the same tail "
+            f"probability; pass max |z| ≤ {K_SIGMA:g}, i.e. |t| ≤ "
+            f"{t_threshold(K_SIGMA, float(d.min())):.2f} at the smallest dof.")
 
 
 def _unavailable(name):
@@ -78,15 +92,16 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
                                                        half_height_m=HALF_HEIGHT_M,
                                                        return_passes=True)
     t_mi = time.perf_counter() - t0
-    n = 2_000_000 if full else 300_000
+    n = per_seed(2_000_000 if full else 300_000)
     runs, _ = seed_runs(sc, estimator="connect", samples=n)
     m_rn, se_rn = seed_stats(runs.sum(-1))
     a_inf = A.third_bounce_steady(sc)
     kappa = X.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M) / a_inf
     ref, ref_se = kappa * m_rn, kappa * se_rn
-    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2),
-               welch_dof(se_mi, n_pass, ref_se, N_SEEDS))
+    dof = welch_dof(se_mi, n_pass, ref_se, N_SEEDS)
+    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2), dof)
     rel = m_mi / ref - 1
+    test = _test_note(dof)
     fig = plots.steady_compare(out, f"mitsuba/steady/{name}", ref, ref_se, m_mi, se_mi,
                                ref_label="refnlos × κ", est_label="mitransient × π/2")
     notes = (f"{sc.spads.count} SPADs, extruded height ±{HALF_HEIGHT_M:g} m, mitransient "
@@ -94,7 +109,8 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
              f"connect {N_SEEDS} seeds × {n:.2g} paths; bounce 3. Finite-height factor κ "
              f"{kappa.min():.5f} … {kappa.max():.5f}. Median rel. SE: mitransient "
              f"{np.median(se_mi / m_mi):.1e}, refnlos {np.median(se_rn / m_rn):.1e}; fraction "
-             f"|z| ≤ 3: {np.mean(np.abs(z) <= 3):.2f}; max |rel. diff| {np.max(np.abs(rel)):.2e}.")
+             f"|z| ≤ 3: {np.mean(np.abs(z) <= 3):.2f}; max |rel. diff| {np.max(np.abs(rel)):.2e}. "
+             + test)
     dt = time.perf_counter() - t0
     return [
         CaseResult(f"mitsuba/steady/{name}", "mitransient (extruded, ×π/2)",
@@ -154,7 +170,7 @@ def steady_mirror(full: bool, out: Path):
         sc, spp=spp, seeds=(0, 1), half_height_m=HALF_HEIGHT_M, max_depth=4,
         strip_width_m=MIRROR_STRIP_M, return_passes=True)
     t_mi = time.perf_counter() - t0
-    n = 2_000_000 if full else 300_000
+    n = per_seed(2_000_000 if full else 300_000)
     runs, _ = seed_runs(sc, estimator="connect", samples=n)
     m_rn, se_rn = seed_stats(runs.sum(-1))
     h_inf = X.steady_with_mirrors(sc)
@@ -170,9 +186,10 @@ def steady_mirror(full: bool, out: Path):
     strip_err = float(np.max(np.abs(
         h_strip / X.steady_with_mirrors(sc, laser_spot=x_l, n_nodes=4000) - 1)))
     ref, ref_se = kappa * m_rn, kappa * se_rn
-    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2),
-               welch_dof(se_mi, n_pass, ref_se, N_SEEDS))
+    dof = welch_dof(se_mi, n_pass, ref_se, N_SEEDS)
+    z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2), dof)
     rel = m_mi / ref - 1
+    test = _test_note(dof)
     z_img = (m_rn - h_inf) / se_rn
     fig = plots.steady_compare(out, name, ref, ref_se, m_mi, se_mi,
                                ref_label="refnlos × κ", est_label="mitransient × π/2")
@@ -187,7 +204,7 @@ def steady_mirror(full: bool, out: Path):
              f"refnlos {np.median(se_rn / m_rn):.1e}; max |rel. diff| "
              f"{np.max(np.abs(rel)):.2e}. refnlos vs the image-method quadrature (infinite "
              f"height): max |rel. diff| {np.max(np.abs(m_rn / h_inf - 1)):.1e}, max |t| "
-             f"{np.max(np.abs(z_img)):.2f} (7 dof).")
+             f"{np.max(np.abs(z_img)):.2f} ({N_SEEDS - 1} dof). " + test)
     dt = time.perf_counter() - t0
     return [
         CaseResult(name, "mitransient (extruded, ×π/2)",
@@ -215,13 +232,16 @@ def transient(full: bool, out: Path):
         if not full:
             sc = sc.replace(spads=SpadArray(count=2))
         t0 = time.perf_counter()
-        spp = (1 << 23) if full else (1 << 22)
-        n_mi_seeds = 2
+        # 8 mitransient seeds at a quarter of the spp each (the cost of the earlier 2 seeds):
+        # the per-bin variance of the reference then has 7 dof, so its noise L2 (removed in
+        # quadrature below) is itself known to a few per cent
+        n_mi_seeds = 8
+        spp = ((1 << 23) if full else (1 << 22)) // 4
         Hs = [X.render_extruded(sc, spp=spp, seed=s, half_height_m=HALF_HEIGHT_M)
               for s in range(n_mi_seeds)]
         H_mi = np.mean(Hs, axis=0)
         se_mi = np.std(Hs, axis=0, ddof=1) / math.sqrt(n_mi_seeds)
-        n = 4_000_000 if full else 1_000_000
+        n = per_seed(4_000_000 if full else 1_000_000)
         runs, _ = seed_runs(sc, estimator="connect", samples=n, extruded=True)
         m_rn, se_rn = seed_stats(runs)
         norm = np.linalg.norm(H_mi)
@@ -231,11 +251,13 @@ def transient(full: bool, out: Path):
                               ref_label="mitransient", est_label="refnlos extruded")
         res.append(CaseResult(
             f"mitsuba/transient/{nm}", "mitransient (extruded, ×π/2)",
-            "rel. L2 of binned H (Δt = 1 cm)", l2, L2_TARGET_TRANSIENT,
+            "rel. L2 of binned H beyond both renders' seed noise (Δt = 1 cm)",
+            excess_l2(l2, l2_noise), L2_TARGET_TRANSIENT,
             seconds=time.perf_counter() - t0, figures=[fig],
             notes=(f"{sc.spads.count} SPADs, bounce 3, 1 cm bins; mitransient {spp} spp × "
-                   f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m: late-time tails "
-                   f"~1e-3), refnlos extruded connect {N_SEEDS} seeds × {n:.2g} paths. "
-                   f"Noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} (mitransient "
-                   f"alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}).")))
+                   f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m), refnlos extruded "
+                   f"connect {N_SEEDS} seeds × {n:.2g} paths. √(L2² − L2_noise²): measured L2 "
+                   f"{l2:.3e}, noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} "
+                   f"(mitransient alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}, refnlos alone "
+                   f"{np.sqrt(np.sum(se_rn ** 2)) / norm:.3e}).")))
     return res

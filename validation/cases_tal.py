@@ -6,10 +6,20 @@ read with ``tal.io.read_capture`` and reconstructed with ``tal.reconstruct.bp`` 
 :func:`refnlos.imaging.reconstruct` on the same voxels (z = 0 plane), the confocal camera
 (tal's CONFOCAL_TIME_GATED), ``nearest`` time interpolation (tal's bin lookup).
 
-Metric: the Pearson correlation of the two magnitude images over all voxels, which is invariant
-to each image's scale and offset (tal normalises its phasor kernel by the envelope sum, refnlos
-does not; pf_dev's propagator has its own amplitude), pass ≥ 0.99. This is a deterministic
-comparison of two imaging codes on the same data (not statistical): k is not applicable.
+Metrics (deterministic comparisons of two imaging codes on the same data, not statistical: k
+is not applicable), two per algorithm:
+
+- ``tal/<mode>/<algo>``: the Pearson correlation of the two magnitude images over all voxels,
+  pass ≥ 0.99 (invariant to scale and offset: a shape check);
+- ``tal/<mode>/<algo>/maxnorm``: max over voxels of |I/max I − I_tal/max I_tal|, each image
+  divided by its own maximum only (no fitted scale or offset: tal normalises its phasor kernel
+  by the envelope sum, refnlos does not, and max-normalisation removes exactly that). Tolerance:
+  the time-lookup discretisation scale of the same capture, the max-normalised difference
+  between refnlos's own ``nearest`` and ``linear`` time interpolation (two valid bin lookups
+  of one algorithm; a tie rounded to the other bin changes a voxel by that order), floored at
+  1e-5 (float32). For pf_dev (tal's RSD propagator against refnlos's phasor backprojection, two
+  different discretisations of the phasor-field integral) the tolerance is the phasor pulse's
+  own scale: the same lookup scale computed for the phasor-filtered reconstruction.
 tal 0.20's pf_dev refuses confocal captures ("does not support confocal or custom captures")
 and fails on captures with t_accounts_first_and_last_bounces = True and several SPADs, so it is
 run on the single capture rendered without the first and last legs.
@@ -55,6 +65,15 @@ def _as_image(out, shape):
     if out.size != n:  # all gates: take t_g = 0
         out = out.reshape(-1, n)[0]
     return out.reshape(shape)
+
+
+MAXNORM_FLOOR = 1e-5
+
+
+def _maxnorm_diff(a, b) -> float:
+    """max |a / max a − b / max b| over voxels (each magnitude image by its own maximum)."""
+    a, b = np.abs(np.asarray(a, float)), np.abs(np.asarray(b, float))
+    return float(np.max(np.abs(a / a.max() - b / b.max())))
 
 
 def _corr(a, b):
@@ -127,6 +146,16 @@ def tal_reconstruct(full: bool, out: Path):
                            "pf_dev defect, see the module docs); tal RSD vs refnlos phasor BP")
         if mode == "confocal":  # tal 0.20: "pf_dev does not support confocal captures"
             del pairs["pf_dev"]
+        # the time-lookup discretisation scale of each algorithm: refnlos nearest vs linear
+        kw_lin = dict(kw, interpolation="linear")
+        lookup = {"bp": _maxnorm_diff(rec.image, reconstruct(cap, filter="none",
+                                                             **kw_lin).image),
+                  "fbp": _maxnorm_diff(rec_pf.image, reconstruct(
+                      cap, filter="phasor", wavelength_m=WAVELENGTH_M, sigma_m=SIGMA_M,
+                      **kw_lin).image),
+                  "pf_dev": _maxnorm_diff(rec_pf0.image, reconstruct(
+                      cap0, filter="phasor", wavelength_m=WAVELENGTH_M, sigma_m=SIGMA_M,
+                      **kw_lin).image)}
         for algo, (img, run, what) in pairs.items():
             name = f"tal/{mode}/{algo}"
             t1 = time.perf_counter()
@@ -138,6 +167,8 @@ def tal_reconstruct(full: bool, out: Path):
                                           error=f"{type(e).__name__}: {e}"))
                 continue
             c = _corr(img, ref)
+            dmax = _maxnorm_diff(img, ref)
+            tol_max = max(lookup[algo], MAXNORM_FLOOR)
             fig = plots.images(out, name, [img, ref], [f"refnlos ({what})",
                                                        f"tal.reconstruct.{algo}"],
                                extent=EXTENT)
@@ -149,6 +180,13 @@ def tal_reconstruct(full: bool, out: Path):
                        f"bins × {cap.H.shape[-1]}, connect {n:.2g} paths; HDF5 round trip "
                        f"refnlos → tal; {res_xy[0]}×{res_xy[1]} voxels over {EXTENT}; refnlos "
                        f"confocal camera, {what}, nearest interpolation. Max-normalised images "
-                       f"differ by at most "
-                       f"{np.max(np.abs(img / img.max() - ref / ref.max())):.2e}.")))
+                       f"differ by at most {dmax:.2e}.")))
+            results.append(CaseResult(
+                f"{name}/maxnorm", f"tal.reconstruct.{algo}",
+                "max |I/max I − I_tal/max I_tal| (no fitted scale; tol = refnlos nearest vs "
+                "linear lookup)", dmax, tol_max, seconds=0.0,
+                notes=(f"Tolerance {tol_max:.2e}: max-normalised difference of refnlos's own "
+                       f"nearest and linear time interpolation of the same capture "
+                       f"({lookup[algo]:.2e}; floor {MAXNORM_FLOOR:g}). Before this check only "
+                       "the scale-free correlation was gated.")))
     return results
