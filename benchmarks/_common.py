@@ -134,6 +134,30 @@ def median(xs):
     return float(statistics.median(xs))
 
 
+def spread(xs):
+    """(min, max) of the runs behind a median, or None for fewer than 2 runs."""
+    xs = [float(x) for x in xs if x is not None]
+    return (min(xs), max(xs)) if len(xs) >= 2 else None
+
+
+#: a gap of more than this factor between consecutive sorted runs splits them into two modes
+BIMODAL_GAP = 2.0
+
+
+def is_bimodal(xs, gap: float = BIMODAL_GAP) -> bool:
+    """True when the sorted positive runs have a jump of more than ``gap``× between neighbours
+    (e.g. [1.5, 1.7, 1.7, 13.5, 15.4]: two populations, the median is one of them by chance)."""
+    v = sorted(float(x) for x in xs if x is not None and x > 0)
+    return any(b > gap * a for a, b in zip(v[:-1], v[1:]))
+
+
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def reps_for(last_time_s) -> int:
     """Repeats for the next point of a curve: 5 while one call is short (< 0.5 s, where the
     scheduler noise of a shared machine matters most), else REPEATS."""

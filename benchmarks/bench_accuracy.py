@@ -1,6 +1,7 @@
 """Accuracy versus time: relative L2 error of H against the analytic third bounce
 (validation.analytic.third_bounce, Flatland's Line, bounce window [3, 3], 64 SPADs × 3333 bins,
-single laser spot) versus the wall-clock time of ``render()`` (kernel compiled by a warm-up run),
+single laser spot) versus the wall-clock time of ``render()`` (kernel compiled by a warm-up run
+at each point's own sample count),
 for ``connect``, ``vicinity`` at several capture radii (≤ half the SPAD spacing, 7.8 mm) and
 ``deterministic``. Each point: the median error and the median time over REPEATS seeds (5 while a
 render takes < 0.5 s).
@@ -45,10 +46,12 @@ def test_accuracy_vs_time(record, estimator, radius_m):
     if radius_m is not None:
         sc = with_capture(sc, capture_radius_m=radius_m)
     ref = _reference(sc)
-    refnlos.render(sc, samples=N0, estimator=estimator, threads=2, seed=999)   # compile
     points = []
     n = N0
     while n <= N_MAX:
+        # warm-up at this very sample count (a kernel compiled for another batch size may be
+        # recompiled inside the timed runs)
+        refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=999)
         errs, times = [], []
         for rep in range(reps_for(points[-1]["time_s"] if points else None)):
             t0 = time.perf_counter()

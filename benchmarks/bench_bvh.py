@@ -50,7 +50,8 @@ def test_bvh_build(record, estimator):
     sc = shrink(scene("bunny"))
     n = {k: size(v, 500) for k, v in PATHS.items()}
     for k, kw in VARIANTS.items():
-        refnlos.render(sc, samples=max(1, n[k] // 10), estimator=estimator, threads=2, **kw)
+        # warm-up at the timed sample count (no recompile left for the timed runs)
+        refnlos.render(sc, samples=n[k], estimator=estimator, threads=2, seed=10_000, **kw)
     vps = {k: [] for k in VARIANTS}
     wall = {k: [] for k in VARIANTS}
     for rep in range(AB_REPEATS):

@@ -12,14 +12,15 @@ refnlos reconstructions/s at Flatland's sizes.
   ``t_accounts_first_and_last_bounces = False`` (same work, different delays: timing only).
 - **Flatland sizes**: a confocal capture of 64 SPADs × 3333 bins, confocal camera + phasor
   filter at 256×144 and 910×512 (targets ≥ 50/s and ≥ 5/s), with the phasor filter timed alone.
-All times are medians over the rounds (after a warm-up that compiles the Dr.Jit kernels).
+All times are medians over the rounds, each tool after one untimed warm-up call on the same
+grid (Dr.Jit kernel compilation for refnlos; imports, caches and allocations for tal).
 """
 
 import numpy as np
 import pytest
 
 import refnlos
-from _common import REPEATS, median, run_bench, scene, shrink, size, timed
+from _common import REPEATS, median, run_bench, scene, shrink, size, spread, timed
 
 EXTENT = (-1.78, 1.78, -1.0, 1.0)
 TAL_GRIDS = [size((256, 144), (16, 9)), size((910, 512), (32, 18))]
@@ -76,7 +77,7 @@ def test_refnlos_vs_tal(record, res):
     tal_rounds = max(1, min(IMG_ROUNDS, 3))
     t_t, out = timed(lambda: bp.solve(data, vol, volume_format=VolumeFormat.N_3,
                                       camera_system=CameraSystem.DIRECT_LIGHT, progress=False),
-                     repeats=tal_rounds)
+                     repeats=tal_rounds, warmup=1)   # warmed up like refnlos
     img_t = np.abs(np.asarray(out)).reshape(res[1], res[0])
     agree = float(np.mean(np.abs(rec.image - img_t) <= 1e-4 * img_t.max()))
     # --- phasor BP
@@ -89,13 +90,15 @@ def test_refnlos_vs_tal(record, res):
                                         progress=False)
         return bp.solve(d2, vol, volume_format=VolumeFormat.N_3,
                         camera_system=CameraSystem.DIRECT_LIGHT, progress=False)
-    t_tp, _ = timed(tal_phasor, repeats=tal_rounds)
+    t_tp, _ = timed(tal_phasor, repeats=tal_rounds, warmup=1)
     record.update(kind="tal", resolution=list(res), n_spads=len(cap.spad_points),
                   n_bins=cap.H.shape[-1], refnlos_runs=IMG_ROUNDS, tal_runs=tal_rounds,
                   refnlos_bp_s=median(t_r), tal_bp_s=median(t_t),
                   bp_ratio=median(t_t) / median(t_r), bp_agreement=agree,
                   refnlos_phasor_s=median(t_rp), tal_phasor_s=median(t_tp),
-                  phasor_ratio=median(t_tp) / median(t_rp))
+                  phasor_ratio=median(t_tp) / median(t_rp),
+                  refnlos_bp_runs=t_r, tal_bp_runs=t_t, refnlos_phasor_runs=t_rp,
+                  tal_phasor_runs=t_tp, warmup="1 untimed call each, same grid, both tools")
     assert agree > 0.95
 
 
@@ -119,7 +122,7 @@ def test_refnlos_vs_tal_pf_dev(record):
                                             volume_xyz=vol, volume_format=VolumeFormat.X_Y_3,
                                             camera_system=CameraSystem.DIRECT_LIGHT,
                                             nt=data.H.shape[0], compensate_invsq=False,
-                                            progress=False), repeats=1)
+                                            progress=False), repeats=1, warmup=1)
             status = "ok" if fal else "ok without first/last-bounce delays (tal bug with them)"
             break
         except Exception as exc:   # tal 0.20 bug, see the module docstring
@@ -144,5 +147,6 @@ def test_reconstructions_per_second(benchmark, record, res):
     record.update(kind="recon_rate", resolution=list(res), voxels=res[0] * res[1],
                   n_spads=len(cap.spad_points), n_bins=cap.H.shape[-1], runs=len(walls),
                   wall_s=t, per_second=1.0 / t, filter_s=median(t_f),
-                  backprojection_s=max(t - median(t_f), 0.0), mode=cap.mode)
+                  backprojection_s=max(t - median(t_f), 0.0), mode=cap.mode,
+                  wall_runs=list(walls), wall_spread=spread(walls))
     assert recs[-1].image.shape == (res[1], res[0])

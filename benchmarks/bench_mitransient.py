@@ -16,8 +16,21 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
   render; its own error, from two independent halves, is recorded as ``ref_error`` and removed
   in quadrature from the measured errors (``transient_error``; raw values are kept).
 
-Times are wall-clock per call (after a warm-up call that compiles the kernels); each point is the
-median over REPEATS seeds (5 while a call takes < 0.5 s). "time to 1 % / 5 %" interpolates the curves (log-log).
+Times are wall-clock per call, each point after one untimed warm-up call at that point's own
+size (refnlos paths, mitransient spp: no recompile inside the timed calls, the same for both
+tools); each point is the median over REPEATS seeds (5 while a call takes < 0.5 s), min–max
+recorded. "time to 1 % / 5 %" interpolates the curves (log-log).
+
+mitransient's settings, the fairest we know: ``transient_path`` (the only mitransient
+integrator that is unbiased here, ``transient_nlos_path`` over-counts area emitters, REFERENCE
+§7), ``max_depth = 3`` (bounce 3 only, like refnlos's window), the laser as a 1 mm Lambertian
+strip emitter sampled by area. The steady-state curve is measured at STEADY_HALF_HEIGHTS_M and
+the fastest is mitransient's figure: its reference is the finite-height analytic steady state at
+that height, so every height is unbiased and a shorter strip wastes fewer emitter samples. The
+transient needs the extrusion to hold every path that arrives inside the time window t_max:
+a surface point at height |z| > h_min = √(t_max² − (2 d)²) (d = the hidden geometry's distance
+from the wall) arrives after t_max, so HALF_HEIGHT_M = 10 m ≥ h_min (9.7 m for the Line) is
+the smallest round height that is unbiased for the transient.
 """
 import time
 
@@ -29,6 +42,7 @@ from _common import (REPEATS, SMOKE, interp_time_to, median, rel_l2, reps_for, s
                      size, with_capture)
 
 HALF_HEIGHT_M = 10.0
+STEADY_HALF_HEIGHTS_M = size((10.0, 2.0, 0.5), (10.0, 0.5))
 TIME_CAP_S = size(8.0, 0.05)        # stop a curve once one call takes longer than this
 R_N0, R_NMAX = size(250, 200), size(250 * 4**9, 800)
 M_SPP0, M_SPPMAX = size(256, 16), size(1 << 20, 32)
@@ -55,6 +69,7 @@ def _curve(fn, n0, nmax, key):
     pts = []
     n = n0
     while n <= nmax:
+        fn(n, 1)                  # warm-up at this point's own size (untimed)
         errs, times = {}, []
         for rep in range(reps_for(pts[-1]["time_s"] if pts else None)):
             t0 = time.perf_counter()
@@ -80,7 +95,9 @@ def test_refnlos_vs_mitransient(record):
 
     sc = _scene()
     ref_steady = analytic.third_bounce_steady(sc)
-    ref_steady_fh = em.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M)
+    t_max = sc.capture.t_start_m + sc.capture.n_bins * sc.capture.delta_t_m
+    d_wall = _min_wall_distance(sc)
+    h_min = float(np.sqrt(max(t_max ** 2 - (2 * d_wall) ** 2, 0.0)))
     extruded = _has_extruded(sc)
 
     ref_H, ref_err = None, None
@@ -110,36 +127,68 @@ def test_refnlos_vs_mitransient(record):
         e = rel_l2(H, ref_H)
         return {"transient_error_raw": e, "transient_error": corrected(e)}
 
-    def mitsuba_fn(spp, seed):
-        tr, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True, max_depth=3,
-                                    half_height_m=HALF_HEIGHT_M)
-        out = {"steady_error": rel_l2(st, ref_steady_fh)}
-        if ref_H is not None:
-            e = rel_l2(tr, ref_H)
-            out.update(transient_error_raw=e, transient_error=corrected(e))
-        return out
+    def mitsuba_fn_at(h, transient):
+        ref_fh = em.third_bounce_steady_finite_height(sc, h)
 
-    refnlos_steady(R_N0, 1)       # compile
-    mitsuba_fn(M_SPP0, 1)         # compile / load plugins
+        def fn(spp, seed):
+            tr, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True,
+                                        max_depth=3, half_height_m=h)
+            out = {"steady_error": rel_l2(st, ref_fh)}
+            if transient and ref_H is not None:
+                e = rel_l2(tr, ref_H)
+                out.update(transient_error_raw=e, transient_error=corrected(e))
+            return out
+        return fn
+
     curves = {"refnlos_steady": _curve(refnlos_steady, R_N0, R_NMAX, "steady_error")}
     if extruded:
-        refnlos_transient(R_N0, 1)
         curves["refnlos_transient"] = _curve(refnlos_transient, 4 * R_N0, R_NMAX,
                                              "transient_error")
-    curves["mitransient"] = _curve(mitsuba_fn, M_SPP0, M_SPPMAX, "steady_error")
+    # the transient (and its steady state) at the smallest height unbiased for the window
+    curves["mitransient"] = _curve(mitsuba_fn_at(HALF_HEIGHT_M, True), M_SPP0, M_SPPMAX,
+                                   "steady_error")
+    steady_by_height = {HALF_HEIGHT_M: curves["mitransient"]}
+    for h in STEADY_HALF_HEIGHTS_M:
+        if h != HALF_HEIGHT_M:
+            steady_by_height[h] = _curve(mitsuba_fn_at(h, False), M_SPP0, M_SPPMAX,
+                                         "steady_error")
+            curves[f"mitransient_steady_h{h:g}"] = steady_by_height[h]
 
-    summary = {}
+    def t_to(curve, ek, target):
+        c = [p for p in curve if p.get(ek) is not None]
+        return interp_time_to([p[ek] for p in c], [p["time_s"] for p in c], target)
+
+    # mitransient's best steady height: the fastest to 1 % (else to 5 %, else the lowest error)
+    def best_key(h):
+        c = steady_by_height[h]
+        t1, t5 = t_to(c, "steady_error", 0.01), t_to(c, "steady_error", 0.05)
+        return (t1 is None, t1 or 0, t5 is None, t5 or 0, min(p["steady_error"] for p in c))
+    best_h = min(steady_by_height, key=best_key)
+
+    summary, last_measured = {}, {}
     for quantity in ("steady", "transient"):
         rc = curves.get(f"refnlos_{quantity}")
         if rc is None:
             continue
         ek = f"{quantity}_error"
-        mc = [p for p in curves["mitransient"] if p.get(ek) is not None]
+        m_curve = steady_by_height[best_h] if quantity == "steady" else curves["mitransient"]
+        mc = [p for p in m_curve if p.get(ek) is not None]
+        # the ratio at mitransient's largest measured point, no extrapolation: its error there
+        # and the time refnlos's measured curve needs for that error
+        last = mc[-1] if mc else None
+        tr_last = (interp_time_to([p[ek] for p in rc], [p["time_s"] for p in rc], last[ek])
+                   if last else None)
+        last_measured[quantity] = dict(
+            error=last[ek] if last else None, mitransient_s=last["time_s"] if last else None,
+            mitransient_spp=last["samples"] if last else None, refnlos_s=tr_last,
+            ratio=(last["time_s"] / tr_last) if (last and tr_last) else None,
+            half_height_m=best_h if quantity == "steady" else HALF_HEIGHT_M)
         for target in (0.05, 0.01):
             tr = interp_time_to([p[ek] for p in rc], [p["time_s"] for p in rc], target)
             tm = interp_time_to([p[ek] for p in mc], [p["time_s"] for p in mc], target)
             summary[f"{quantity}@{target:g}"] = dict(
                 refnlos_s=tr, mitransient_s=tm,
+                half_height_m=best_h if quantity == "steady" else HALF_HEIGHT_M,
                 ratio=(tm / tr) if (tr and tm) else None,
                 mitransient_extrapolated_s=_extrapolate([p[ek] for p in mc],
                                                         [p["time_s"] for p in mc], target),
@@ -147,8 +196,13 @@ def test_refnlos_vs_mitransient(record):
                                                     [p["time_s"] for p in rc], target))
     record.update(kind="mitransient", scene=sc.name, extruded=extruded, runs=REPEATS,
                   runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
+                  steady_half_heights_m=list(STEADY_HALF_HEIGHTS_M), best_steady_half_height_m=best_h,
+                  transient_min_half_height_m=h_min, t_max_m=t_max,
+                  settings="transient_path, max_depth 3, 1 mm strip emitter (area sampling), "
+                           "warm-up at every point's size",
                   ref_paths=REF_PATHS if extruded else None, ref_error=ref_err,
-                  curves=curves, summary=summary, n_spads=sc.spads.count,
+                  curves=curves, summary=summary, last_measured=last_measured,
+                  n_spads=sc.spads.count,
                   n_bins=sc.capture.n_bins)
     assert all(curves.values())
     if not SMOKE:
@@ -156,6 +210,20 @@ def test_refnlos_vs_mitransient(record):
             k = "transient_error" if "transient_error" in c[0] and "steady_error" not in c[0] \
                 else "steady_error"
             assert c[-1][k] < c[0][k]
+
+
+def _min_wall_distance(sc) -> float:
+    """Smallest distance of the hidden geometry's end points from the relay wall's line (both
+    legs of a bounce-3 path are at least this long)."""
+    from refnlos.scene.geometry import flatten_scene
+
+    g = flatten_scene(sc)
+    w0 = np.asarray(sc.wall.p0, float)
+    nrm = np.asarray(sc.wall.normal, float)
+    pts = np.concatenate([np.asarray(g.p0, float), np.asarray(g.p1, float)])
+    d = np.abs((pts - w0) @ nrm)
+    d = d[d > 1e-6]                       # the wall itself
+    return float(d.min()) if len(d) else 0.0
 
 
 def _extrapolate(errors, times, target):

@@ -32,8 +32,8 @@ def _sc(key):
 
 def _ab(variants, samples, estimator):
     """Interleaved timings of named (scene, render kwargs) variants; medians + vertices/path."""
-    for sc, kw in variants.values():       # compile every variant first
-        refnlos.render(sc, samples=max(1, samples // 10), estimator=estimator, threads=2, **kw)
+    for sc, kw in variants.values():       # compile every variant first, at the timed size
+        refnlos.render(sc, samples=samples, estimator=estimator, threads=2, seed=10_000, **kw)
     t = {k: [] for k in variants}
     vpp = {}
     for rep in range(AB_REPEATS):
@@ -46,6 +46,12 @@ def _ab(variants, samples, estimator):
     return {k: median(v) for k, v in t.items()}, t, vpp
 
 
+def _ratio_spread(raw, num, den):
+    """(min, max) of the per-pair ratios num/den of interleaved runs."""
+    r = [a / b for a, b in zip(raw[num], raw[den])]
+    return [min(r), max(r)] if len(r) >= 2 else None
+
+
 @pytest.mark.parametrize("estimator", ("connect", "vicinity"))
 @pytest.mark.parametrize("key", ("line", "three", "bunny") if not SMOKE else ("line",))
 def test_material_specialisation(record, key, estimator):
@@ -55,7 +61,8 @@ def test_material_specialisation(record, key, estimator):
                         n, estimator)
     record.update(kind="specialise", key=key, scene=sc.name, estimator=estimator, samples=n,
                   runs=AB_REPEATS, times=med, raw=raw,
-                  ratio=med["general"] / med["specialised"])
+                  ratio=med["general"] / med["specialised"],
+                  ratio_spread=_ratio_spread(raw, "general", "specialised"))
     assert med["general"] > 0
 
 
@@ -71,7 +78,8 @@ def test_time_window_culling(record, key, estimator):
     record.update(kind="culling", key=key, scene=sc.name, estimator=estimator, samples=n,
                   runs=AB_REPEATS, times=med, raw=raw, vertices_per_path=vpp,
                   ratio_1000_vs_10=med["t_max=1000 m"] / med["t_max=10 m"],
-                  ratio_10_vs_3=med["t_max=10 m"] / med["t_max=3 m"])
+                  ratio_10_vs_3=med["t_max=10 m"] / med["t_max=3 m"],
+                  ratio_spread=_ratio_spread(raw, "t_max=1000 m", "t_max=10 m"))
     assert vpp["t_max=1000 m"] >= vpp["t_max=3 m"]
 
 
@@ -85,5 +93,6 @@ def test_bounce_window(record, key, estimator):
     med, raw, vpp = _ab(variants, n, estimator)
     record.update(kind="bounces", key=key, scene=sc.name, estimator=estimator, samples=n,
                   runs=AB_REPEATS, times=med, raw=raw, vertices_per_path=vpp,
-                  ratio=med["3..11"] / med["3..3"])
+                  ratio=med["3..11"] / med["3..3"],
+                  ratio_spread=_ratio_spread(raw, "3..11", "3..3"))
     assert vpp["3..11"] >= vpp["3..3"]

@@ -181,6 +181,26 @@ def ratio(x):
     return "—" if x is None else f"{x:.3g}×"
 
 
+def _is_bimodal(runs, gap=2.0):
+    v = sorted(float(x) for x in (runs or []) if x is not None and x > 0)
+    return any(b > gap * a for a, b in zip(v[:-1], v[1:]))
+
+
+def _runs_spread(runs):
+    v = [float(x) for x in (runs or []) if x is not None]
+    return (min(v), max(v)) if len(v) >= 2 else None
+
+
+def with_spread(text, runs=None, lohi=None, f=None):
+    """``text`` followed by the [min–max] of the runs behind it (every median in the report
+    carries its spread; runs from the records, or an explicit (lo, hi))."""
+    lohi = lohi or _runs_spread(runs)
+    if not lohi:
+        return text
+    f = f or (lambda x: f"{x:.3g}")
+    return f"{text} [{f(lohi[0])}–{f(lohi[1])}]"
+
+
 def table(header, rows):
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -435,8 +455,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     if thr:
         md.append("## Throughput\n")
         runs = max(r["runs"] for r in thr)
-        md.append(f"Median over {runs} renders after one warm-up render (which compiles the "
-                  "kernel). `paths/s` and `vertices/s` use the engine's own clock "
+        md.append(f"Median over {runs} renders after one warm-up render of the same size "
+                  "(which compiles the kernel). `paths/s` and `vertices/s` use the engine's own clock "
                   "(`metadata['elapsed_s']`: kernel launches, H download and accumulation); "
                   "`wall` is the whole `render()` call (scene preparation and kernel set-up "
                   "included). Single/confocal: 64 SPADs × 3333 bins; exhaustive: 128 laser "
@@ -451,19 +471,40 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         groups = {}
         for r in thr:
             groups.setdefault(keyf(r), {})[r["threads"]] = r
+        cores = max([r.get("usable_cpus") or 0 for r in thr] + [os.cpu_count() or 1])
+        flagged = 0
         for (s, e, m), g in groups.items():
             r1, r2 = g.get(1), g.get(2)
             ref = r2 or r1
+            sp = (r2["paths_per_s"] / r1["paths_per_s"]) if (r1 and r2) else None
+            flags = [f for r in (r1, r2) if r for f in r.get("flags", [])]
+            if sp is not None and sp > cores and not any("IMPOSSIBLE" in f for f in flags):
+                flags.append(f"IMPOSSIBLE speed-up {sp:.3g}× > {cores} cores")
+            for r in (r1, r2):
+                if r and "bimodal" not in r.get("flags", []) and \
+                        _is_bimodal(r.get("paths_per_s_runs")):
+                    flags.append("bimodal")
+            flagged += bool(flags)
             rows.append([s, e, m, f"{ref['paths']:,}",
-                         fmt(r1["paths_per_s"]) if r1 else "—",
-                         fmt(r2["paths_per_s"]) if r2 else "—",
-                         fmt(r1["vertices_per_s"]) if r1 else "—",
-                         fmt(r2["vertices_per_s"]) if r2 else "—",
-                         ratio(r2["paths_per_s"] / r1["paths_per_s"]) if (r1 and r2) else "—",
-                         fmt_s(ref["wall_s"])])
+                         with_spread(fmt(r1["paths_per_s"]), r1.get("paths_per_s_runs"), f=fmt)
+                         if r1 else "—",
+                         with_spread(fmt(r2["paths_per_s"]), r2.get("paths_per_s_runs"), f=fmt)
+                         if r2 else "—",
+                         with_spread(fmt(r1["vertices_per_s"]), r1.get("vertices_per_s_runs"),
+                                     f=fmt) if r1 else "—",
+                         with_spread(fmt(r2["vertices_per_s"]), r2.get("vertices_per_s_runs"),
+                                     f=fmt) if r2 else "—",
+                         ratio(sp), fmt_s(ref["wall_s"]), "; ".join(flags) or "—"])
+        md.append("Every rate is the median [min–max] of its runs. *Flags*: a bimodal set of "
+                  "runs (a jump of more than 2× between sorted runs) is re-run up to twice, and "
+                  "a 2-thread / 1-thread speed-up above the usable core count (physically "
+                  "impossible) is re-measured with interleaved 1- and 2-thread renders; what "
+                  "is still implausible afterwards is flagged, not hidden"
+                  + (f" ({flagged} rows flagged in this run)." if flagged else
+                     " (no row flagged in this run).") + "\n")
         md.append(table(["scene", "estimator", "mode", "paths/render", "paths/s 1 thr",
                          "paths/s 2 thr", "vertices/s 1 thr", "vertices/s 2 thr",
-                         "2 thr / 1 thr", "wall (2 thr)"], rows))
+                         "2 thr / 1 thr", "wall (2 thr)", "flags"], rows))
         md.append("")
 
     # ---- JIT
@@ -491,7 +532,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   f"× 3333 bins, single laser spot; relative L2 error of H against "
                   "`validation.analytic.third_bounce`, versus the wall-clock time of one "
                   f"`render(threads=2)` call. Each point: median error and median time over "
-                  f"{acc[0]['runs']} seeds; samples ×4 per step until the error is < 0.5 % or a "
+                  f"{acc[0]['runs']} seeds [min–max], each point after a warm-up render at its own sample "
+                  f"count; samples ×4 per step until the error is < 0.5 % or a "
                   "render takes > 8 s. Time to 1 % / 5 % is interpolated in log-log (*not "
                   "reached*: not within the measured range).\n")
         md.append("![accuracy vs time](accuracy_vs_time.png)\n")
@@ -501,7 +543,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
             t5 = interp_time(pts, "error", 0.05)
             t1 = interp_time(pts, "error", 0.01)
             rows.append([r["label"], f"{pts[0]['samples']:,} … {pts[-1]['samples']:,}",
-                         f"{pts[-1]['error']:.3g}", fmt_s(pts[-1]["time_s"]),
+                         with_spread(f"{pts[-1]['error']:.3g}", pts[-1].get("errors")),
+                         with_spread(fmt_s(pts[-1]["time_s"]), pts[-1].get("times"), f=fmt_s),
                          fmt_s(t5) if t5 else "not reached", fmt_s(t1) if t1 else "not reached"])
         md.append(table(["estimator", "paths", "last error", "last time", "time to 5 %",
                          "time to 1 %"], rows))
@@ -526,10 +569,21 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     # ---- mitransient
     if mt:
         md.append("## Versus mitransient (3D, z-invariant extrusion)\n")
-        md.append("Flatland's Line (one diffuse segment) extruded to a 20 m tall z-invariant 3D "
-                  "scene lit by a line source (REFERENCE §7); mitransient renders it with "
-                  "`validation.extruded_mitsuba.render_extruded` (`transient_path`, "
-                  "`max_depth = 3`) at increasing samples per SPAD.\n")
+        hh = mt.get("half_height_m", 10.0)
+        md.append(f"Flatland's Line (one diffuse segment) extruded to a ±{hh:g} m tall "
+                  "z-invariant 3D scene lit by a line source (REFERENCE §7); mitransient "
+                  "renders it with `validation.extruded_mitsuba.render_extruded` "
+                  "(`transient_path`, `max_depth = 3`) at increasing samples per SPAD.\n")
+        if mt.get("steady_half_heights_m"):
+            md.append(f"mitransient at its fairest settings: {mt.get('settings', '')}. The "
+                      "steady state is unbiased at any extrusion height (its reference is the "
+                      "finite-height analytic value), so it was measured at ±"
+                      + ", ±".join(f"{h:g}" for h in mt["steady_half_heights_m"])
+                      + f" m and the fastest, ±{mt['best_steady_half_height_m']:g} m, is "
+                      "mitransient's figure below. The transient needs every path arriving "
+                      f"inside the {mt.get('t_max_m', 0):g} m window: half height ≥ "
+                      f"{mt.get('transient_min_half_height_m', 0):.2f} m (√(t_max² − (2d)²), "
+                      f"d the geometry's distance from the wall), hence ±{hh:g} m.\n")
         md.append("- **Steady state** (time-integrated H per SPAD) against the analytic third "
                   "bounce (for mitransient its finite-height version, so neither carries a "
                   "bias). refnlos: the flatland render, whose time integral *is* the 3D steady "
@@ -544,7 +598,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
             md.append("- **Transient**: not compared — the engine had no extruded mode when this "
                       "ran (fallback: steady state only).\n")
         md.append(f"{mt['n_spads']} SPADs × {mt['n_bins']} bins; wall-clock time per call after "
-                  f"a warm-up call; each point the median over {mt['runs_short']} seeds while a "
+                  f"a warm-up call at the point's own size (both tools); each point the median "
+                  f"[min–max in 'all points'] over {mt['runs_short']} seeds while a "
                   f"call takes < 0.5 s, else {mt['runs']}. Where a curve does not reach a "
                   "target, the time is extrapolated from its last point with error ∝ t^-1/2 "
                   "and marked.\n")
@@ -561,11 +616,27 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                          ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
         md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
                          "mitransient / refnlos"], rows))
+        lm = mt.get("last_measured") or {}
+        if lm:
+            md.append("\nWithout extrapolation — the ratio at mitransient's largest measured "
+                      "point: its error there, and the time refnlos's measured curve needs for "
+                      "the same error:\n")
+            md.append(table(["H", "mitransient spp/SPAD (largest measured)", "its error",
+                             "mitransient time", "refnlos time, same error",
+                             "mitransient / refnlos"],
+                            [[q, f"{v['mitransient_spp']:,}" if v.get("mitransient_spp") else "—",
+                              fmt(v.get("error")), fmt_s(v.get("mitransient_s")),
+                              fmt_s(v.get("refnlos_s")), ratio(v.get("ratio"))]
+                             for q, v in lm.items()]))
         rows = []
         for name, pts in mt["curves"].items():
             for p in pts:
-                rows.append([name, f"{p['samples']:,}", fmt_s(p["time_s"]),
-                             fmt(p.get("steady_error")), fmt(p.get("transient_error")),
+                rows.append([name, f"{p['samples']:,}",
+                             with_spread(fmt_s(p["time_s"]), p.get("times"), f=fmt_s),
+                             with_spread(fmt(p.get("steady_error")), p.get("steady_error_runs"),
+                                         f=fmt),
+                             with_spread(fmt(p.get("transient_error")),
+                                         p.get("transient_error_runs"), f=fmt),
                              fmt(p.get("transient_error_raw"))])
         md.append("\n<details><summary>all points</summary>\n")
         md.append(table(["curve", "paths (refnlos) / spp per SPAD (mitransient)", "time",
@@ -581,12 +652,17 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "refnlos confocal camera, no filter, nearest bin vs "
                   "`tal.reconstruct.bp.solve(camera_system=DIRECT_LIGHT)` (fraction of voxels "
                   "agreeing to 1e-4 of the peak in the last column). Phasor: refnlos "
-                  "`filter='phasor'` vs tal `filter_H('pf')` + `bp.solve`. Medians over "
+                  "`filter='phasor'` vs tal `filter_H('pf')` + `bp.solve`. Both tools get "
+                  "one untimed warm-up call on the same grid. Medians [min–max] over "
                   f"{tal_rows[0]['refnlos_runs']} (refnlos) / {tal_rows[0]['tal_runs']} (tal) "
                   "runs.\n")
-        rows = [[f"{r['resolution'][0]}×{r['resolution'][1]}", fmt_s(r["refnlos_bp_s"]),
-                 fmt_s(r["tal_bp_s"]), ratio(r["bp_ratio"]), fmt_s(r["refnlos_phasor_s"]),
-                 fmt_s(r["tal_phasor_s"]), ratio(r["phasor_ratio"]),
+        rows = [[f"{r['resolution'][0]}×{r['resolution'][1]}",
+                 with_spread(fmt_s(r["refnlos_bp_s"]), r.get("refnlos_bp_runs"), f=fmt_s),
+                 with_spread(fmt_s(r["tal_bp_s"]), r.get("tal_bp_runs"), f=fmt_s),
+                 ratio(r["bp_ratio"]),
+                 with_spread(fmt_s(r["refnlos_phasor_s"]), r.get("refnlos_phasor_runs"), f=fmt_s),
+                 with_spread(fmt_s(r["tal_phasor_s"]), r.get("tal_phasor_runs"), f=fmt_s),
+                 ratio(r["phasor_ratio"]),
                  f"{r['bp_agreement']:.4f}"] for r in tal_rows]
         md.append(table(["grid", "refnlos BP", "tal BP", "tal / refnlos", "refnlos phasor",
                          "tal pf + BP", "tal / refnlos", "BP agreement"], rows))
@@ -601,7 +677,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   f"{rates[0]['runs']} calls of `refnlos.reconstruct` (the phasor filter timed "
                   "alone in the same run).\n")
         rows = [[f"{r['resolution'][0]}×{r['resolution'][1]}", f"{r['voxels']:,}",
-                 fmt_s(r["wall_s"]), f"{r['per_second']:.3g}", fmt_s(r["filter_s"]),
+                 with_spread(fmt_s(r["wall_s"]), r.get("wall_runs"), f=fmt_s),
+                 f"{r['per_second']:.3g}", fmt_s(r["filter_s"]),
                  fmt_s(r["backprojection_s"])] for r in rates]
         md.append(table(["grid", "voxels", "time", "reconstructions/s", "of which phasor filter",
                          "backprojection + rest"], rows))
@@ -611,14 +688,20 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     if spec or K.get("culling") or K.get("bounces"):
         md.append("## Specialisation, time-window culling, bounce window\n")
         runs = (spec or K.get("culling") or K.get("bounces"))[0]["runs"]
-        md.append(f"Interleaved A/B renders in one process (threads = 2), median over {runs} "
-                  "pairs, each variant compiled first. Bounces 3..11 unless stated.\n")
+        md.append(f"Interleaved A/B renders in one process (threads = 2), median [min–max] "
+                  f"over {runs} pairs, each variant compiled first by a render of the timed "
+                  "size; ratios: median of the medians [min–max of the per-pair ratios]. "
+                  "Bounces 3..11 unless stated.\n")
     if spec:
         md.append("**Material specialisation** (`specialise=False` compiles the general kernel "
                   "with the mirror / dielectric / rough branches):\n")
         rows = [[r["scene"], r["estimator"], f"{r['samples']:,}",
-                 fmt_s(r["times"]["specialised"]), fmt_s(r["times"]["general"]),
-                 ratio(r["ratio"])] for r in spec]
+                 with_spread(fmt_s(r["times"]["specialised"]),
+                             (r.get("raw") or {}).get("specialised"), f=fmt_s),
+                 with_spread(fmt_s(r["times"]["general"]), (r.get("raw") or {}).get("general"),
+                             f=fmt_s),
+                 with_spread(ratio(r["ratio"]), lohi=r.get("ratio_spread"),
+                             f=lambda x: f"{x:.3g}×")] for r in spec]
         md.append(table(["scene", "estimator", "paths", "specialised", "general",
                          "general / specialised"], rows))
         md.append("")
@@ -629,8 +712,10 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "3333 bins and stretching Δt: t_max = 1000 m (culling never fires before "
                   "bounce 11 or escape) vs Flatland's 10 m vs 3 m.\n")
         rows = [[r["scene"], r["estimator"], f"{r['samples']:,}",
-                 fmt_s(r["times"]["t_max=3 m"]), fmt_s(r["times"]["t_max=10 m"]),
-                 fmt_s(r["times"]["t_max=1000 m"]), ratio(r["ratio_1000_vs_10"]),
+                 *(with_spread(fmt_s(r["times"][k]), (r.get("raw") or {}).get(k), f=fmt_s)
+                   for k in ("t_max=3 m", "t_max=10 m", "t_max=1000 m")),
+                 with_spread(ratio(r["ratio_1000_vs_10"]), lohi=r.get("ratio_spread"),
+                             f=lambda x: f"{x:.3g}×"),
                  " / ".join(f"{r['vertices_per_path'][k]:.2f}" for k in
                             ("t_max=3 m", "t_max=10 m", "t_max=1000 m"))] for r in cul]
         md.append(table(["scene", "estimator", "paths", "t_max 3 m", "t_max 10 m",
@@ -647,8 +732,11 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     bnc = K.get("bounces", [])
     if bnc:
         md.append("**Bounce window** 3..3 versus 3..11:\n")
-        rows = [[r["scene"], r["estimator"], f"{r['samples']:,}", fmt_s(r["times"]["3..3"]),
-                 fmt_s(r["times"]["3..11"]), ratio(r["ratio"]),
+        rows = [[r["scene"], r["estimator"], f"{r['samples']:,}",
+                 *(with_spread(fmt_s(r["times"][k]), (r.get("raw") or {}).get(k), f=fmt_s)
+                   for k in ("3..3", "3..11")),
+                 with_spread(ratio(r["ratio"]), lohi=r.get("ratio_spread"),
+                             f=lambda x: f"{x:.3g}×"),
                  f"{r['vertices_per_path']['3..3']:.2f} / {r['vertices_per_path']['3..11']:.2f}"]
                 for r in bnc]
         md.append(table(["scene", "estimator", "paths", "3..3", "3..11", "3..11 / 3..3",
@@ -664,8 +752,9 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   f"alone and brute force, interleaved in one process, threads = 2, median over "
                   f"{bv[0]['runs']} runs (`benchmarks/bench_bvh.py`). Cells / BVH is the median "
                   "of the per-round ratios.\n")
-        rows = [[r["scene"], r["estimator"], *(f"{r['vertices_per_s'][k]:.3g}" for k in
-                                              ("cells", "median", "sah", "brute")),
+        rows = [[r["scene"], r["estimator"], *(with_spread(
+                    f"{r['vertices_per_s'][k]:.3g}", (r.get("raw") or {}).get(k)) for k in
+                    ("cells", "median", "sah", "brute")),
                  ratio(r["cells_vs_median"]), ratio(r["sah_vs_median"]),
                  ratio(r["median_vs_brute"])] for r in bv if "cells" in r["vertices_per_s"]]
         md.append(table(["scene", "estimator", "vertices/s cells", "vertices/s median BVH",

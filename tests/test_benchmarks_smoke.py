@@ -52,6 +52,17 @@ def test_every_suite_runs_and_records(smoke_records):
             assert r["sah_vs_median"] == pytest.approx(v["sah"] / v["median"])
         if r["kind"] == "memory_oversize":
             assert r["error"] and "exhaustive" in r["error"]
+        if r["kind"] == "throughput":
+            # every median carries its runs; implausible measurements are flagged, not hidden
+            assert isinstance(r["flags"], list) and r["paths_per_s_runs"]
+            assert min(r["paths_per_s_runs"]) <= r["paths_per_s"] <= max(r["paths_per_s_runs"])
+        if r["kind"] == "mitransient":
+            assert r["best_steady_half_height_m"] in r["steady_half_heights_m"]
+            # the transient extrusion holds the window: h ≥ √(t_max² − (2d)²)
+            assert r["half_height_m"] >= r["transient_min_half_height_m"] - 1e-9
+            for v in r["last_measured"].values():
+                if v["ratio"] is not None:
+                    assert v["ratio"] == pytest.approx(v["mitransient_s"] / v["refnlos_s"])
 
 
 def test_report_is_generated(smoke_records):
@@ -61,6 +72,10 @@ def test_report_is_generated(smoke_records):
                        cwd=str(ROOT), capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]
     text = (out / "RESULTS.md").read_text()
+    # stamped with the commit on its first line (uncommitted changes labelled as such)
+    assert text.splitlines()[0].startswith("# refnlos benchmarks") and "(git " in \
+        text.splitlines()[0]
+    assert "in the run before" not in text
     for heading in ("## Machine", "## Headline", "## Throughput", "## Accuracy versus time",
                     "## Memory", "## Targets missed",
                     "## Acceleration structures (Bunny)"):
