@@ -216,19 +216,20 @@ def psf(full: bool, out: Path):
     sweep("lateral_jitter", [(f"γ={g * 100:g} cm", (g,)) for g in gammas],
           lambda g: widths(cap_for(1.0, 0.5, "confocal", g), 1.0, 0.25, filter="none")[1],
           lambda g: _law_lateral_jitter(0.5, 1.0, g),
-          "O'Toole's law is a separation criterion; unfiltered BP FWHM constant ≈ 2",
+          "O'Toole's law is a separation criterion; the unfiltered BP FWHM constant is the "
+          "predicted one of resolution/lateral_jitter/constant",
           lambda g: predicted_jitter_constant("lateral", 1.0, 0.5, g))
     if full:
         sweep("lateral_aperture", [(f"w={w:g} m", (w,)) for w in (0.35, 0.5, 0.7)],
               lambda w: widths(cap_for(1.0, w, "confocal", 0.05), 1.0, 0.25,
                                filter="none")[1],
               lambda w: _law_lateral_jitter(w, 1.0, 0.05),
-              "γ = 5 cm, z = 1 m; constant ≈ 2 as above",
+              "γ = 5 cm, z = 1 m; constant as predicted in the /constant case",
               lambda w: predicted_jitter_constant("lateral", 1.0, w, 0.05))
         sweep("lateral_depth", [(f"z={z:g} m", (z,)) for z in (0.7, 1.0, 1.5)],
               lambda z: widths(cap_for(z, 0.5, "confocal", 0.05), z, 0.25, filter="none")[1],
               lambda z: _law_lateral_jitter(0.5, z, 0.05),
-              "γ = 5 cm, w = 0.5 m; constant ≈ 2 as above",
+              "γ = 5 cm, w = 0.5 m; constant as predicted in the /constant case",
               lambda z: predicted_jitter_constant("lateral", z, 0.5, 0.05))
         sweep("axial_depth", [(f"z={z:g} m", (z,)) for z in (0.7, 1.0, 1.5)],
               lambda z: widths(cap_for(z, 0.5, "confocal", 0.05), z, 0.15, filter="none")[0],
@@ -263,7 +264,8 @@ def psf(full: bool, out: Path):
         notes=("phasor (σ = λ), single laser spot, A = 2w = 1 m, z = 1.5 m; first-minimum "
                "distance / law: " + ", ".join(f"λ={lam * 100:g} cm: {x:.3f}"
                                               for lam, x in zip(lams, ray))
-               + " (the FWHM of the same PSF is 1.27 λz/A; an ideal sinc's is 1.207)")))
+               + " (the FWHM of the same PSF: resolution/lateral_wavelength; an ideal sinc's "
+               f"is {SINC_FWHM:.4g} λz/A)")))
     fig = plots.table(out, "resolution/psf", ["sweep", "parameter", "FWHM (mm)", "§9 law (mm)",
                                               "ratio"], rows,
                       title="PSF widths of rendered captures vs REFERENCE §9")
