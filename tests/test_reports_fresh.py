@@ -78,3 +78,38 @@ def test_measured_paths_are_precise(tmp_path):
     assert not any(p.startswith("validation/report/") for p in v)
     b = _git("ls-files", "--", *P.MEASURED_PATHS["benchmarks/RESULTS.md"]).stdout.split()
     assert "benchmarks/make_results.py" in b and "benchmarks/RESULTS.md" not in b
+
+
+def test_generators_refuse_a_dirty_tree(tmp_path, monkeypatch):
+    """require_clean on a scratch repository: clean → 'git <sha>'; an uncommitted change to
+    measured code → SystemExit naming the file (or the 'uncommitted' label when allowed); a
+    change to a report output or to unmeasured code does not count."""
+    def g(*a):
+        subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)
+
+    g("init", "-q")
+    g("config", "user.email", "t@example.invalid")
+    g("config", "user.name", "t")
+    (tmp_path / "refnlos").mkdir()
+    (tmp_path / "refnlos" / "noise.py").write_text("x = 1\n")
+    (tmp_path / "refnlos" / "studio.py").write_text("y = 1\n")
+    (tmp_path / "validation" / "report").mkdir(parents=True)
+    (tmp_path / "validation" / "report" / "README.md").write_text("# old\n")
+    g("add", "-A")
+    g("commit", "-qm", "c")
+    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True,
+                         text=True).stdout.strip()
+    monkeypatch.setattr(P, "ROOT", tmp_path)
+    monkeypatch.delenv("REFNLOS_REPORT_ALLOW_DIRTY", raising=False)
+    rep = "validation/report/README.md"
+    assert P.require_clean(rep) == f"git {sha}"
+    (tmp_path / "validation" / "report" / "README.md").write_text("# new\n")
+    (tmp_path / "refnlos" / "studio.py").write_text("y = 2\n")
+    assert P.require_clean(rep) == f"git {sha}"
+    (tmp_path / "refnlos" / "noise.py").write_text("x = 2\n")
+    with pytest.raises(SystemExit, match="refnlos/noise.py"):
+        P.require_clean(rep)
+    assert P.require_clean(rep, allow_dirty=True) == f"git {sha} + uncommitted changes"
+    monkeypatch.setenv("REFNLOS_REPORT_ALLOW_DIRTY", "1")
+    assert P.is_uncommitted(P.require_clean(rep))
+    assert P.stamped_commit(f"# t ({P.require_clean(rep)})") == sha

@@ -4,7 +4,7 @@ Every generated report (``validation/report/README.md``, ``docs/paper/README.md`
 ``benchmarks/RESULTS.md``) carries ``git <40-hex sha>`` on its first line. A generator calls
 :func:`require_clean` before any long work: it refuses a tree whose *measured* code has
 uncommitted changes (the report outputs themselves may be dirty, they are being rewritten), unless
-``allow_dirty`` (CLI ``--allow-dirty`` / env ``REFNLOS_REPORT_ALLOW_DIRTY=1``), in which case the
+``allow_dirty`` (env ``REFNLOS_REPORT_ALLOW_DIRTY=1``, or an output folder other than the committed one), in which case the
 stamp and every figure caption say "uncommitted".
 
 ``MEASURED_PATHS`` names, per report, the paths whose content the report's numbers depend on;
@@ -52,12 +52,14 @@ OUTPUTS = ("validation/report", "docs/paper", "benchmarks/RESULTS.md", "benchmar
 STAMP_RE = re.compile(r"\bgit ([0-9a-f]{7,40})\b")
 
 
-def _git(*args: str) -> Optional[str]:
+def _git(*args: str, strip: bool = True) -> Optional[str]:
     try:
         p = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired):
         return None
-    return p.stdout.strip() if p.returncode == 0 else None
+    if p.returncode != 0:
+        return None
+    return p.stdout.strip() if strip else p.stdout
 
 
 def head_commit() -> Optional[str]:
@@ -67,8 +69,8 @@ def head_commit() -> Optional[str]:
 
 def dirty_paths(report: str) -> list:
     """Measured paths of ``report`` with uncommitted changes (tracked or untracked)."""
-    out = _git("status", "--porcelain", "--", *MEASURED_PATHS[report])
-    return [] if not out else [ln[3:] for ln in out.splitlines()]
+    out = _git("status", "--porcelain", "--", *MEASURED_PATHS[report], strip=False)
+    return [] if not out else [ln[3:] for ln in out.splitlines() if ln.strip()]
 
 
 def allow_dirty_env() -> bool:
@@ -83,17 +85,15 @@ def require_clean(report: str, allow_dirty: bool = False) -> str:
         if allow_dirty or allow_dirty_env():
             return "git unknown (not a git checkout: uncommitted)"
         raise SystemExit(f"{report}: not in a git checkout, cannot stamp the report with a "
-                         "commit; pass --allow-dirty (or REFNLOS_REPORT_ALLOW_DIRTY=1) to label "
-                         "it uncommitted")
+                         "commit; set REFNLOS_REPORT_ALLOW_DIRTY=1 to label it uncommitted")
     dirty = dirty_paths(report)
     if not dirty:
         return f"git {sha}"
     if allow_dirty or allow_dirty_env():
         return f"git {sha} + uncommitted changes"
     raise SystemExit(f"{report}: uncommitted changes in measured code ({', '.join(dirty[:5])}"
-                     f"{' …' if len(dirty) > 5 else ''}); commit them first, or pass "
-                     "--allow-dirty (or REFNLOS_REPORT_ALLOW_DIRTY=1) to label every figure "
-                     "'uncommitted'")
+                     f"{' …' if len(dirty) > 5 else ''}); commit them first, or set "
+                     "REFNLOS_REPORT_ALLOW_DIRTY=1 to label every figure 'uncommitted'")
 
 
 def is_uncommitted(stamp: str) -> bool:
