@@ -3,8 +3,9 @@
 
 Statistics
 ----------
-Every Monte Carlo estimate is rendered with ``N_SEEDS = 32`` independent seeds, each with a
-quarter of the paths the earlier 8-seed runs used (the same total cost; :func:`per_seed`). Per
+Every Monte Carlo estimate is rendered with ``N_SEEDS = 32`` independent seeds (the quick
+subset: 16, dof 15, threshold t₁₅ = 5.48), each with 8/32 (8/16) of the paths the earlier
+8-seed runs used (the same total cost; :func:`per_seed`). Per
 SPAD the time-integrated value S_s = Σ_n H[s, n] of each seed gives the mean and its standard
 error SE_s = std_s / √32, and t_s = (mean_s − ref_s) / SE_s is Student-t with 31 degrees of
 freedom. The test, as printed in the report's metric: max_s |t_s| ≤ t₃₁,crit, the Student-t
@@ -50,8 +51,9 @@ from .report import CaseResult
 from .suite import case
 
 N_SEEDS = 32
-#: the per-seed path counts below were set for 8 seeds; N_SEEDS seeds take 8 / N_SEEDS of them
-SEED_SPLIT = N_SEEDS // 8
+#: the quick subset (part of the default tests) uses 16 seeds: the test is the same Student-t
+#: test with its own dof (15, threshold 5.48), at half the per-render overhead of 32 seeds
+N_SEEDS_QUICK = 16
 K_SIGMA = 4.0
 L2_TARGET = 0.01
 DISC_NODES = 24
@@ -94,9 +96,15 @@ def v_pair_scene(n_spads: int, bounce_min=4, bounce_max=4) -> Scene:
 # -- statistics helpers (shared with the other case modules) --------------------------------------
 
 
-def per_seed(n_at_8_seeds: int) -> int:
-    """Paths per seed for N_SEEDS seeds at the total cost of 8 seeds × ``n_at_8_seeds``."""
-    return max(1, int(n_at_8_seeds) // SEED_SPLIT)
+def seeds_for(full: bool) -> int:
+    """Independent seeds of a case: N_SEEDS (full run, the report) or N_SEEDS_QUICK."""
+    return N_SEEDS if full else N_SEEDS_QUICK
+
+
+def per_seed(n_at_8_seeds: int, full: bool) -> int:
+    """Paths per seed for :func:`seeds_for` seeds at the total cost of 8 seeds ×
+    ``n_at_8_seeds`` (the counts below were set for 8 seeds)."""
+    return max(1, int(n_at_8_seeds) * 8 // seeds_for(full))
 
 
 def t_threshold(k: float, dof) -> float:
@@ -354,10 +362,10 @@ def _third_bounce_case(geom: str, full: bool, out: Path, estimators) -> List[Cas
                        f"{tol:.2e} (h = {cap.delta_t_m / 8 * 1e3:.3g} mm), not statistical. "
                        f"{bins}, {sc.spads.count} SPADs."))
         else:
-            n = per_seed(_counts(full, est))
-            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            n = per_seed(_counts(full, est), full)
+            runs, _ = seed_runs(sc, estimator=est, samples=n, n_seeds=seeds_for(full))
             notes = (f"{sc.spads.count} SPADs, {bins}, bounce 3, "
-                     f"{N_SEEDS} seeds × {n:.2g} paths; analytic reference {t_ref:.1f} s.")
+                     f"{seeds_for(full)} seeds × {n:.2g} paths; analytic reference {t_ref:.1f} s.")
             if est == "vicinity":
                 r = cap.capture_radius_m
                 ref = disc_average_third(sc, r)
@@ -423,10 +431,11 @@ def confocal(full: bool, out: Path):
     bins = f"{sc.capture.delta_t_m * 1e3:g} mm bins"
     res = []
     for est in (("connect", "vicinity") if full else ("connect",)):
-        n = per_seed(_counts(full, est) // 2)
+        n = per_seed(_counts(full, est) // 2, full)
         t0 = time.perf_counter()
-        runs, _ = seed_runs(sc, estimator=est, samples=n, mode="confocal")
-        notes = (f"16 SPADs confocal, {bins}, bounce 3, {N_SEEDS} seeds × {n:.2g} paths "
+        runs, _ = seed_runs(sc, estimator=est, samples=n, mode="confocal",
+                            n_seeds=seeds_for(full))
+        notes = (f"16 SPADs confocal, {bins}, bounce 3, {seeds_for(full)} seeds × {n:.2g} paths "
                  "per laser spot.")
         ref = H_ref
         if est == "vicinity":
@@ -450,12 +459,13 @@ def exhaustive(full: bool, out: Path):
         bounce_min=3, bounce_max=3, delta_t_m=0.01, n_bins=1000)
     t0 = time.perf_counter()
     H_ref = A.third_bounce_exhaustive(sc)
-    n = per_seed(400_000)
-    runs, _ = seed_runs(sc, estimator="connect", samples=n, mode="exhaustive")
+    n = per_seed(400_000, full)
+    runs, _ = seed_runs(sc, estimator="connect", samples=n, mode="exhaustive",
+                        n_seeds=seeds_for(full))
     rs = compare_runs("analytic/exhaustive/connect", runs, H_ref, out=out, delta_t_m=0.01,
                       reference="analytic quadrature",
                       notes=(f"16 laser spots × 16 SPADs (256 rows in the z test), 1 cm bins, "
-                             f"bounce 3, {N_SEEDS} seeds × {n:.2g} paths per laser spot."),
+                             f"bounce 3, {seeds_for(full)} seeds × {n:.2g} paths per laser spot."),
                       figure=False)
     rs[0].figures = [plots.compare_H(out, "analytic/exhaustive/connect", H_ref[5], runs.mean(0)[5],
                                      delta_t_m=0.01)]
@@ -484,15 +494,15 @@ def fourth_bounce(full: bool, out: Path):
         notes = (f"V pair, {n_spads} SPADs, 1 cm bins × 1000; analytic fourth bounce with "
                  f"{cells} outer cells per unit u ({t_ref:.1f} s, bins ~1e-3 of the peak bin).")
         if est == "connect":
-            n = per_seed(4_000_000 if full else 1_000_000)
-            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            n = per_seed(4_000_000 if full else 1_000_000, full)
+            runs, _ = seed_runs(sc, estimator=est, samples=n, n_seeds=seeds_for(full))
             rs = compare_runs(name, runs, H4, out=out, delta_t_m=0.01,
                               reference="analytic 4th bounce",
-                              notes=notes + f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths.")
+                              notes=notes + f" Bounce 4 only, {seeds_for(full)} seeds × {n:.2g} paths.")
         elif est == "vicinity":
-            n = per_seed(250_000_000)
+            n = per_seed(250_000_000, full)
             r = sc.capture.capture_radius_m
-            runs, _ = seed_runs(sc, estimator=est, samples=n)
+            runs, _ = seed_runs(sc, estimator=est, samples=n, n_seeds=seeds_for(full))
             spads = np.asarray(sc.spads.positions(), float)
             t = np.asarray(sc.wall.tangent, float)
             pts = np.concatenate([spads - r * t, spads, spads + r * t])
@@ -501,7 +511,7 @@ def fourth_bounce(full: bool, out: Path):
             rs = compare_runs(
                 name, runs, H4, steady_ref=simpson, out=out, delta_t_m=0.01,
                 reference="analytic 4th bounce (disc average)",
-                notes=notes + (f" Bounce 4 only, {N_SEEDS} seeds × {n:.2g} paths, r = "
+                notes=notes + (f" Bounce 4 only, {seeds_for(full)} seeds × {n:.2g} paths, r = "
                                f"{r * 1e3:g} mm. z test against the Simpson disc average of "
                                f"the time-integrated H (differs from the point value by "
                                f"{np.max(np.abs(simpson / S3[1] - 1)):.1e} relative); binned L2 "
@@ -509,13 +519,14 @@ def fourth_bounce(full: bool, out: Path):
         else:
             sc34 = v_pair_scene(n_spads, 3, 4)
             H3 = A.third_bounce(sc34)
-            n = per_seed(4_000_000 if full else 1_000_000)
-            runs, _ = seed_runs(sc34, estimator="deterministic", samples=n)
+            n = per_seed(4_000_000 if full else 1_000_000, full)
+            runs, _ = seed_runs(sc34, estimator="deterministic", samples=n,
+                                n_seeds=seeds_for(full))
             rs = compare_runs(name, runs, H3 + H4, out=out, delta_t_m=0.01,
                               reference="analytic 3rd + 4th bounce",
                               notes=notes + (f" Bounces 3-4 (bounce 3 by the engine's "
                                              f"quadrature, its 4th-bounce Monte Carlo part "
-                                             f"gives the SE), {N_SEEDS} seeds × {n:.2g} paths."))
+                                             f"gives the SE), {seeds_for(full)} seeds × {n:.2g} paths."))
         for r_ in rs:
             r_.seconds = (time.perf_counter() - t0) / len(rs)
         res += rs

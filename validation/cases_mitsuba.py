@@ -2,7 +2,7 @@
 (extruded) 3D scene (:mod:`validation.extruded_mitsuba`, REFERENCE §7).
 
 (a) Steady state, absolute value, no fitted scale. Per SPAD the time-integrated refnlos H
-    (connect, N_SEEDS = 32 seeds, SE from the seeds) times the finite-height factor κ_s = H_Z / H_∞ of the
+    (connect, 32 seeds, 16 in the quick subset, SE from the seeds) times the finite-height factor κ_s = H_Z / H_∞ of the
     analytic third bounce (the extruded scene is ±Z = 10 m tall; κ from
     :func:`validation.extruded_mitsuba.third_bounce_steady_finite_height`) is compared with
     (π/2) × mitransient's steady measurement (SE from its independent passes):
@@ -40,7 +40,7 @@ from refnlos.scene.model import CaptureSettings, LaserDevice, Mirror, Scene, Seg
 
 from . import analytic as A
 from . import plots
-from .cases_analytic import (K_SIGMA, N_SEEDS, excess_l2, per_seed, seed_runs, seed_stats,
+from .cases_analytic import (K_SIGMA, excess_l2, per_seed, seed_runs, seed_stats, seeds_for,
                              t_threshold, t_to_z, welch_dof)
 from .report import CaseResult
 from .suite import case
@@ -50,12 +50,12 @@ MEDIAN_TARGET = 0.01
 L2_TARGET_TRANSIENT = 0.01     # bias beyond both renders' noise
 
 
-def _test_note(dof) -> str:
+def _test_note(dof, n_rn: int) -> str:
     """The statistical test of the steady cases, as printed in the report."""
     d = np.asarray(dof, float)
     return (f"Test: per SPAD the Welch t statistic, (m_mi − κ m_rn) / √(SE_mi² + κ² SE_rn²), "
             f"with Welch–Satterthwaite dof {d.min():.1f} … {d.max():.1f} (mitransient passes "
-            f"and {N_SEEDS} refnlos seeds), mapped to the normal score of the same tail "
+            f"and {n_rn} refnlos seeds), mapped to the normal score of the same tail "
             f"probability; pass max |z| ≤ {K_SIGMA:g}, i.e. |t| ≤ "
             f"{t_threshold(K_SIGMA, float(d.min())):.2f} at the smallest dof.")
 
@@ -92,21 +92,21 @@ def _steady(name: str, sc: Scene, full: bool, out: Path):
                                                        half_height_m=HALF_HEIGHT_M,
                                                        return_passes=True)
     t_mi = time.perf_counter() - t0
-    n = per_seed(2_000_000 if full else 300_000)
-    runs, _ = seed_runs(sc, estimator="connect", samples=n)
+    n = per_seed(2_000_000 if full else 300_000, full)
+    runs, _ = seed_runs(sc, estimator="connect", samples=n, n_seeds=seeds_for(full))
     m_rn, se_rn = seed_stats(runs.sum(-1))
     a_inf = A.third_bounce_steady(sc)
     kappa = X.third_bounce_steady_finite_height(sc, HALF_HEIGHT_M) / a_inf
     ref, ref_se = kappa * m_rn, kappa * se_rn
-    dof = welch_dof(se_mi, n_pass, ref_se, N_SEEDS)
+    dof = welch_dof(se_mi, n_pass, ref_se, seeds_for(full))
     z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2), dof)
     rel = m_mi / ref - 1
-    test = _test_note(dof)
+    test = _test_note(dof, seeds_for(full))
     fig = plots.steady_compare(out, f"mitsuba/steady/{name}", ref, ref_se, m_mi, se_mi,
                                ref_label="refnlos × κ", est_label="mitransient × π/2")
     notes = (f"{sc.spads.count} SPADs, extruded height ±{HALF_HEIGHT_M:g} m, mitransient "
              f"transient_path (llvm_ad_mono) {spp} spp per SPAD × 2 seeds ({t_mi:.0f} s); refnlos "
-             f"connect {N_SEEDS} seeds × {n:.2g} paths; bounce 3. Finite-height factor κ "
+             f"connect {seeds_for(full)} seeds × {n:.2g} paths; bounce 3. Finite-height factor κ "
              f"{kappa.min():.5f} … {kappa.max():.5f}. Median rel. SE: mitransient "
              f"{np.median(se_mi / m_mi):.1e}, refnlos {np.median(se_rn / m_rn):.1e}; fraction "
              f"|z| ≤ 3: {np.mean(np.abs(z) <= 3):.2f}; max |rel. diff| {np.max(np.abs(rel)):.2e}. "
@@ -170,8 +170,8 @@ def steady_mirror(full: bool, out: Path):
         sc, spp=spp, seeds=(0, 1), half_height_m=HALF_HEIGHT_M, max_depth=4,
         strip_width_m=MIRROR_STRIP_M, return_passes=True)
     t_mi = time.perf_counter() - t0
-    n = per_seed(2_000_000 if full else 300_000)
-    runs, _ = seed_runs(sc, estimator="connect", samples=n)
+    n = per_seed(2_000_000 if full else 300_000, full)
+    runs, _ = seed_runs(sc, estimator="connect", samples=n, n_seeds=seeds_for(full))
     m_rn, se_rn = seed_stats(runs.sum(-1))
     h_inf = X.steady_with_mirrors(sc)
     h3 = X.steady_with_mirrors(sc, bounce_max=3)
@@ -186,10 +186,10 @@ def steady_mirror(full: bool, out: Path):
     strip_err = float(np.max(np.abs(
         h_strip / X.steady_with_mirrors(sc, laser_spot=x_l, n_nodes=4000) - 1)))
     ref, ref_se = kappa * m_rn, kappa * se_rn
-    dof = welch_dof(se_mi, n_pass, ref_se, N_SEEDS)
+    dof = welch_dof(se_mi, n_pass, ref_se, seeds_for(full))
     z = t_to_z((m_mi - ref) / np.sqrt(se_mi ** 2 + ref_se ** 2), dof)
     rel = m_mi / ref - 1
-    test = _test_note(dof)
+    test = _test_note(dof, seeds_for(full))
     z_img = (m_rn - h_inf) / se_rn
     fig = plots.steady_compare(out, name, ref, ref_se, m_mi, se_mi,
                                ref_label="refnlos × κ", est_label="mitransient × π/2")
@@ -198,13 +198,13 @@ def steady_mirror(full: bool, out: Path):
              f"±{HALF_HEIGHT_M:g} m, emitter strip {MIRROR_STRIP_M * 100:g} cm wide (its "
              f"error vs a line source, 3-node Gauss over the strip of the image-method H: "
              f"{strip_err:.1e}); mitransient transient_path max_depth 4, {spp} spp per SPAD × 2 "
-             f"seeds ({t_mi:.0f} s, {n_pass} passes); refnlos connect {N_SEEDS} seeds × "
+             f"seeds ({t_mi:.0f} s, {n_pass} passes); refnlos connect {seeds_for(full)} seeds × "
              f"{n:.2g} paths. Image-method finite-height factor κ {kappa.min():.5f} … "
              f"{kappa.max():.5f}. Median rel. SE: mitransient {np.median(se_mi / m_mi):.1e}, "
              f"refnlos {np.median(se_rn / m_rn):.1e}; max |rel. diff| "
              f"{np.max(np.abs(rel)):.2e}. refnlos vs the image-method quadrature (infinite "
              f"height): max |rel. diff| {np.max(np.abs(m_rn / h_inf - 1)):.1e}, max |t| "
-             f"{np.max(np.abs(z_img)):.2f} ({N_SEEDS - 1} dof). " + test)
+             f"{np.max(np.abs(z_img)):.2f} ({seeds_for(full) - 1} dof). " + test)
     dt = time.perf_counter() - t0
     return [
         CaseResult(name, "mitransient (extruded, ×π/2)",
@@ -241,8 +241,9 @@ def transient(full: bool, out: Path):
               for s in range(n_mi_seeds)]
         H_mi = np.mean(Hs, axis=0)
         se_mi = np.std(Hs, axis=0, ddof=1) / math.sqrt(n_mi_seeds)
-        n = per_seed(4_000_000 if full else 1_000_000)
-        runs, _ = seed_runs(sc, estimator="connect", samples=n, extruded=True)
+        n = per_seed(4_000_000 if full else 1_000_000, full)
+        runs, _ = seed_runs(sc, estimator="connect", samples=n, extruded=True,
+                            n_seeds=seeds_for(full))
         m_rn, se_rn = seed_stats(runs)
         norm = np.linalg.norm(H_mi)
         l2 = float(np.linalg.norm(m_rn - H_mi) / norm)
@@ -256,7 +257,7 @@ def transient(full: bool, out: Path):
             seconds=time.perf_counter() - t0, figures=[fig],
             notes=(f"{sc.spads.count} SPADs, bounce 3, 1 cm bins; mitransient {spp} spp × "
                    f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m), refnlos extruded "
-                   f"connect {N_SEEDS} seeds × {n:.2g} paths. √(L2² − L2_noise²): measured L2 "
+                   f"connect {seeds_for(full)} seeds × {n:.2g} paths. √(L2² − L2_noise²): measured L2 "
                    f"{l2:.3e}, noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} "
                    f"(mitransient alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}, refnlos alone "
                    f"{np.sqrt(np.sum(se_rn ** 2)) / norm:.3e}).")))
