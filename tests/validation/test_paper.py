@@ -249,3 +249,25 @@ def test_check_states_count_refuted_and_display_separately():
                              checks=[holds, inside_margin, refuted_expected, display])
     assert paper.count_states([res]) == {paper.HOLDS: 1, paper.REFUTED: 2, paper.DISPLAY: 1,
                                          "unexpected": 1, "total": 4}
+
+
+def test_findings_are_formatted_from_the_run_numbers():
+    """The findings paragraphs of Figs. 4, 7, 8 carry the run's own numbers (here those of the
+    committed metrics.json), not typed-in ones: changing a number changes the text."""
+    import copy
+    import json
+
+    m = json.loads((Path(paper.__file__).resolve().parents[1] / "docs" / "paper"
+                    / "metrics.json").read_text(encoding="utf-8"))
+    for key in ("fig4", "fig7", "fig8"):
+        n = m[key]["numbers"]
+        text = paper.findings_markdown(key, n)
+        assert text.startswith("**Result.**") and "unavailable" not in text, text[:200]
+        assert paper.findings_markdown(key, None) == ""
+    n = copy.deepcopy(m["fig4"]["numbers"])
+    ph = [k for k in n["fwhm_envelope_m"] if k.startswith("Phasor")][0]
+    n["fwhm_envelope_m"][ph] = 0.0123
+    assert "12.3 mm" in paper.findings_markdown("fig4", n)
+    n = copy.deepcopy(m["fig8"]["numbers"])
+    n["mirror_variant"]["peak_distance_to_mirror_image_m"] = 0.0071
+    assert "7.1 mm from the analytic mirror image" in paper.findings_markdown("fig8", n)
