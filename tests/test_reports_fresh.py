@@ -37,8 +37,12 @@ pytestmark = pytest.mark.skipif(not _in_git_checkout(),
 def _paths_exist_in_head(paths):
     """Every pathspec names something tracked (a typo would make the check vacuous)."""
     for spec in paths:
+        if spec in P.MAY_BE_ABSENT:
+            continue
         out = _git("ls-files", "--", spec).stdout.strip()
         assert out, f"MEASURED_PATHS entry {spec!r} matches no tracked file"
+    assert _git("ls-files", "--", "validation/paper.py", "validation/paper").stdout.strip(), \
+        "neither validation/paper.py nor the validation/paper package is tracked"
 
 
 @pytest.mark.parametrize("report", sorted(P.MEASURED_PATHS))
@@ -78,6 +82,11 @@ def test_measured_paths_are_precise(tmp_path):
     assert not any(p.startswith("validation/report/") for p in v)
     b = _git("ls-files", "--", *P.MEASURED_PATHS["benchmarks/RESULTS.md"]).stdout.split()
     assert "benchmarks/make_results.py" in b and "benchmarks/RESULTS.md" not in b
+    # every suite make_results.py runs (bench_*.py collected by benchmarks/conftest.py) is
+    # measured, except the by-hand studio benchmark
+    suites = [p for p in _git("ls-files", "--", ":(glob)benchmarks/bench_*.py").stdout.split()
+              if p != "benchmarks/bench_studio.py"]
+    assert suites and set(suites) <= set(b), set(suites) - set(b)
 
 
 def test_generators_refuse_a_dirty_tree(tmp_path, monkeypatch):

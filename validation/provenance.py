@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 #: the engine layers every report measures (scene → transport → capture → noise → imaging)
 ENGINE = ("refnlos/scene", "refnlos/transport", "refnlos/imaging", "refnlos/capture.py",
           "refnlos/noise.py",
-          "refnlos/api.py")   # render / reconstruct / load_scene as the reports call them
+          "refnlos/api.py",       # render / reconstruct / load_scene as the reports call them
+          "refnlos/runtime",      # the Dr.Jit backend choice (split out of transport/)
+          "refnlos/options.py")   # option names and aliases the loaders and kernels resolve
 
 #: report file -> the paths it measures (git pathspecs relative to the repository root)
 MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
@@ -36,14 +38,26 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "validation/tal_interop.py", "validation/suite.py", "validation/report.py",
         "validation/plots.py"),
     "docs/paper/README.md": ENGINE + (
-        "validation/paper.py", "validation/analytic.py",  # laser_spot
+        "validation/paper.py", "validation/paper",        # one module, or the split package
+        "validation/analytic.py",                         # laser_spot
         "refnlos/io/images.py",                         # tone_map of the display-only checks
         "scenes/flatland"),
     "benchmarks/RESULTS.md": ENGINE + (
         "validation/extruded_mitsuba.py",   # the mitransient peer's scene builder
         "validation/analytic.py",           # accuracy references of bench_accuracy
-        ":(glob)benchmarks/*.py"),
+        # the suites make_results.py runs (not bench_studio.py, a by-hand browser benchmark
+        # that RESULTS.md does not report)
+        "benchmarks/_common.py", "benchmarks/conftest.py", "benchmarks/make_results.py",
+        "benchmarks/bench_accuracy.py", "benchmarks/bench_bvh.py", "benchmarks/bench_imaging.py",
+        "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",
+        "benchmarks/bench_mitransient.py", "benchmarks/bench_specialise.py",
+        "benchmarks/bench_throughput.py"),
 }
+
+#: measured paths that exist only on some branches (a module and the package it was split
+#: into, code moved between layers): the stale-report test does not require them to exist
+MAY_BE_ABSENT = ("refnlos/runtime", "refnlos/options.py", "validation/paper.py",
+                 "validation/paper")
 
 #: outputs of the generators: being rewritten, so their dirtiness does not count
 OUTPUTS = ("validation/report", "docs/paper", "benchmarks/RESULTS.md", "benchmarks/results",
