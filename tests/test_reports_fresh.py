@@ -82,10 +82,11 @@ def test_measured_paths_are_precise(tmp_path):
     assert not any(p.startswith("validation/report/") for p in v)
     b = _git("ls-files", "--", *P.MEASURED_PATHS["benchmarks/RESULTS.md"]).stdout.split()
     assert "benchmarks/make_results.py" in b and "benchmarks/RESULTS.md" not in b
-    # every suite make_results.py runs (bench_*.py collected by benchmarks/conftest.py) is
-    # measured, except the by-hand studio benchmark
+    # every suite make_results.py runs (bench_*.py with tests, collected by
+    # benchmarks/conftest.py) is measured; by-hand scripts without tests (bench_studio.py,
+    # bench_compare.py: not in RESULTS.md) are not
     suites = [p for p in _git("ls-files", "--", ":(glob)benchmarks/bench_*.py").stdout.split()
-              if p != "benchmarks/bench_studio.py"]
+              if "\ndef test_" in (ROOT / p).read_text(encoding="utf-8")]
     assert suites and set(suites) <= set(b), set(suites) - set(b)
 
 

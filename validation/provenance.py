@@ -45,8 +45,8 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
     "benchmarks/RESULTS.md": ENGINE + (
         "validation/extruded_mitsuba.py",   # the mitransient peer's scene builder
         "validation/analytic.py",           # accuracy references of bench_accuracy
-        # the suites make_results.py runs (not bench_studio.py, a by-hand browser benchmark
-        # that RESULTS.md does not report)
+        # the suites make_results.py runs (not the by-hand scripts without tests,
+        # bench_studio.py and bench_compare.py, which RESULTS.md does not report)
         "benchmarks/_common.py", "benchmarks/conftest.py", "benchmarks/make_results.py",
         "benchmarks/bench_accuracy.py", "benchmarks/bench_bvh.py", "benchmarks/bench_imaging.py",
         "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",

@@ -42,7 +42,7 @@ def test_distance_map_matches_point_segment_distance():
 def test_fwhm_of_gaussian():
     u = np.linspace(-1, 1, 4001)
     s = 0.07
-    assert paper.fwhm(u, np.exp(-u ** 2 / (2 * s * s))) == pytest.approx(
+    assert paper.fwhm(np.exp(-u ** 2 / (2 * s * s)), x=u) == pytest.approx(
         2 * math.sqrt(2 * math.log(2)) * s, rel=1e-4)
 
 
@@ -257,7 +257,7 @@ def test_findings_are_formatted_from_the_run_numbers():
     import copy
     import json
 
-    m = json.loads((Path(paper.__file__).resolve().parents[1] / "docs" / "paper"
+    m = json.loads((Path(__file__).resolve().parents[2] / "docs" / "paper"
                     / "metrics.json").read_text(encoding="utf-8"))
     for key in ("fig4", "fig7", "fig8"):
         n = m[key]["numbers"]
