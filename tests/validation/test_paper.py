@@ -21,7 +21,9 @@ pytestmark = pytest.mark.skipif(not paper.ARTICLE_DIR.is_dir(),
 
 
 def _assert_checks(res):
-    bad = [c.line() for c in res.checks if not c.passed]
+    # every check in the state this reproduction established (holds; refuted where the paper's
+    # claim does not hold, e.g. fig4's phasor-vs-LoG sharpness; display-only)
+    bad = [c.line() for c in res.checks if not c.as_expected]
     assert res.checks, "figure produced no checks"
     assert not bad, "\n".join(bad)
 
@@ -225,4 +227,47 @@ def test_main_writes_the_gallery(tmp_path: Path):
         assert (tmp_path / f).stat().st_size > 0, f
     d = np.load(tmp_path / "fig5/fig5.npz")
     assert d["image_0"].shape == (512, 910) and d["H_0"].shape == (64, 3333)
-    assert "PASS" in (tmp_path / "README.md").read_text(encoding="utf-8")
+    text = (tmp_path / "README.md").read_text(encoding="utf-8")
+    assert "**HOLDS**" in text and "refuted" in text
+    # a tmp output folder is never the committed gallery: stamped with the commit, uncommitted
+    # changes labelled
+    assert text.splitlines()[0].startswith("# Looking Around Flatland") and "(git " in \
+        text.splitlines()[0]
+
+
+def test_check_states_count_refuted_and_display_separately():
+    C = paper.Check
+    holds = C("a", 1.3, ">", 1.0, "r")
+    inside_margin = C("b", 1.13, ">", 1.0, "r", margin=3 * 0.05, spread=0.05, n_seeds=4)
+    refuted_expected = C("c", 1.61, "<", 1.0, "r", expect=paper.REFUTED)
+    display = C("d", 1e4, ">", 1.0, "r", kind="display")
+    assert [c.state for c in (holds, inside_margin, refuted_expected, display)] == [
+        paper.HOLDS, paper.REFUTED, paper.REFUTED, paper.DISPLAY]
+    # 1.13 > 1 but within 3 × 0.05 of it: not supported at this noise, and unexpected
+    assert not inside_margin.as_expected and refuted_expected.as_expected and display.as_expected
+    res = paper.FigureResult(spec=None, panels=[], captures={},
+                             checks=[holds, inside_margin, refuted_expected, display])
+    assert paper.count_states([res]) == {paper.HOLDS: 1, paper.REFUTED: 2, paper.DISPLAY: 1,
+                                         "unexpected": 1, "total": 4}
+
+
+def test_findings_are_formatted_from_the_run_numbers():
+    """The findings paragraphs of Figs. 4, 7, 8 carry the run's own numbers (here those of the
+    committed metrics.json), not typed-in ones: changing a number changes the text."""
+    import copy
+    import json
+
+    m = json.loads((Path(__file__).resolve().parents[2] / "docs" / "paper"
+                    / "metrics.json").read_text(encoding="utf-8"))
+    for key in ("fig4", "fig7", "fig8"):
+        n = m[key]["numbers"]
+        text = paper.findings_markdown(key, n)
+        assert text.startswith("**Result.**") and "unavailable" not in text, text[:200]
+        assert paper.findings_markdown(key, None) == ""
+    n = copy.deepcopy(m["fig4"]["numbers"])
+    ph = [k for k in n["fwhm_envelope_m"] if k.startswith("Phasor")][0]
+    n["fwhm_envelope_m"][ph] = 0.0123
+    assert "12.3 mm" in paper.findings_markdown("fig4", n)
+    n = copy.deepcopy(m["fig8"]["numbers"])
+    n["mirror_variant"]["peak_distance_to_mirror_image_m"] = 0.0071
+    assert "7.1 mm from the analytic mirror image" in paper.findings_markdown("fig8", n)

@@ -66,6 +66,12 @@ from .metrics import (  # noqa: F401
     BUNNY_HEAD_BOX,
     bunny_feature_contrast)
 from .runner import (  # noqa: F401
+    HOLDS,
+    REFUTED,
+    DISPLAY,
+    NOISE_SEEDS,
+    NOISE_K,
+    NOISE_FIGURES,
     Check,
     PanelResult,
     FigureResult,
@@ -108,7 +114,10 @@ from .report import (  # noqa: F401
     figure_markdown,
     _jsonable,
     FINDINGS,
+    FINDINGS_FROM_NUMBERS,
     findings_markdown,
+    count_states,
+    noise_margins,
     DIFFERENCES,
     write_readme,
     main)

@@ -16,7 +16,8 @@ from .metrics import (BUNNY_EAR_BOX, BUNNY_HEAD_BOX, band_energy_fraction, bunny
                       mirror_points, normal_hits_aperture, profile_peaks, relative_field_error,
                       sample_segments, scene_segments, segment_uniformity, segment_visibility,
                       specular_paths)
-from .runner import Check, FigureResult, Runner, _run_fig13, _run_fig14, _run_fig8, _run_standard
+from .runner import (REFUTED, Check, FigureResult, Runner, _run_fig13, _run_fig14, _run_fig8,
+                     _run_standard)
 
 
 def _dist(res: FigureResult, i: int = 0, segments=None):
@@ -80,15 +81,17 @@ def checks_fig4(res: FigureResult) -> None:
               "artefacts: the same at 1e5 and 1e6 paths)"),
         Check("fig4 displayed contrast phasor / LoG (display only)", dc[ph] / dc[log_], ">", 1.0,
               "the phasor image is a magnitude (background 0); a signed image-space filter "
-              "leaves the background at its mid-level in Flatland's min–max display"),
+              "leaves the background at its mid-level in Flatland's min–max display",
+              kind="display"),
         Check("fig4 displayed contrast phasor / Laplacian (display only)", dc[ph] / dc[lap], ">",
-              1.0, "as above"),
-        Check("fig4 line width (envelope FWHM) LoG / phasor — the paper's 'sharpest' does NOT "
-              "hold against the LoG", sharp[log_]["fwhm_envelope_m"]
-              / sharp[ph]["fwhm_envelope_m"], "<", 1.0,
-              f"the LoG (σ = 1.5 px = 5.9 mm) acts on a backprojection with 3 mm time bins; the "
-              f"phasor field's envelope is its σ = 3 cm pulse mapped across the line, FWHM ≈ "
-              f"2.355 σ / ⟨|∂τ/∂u|⟩ = {pred_ph * 1000:.0f} mm for this geometry"),
+              1.0, "as above", kind="display"),
+        Check("fig4 the paper's 'the phasor filter gives the sharpest image', against the LoG: "
+              "line width (envelope FWHM) phasor / LoG", sharp[ph]["fwhm_envelope_m"]
+              / sharp[log_]["fwhm_envelope_m"], "<", 1.0,
+              f"REFUTED by this reproduction: the LoG (σ = 1.5 px = 5.9 mm) acts on a "
+              f"backprojection with 3 mm time bins; the phasor field's envelope is its σ = 3 cm "
+              f"pulse mapped across the line, FWHM ≈ 2.355 σ / ⟨|∂τ/∂u|⟩ = "
+              f"{pred_ph * 1000:.0f} mm for this geometry", expect=REFUTED),
         Check("fig4 phasor envelope FWHM / its prediction 2.355 σ / ⟨|∂τ/∂u|⟩, |ratio − 1|",
               abs(sharp[ph]["fwhm_envelope_m"] / pred_ph - 1.0), "<", 0.25,
               "the incoherent-sum estimate ignores the phase variation across SPADs, which "

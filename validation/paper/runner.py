@@ -18,23 +18,72 @@ from ..analytic import laser_spot
 from .specs import ARTICLE_DIR, EXHAUSTIVE_SAMPLES_PER_SPOT, FigureSpec, NOISE_LEVELS
 
 
+#: the three states of a check in the gallery
+HOLDS, REFUTED, DISPLAY = "holds", "refuted", "display-only"
+
+#: checks whose value is noisy enough to need a margin: their figures are re-rendered with
+#: NOISE_SEEDS − 1 further seeds by :func:`noise_margins` (gallery runs only)
+NOISE_SEEDS = 4
+NOISE_K = 3.0
+NOISE_FIGURES = ("fig4", "fig10", "fig11", "fig12", "fig13")
+
+
 @dataclass
 class Check:
-    """One quantitative check: a measured ``value`` against ``threshold`` (``op``: '>' or '<')."""
+    """One quantitative check: a measured ``value`` against ``threshold`` (``op``: '>' or '<').
+
+    ``kind``: ``"claim"`` (a statement of the paper, or a physics prediction, that the
+    measurement either supports or refutes) or ``"display"`` (a property of the displayed
+    picture only, reported, never counted as support). ``expect``: the state this reproduction
+    established (``holds``, or ``refuted`` where the paper's statement does not hold, said so in
+    the findings); :attr:`as_expected` is what the exit status and the tests gate on.
+    ``noisy``: the value moves from seed to seed; ``margin`` = NOISE_K × its seed-to-seed
+    standard deviation ``spread`` (set by :func:`noise_margins`), and the claim holds only
+    beyond ``threshold ± margin``; inside the margin it is not supported (refuted at this noise).
+    """
 
     name: str
     value: float
     op: str
     threshold: float
     rule: str
+    kind: str = "claim"
+    expect: str = HOLDS
+    noisy: bool = False
+    margin: float = 0.0
+    spread: Optional[float] = None
+    n_seeds: int = 1
+
+    @property
+    def state(self) -> str:
+        if self.kind == "display":
+            return DISPLAY
+        v, t, m = self.value, self.threshold, self.margin
+        ok = v > t + m if self.op == ">" else v < t - m
+        return HOLDS if bool(ok) else REFUTED
+
+    @property
+    def as_expected(self) -> bool:
+        return self.state == (DISPLAY if self.kind == "display" else self.expect)
 
     @property
     def passed(self) -> bool:
-        return bool(self.value > self.threshold if self.op == ">" else self.value < self.threshold)
+        """Kept for callers: the claim holds (display-only checks never 'pass')."""
+        return self.state == HOLDS
+
+    def criterion(self) -> str:
+        m = (f" + {self.margin:.3g}" if self.op == ">" else f" − {self.margin:.3g}") \
+            if self.margin else ""
+        noise = ""
+        if self.spread is not None:
+            noise = (f" (margin {NOISE_K:g} × seed-to-seed std {self.spread:.3g} over "
+                     f"{self.n_seeds} seeds)")
+        return f"{self.value:.4g} {self.op} {self.threshold:.4g}{m}{noise}"
 
     def line(self) -> str:
-        return (f"{'PASS' if self.passed else 'FAIL'} {self.name}: {self.value:.4g} {self.op} "
-                f"{self.threshold:.4g}")
+        flag = "" if self.as_expected else " [UNEXPECTED: expected " + (
+            DISPLAY if self.kind == "display" else self.expect) + "]"
+        return f"{self.state.upper()} {self.name}: {self.criterion()}{flag}"
 
 
 @dataclass
@@ -80,10 +129,12 @@ class Runner:
     """Renders (cached per identical capture block and sample count: the loader gives every
     configuration seed 0, so identical blocks give identical captures) and reconstructs."""
 
-    def __init__(self, samples_scale: float = 1.0, resolution=None, log=print):
+    def __init__(self, samples_scale: float = 1.0, resolution=None, log=print, seed: int = 0):
         self.scale = float(samples_scale)
         self.resolution = resolution
         self.log = log
+        #: 0: the configurations' own seed (the gallery); other values: the noise-margin reruns
+        self.seed = int(seed)
         self.cache: Dict[str, Tuple[object, object, str]] = {}
 
     def scene(self, config: str):
@@ -98,7 +149,7 @@ class Runner:
         path = ARTICLE_DIR / config
         scene = scene if scene is not None else refnlos.load_scene(path)
         n = scaled(scene.capture.samples, self.scale) if samples is None else int(samples)
-        key = _capture_key(path, n, mode or "")
+        key = _capture_key(path, n, (mode or "") + (f"|seed{self.seed}" if self.seed else ""))
         if key in self.cache:
             sc, cap, first = self.cache[key]
             return scene, cap, 0.0, key, first
@@ -106,7 +157,7 @@ class Runner:
             scene = dataclasses.replace(scene, capture=dataclasses.replace(scene.capture,
                                                                            mode=mode))
         t0 = time.perf_counter()
-        cap = refnlos.render(scene, samples=n)
+        cap = refnlos.render(scene, samples=n, **({"seed": self.seed} if self.seed else {}))
         dt = time.perf_counter() - t0
         self.log(f"  render {config} ({scene.capture.mode if mode is None else mode}, {n} paths"
                  f"{' per spot' if (mode or scene.capture.mode) != 'single' else ''}): "
@@ -210,7 +261,8 @@ def _run_fig13(spec: FigureSpec, runner: Runner) -> FigureResult:
     captures = {key: (scene, cap)}
     for i, (name, jit, photons) in enumerate(NOISE_LEVELS):
         t0 = time.perf_counter()
-        c = cap if jit is None else add_noise(cap, jitter_fwhm_ps=jit, photons=photons, seed=13)
+        c = cap if jit is None else add_noise(cap, jitter_fwhm_ps=jit, photons=photons,
+                                              seed=13 + runner.seed)
         tn = time.perf_counter() - t0
         rec, rs = runner.reconstruct(c, scene)
         notes = "" if jit is None else (f"jitter FWHM {jit:g} ps" + (
