@@ -26,6 +26,25 @@ from ..scene.model import ReconstructionSettings, Scene
 __all__ = ["Session", "ENGINE_LOCK", "encode_frame", "decode_frame", "render_key",
            "H_DISPLAY_COLUMNS", "TARGET_BATCH_S"]
 
+
+def stable_kernel_ir() -> None:
+    """Turn off Dr.Jit's packet gathers in the studio process, so that a geometry edit reuses
+    the compiled tracer kernel.
+
+    Whether Dr.Jit fuses a run of gathers into one packet load depends on run-time state, not
+    on the scene: the Bunny's tracer kernel had 1088–1146 operations (distinct hashes) in
+    successive renders of the same scene in one process, so edits recompiled it in 2–15 of ~95
+    launches. Without packet ops every render of a scene traces the same kernel (1153 operations
+    each time, ``tests/studio/test_session_kernels.py``); the gathered values, and so H, are
+    bit-identical. Bunny render time off/on: 0.89–1.15, median 1.01 (4 interleaved rounds on a
+    loaded machine). The flag is process-wide; the CLI and the API keep Dr.Jit's default.
+    """
+    from ..runtime.backend import drjit
+
+    dr = drjit()
+    if dr.flag(dr.JitFlag.PacketOps):
+        dr.set_flag(dr.JitFlag.PacketOps, False)
+
 class _TicketLock:
     """A first-come-first-served lock: tabs waiting for the engine take turns (a plain Lock
     lets the thread that just released it take it again at once)."""
@@ -164,6 +183,7 @@ class _Render:
         self.batch_s = None
         self.batch_paths = self.bs
         self.t_start = time.perf_counter()
+        stable_kernel_ir()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
         self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,

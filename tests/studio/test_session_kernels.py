@@ -1,0 +1,45 @@
+"""Geometry edits in the studio reuse the compiled tracer kernel (issue #16: "geometry edits must
+not recompile kernels").
+
+Independent expectation: Dr.Jit's kernel history. After :func:`stable_kernel_ir`, renders of the
+Bunny moved by 0 and 1 cm (as a drag does) in one process must trace the tracer kernel with one
+and the same hash, and every launch after the first must be a cache hit. Without it the hash
+varies from render to render (packet gathers decided by run-time state; measured 1088–1146
+operations for the same scene)."""
+import dataclasses as dc
+
+from refnlos import api
+from refnlos.studio.session import stable_kernel_ir
+
+
+def _shifted(scene, dx):
+    return scene.replace(objects=tuple(
+        dc.replace(o, p0=(o.p0[0] + dx, o.p0[1]), p1=(o.p1[0] + dx, o.p1[1]))
+        for o in scene.objects))
+
+
+def test_geometry_edits_reuse_the_tracer_kernel():
+    from refnlos.runtime.backend import drjit
+
+    dr = drjit()
+    packet_ops = dr.flag(dr.JitFlag.PacketOps)
+    stable_kernel_ir()
+    sc = api.load_scene("Bunny")
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        mains = []
+        for k in range(5):
+            dr.kernel_history()   # clears the history
+            for _ in api.render_progressive(_shifted(sc, 0.01 * (k % 2)), batch_size=2000,
+                                            samples=2000, cells=False):
+                pass
+            jit = [e for e in dr.kernel_history() if e.get("type") == dr.KernelType.JIT]
+            mains.append(max(jit, key=lambda e: e.get("operation_count", 0)))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+        off = not dr.flag(dr.JitFlag.PacketOps)
+        dr.set_flag(dr.JitFlag.PacketOps, packet_ops)   # process-wide: leave it as found
+    assert off
+    hashes = {m["hash"] for m in mains}
+    assert len(hashes) == 1, [(m["operation_count"], m["hash"]) for m in mains]
+    assert all(m["cache_hit"] for m in mains[1:]), [m["cache_hit"] for m in mains]
