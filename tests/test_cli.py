@@ -13,42 +13,22 @@ import pytest
 
 from refnlos import api
 from refnlos.cli import main
+
+from _cli_helpers import cli, scene_and_capture, tiny_scene
 from refnlos.io.hdf5 import read_capture
 from refnlos.scene import dumps_toml
-from refnlos.scene.model import (CaptureSettings, ReconstructionSettings, Scene, Segment,
-                                 SpadArray)
 
 ROOT = Path(__file__).resolve().parents[1]
 GRID = ["--grid", "24x16", "--extent", "-0.6", "0.6", "-0.5", "0.5"]
 
 
 def _scene():
-    return Scene(name="cli-tiny", objects=(Segment((0.0, 0.2), (0.0, -0.2)),),
-                 spads=SpadArray(count=8),
-                 capture=CaptureSettings(bounce_min=3, bounce_max=3, n_bins=400, t_start_m=4.8,
-                                         samples=20_000, seed=3),
-                 reconstruction=ReconstructionSettings(resolution=(24, 16),
-                                                       extent=(-0.6, 0.6, -0.5, 0.5),
-                                                       wavelength_m=0.06, sigma_m=0.06))
+    return tiny_scene()
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cli")
-    scene = d / "tiny.toml"
-    scene.write_text(dumps_toml(_scene()), encoding="utf-8")
-    cap = d / "cap.h5"
-    assert main(["render", str(scene), "-o", str(cap), "--no-progress"]) == 0
-    return d, scene, cap
-
-
-def cli(capsys, *args):
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as e:           # argparse errors
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
+    return scene_and_capture(tmp_path_factory.mktemp("cli"), _scene())
 
 
 def _one_line_error(rc, err, *needles):

@@ -10,7 +10,6 @@ counts, huge grids) are drawn only from the invalid side of their limits.
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +20,9 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from refnlos.cli import main  # noqa: E402
+
+from _cli_helpers import scene_and_capture, tiny_scene  # noqa: E402
 from refnlos.io.hdf5 import read_capture  # noqa: E402
-from refnlos.scene import dumps_toml  # noqa: E402
-from refnlos.scene.model import (CaptureSettings, ReconstructionSettings, Scene,  # noqa: E402
-                                 Segment, SpadArray)
 
 NUMBER_TEXT = st.one_of(
     st.sampled_from(["nan", "inf", "-inf", "0", "-0", "1e300", "-1e300", "1e-300", "abc", "",
@@ -36,23 +34,12 @@ SMALL_OK_INT = st.sampled_from(["1", "2", "1000", "2000"])
 
 
 def _scene():
-    return Scene(name="fuzz-tiny", objects=(Segment((0.0, 0.2), (0.0, -0.2)),),
-                 spads=SpadArray(count=8),
-                 capture=CaptureSettings(bounce_min=3, bounce_max=3, n_bins=200, t_start_m=4.8,
-                                         samples=2_000, seed=3),
-                 reconstruction=ReconstructionSettings(resolution=(12, 8),
-                                                       extent=(-0.6, 0.6, -0.5, 0.5),
-                                                       wavelength_m=0.06, sigma_m=0.06))
+    return tiny_scene(name="fuzz-tiny", samples=2_000, n_bins=200, resolution=(12, 8))
 
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fuzz")
-    scene = d / "tiny.toml"
-    scene.write_text(dumps_toml(_scene()), encoding="utf-8")
-    cap = d / "cap.h5"
-    assert main(["render", str(scene), "-o", str(cap), "--no-progress"]) == 0
-    return d, scene, cap
+    return scene_and_capture(tmp_path_factory.mktemp("fuzz"), _scene())
 
 
 def _opt(name, values):
@@ -104,7 +91,7 @@ def _argv(opts):
 
 
 def _check(capsys, argv, output: Path):
-    import os, sys
+    import os
     if os.environ.get("FUZZ_TRACE"):
         with open(os.environ["FUZZ_TRACE"], "a") as fh:
             print("ARGV", [str(a) for a in argv], file=fh, flush=True)

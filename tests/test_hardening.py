@@ -23,16 +23,16 @@ import numpy as np
 import pytest
 
 from refnlos import api
-from refnlos.checkpointing import (CheckpointWarning, ResumeError, render_fingerprint,
+from refnlos.checkpointing import (CheckpointWarning, render_fingerprint,
                                    render_hash, render_to_file)
-from refnlos.cli import main
+
+from _cli_helpers import cli, scene_and_capture, tiny_scene
 from refnlos.io._atomic import (atomic_path, lock_path_for, output_lock,
                                 remove_stale_temporaries, tmp_path_for)
 from refnlos.io.hdf5 import CaptureFileError, read_capture
 from refnlos.scene import dumps_toml
 from refnlos.scene.errors import SceneError
-from refnlos.scene.model import (Box, CaptureSettings, Mirror, ReconstructionSettings, Scene,
-                                 Segment, SpadArray)
+from refnlos.scene.model import (Box, Mirror, Segment)
 from refnlos.transport import resources
 from refnlos.transport.render import (PrecisionWarning, check_render_memory, render,
                                       translate_scene)
@@ -42,32 +42,12 @@ GRID = ["--grid", "24x16", "--extent", "-0.6", "0.6", "-0.5", "0.5"]
 
 
 def _scene(samples=20_000, **cap):
-    kw = dict(bounce_min=3, bounce_max=3, n_bins=400, t_start_m=4.8, samples=samples, seed=3)
-    kw.update(cap)
-    return Scene(name="hard-tiny", objects=(Segment((0.0, 0.2), (0.0, -0.2)),),
-                 spads=SpadArray(count=8), capture=CaptureSettings(**kw),
-                 reconstruction=ReconstructionSettings(resolution=(24, 16),
-                                                       extent=(-0.6, 0.6, -0.5, 0.5),
-                                                       wavelength_m=0.06, sigma_m=0.06))
+    return tiny_scene(name="hard-tiny", samples=samples, **cap)
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("hard")
-    scene = d / "tiny.toml"
-    scene.write_text(dumps_toml(_scene()), encoding="utf-8")
-    cap = d / "cap.h5"
-    assert main(["render", str(scene), "-o", str(cap), "--no-progress"]) == 0
-    return d, scene, cap
-
-
-def cli(capsys, *args):
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as e:  # argparse errors
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
+    return scene_and_capture(tmp_path_factory.mktemp("hard"), _scene())
 
 
 def one_line(rc, err, *needles, status=2):
