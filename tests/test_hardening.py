@@ -569,7 +569,7 @@ def test_first_batch_is_interrupted_promptly(tmp_path, slow_scene, sig, status):
     out = tmp_path / "c.h5"
     proc = _start(["render", slow_scene, "-o", out, "--samples", "100000000", "--batch-size",
                    "50000000", "--no-progress"])
-    time.sleep(8.0)   # start-up (~1.5 s; longer in a fresh clone) done, inside the ~16 s first launch
+    time.sleep(4.0)                      # start-up (~1.5 s) done, inside the first launch
     assert proc.poll() is None
     t0 = time.perf_counter()
     proc.send_signal(sig)
