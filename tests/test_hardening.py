@@ -561,23 +561,42 @@ def test_api_applies_the_same_limits(files):
         api.add_noise(cap, jitter_fwhm_m=1e6)
 
 
-@pytest.mark.xfail(strict=False, reason="found at the end of session 4: exit status and latency are right "
-                   "but the 'before the first batch finished' line is sometimes missing from stderr "
-                   "(timing-dependent; open defect, see the closing note)")
+def _read_stderr_until(proc, text, timeout=120.0) -> str:
+    """What ``proc`` wrote on stderr up to (and including) the first ``text`` (raw reads: a
+    progress bar ends its lines with carriage returns)."""
+    import select
+
+    fd, seen, t0 = proc.stderr.fileno(), b"", time.monotonic()
+    while text.encode() not in seen:
+        assert proc.poll() is None, seen.decode(errors="replace")
+        assert time.monotonic() - t0 < timeout, f"no {text!r} on stderr: {seen!r}"
+        if select.select([fd], [], [], 0.5)[0]:
+            seen += os.read(fd, 65536)
+    return seen.decode(errors="replace")
+
+
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_first_batch_is_interrupted_promptly(tmp_path, slow_scene, sig, status):
     """Ctrl-C (or SIGTERM) inside a long first kernel launch ends the command at once (the
     launch runs in a worker thread; main waited for the whole launch, 16 s here) and says
-    nothing was kept."""
+    nothing was kept.
+
+    The signal is sent once the progress bar shows 0 of 2 batches (set-up done, the first
+    launch begun; a fixed sleep hit the start-up on a slow machine, where the command rightly
+    says only "interrupted") and the 50 M-path launch takes many seconds."""
     out = tmp_path / "c.h5"
-    proc = _start(["render", slow_scene, "-o", out, "--samples", "100000000", "--batch-size",
-                   "50000000", "--no-progress"])
-    time.sleep(4.0)                      # start-up (~1.5 s) done, inside the first launch
+    proc = subprocess.Popen([sys.executable, "-m", "refnlos", "render", str(slow_scene), "-o",
+                             str(out), "--samples", "100000000", "--batch-size", "50000000"],
+                            cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    head = _read_stderr_until(proc, "0/2")
+    time.sleep(0.5)                      # inside the first launch
     assert proc.poll() is None
     t0 = time.perf_counter()
     proc.send_signal(sig)
-    stdout, stderr = proc.communicate(timeout=120)
+    stdout, rest = proc.communicate(timeout=120)
     latency = time.perf_counter() - t0
+    stderr = head + rest.decode(errors="replace")
     assert proc.returncode == status, stderr
     assert latency < 3.0, latency
     assert "before the first batch finished" in stderr and "Traceback" not in stderr
