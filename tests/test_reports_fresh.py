@@ -67,16 +67,19 @@ def test_report_is_fresh(report):
 
 
 def test_measured_paths_are_precise(tmp_path):
-    """A change under refnlos/compare or refnlos/studio is not measured by any report; a change
-    to the engine is measured by all three (pathspec matching checked with git itself)."""
+    """A change under refnlos/studio is not measured by any report, one under refnlos/compare
+    only by the comparison study; a change to the engine is measured by all four (pathspec matching checked with git itself)."""
     for report, paths in P.MEASURED_PATHS.items():
         def matched(path):
             out = _git("ls-files", "--", *paths).stdout.split()
             return path in out
         assert matched("refnlos/transport/render.py"), report
         assert matched("refnlos/scene/model.py"), report
-        assert not any(p.startswith(("refnlos/compare", "refnlos/studio", "refnlos/cli.py"))
-                       for p in _git("ls-files", "--", *paths).stdout.split()), report
+        measured = _git("ls-files", "--", *paths).stdout.split()
+        assert not any(p.startswith(("refnlos/studio", "refnlos/cli.py")) for p in measured), report
+        # the comparison harness is measured by the comparison study only
+        assert (any(p.startswith("refnlos/compare/") for p in measured)
+                == (report == "docs/comparison/README.md")), report
     v = _git("ls-files", "--", *P.MEASURED_PATHS["validation/report/README.md"]).stdout.split()
     assert "validation/cases_analytic.py" in v and "validation/paper.py" not in v
     assert not any(p.startswith("validation/report/") for p in v)

@@ -1,7 +1,7 @@
 """Which commit a report was generated from, and which code each report measures.
 
 Every generated report (``validation/report/README.md``, ``docs/paper/README.md``,
-``benchmarks/RESULTS.md``) carries ``git <40-hex sha>`` on its first line. A generator calls
+``benchmarks/RESULTS.md``, ``docs/comparison/README.md``) carries ``git <40-hex sha>`` on its first line. A generator calls
 :func:`require_clean` before any long work: it refuses a tree whose *measured* code has
 uncommitted changes (the report outputs themselves may be dirty, they are being rewritten), unless
 ``allow_dirty`` (env ``REFNLOS_REPORT_ALLOW_DIRTY=1``, or an output folder other than the committed one), in which case the
@@ -52,6 +52,9 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",
         "benchmarks/bench_mitransient.py", "benchmarks/bench_specialise.py",
         "benchmarks/bench_throughput.py"),
+    # the method-comparison study (`refnlos compare docs/comparison/study.toml`): the engine, the
+    # comparison harness that runs and scores it, and the study's own definition
+    "docs/comparison/README.md": ENGINE + ("refnlos/compare", "docs/comparison/study.toml"),
 }
 
 #: measured paths that exist only on some branches (a module and the package it was split
@@ -60,7 +63,7 @@ MAY_BE_ABSENT = ("refnlos/runtime", "refnlos/options.py", "validation/paper.py",
                  "validation/paper")
 
 #: outputs of the generators: being rewritten, so their dirtiness does not count
-OUTPUTS = ("validation/report", "docs/paper", "benchmarks/RESULTS.md", "benchmarks/results",
+OUTPUTS = ("validation/report", "docs/paper", "docs/comparison", "benchmarks/RESULTS.md", "benchmarks/results",
            ":(glob)benchmarks/*.png")
 
 STAMP_RE = re.compile(r"\bgit ([0-9a-f]{7,40})\b")

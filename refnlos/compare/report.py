@@ -141,7 +141,10 @@ def write_report(out_dir) -> Path:
                if m in set(ok.metric)]
     lines = []
     if prov:
-        lines.append(f"Generated from commit {prov.get('commit', 'unknown')} by "
+        sha = str(prov.get('commit', 'unknown'))
+        stamp = (f"git {sha[:-len('-dirty')]} + uncommitted changes" if sha.endswith("-dirty")
+                 else f"git {sha}")
+        lines.append(f"Generated from {stamp} by "
                      f"`{prov.get('command', '')}` in {prov.get('elapsed_s', float('nan')):.0f} s "
                      f"({prov.get('workers', '?')} workers, {prov.get('machine', '')}).")
         lines.append("")
