@@ -30,7 +30,12 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=5.0, specialise=1.3,
-               vertices_line=50e6, vertices_bunny=20e6)
+               vertices_line=50e6, vertices_bunny=20e6,
+               # issue #17: default (auto) vs plain connect to 1 % on the Bunny's third bounce,
+               # auto vs the best single estimator, fig6 end to end warm / as a CLI process,
+               # a warm default render's wall time over its engine time
+               auto_vs_connect=0.25, auto_vs_best=1.10, fig6_warm_s=1.0, fig6_cli_s=2.0,
+               wall_over_engine=1.5)
 
 
 def _vertex_rate(K, key):
@@ -213,6 +218,159 @@ def by_kind(records):
     for r in records:
         d.setdefault(r.get("kind", "?"), []).append(r)
     return d
+
+
+# ---- the default estimator (bench_auto.py) ----------------------------------------------------
+AUTO_SCENES = (("line", "Line, bounce 3, 64 SPADs, vs analytic"),
+               ("bunny", "Bunny, bounce 3, 128 SPADs, vs long connect"),
+               ("lenses", "Glass circle + Line (dielectric), bounces 3–5, vs long connect"))
+
+
+def _auto_by_scene(K):
+    out = {}
+    for r in K.get("auto_accuracy", []):
+        out.setdefault(r["scene"], {})[r["estimator"]] = r
+    return out
+
+
+def _auto_best_single(curves, level):
+    """(estimator, time to level) of the fastest single estimator of one scene (None if none
+    reached it)."""
+    best = None
+    for est, r in curves.items():
+        if est == "auto":
+            continue
+        t = r.get(f"time_to_{level}pct_s")
+        if t and (best is None or t < best[1]):
+            best = (est, t)
+    return best
+
+
+def _auto_headline(K):
+    rows = []
+    S = _auto_by_scene(K)
+    b = S.get("bunny", {})
+    if "auto" in b and "connect" in b:
+        ta, tc = b["auto"].get("time_to_1pct_s"), b["connect"].get("time_to_1pct_s")
+        r = ta / tc if (ta and tc) else None
+        rows.append(["default (auto) vs plain connect, Bunny bounce 3 (128 SPADs) to 1 % "
+                     "steady rms", f"≤ {TARGETS['auto_vs_connect']}×",
+                     f"{r:.3g}× ({fmt_s(ta)} vs {fmt_s(tc)})" if r else
+                     f"auto {fmt_s(ta) if ta else 'not reached'}, connect "
+                     f"{fmt_s(tc) if tc else 'not reached'}",
+                     _ok(1 / r, 1 / TARGETS["auto_vs_connect"]) if r else "—"])
+    worst = None
+    for key, _ in AUTO_SCENES:
+        c = S.get(key, {})
+        if "auto" not in c:
+            continue
+        for lvl in (5, 1):
+            best = _auto_best_single(c, lvl)
+            ta = c["auto"].get(f"time_to_{lvl}pct_s")
+            if best and ta:
+                q = ta / best[1]
+                if worst is None or q > worst[0]:
+                    worst = (q, key, lvl, best[0])
+    if worst:
+        rows.append(["default (auto) vs the best single estimator, time to 5 % / 1 % (worst "
+                     "scene)", f"≤ {TARGETS['auto_vs_best']}×",
+                     f"{worst[0]:.3g}× ({worst[1]}, {worst[2]} %, best: {worst[3]})",
+                     _ok(1 / worst[0], 1 / TARGETS["auto_vs_best"])])
+    for r in K.get("fig6_e2e", []):
+        rows.append(["fig6 Bunny end to end (render + 910×512), warm", f"≤ {TARGETS['fig6_warm_s']:g} s",
+                     with_spread(fmt_s(r["wall_s"]), r.get("walls"), f=fmt_s),
+                     _ok(1 / r["wall_s"], 1 / TARGETS["fig6_warm_s"])])
+        rows.append(["fig6 Bunny end to end, fresh `refnlos run` process",
+                     f"≤ {TARGETS['fig6_cli_s']:g} s",
+                     with_spread(fmt_s(r["cli_s"]), r.get("cli_runs"), f=fmt_s),
+                     _ok(1 / r["cli_s"], 1 / TARGETS["fig6_cli_s"])])
+        q = r["render_s"] / r["engine_s"] if r.get("engine_s") else None
+        if q:
+            rows.append(["fig6 warm default render: wall time / engine time",
+                         f"≤ {TARGETS['wall_over_engine']}×", f"{q:.3g}×",
+                         _ok(1 / q, 1 / TARGETS["wall_over_engine"])])
+    return rows
+
+
+def auto_section(K) -> list:
+    S = _auto_by_scene(K)
+    if not S and not K.get("fig6_e2e"):
+        return []
+    md = ["## Accuracy per second of the default estimator (auto)\n"]
+    md.append("`benchmarks/bench_auto.py`. Error: rms over SPADs of the relative error of the "
+              "steady (time-summed) signal per SPAD, against the reference named per scene "
+              "(its own error, estimated from two independent halves, in the last column). "
+              "Time: the wall time of a warm `render()` call (scene and sample count rendered "
+              "once before: compiled kernels and geometry caches warm; everything else per call "
+              "included), median over the seeds [min–max]. Samples ×4 per step from 1 000 "
+              "until the error is < 0.3 % or a render takes > 4 s. `auto` resolves per bounce "
+              "order (column *resolved*: the engine estimator, and which orders the quadrature "
+              "covers).\n")
+    md.append("![auto accuracy vs time](auto_accuracy.png)\n")
+    rows = []
+    for key, title in AUTO_SCENES:
+        c = S.get(key, {})
+        for est in ("auto", "connect", "deterministic", "vicinity"):
+            r = c.get(est)
+            if r is None:
+                continue
+            pts = r["points"]
+            pb = r.get("per_bounce") or {}
+            res = r.get("resolved", est)
+            if pb and len(set(pb.values())) > 1:
+                res += " (" + ", ".join(f"{k}: {v}" for k, v in sorted(pb.items(), key=lambda kv: int(kv[0]))
+                                        if v != "connect") + "; rest connect)"
+            elif pb:
+                res += f" (bounce{'s' if len(pb) > 1 else ''} {', '.join(sorted(pb, key=int))})"
+            t5, t1 = r.get("time_to_5pct_s"), r.get("time_to_1pct_s")
+            rows.append([title if est == "auto" else "", est, res,
+                         f"{pts[0]['samples']:,} … {pts[-1]['samples']:,}",
+                         with_spread(f"{pts[-1]['steady_rms']:.3g}", pts[-1].get("errors")),
+                         f"{pts[-1]['transient_l2']:.3g}",
+                         with_spread(fmt_s(pts[-1]["time_s"]), pts[-1].get("times"), f=fmt_s),
+                         fmt_s(t5) if t5 else "not reached", fmt_s(t1) if t1 else "not reached",
+                         f"{r.get('reference_steady_rms', 0):.2g}"])
+    if rows:
+        md.append(table(["scene", "estimator", "resolved", "paths", "last steady rms",
+                         "last transient L2", "last time", "time to 5 %", "time to 1 %",
+                         "reference's error"], rows))
+        md.append("")
+    for r in K.get("fig6_e2e", []):
+        md.append(f"**fig6 Bunny end to end** ({r['scene']}, its configuration: {r['samples']:,} "
+                  f"paths, bounces 3–11, {r['resolution'][0]}×{r['resolution'][1]} phasor; "
+                  f"estimator `{r.get('estimator')}` → `{r.get('estimator_used') or r.get('estimator')}`): warm in one process "
+                  f"{with_spread(fmt_s(r['wall_s']), r.get('walls'), f=fmt_s)} (render "
+                  f"{fmt_s(r['render_s'])} of which engine {fmt_s(r['engine_s'])}, reconstruction "
+                  f"{fmt_s(r['reconstruct_s'])}); as a fresh `refnlos run` process (Dr.Jit's "
+                  f"kernel cache on disk warm) "
+                  f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}.\n")
+    return md
+
+
+def plot_auto(K, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    S = _auto_by_scene(K)
+    keys = [k for k, _ in AUTO_SCENES if k in S]
+    if not keys:
+        return
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 4.0), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        for est, r in sorted(S[key].items()):
+            t = [p["time_s"] for p in r["points"]]
+            e = [p["steady_rms"] for p in r["points"]]
+            ax.loglog(t, e, "o-", ms=4, label=est, lw=2.2 if est == "auto" else 1.2)
+        for lvl in (0.05, 0.01):
+            ax.axhline(lvl, color="grey", lw=0.6, ls=":")
+        ax.set_title(dict(AUTO_SCENES)[key], fontsize=9)
+        ax.set_xlabel("warm wall time per render (s)")
+        ax.set_ylabel("steady rms error per SPAD")
+        ax.grid(True, which="both", alpha=0.2)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def plot_accuracy(acc, path):
@@ -446,9 +604,12 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                          ratio(tv / tc) if (tc and tv) else
                          (f"vicinity not reached ({fmt_s(tc)} for connect)" if tc else "—"),
                          ""])
+    head += _auto_headline(K)
     md.append("## Headline\n")
     md.append(table(["measurement", "target", "measured", ""], head))
     md.append("")
+
+    md += auto_section(K)
 
     # ---- throughput
     thr = K.get("throughput", [])
@@ -937,6 +1098,8 @@ def main(argv=None):
     K = by_kind(records)
     if K.get("accuracy"):
         plot_accuracy(K["accuracy"], a.out / "accuracy_vs_time.png")
+    if K.get("auto_accuracy"):
+        plot_auto(K, a.out / "auto_accuracy.png")
     if K.get("throughput"):
         plot_throughput(K["throughput"], a.out / "throughput.png")
     if K.get("mitransient"):

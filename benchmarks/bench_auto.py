@@ -1,0 +1,193 @@
+"""Accuracy per second of the default estimator (``auto``) against each single estimator, and
+the paper's fig6 Bunny end to end (issue #17).
+
+Error measure (issue #17's "rms steady error per SPAD"): with S_s = Σ_t H[s, t] the steady
+signal of SPAD s, ``steady_rms = sqrt(mean_s ((S_s − S_ref,s) / S_ref,s)²)`` over the SPADs with
+S_ref,s > 0; also the transient relative L2 error of H. Time: the wall time of a warm
+``refnlos.render`` call (same scene and sample count rendered once before, so compiled kernels
+and geometry caches are warm — fixed costs per call included), median over the repeats.
+
+References, independent of the estimator under test where one exists:
+
+- Line, bounce 3: the analytic third bounce (validation.analytic.third_bounce).
+- Bunny (128 SPADs), bounce 3: a long ``connect`` render (unbiased), REF_PATHS paths; its own
+  error is estimated from two independent halves and reported.
+- Glass circle + Line (dielectric, benchmarks._common.lens_scene), bounces 3–5: a long
+  ``connect`` render likewise.
+
+Each curve grows the sample count ×4 from N0 until the error is below STOP_ERROR or one render
+takes longer than TIME_CAP_S; ``deterministic`` (bounce 3 only: its error does not depend on the
+samples) and scenes where it does not apply are marked. Time to 1 % / 5 % is interpolated
+log-log on each curve (benchmarks._common.interp_time_to).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import refnlos
+
+from _common import (ROOT, SMOKE, interp_time_to, median, reps_for, rel_l2, scene, shrink, size,
+                     spread, with_capture, with_spads)
+
+TIME_CAP_S = size(4.0, 0.05)
+N0 = size(1_000, 300)
+N_MAX = size(1_000 * 4 ** 8, 1_200)
+STOP_ERROR = 0.003
+REF_PATHS = size(2_000_000, 4_000)
+FIG6 = ROOT / "scenes" / "flatland" / "article_scenes" / "fig6" / "Non-confocal setup.json"
+
+
+def steady_rms(H, ref) -> float:
+    """rms over SPADs of the relative error of the steady (time-summed) signal."""
+    s = np.asarray(H, np.float64).reshape(-1, np.shape(H)[-1]).sum(-1)
+    r = np.asarray(ref, np.float64).reshape(-1, np.shape(ref)[-1]).sum(-1)
+    ok = r > 0
+    return float(np.sqrt(np.mean(((s[ok] - r[ok]) / r[ok]) ** 2)))
+
+
+def _line():
+    return shrink(with_capture(scene("line"), bounce_min=3, bounce_max=3))
+
+
+def _bunny():
+    return shrink(with_capture(with_spads(scene("bunny"), 128), bounce_min=3, bounce_max=3),
+                  n_spads=16)
+
+
+def _lenses():
+    # benchmarks._common.lens_scene: the Line seen through a glass circle (n = 1.5)
+    return shrink(with_capture(scene("lens"), bounce_min=3, bounce_max=5))
+
+
+_REF: dict = {}
+
+
+def _reference(key, sc):
+    """(reference H, its own steady_rms error estimate or 0 for an analytic one)."""
+    if key in _REF:
+        return _REF[key]
+    if key == "line":
+        from validation.analytic import third_bounce
+
+        ref, err = third_bounce(sc), 0.0
+    else:
+        half = REF_PATHS // 2
+        a = refnlos.render(sc, samples=half, estimator="connect", seed=7001).H
+        b = refnlos.render(sc, samples=half, estimator="connect", seed=7002).H
+        ref = 0.5 * (a + b)
+        # (a − b) / 2 has the same standard deviation as the reference (a + b) / 2: its steady
+        # rms estimates the reference's own error
+        err = steady_rms(0.5 * (a - b) + ref, ref)
+    _REF[key] = (ref, err)
+    return _REF[key]
+
+
+SCENES = {"line": _line, "bunny": _bunny, "lenses": _lenses}
+ESTIMATORS = ("auto", "connect", "deterministic", "vicinity")
+
+
+@pytest.mark.parametrize("key", list(SCENES))
+@pytest.mark.parametrize("estimator", ESTIMATORS)
+def test_auto_accuracy_vs_time(record, key, estimator):
+    sc = SCENES[key]()
+    if estimator == "deterministic" and sc.capture.bounce_max != 3:
+        pytest.skip("deterministic covers the third bounce only")
+    ref, ref_err = _reference(key, sc)
+    points = []
+    n = N0
+    while n <= N_MAX:
+        first = refnlos.render(sc, samples=n, estimator=estimator, seed=999)   # warm-up
+        resolved = first.metadata.get("estimator_used", first.metadata.get("estimator"))
+        per_bounce = first.metadata.get("estimator_per_bounce")
+        errs, terrs, times, engine = [], [], [], []
+        for rep in range(reps_for(points[-1]["time_s"] if points else None)):
+            t0 = time.perf_counter()
+            cap = refnlos.render(sc, samples=n, estimator=estimator, seed=2000 + rep)
+            times.append(time.perf_counter() - t0)
+            engine.append(float(cap.metadata.get("elapsed_s", float("nan"))))
+            errs.append(steady_rms(cap.H, ref))
+            terrs.append(rel_l2(cap.H, ref))
+        points.append(dict(samples=n, steady_rms=median(errs), transient_l2=median(terrs),
+                           time_s=median(times), time_spread=spread(times),
+                           engine_s=median(engine), errors=errs, times=times))
+        if points[-1]["steady_rms"] < STOP_ERROR or points[-1]["time_s"] > TIME_CAP_S:
+            break
+        if resolved == "deterministic" and sc.capture.bounce_max == 3 and len(points) >= 3:
+            break   # quadrature only: the error does not fall with the samples
+        n *= 4
+    e = [p["steady_rms"] for p in points]
+    t = [p["time_s"] for p in points]
+    record.update(kind="auto_accuracy", scene=key, scene_name=sc.name, estimator=estimator,
+                  resolved=resolved, per_bounce=per_bounce, n_spads=sc.spads.count,
+                  bounces=[sc.capture.bounce_min, sc.capture.bounce_max],
+                  reference="analytic" if key == "line" else f"connect {REF_PATHS} paths",
+                  reference_steady_rms=ref_err, points=points,
+                  time_to_1pct_s=interp_time_to(e, t, 0.01),
+                  time_to_5pct_s=interp_time_to(e, t, 0.05))
+    assert all(np.isfinite(p["steady_rms"]) for p in points)
+    if estimator == "connect" and not SMOKE and len(points) >= 3:
+        # unbiased: the error falls like N^-1/2 (×0.5 per ×4 samples, ± MC scatter)
+        assert points[-1]["steady_rms"] < 0.7 * points[0]["steady_rms"]
+
+
+# -- fig6 Bunny end to end -----------------------------------------------------------------------
+def _fig6():
+    sc = refnlos.load_scene(FIG6)
+    if SMOKE:
+        sc = dataclasses.replace(
+            shrink(sc), reconstruction=dataclasses.replace(sc.reconstruction,
+                                                           resolution=(91, 51)))
+        sc = with_capture(sc, samples=2_000)
+    return sc
+
+
+def test_fig6_end_to_end(record):
+    """The paper's fig6 non-confocal Bunny as configured (its samples, bounces 3–11, its
+    910×512 phasor reconstruction) with the default estimator: warm in one process, and as a
+    fresh ``refnlos run`` process (Dr.Jit's kernel cache warm, then a cold one once)."""
+    sc = _fig6()
+    refnlos.reconstruct(refnlos.render(sc))           # warm-up
+    walls, renders, engines, recons = [], [], [], []
+    for rep in range(max(3, reps_for(None) if not SMOKE else 1)):
+        t0 = time.perf_counter()
+        cap = refnlos.render(sc, seed=100 + rep)
+        t1 = time.perf_counter()
+        refnlos.reconstruct(cap)
+        t2 = time.perf_counter()
+        walls.append(t2 - t0)
+        renders.append(t1 - t0)
+        recons.append(t2 - t1)
+        engines.append(float(cap.metadata.get("elapsed_s", float("nan"))))
+    cli = []
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    cfg = FIG6
+    with tempfile.TemporaryDirectory(prefix="refnlos-fig6-") as d:
+        if SMOKE:
+            cfg = Path(d) / "fig6.toml"
+            from refnlos.scene.toml_io import dumps_toml
+
+            cfg.write_text(dumps_toml(sc), encoding="utf-8")
+        for rep in range(1 if SMOKE else 3):
+            t0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-m", "refnlos", "run", str(cfg), "-o",
+                                str(Path(d) / f"run{rep}")], capture_output=True, text=True,
+                               env=env, cwd=d, timeout=600)
+            cli.append(time.perf_counter() - t0)
+            assert p.returncode == 0, p.stderr[-2000:]
+    record.update(kind="fig6_e2e", scene=sc.name, estimator=cap.metadata.get("estimator"),
+                  estimator_used=cap.metadata.get("estimator_used"),
+                  samples=int(cap.samples), resolution=list(sc.reconstruction.resolution),
+                  wall_s=median(walls), wall_spread=spread(walls), render_s=median(renders),
+                  engine_s=median(engines), reconstruct_s=median(recons),
+                  cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli)
+    assert np.isfinite(record["wall_s"])
