@@ -48,7 +48,8 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         # the suites make_results.py runs (not the by-hand scripts without tests,
         # bench_studio.py and bench_compare.py, which RESULTS.md does not report)
         "benchmarks/_common.py", "benchmarks/conftest.py", "benchmarks/make_results.py",
-        "benchmarks/bench_accuracy.py", "benchmarks/bench_bvh.py", "benchmarks/bench_imaging.py",
+        "benchmarks/bench_accuracy.py", "benchmarks/bench_auto.py", "benchmarks/bench_bvh.py",
+        "benchmarks/bench_imaging.py",
         "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",
         "benchmarks/bench_mitransient.py", "benchmarks/bench_specialise.py",
         "benchmarks/bench_throughput.py"),
