@@ -45,6 +45,51 @@ def stable_kernel_ir() -> None:
     if dr.flag(dr.JitFlag.PacketOps):
         dr.set_flag(dr.JitFlag.PacketOps, False)
 
+_FLATTEN_LOCK = threading.Lock()
+#: (scene.objects, keyword items, SegmentSoup) of the last flattened scenes, newest first.
+_FLATTEN_CACHE: list = []
+
+
+def share_flattened_geometry() -> None:
+    """Flatten a render's geometry once instead of three times, in the studio process.
+
+    A render flattens its scene's shapes into segments in ``check_precision``, in ``prepare``
+    and in ``_warn_suspicious`` (``refnlos/transport``), each time from the same scene object:
+    3 × 0.06–0.13 s for the Bunny's 779 segments, most of an edit's set-up. The studio wraps
+    :func:`refnlos.scene.geometry.flatten_scene` (where the transport looks it up) with a cache
+    keyed on the *identity* of ``scene.objects`` (a tuple of frozen shapes, kept alive by the
+    cache, so an id is never reused while cached): the same tuple gives the same soup, any
+    edit gives a new tuple and a new flatten. The soup's arrays are only read by the engine.
+    Like :func:`stable_kernel_ir` this is process-wide and only the studio installs it; the
+    CLI and the API are untouched.
+    """
+    from ..scene import geometry
+    from ..transport import scene_data
+
+    if getattr(geometry.flatten_scene, "studio_shared", False):
+        return
+    original = geometry.flatten_scene
+
+    def flatten_scene(scene, **kw):
+        objs, key = scene.objects, tuple(sorted(kw.items()))
+        with _FLATTEN_LOCK:
+            for o, k, soup in _FLATTEN_CACHE:
+                if o is objs and k == key:
+                    return soup
+        soup = original(scene, **kw)
+        with _FLATTEN_LOCK:
+            _FLATTEN_CACHE.insert(0, (objs, key, soup))
+            del _FLATTEN_CACHE[4:]
+        return soup
+
+    flatten_scene.studio_shared = True
+    flatten_scene.__wrapped__ = original
+    flatten_scene.__doc__ = original.__doc__
+    geometry.flatten_scene = flatten_scene
+    if getattr(scene_data, "flatten_scene", None) is original:
+        scene_data.flatten_scene = flatten_scene
+
+
 class _TicketLock:
     """A first-come-first-served lock: tabs waiting for the engine take turns (a plain Lock
     lets the thread that just released it take it again at once)."""
@@ -184,6 +229,7 @@ class _Render:
         self.batch_paths = self.bs
         self.t_start = time.perf_counter()
         stable_kernel_ir()
+        share_flattened_geometry()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
         self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,
