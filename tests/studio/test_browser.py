@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import pytest
 
@@ -215,3 +216,60 @@ def test_two_tabs_render_independently_and_closing_one_stops_its_render(page, se
     page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='16']").click()
     wait_frames(page, min_samples=1)   # the server survived: tab 1 still renders
     assert page.execute_script("return studio.lastFrame.arrays.H.shape")[0] == 16
+
+
+def _slide(page, key, pos):
+    """Move the range slider of the field ``key`` (data-path or id) to ``pos`` of 0..1000, as a
+    drag ends: an input event, then change."""
+    page.execute_script(
+        "const r = document.querySelector(`input.slider[data-slider-for='${arguments[0]}']`);"
+        "r.value = arguments[1]; r.dispatchEvent(new Event('input'));"
+        "r.dispatchEvent(new Event('change'));", key, pos)
+    time.sleep(0.15)   # past the 60 ms throttle: the last value has been sent
+
+
+def test_flatland_controls_sliders_exhaustive_mode_and_emitter_spread(page, server):
+    """Flatland's sliders (log and linear maps, checked against the map computed here), the
+    exhaustive capture mode and the emitter spread reach the server's session."""
+    from selenium.webdriver.support.ui import Select
+
+    js = page.execute_script
+    n_err = js("return studio.errors.length")
+    page.find_element("xpath", "//*[@id='spad-buttons']/button[text()='16']").click()
+    Select(page.find_element("css selector", "[data-path='reconstruction.camera']")) \
+        .select_by_visible_text("confocal")   # (the editor test left a time-gated camera)
+    wait_frames(page)
+    sid = js("return studio.sid")
+    # samples: log slider over [1e3, 1e9]; the middle is sqrt(1e3 * 1e9) = 1e6
+    _slide(page, "capture.samples", 500)
+    assert js("return studio.scene.capture.samples") == 1_000_000
+    assert wait_frames(page)["total"] == 1_000_000
+    # bounce range: linear [1, 30] for the maximum; its end is 30
+    _slide(page, "capture.bounce_max", 1000)
+    wait_frames(page)
+    assert server.sessions[sid].scene.capture.bounce_max == 30
+    # max time captured: log [0.3, 30] m; at 3/4: 0.3 * 100**0.75 = 9.487 -> 9.49 m = N_t * Δt
+    _slide(page, "tmax", 750)
+    dt = js("return studio.scene.capture.delta_t_m")
+    assert js("return studio.scene.capture.n_bins") == round(9.49 / dt)
+    h = wait_frames(page)
+    cols = js("return studio.lastFrame.arrays.H.shape")[1]
+    assert cols * h["H_bins_per_column"] >= round(9.49 / dt) > (cols - 1) * h["H_bins_per_column"]
+    # exhaustive capture: H[l, s, t] for 16 laser spots x 16 SPADs, imaged
+    Select(page.find_element("css selector", "[data-path='capture.mode']")) \
+        .select_by_visible_text("exhaustive")
+    wait_frames(page)
+    assert server.sessions[sid].capture.H.shape == (16, 16, round(9.49 / dt))
+    assert js("return studio.imageMax()") > 0
+    # emitter spread (a scene without relay wall): Lenses' beam becomes a cone, spread slider
+    page.execute_script("const s = document.getElementById('builtin'); s.value = 'Lenses';"
+                        "s.dispatchEvent(new Event('change'));")
+    wait_for(lambda: js("return studio.scene.name") == "Lenses", 30, "Lenses")
+    Select(page.find_element("css selector", "[data-path='emitters.0.type']")) \
+        .select_by_visible_text("cone")
+    assert js("return studio.scene.emitters[0].spread_rad") == pytest.approx(0.3 * math.pi)
+    _slide(page, "emitters.0.spread_rad", 500)   # linear [0.01, 6.283]: 3.1465 to 3 digits
+    wait_frames(page)
+    em = server.sessions[sid].scene.emitters[0]
+    assert type(em).__name__ == "ConeEmitter" and em.spread_rad == 3.15
+    assert js("return studio.errors.length") == n_err, js("return studio.errors")

@@ -447,6 +447,12 @@ function drawEmitter(svg, em, i) {
   if (em.direction_deg !== undefined) {
     const a = em.direction_deg * Math.PI / 180, r = 0.15;
     el("line", { x1: px(p[0]), y1: py(p[1]), x2: px(p[0] + r * Math.cos(a)), y2: py(p[1] + r * Math.sin(a)), stroke: col, "stroke-width": 2 }, svg);
+    if (em.type === "cone") {   // the cone's full angle (its spread)
+      for (const sgn of [-1, 1]) {
+        const b = a + sgn * (em.spread_rad || 0) / 2, r2 = 0.25;
+        el("line", { x1: px(p[0]), y1: py(p[1]), x2: px(p[0] + r2 * Math.cos(b)), y2: py(p[1] + r2 * Math.sin(b)), stroke: col, "stroke-dasharray": "3 2" }, svg);
+      }
+    }
     if (em.type === "beam") {
       const w = em.width_m / 2, nx = -Math.sin(a), ny = Math.cos(a);
       el("line", { x1: px(p[0] - w * nx), y1: py(p[1] - w * ny), x2: px(p[0] + w * nx), y2: py(p[1] + w * ny), stroke: col, "stroke-dasharray": "3 2" }, svg);
@@ -682,6 +688,9 @@ function updateForms() {
   g.value = key;
   const cap = sc.capture || {};
   const tmax = (cap.t_start_m || 0) + (cap.n_bins || 3333) * (cap.delta_t_m || 0.003);
+  if (document.activeElement !== $("tmax")) $("tmax").value = +tmax.toFixed(4);
+  updateEmitterRows();
+  for (const inp of document.querySelectorAll("input[data-slider]")) syncSlider(inp);
   const gate = $("gate");
   gate.max = tmax; gate.step = cap.delta_t_m || 0.003;
   gate.value = r.gate_time_m || 0;
@@ -689,23 +698,138 @@ function updateForms() {
   for (const b of $("spad-buttons").children)
     b.classList.toggle("on", (sc.spads && sc.spads.count) === +b.textContent);
 }
-function onFormChange(e) {
-  const inp = e.target, path = inp.dataset.path;
+function onFormChange(e) { applyInput(e.target, true, false); }
+// one form field into the scene: `undoable` pushes an undo step, `live` sends throttled (a
+// slider being dragged: one undo step per gesture, updates as fast as a drag)
+function applyInput(inp, undoable, live) {
+  const path = inp.dataset.path || inp.id;
   let v = inp.value;
   if (inp.dataset.kind === "int") v = Number(v);
   else if (inp.dataset.kind === "float") v = Number(v);
   if (inp.dataset.kind && !Number.isFinite(v)) { showError(`${path}: "${inp.value}" is not a number`); return; }
-  edit((sc) => {
+  const fn = (sc) => {
+    if (path === "tmax") {   // max time captured: sets N_t
+      const c = sc.capture, dt = c.delta_t_m || 0.003;
+      c.n_bins = Math.max(1, Math.round((v - (c.t_start_m || 0)) / dt));
+      return;
+    }
+    if (path.startsWith("emitters.") && path.endsWith(".type")) {
+      const i = +path.split(".")[1];
+      sc.emitters[i] = convertEmitter(sc.emitters[i], v);
+      return;
+    }
     setPath(sc, path, v);
     if (path === "reconstruction.camera" && v === "steady-state") sc.reconstruction.gate_time_m = 0;
-  });
+  };
+  if (!live) { edit(fn, undoable); return; }
+  if (undoable) pushUndo();
+  fn(S.scene);
+  hideError();
+  refresh();
+  sendSceneThrottled();
+}
+
+// ---------------------------------------------------------------- sliders
+// Every number field with data-slider="lo hi [log]" gets a range slider after it (Flatland's
+// sliders); the number field stays for exact values. Dragging edits the scene live.
+function makeSliders(root) {
+  for (const inp of root.querySelectorAll("input[data-slider]")) {
+    if (inp._slider) continue;
+    const [lo, hi, scale] = inp.dataset.slider.split(" ");
+    const a = +lo, b = +hi, log = scale === "log";
+    const r = document.createElement("input");
+    r.type = "range"; r.min = 0; r.max = 1000; r.step = 1; r.className = "slider";
+    r.dataset.sliderFor = inp.dataset.path || inp.id;
+    const lab = inp.closest("label");
+    r.title = (lab && lab.title) || r.dataset.sliderFor;
+    r._to = (v) => Math.max(0, Math.min(1000, 1000 * (log ? Math.log(v / a) / Math.log(b / a) : (v - a) / (b - a))));
+    r._from = (u) => {
+      const v = log ? a * Math.pow(b / a, u / 1000) : a + (b - a) * u / 1000;
+      return inp.dataset.kind === "int" ? Math.round(v) : +v.toPrecision(3);
+    };
+    let gesture = false;
+    r.addEventListener("input", () => {
+      inp.value = r._from(+r.value);
+      applyInput(inp, !gesture, true);
+      gesture = true;
+    });
+    r.addEventListener("change", () => { gesture = false; });
+    inp._slider = r;
+    inp.after(r);
+    syncSlider(inp);
+  }
+}
+function syncSlider(inp) {
+  const r = inp._slider;
+  if (!r || document.activeElement === r) return;
+  const v = Number(inp.value);
+  if (Number.isFinite(v) && inp.value !== "") r.value = r._to(v);
+}
+
+// ---------------------------------------------------------------- emitters (light source)
+// Scenes without a relay wall light the scene with emitters: Flatland's "emitter spread"
+// (point, cone with its full angle, beam with its width, laser ray, area light).
+const EMITTER_FIELDS = {
+  point: [["power_w", "power (W)", "0.1 10 log"]],
+  cone: [["spread_rad", "spread (rad)", "0.01 6.283"], ["direction_deg", "direction (°)", "-180 180"], ["power_w", "power (W)", "0.1 10 log"]],
+  beam: [["width_m", "width (m)", "0.005 1 log"], ["direction_deg", "direction (°)", "-180 180"], ["power_w", "power (W)", "0.1 10 log"]],
+  laser: [["direction_deg", "direction (°)", "-180 180"], ["power_w", "power (W)", "0.1 10 log"]],
+  area: [["power_w", "power (W)", "0.1 10 log"]],
+};
+function convertEmitter(em, type) {
+  if (em.type === type) return em;
+  const power_w = em.power_w === undefined ? 1 : em.power_w;
+  let pos = em.position, dir = em.direction_deg === undefined ? 0 : em.direction_deg;
+  if (em.type === "area") {
+    pos = [(em.p0[0] + em.p1[0]) / 2, (em.p0[1] + em.p1[1]) / 2];
+    dir = Math.atan2(em.p0[0] - em.p1[0], em.p1[1] - em.p0[1]) * 180 / Math.PI;   // its left normal
+  }
+  switch (type) {
+    case "point": return { type, position: pos, power_w };
+    case "cone": return { type, position: pos, direction_deg: dir, spread_rad: 0.3 * Math.PI, power_w };
+    case "beam": return { type, position: pos, direction_deg: dir, width_m: 0.1, power_w };
+    case "laser": return { type, position: pos, direction_deg: dir, power_w };
+    case "area": {
+      const a = dir * Math.PI / 180, t = [Math.sin(a) * 0.1, -Math.cos(a) * 0.1];   // p1 - p0 ⟂ direction
+      return { type, p0: [pos[0] - t[0], pos[1] - t[1]], p1: [pos[0] + t[0], pos[1] + t[1]], power_w };
+    }
+  }
+  return em;
+}
+function updateEmitterRows() {
+  const sc = S.scene, box = $("emitter-rows");
+  const nlos = !!(sc.wall && sc.wall.p0);
+  $("laser-note").hidden = !nlos;
+  const ems = sc.emitters || [];
+  const key = JSON.stringify(ems.map((e) => e.type));
+  if (box.dataset.key !== key) {
+    box.dataset.key = key;
+    box.innerHTML = "";
+    ems.forEach((em, i) => {
+      const row = document.createElement("div");
+      row.className = "emitter-row";
+      let html = `emitter ${i}: <select data-path="emitters.${i}.type" title="emitter spread">` +
+        Object.keys(EMITTER_FIELDS).map((t) => `<option${t === em.type ? " selected" : ""}>${t}</option>`).join("") + "</select> ";
+      for (const [k, label, sl] of EMITTER_FIELDS[em.type] || [])
+        html += `<label>${label} <input data-path="emitters.${i}.${k}" data-kind="float" data-slider="${sl}" type="number" step="any" class="w5"></label> `;
+      row.innerHTML = html;
+      box.appendChild(row);
+      for (const inp of row.querySelectorAll("[data-path]")) inp.addEventListener("change", onFormChange);
+    });
+  }
+  for (const inp of box.querySelectorAll("[data-path]")) {
+    const v = getPath(sc, inp.dataset.path);
+    if (v !== undefined && document.activeElement !== inp) inp.value = typeof v === "number" ? +v.toPrecision(6) : v;
+  }
+  makeSliders(box);
+  $("light-box").hidden = !nlos && !ems.length;
 }
 
 function togglePlay() {
-  if (S.playing) { clearInterval(S.playing); S.playing = null; $("play").textContent = "play"; return; }
+  if (S.playing) { clearInterval(S.playing); S.playing = null; $("play").textContent = "▶ play"; return; }
   if (S.scene.reconstruction.camera !== "time-gated")
     edit((sc) => { sc.reconstruction.camera = "time-gated"; });
-  $("play").textContent = "pause";
+  $("play").textContent = "❚❚ pause";
   S.playing = setInterval(() => {
     if (!S.lastFrame || S.lastFrame.header.seq < S.seq) return;   // wait for the last frame
     const cap = S.scene.capture, g = $("gate");
@@ -725,6 +849,8 @@ function init() {
     $("spad-buttons").appendChild(b);
   }
   for (const inp of document.querySelectorAll("[data-path]")) inp.addEventListener("change", onFormChange);
+  $("tmax").addEventListener("change", onFormChange);
+  makeSliders(document);
   $("grid").addEventListener("change", () => {
     const [w, h] = $("grid").value.split("x").map(Number);
     edit((sc) => { sc.reconstruction.resolution = [w, h]; });
