@@ -21,6 +21,8 @@ import json
 import math
 from typing import Any, Dict
 
+import numpy as np
+
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
@@ -29,7 +31,8 @@ except ModuleNotFoundError:  # Python 3.10
 from ..scene import builtin_names, dumps_toml
 from ..scene.errors import SceneError
 from ..scene.flatland_json import loads_flatland_json
-from ..scene.model import Scene
+from ..scene.model import Scene, Segment
+from ..scene.validate import MAX_COORDINATE_M, MAX_POINTS
 from ..scene.toml_io import scene_from_dict
 
 __all__ = ["MessageError", "studio_builtins", "message_type", "MAX_MESSAGE_BYTES", "MAX_SAMPLES_STUDIO", "parse_message",
@@ -189,15 +192,96 @@ def _parse_body(kind: str, msg: dict, out: dict) -> None:
 
 
 def scene_from_message(data: Any) -> Scene:
-    """A :class:`Scene` from the page's scene dictionary (validated like a TOML scene file)."""
+    """A :class:`Scene` from the page's scene dictionary (validated like a TOML scene file).
+
+    Large ``segments`` objects (the Bunny's 779 segments: 0.13–0.16 s of the ~0.45 s from an
+    edit to its first image) are checked in one vectorised pass (:func:`_segment_rows`) with
+    the same rules :func:`scene_from_dict` applies to each row; the rest of the scene (those
+    objects' material with one of their rows included) goes through :func:`scene_from_dict`. The
+    result is the same Scene; a segments object that fails any rule goes through the loader
+    whole, so its error is the loader's (``tests/studio/test_protocol.py``).
+    """
     if not isinstance(data, dict):
         raise MessageError("scene: must be an object (a refnlos TOML scene as JSON)")
     _reject_server_files(data, "scene")
+    objs = data.get("objects")
+    fast = {}
+    if isinstance(objs, list):
+        for i, o in enumerate(objs):
+            rows = _segment_rows(o)
+            if rows is not None:
+                fast[i] = rows
     try:
-        scene = scene_from_dict(data, source="scene")
+        if not fast:
+            scene = scene_from_dict(data, source="scene")
+        else:
+            data2 = dict(data)
+            data2["objects"] = [dict(o, segments=[o["segments"][0]]) if i in fast else o
+                                for i, o in enumerate(objs)]
+            scene = scene_from_dict(data2, source="scene")
+            out, k = [], 0
+            for i, o in enumerate(objs):
+                n = 1 if i in fast else _expands_to(o)
+                if i in fast:
+                    mat = scene.objects[k].material
+                    out.extend(Segment(p0=(r[0], r[1]), p1=(r[2], r[3]), material=mat)
+                               for r in fast[i])
+                else:
+                    out.extend(scene.objects[k:k + n])
+                k += n
+            if k != len(scene.objects):   # defensive: the loader expanded differently
+                scene = scene_from_dict(data, source="scene")
+            else:
+                scene = scene.replace(objects=tuple(out))
     except SceneError as e:
         raise MessageError(str(e)) from None
     return _check_samples(scene, "scene")
+
+
+#: ``segments`` objects with more rows than this take the vectorised check.
+FAST_SEGMENT_ROWS = 32
+
+
+def _expands_to(o) -> int:
+    """How many shapes the loader makes of a (valid) object table."""
+    if isinstance(o, dict) and o.get("type") == "segments":
+        return len(o["segments"])
+    return 1
+
+
+def _segment_rows(o):
+    """The rows of a ``segments`` object table as a list of [x1, y1, x2, y2] floats when every
+    row passes the loader's per-row rules (4 JSON numbers, finite, within
+    ±MAX_COORDINATE_M, distinct end points, a finite normal; ``_shapes`` + ``validate_shape``
+    for a Segment), else None (then the loader checks the object and names the error)."""
+    if not (isinstance(o, dict) and o.get("type") == "segments"):
+        return None
+    raw = o.get("segments")
+    if not isinstance(raw, list) or not FAST_SEGMENT_ROWS < len(raw) <= MAX_POINTS:
+        return None
+    num = (int, float)
+    for r in raw:
+        if type(r) is not list or len(r) != 4:
+            return None
+        for c in r:
+            if type(c) not in num:
+                return None
+    try:
+        a = np.array(raw, dtype=np.float64)
+    except (OverflowError, ValueError, TypeError):
+        return None
+    if a.shape != (len(raw), 4) or not np.all(np.isfinite(a)) \
+            or not np.all(np.abs(a) <= MAX_COORDINATE_M):
+        return None
+    d = a[:, 2:] - a[:, :2]
+    if np.any((a[:, 0] == a[:, 2]) & (a[:, 1] == a[:, 3])):
+        return None
+    with np.errstate(all="ignore"):
+        L = np.linalg.norm(d, axis=1)
+        n = np.stack([-d[:, 1], d[:, 0]], axis=1) / L[:, None]
+    if not (np.all(L > 0) and np.all(np.isfinite(L)) and np.all(np.isfinite(n))):
+        return None
+    return a.tolist()
 
 
 def scene_from_upload(filename: Any, text: Any) -> Scene:

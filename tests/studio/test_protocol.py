@@ -57,6 +57,65 @@ def test_out_of_range_scene_names_the_field(mutate, field):
     assert field in msg and "\n" not in msg
 
 
+def _bunny_dict():
+    d = scene_to_message(api.load_scene("Bunny"))
+    assert d["objects"][0]["type"] == "segments" and len(d["objects"][0]["segments"]) == 779
+    return d
+
+
+def _loader(d):
+    """The loader's verdict on a scene dictionary: the Scene, or its one-line error."""
+    from refnlos.scene.errors import SceneError
+    from refnlos.scene.toml_io import scene_from_dict
+
+    try:
+        return scene_from_dict(d, source="scene")
+    except SceneError as e:
+        return str(e)
+
+
+def test_vectorised_segments_check_gives_the_loaders_scene():
+    # the Bunny shifted by 1 cm with integer coordinates mixed in, between two small objects:
+    # the fast path's Scene equals the loader's, object for object
+    d = _bunny_dict()
+    rows = d["objects"][0]["segments"]
+    d["objects"][0]["segments"] = [[x + 0.01, y, x2 + 0.01, y2] for x, y, x2, y2 in rows]
+    d["objects"][0]["segments"][3] = [0, 1, 1, 1]
+    d["objects"][0]["material"] = {"type": "mirror", "reflectance": 0.9}
+    d["objects"].insert(0, {"type": "segment", "p0": [0.1, 0.1], "p1": [0.2, 0.1]})
+    d["objects"].append({"type": "segments", "segments": [[0.3, 0.3, 0.4, 0.4]]})
+    d["objects"].append({"type": "circle", "center": [0.5, 0.5], "radius_m": 0.05})
+    want = _loader(d)
+    got = parse_message(json.dumps({"type": "scene", "seq": 1, "scene": d}))["scene"]
+    assert got == want and len(got.objects) == 1 + 779 + 1 + 1
+    assert got.objects[4].p0 == (0.0, 1.0) and type(got.objects[4].p0[0]) is float
+
+
+@pytest.mark.parametrize("row", [
+    [0.5, 0.5, 0.5, 0.5],            # zero length
+    [0.5, 0.5, "0.6", 0.5],          # a string
+    [0.5, 0.5, True, 0.5],           # a bool
+    [0.5, 0.5, 0.6],                 # 3 numbers
+    [0.5, 0.5, 2e6, 0.5],            # beyond MAX_COORDINATE_M
+    [0.5, 0.5, 10 ** 400, 0.5],      # an int too large for a float
+    {"x": 1},                        # not an array
+])
+def test_vectorised_segments_check_falls_back_to_the_loaders_error(row):
+    d = _bunny_dict()
+    d["objects"][0]["segments"][500] = row
+    want = _loader(d)
+    assert isinstance(want, str) and "segments[500]" in want, want
+    with pytest.raises(MessageError) as e:
+        parse_message(json.dumps({"type": "scene", "seq": 1, "scene": d}))
+    assert str(e.value) == want
+    # a bad material is named by the loader too (the fast path sends it one row)
+    d = _bunny_dict()
+    d["objects"][0]["material"] = {"type": "diffuse", "albedo": 7}
+    with pytest.raises(MessageError) as e:
+        parse_message(json.dumps({"type": "scene", "seq": 1, "scene": d}))
+    assert str(e.value) == _loader(d)
+
+
 def test_server_files_are_refused():
     # A scene may not make the server read a file: segments_csv names a path on the server.
     def mutate(d):
