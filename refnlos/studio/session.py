@@ -132,6 +132,11 @@ QUICK_BATCH_S = 0.03
 #: that at least half the time traces paths. Below it, batches stay at TARGET_BATCH_S (the
 #: update rate matters more).
 FRAME_S_LARGE = 0.25
+#: Wanted time from one frame to the next (s) on small grids: a batch is shortened (down to
+#: MIN_BATCH_S) when imaging + sending a frame leaves less than TARGET_BATCH_S of it, so that
+#: the page gets >= 10 updates/s (the Line at 256×144 images in 0.06–0.09 s on 2 cores).
+UPDATE_S = 0.095
+MIN_BATCH_S = 0.012
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -321,6 +326,7 @@ class Session:
         self._rates: dict = {}      # measured paths/s per spot: "quick" and "main" kernels
         self._fluence = None
         self._fluence_rounds = 0
+        self._kernel_plot = None     # (key, phasor kernel) of the filter plot
         self._thread = threading.Thread(target=self._loop, name=f"studio-{sid[:6]}",
                                         daemon=True)
         self._thread.start()
@@ -399,8 +405,7 @@ class Session:
                         with ENGINE_LOCK:
                             # on large grids a batch should take about as long as imaging
                             # and sending its frame, so that half the time traces paths
-                            cap = gen.next(TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE
-                                           else self._frame_s)
+                            cap = gen.next(self._batch_target())
                     except StopIteration:
                         gen = None
                         self._emit_json({"type": "status", "state": "done", "seq": self.seq,
@@ -444,7 +449,7 @@ class Session:
             return None
         # the batch size from the paths/s of the session's last render (a relaunch, with its
         # second set-up and possibly a second kernel compilation, only when far off)
-        target = TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE else self._frame_s
+        target = self._batch_target()
         rq, rm = self._rates.get("quick"), self._rates.get("main")
         bs_quick = FIRST_BATCH if rq is None else rq * QUICK_BATCH_S
         bs_main = (4 * FIRST_BATCH if rm is None else rm * target)
@@ -453,6 +458,14 @@ class Session:
         except Exception as e:  # noqa: BLE001
             self._error(e)
             return None
+
+    def _batch_target(self) -> float:
+        """Wanted batch time (s): as long as a frame on large grids (half the time traces
+        paths), else what keeps a frame every UPDATE_S, between MIN_BATCH_S and
+        TARGET_BATCH_S."""
+        if self._frame_s >= FRAME_S_LARGE:
+            return self._frame_s
+        return max(MIN_BATCH_S, min(TARGET_BATCH_S, UPDATE_S - self._frame_s))
 
     def _fluence_due(self) -> bool:
         if not self.scene.is_nlos:
@@ -531,7 +544,10 @@ class Session:
             from ..imaging.filters import phasor_kernel
 
             r = self.scene.reconstruction
-            k_t = phasor_kernel(cap.delta_t_m, r.wavelength_m, r.sigma_m)
+            key = (cap.delta_t_m, r.wavelength_m, r.sigma_m)
+            if self._kernel_plot is None or self._kernel_plot[0] != key:
+                self._kernel_plot = (key, phasor_kernel(*key))
+            k_t = self._kernel_plot[1]
             kernel_half_m = (len(k_t) - 1) / 2 * cap.delta_t_m
             if len(k_t) > 2048:   # display only: every j-th sample
                 k_t = k_t[::-(-len(k_t) // 2048)]
