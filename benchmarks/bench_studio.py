@@ -42,6 +42,13 @@ def _q(xs, q):
     return xs[i]
 
 
+def _loadavg():
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "unknown"
+
+
 def _summ(xs):
     return {"median": statistics.median(xs), "p10": _q(xs, 0.1), "p90": _q(xs, 0.9),
             "n": len(xs)}
@@ -146,7 +153,8 @@ def main(argv=None) -> int:
                                                              resolution=(256, 144)))
     srv = StudioServer(bunny, "127.0.0.1", 0).start()
     d = make_driver()
-    res: dict = {"machine": "shared 2-core CPU (other jobs running)", "grid": [256, 144]}
+    res: dict = {"machine": "shared 2-core CPU (other jobs running)", "grid": [256, 144],
+                 "loadavg_start": _loadavg()}
     try:
         d.get(srv.url)
 
@@ -214,6 +222,7 @@ def main(argv=None) -> int:
     finally:
         d.quit()
         srv.stop()
+    res["loadavg_end"] = _loadavg()
 
     def fmt(s):
         return f"{s['median']:.3f} s (10-90 %: {s['p10']:.3f}-{s['p90']:.3f}, n={s['n']})"
@@ -234,6 +243,8 @@ def main(argv=None) -> int:
           f"dragging {res['line_updates_per_s_while_dragging']:.1f} "
           f"({res['line_distinct_edits_shown_per_s_while_dragging']:.1f} distinct edits/s)   "
           "goal >= 10/s")
+    print(f"  load average (1, 5, 15 min) at start {res['loadavg_start']}, at end "
+          f"{res['loadavg_end']} (2 cores)")
     if res["browser_errors"]:
         print("  browser errors:", res["browser_errors"])
     if args.json:

@@ -566,6 +566,7 @@ class Session:
             "extent": [float(v) for v in rec.extent], "camera": rec.camera,
             "filter": rec.filter, "peak": list(rec.peak()),
             "H_bins_per_column": k, "delta_t_m": cap.delta_t_m, "t_start_m": cap.t_start_m,
+            "H_laser_rows": int(cap.H.shape[0]) if cap.H.ndim == 3 else None,
             "H_max": float(np.max(cap.H)) if cap.H.size else 0.0,
             "fluence_extent": [b.center[0] - b.half_size[0], b.center[0] + b.half_size[0],
                                b.center[1] - b.half_size[1], b.center[1] + b.half_size[1]],

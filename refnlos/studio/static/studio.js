@@ -201,7 +201,8 @@ function drawH() {
   paint($("H"), f.arrays.H, { rowsDown: true });
   const h = f.header;
   $("h-caption").textContent = `${f.arrays.H.shape[0]} SPADs × ${f.arrays.H.shape[1]} columns ` +
-    `(${h.H_bins_per_column} bins of Δt = ${h.delta_t_m} m each), max ${h.H_max.toExponential(3)}`;
+    `(${h.H_bins_per_column} bins of Δt = ${h.delta_t_m} m each), max ${h.H_max.toExponential(3)}` +
+    (h.H_laser_rows ? ` — exhaustive: laser spot 1 of ${h.H_laser_rows} shown` : "");
 }
 
 function drawKernel() {
