@@ -48,10 +48,14 @@ def stable_kernel_ir() -> None:
 _FLATTEN_LOCK = threading.Lock()
 #: (scene.objects, keyword items, SegmentSoup) of the last flattened scenes, newest first.
 _FLATTEN_CACHE: list = []
+#: The engine's flatten_scene (set by share_flattened_geometry).
+_FLATTEN_ORIGINAL = None
+#: ``.on`` is True in the studio's session threads: only they use the cache.
+_STUDIO_THREAD = threading.local()
 
 
 def share_flattened_geometry() -> None:
-    """Flatten a render's geometry once instead of three times, in the studio process.
+    """Flatten a render's geometry once instead of three times, in the studio's threads.
 
     A render flattens its scene's shapes into segments in ``check_precision``, in ``prepare``
     and in ``_warn_suspicious`` (``refnlos/transport``), each time from the same scene object:
@@ -60,23 +64,27 @@ def share_flattened_geometry() -> None:
     keyed on the *identity* of ``scene.objects`` (a tuple of frozen shapes, kept alive by the
     cache, so an id is never reused while cached): the same tuple gives the same soup, any
     edit gives a new tuple and a new flatten. The soup's arrays are only read by the engine.
-    Like :func:`stable_kernel_ir` this is process-wide and only the studio installs it; the
-    CLI and the API are untouched.
+    Only the session threads of the studio (``_STUDIO_THREAD.on``) use the cache; any other
+    caller in the process (the CLI, the API, tests) gets the engine's function's result, as
+    without the studio.
     """
+    global _FLATTEN_ORIGINAL
     from ..scene import geometry
     from ..transport import scene_data
 
     if getattr(geometry.flatten_scene, "studio_shared", False):
         return
-    original = geometry.flatten_scene
+    original = _FLATTEN_ORIGINAL = geometry.flatten_scene
 
     def flatten_scene(scene, **kw):
+        if not getattr(_STUDIO_THREAD, "on", False):
+            return _FLATTEN_ORIGINAL(scene, **kw)
         objs, key = scene.objects, tuple(sorted(kw.items()))
         with _FLATTEN_LOCK:
             for o, k, soup in _FLATTEN_CACHE:
                 if o is objs and k == key:
                     return soup
-        soup = original(scene, **kw)
+        soup = _FLATTEN_ORIGINAL(scene, **kw)
         with _FLATTEN_LOCK:
             _FLATTEN_CACHE.insert(0, (objs, key, soup))
             del _FLATTEN_CACHE[4:]
@@ -368,6 +376,7 @@ class Session:
     def _loop(self) -> None:
         gen = None
         t_edit = None
+        _STUDIO_THREAD.on = True     # this thread's renders share their flattened geometry
         try:
             while True:
                 with self._cond:
