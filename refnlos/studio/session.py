@@ -140,11 +140,6 @@ QUICK_BATCH_S = 0.03
 #: that at least half the time traces paths. Below it, batches stay at TARGET_BATCH_S (the
 #: update rate matters more).
 FRAME_S_LARGE = 0.25
-#: Wanted time from one frame to the next (s) on small grids: a batch is shortened (down to
-#: MIN_BATCH_S) when imaging + sending a frame leaves less than TARGET_BATCH_S of it, so that
-#: the page gets >= 10 updates/s (the Line at 256×144 images in 0.06–0.09 s on 2 cores).
-UPDATE_S = 0.095
-MIN_BATCH_S = 0.012
 #: First batch size (paths per laser spot) of a session, before any rate is known.
 FIRST_BATCH = 2000
 #: Fluence picture: pixels and paths per refinement; refined this many times per render.
@@ -470,11 +465,11 @@ class Session:
 
     def _batch_target(self) -> float:
         """Wanted batch time (s): as long as a frame on large grids (half the time traces
-        paths), else what keeps a frame every UPDATE_S, between MIN_BATCH_S and
-        TARGET_BATCH_S."""
-        if self._frame_s >= FRAME_S_LARGE:
-            return self._frame_s
-        return max(MIN_BATCH_S, min(TARGET_BATCH_S, UPDATE_S - self._frame_s))
+        paths), else TARGET_BATCH_S. (Shorter batches, 12–20 ms so that a frame would come
+        every 0.095 s, were tried: on the Line at 256×144 under load they gave 7.8–13 frames/s
+        against 7.4–9.8 with 35 ms batches, but 2–4× fewer paths/s, 29–62k against 115–151k
+        per spot: imaging, not the batch, sets the frame rate.)"""
+        return self._frame_s if self._frame_s >= FRAME_S_LARGE else TARGET_BATCH_S
 
     def _fluence_due(self) -> bool:
         if not self.scene.is_nlos:
