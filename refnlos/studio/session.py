@@ -45,6 +45,59 @@ def stable_kernel_ir() -> None:
     if dr.flag(dr.JitFlag.PacketOps):
         dr.set_flag(dr.JitFlag.PacketOps, False)
 
+_FLATTEN_LOCK = threading.Lock()
+#: (scene.objects, keyword items, SegmentSoup) of the last flattened scenes, newest first.
+_FLATTEN_CACHE: list = []
+#: The engine's flatten_scene (set by share_flattened_geometry).
+_FLATTEN_ORIGINAL = None
+#: ``.on`` is True in the studio's session threads: only they use the cache.
+_STUDIO_THREAD = threading.local()
+
+
+def share_flattened_geometry() -> None:
+    """Flatten a render's geometry once instead of three times, in the studio's threads.
+
+    A render flattens its scene's shapes into segments in ``check_precision``, in ``prepare``
+    and in ``_warn_suspicious`` (``refnlos/transport``), each time from the same scene object:
+    3 × 0.06–0.13 s for the Bunny's 779 segments, most of an edit's set-up. The studio wraps
+    :func:`refnlos.scene.geometry.flatten_scene` (where the transport looks it up) with a cache
+    keyed on the *identity* of ``scene.objects`` (a tuple of frozen shapes, kept alive by the
+    cache, so an id is never reused while cached): the same tuple gives the same soup, any
+    edit gives a new tuple and a new flatten. The soup's arrays are only read by the engine.
+    Only the session threads of the studio (``_STUDIO_THREAD.on``) use the cache; any other
+    caller in the process (the CLI, the API, tests) gets the engine's function's result, as
+    without the studio.
+    """
+    global _FLATTEN_ORIGINAL
+    from ..scene import geometry
+    from ..transport import scene_data
+
+    if getattr(geometry.flatten_scene, "studio_shared", False):
+        return
+    original = _FLATTEN_ORIGINAL = geometry.flatten_scene
+
+    def flatten_scene(scene, **kw):
+        if not getattr(_STUDIO_THREAD, "on", False):
+            return _FLATTEN_ORIGINAL(scene, **kw)
+        objs, key = scene.objects, tuple(sorted(kw.items()))
+        with _FLATTEN_LOCK:
+            for o, k, soup in _FLATTEN_CACHE:
+                if o is objs and k == key:
+                    return soup
+        soup = _FLATTEN_ORIGINAL(scene, **kw)
+        with _FLATTEN_LOCK:
+            _FLATTEN_CACHE.insert(0, (objs, key, soup))
+            del _FLATTEN_CACHE[4:]
+        return soup
+
+    flatten_scene.studio_shared = True
+    flatten_scene.__wrapped__ = original
+    flatten_scene.__doc__ = original.__doc__
+    geometry.flatten_scene = flatten_scene
+    if getattr(scene_data, "flatten_scene", None) is original:
+        scene_data.flatten_scene = flatten_scene
+
+
 class _TicketLock:
     """A first-come-first-served lock: tabs waiting for the engine take turns (a plain Lock
     lets the thread that just released it take it again at once)."""
@@ -184,6 +237,7 @@ class _Render:
         self.batch_paths = self.bs
         self.t_start = time.perf_counter()
         stable_kernel_ir()
+        share_flattened_geometry()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
         self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,
@@ -275,6 +329,7 @@ class Session:
         self._rates: dict = {}      # measured paths/s per spot: "quick" and "main" kernels
         self._fluence = None
         self._fluence_rounds = 0
+        self._kernel_plot = None     # (key, phasor kernel) of the filter plot
         self._thread = threading.Thread(target=self._loop, name=f"studio-{sid[:6]}",
                                         daemon=True)
         self._thread.start()
@@ -316,6 +371,7 @@ class Session:
     def _loop(self) -> None:
         gen = None
         t_edit = None
+        _STUDIO_THREAD.on = True     # this thread's renders share their flattened geometry
         try:
             while True:
                 with self._cond:
@@ -353,8 +409,7 @@ class Session:
                         with ENGINE_LOCK:
                             # on large grids a batch should take about as long as imaging
                             # and sending its frame, so that half the time traces paths
-                            cap = gen.next(TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE
-                                           else self._frame_s)
+                            cap = gen.next(self._batch_target())
                     except StopIteration:
                         gen = None
                         self._emit_json({"type": "status", "state": "done", "seq": self.seq,
@@ -398,7 +453,7 @@ class Session:
             return None
         # the batch size from the paths/s of the session's last render (a relaunch, with its
         # second set-up and possibly a second kernel compilation, only when far off)
-        target = TARGET_BATCH_S if self._frame_s < FRAME_S_LARGE else self._frame_s
+        target = self._batch_target()
         rq, rm = self._rates.get("quick"), self._rates.get("main")
         bs_quick = FIRST_BATCH if rq is None else rq * QUICK_BATCH_S
         bs_main = (4 * FIRST_BATCH if rm is None else rm * target)
@@ -407,6 +462,14 @@ class Session:
         except Exception as e:  # noqa: BLE001
             self._error(e)
             return None
+
+    def _batch_target(self) -> float:
+        """Wanted batch time (s): as long as a frame on large grids (half the time traces
+        paths), else TARGET_BATCH_S. (Shorter batches, 12–20 ms so that a frame would come
+        every 0.095 s, were tried: on the Line at 256×144 under load they gave 7.8–13 frames/s
+        against 7.4–9.8 with 35 ms batches, but 2–4× fewer paths/s, 29–62k against 115–151k
+        per spot: imaging, not the batch, sets the frame rate.)"""
+        return self._frame_s if self._frame_s >= FRAME_S_LARGE else TARGET_BATCH_S
 
     def _fluence_due(self) -> bool:
         if not self.scene.is_nlos:
@@ -485,7 +548,10 @@ class Session:
             from ..imaging.filters import phasor_kernel
 
             r = self.scene.reconstruction
-            k_t = phasor_kernel(cap.delta_t_m, r.wavelength_m, r.sigma_m)
+            key = (cap.delta_t_m, r.wavelength_m, r.sigma_m)
+            if self._kernel_plot is None or self._kernel_plot[0] != key:
+                self._kernel_plot = (key, phasor_kernel(*key))
+            k_t = self._kernel_plot[1]
             kernel_half_m = (len(k_t) - 1) / 2 * cap.delta_t_m
             if len(k_t) > 2048:   # display only: every j-th sample
                 k_t = k_t[::-(-len(k_t) // 2048)]
@@ -504,6 +570,7 @@ class Session:
             "extent": [float(v) for v in rec.extent], "camera": rec.camera,
             "filter": rec.filter, "peak": list(rec.peak()),
             "H_bins_per_column": k, "delta_t_m": cap.delta_t_m, "t_start_m": cap.t_start_m,
+            "H_laser_rows": int(cap.H.shape[0]) if cap.H.ndim == 3 else None,
             "H_max": float(np.max(cap.H)) if cap.H.size else 0.0,
             "fluence_extent": [b.center[0] - b.half_size[0], b.center[0] + b.half_size[0],
                                b.center[1] - b.half_size[1], b.center[1] + b.half_size[1]],
