@@ -20,17 +20,30 @@ Sampling H at an OPL t: ``linear`` interpolates between bin centres t_start + (n
 Flatland's linearly filtered texture does), ``nearest`` takes the bin that contains t. Outside the
 recorded window H is 0.
 
-Performance design: one kernel launch per image. The voxels are the parallel dimension; each lane
-loops over the rows in a *symbolic* Dr.Jit loop (no Python loop over SPADs, one compiled loop
-body whatever the number of SPADs) and gathers from the opaque H array (real and imaginary parts
-as two float32 channels). Every size and coordinate is passed as an opaque scalar, so the compiled
-kernel is reused from Dr.Jit's kernel cache for any grid, capture size or gate time; only the
-(camera, complex/real, interpolation, steady-state) combination selects a different kernel.
-Cost: n_vox × n_rows × (2 or 4) gathers per image. The steady-state camera loops over gates inside
-the kernel, restricted per voxel to the gates g for which some row can hit a non-zero bin, so it
-costs up to N_t times a time-gated image (document-level warning: ~10¹¹ gathers for a 910 × 512
-image of 64 SPADs × 3333 bins; use a coarser grid or ``steady_gate_stride`` > 1, which
-evaluates every k-th gate).
+Performance design (one kernel launch per image, the voxels are the parallel dimension):
+
+- **Separable delays.** The OPL splits into a laser term and a SPAD term,
+  t = a_l(x_v) + b_s(x_v) with a_l = c·|l − x_v| + κ_l and b_s = w_s·|s − x_v| + κ_s
+  (κ_l = F·δ|l − x_l0|, κ_s = F·|s − x_s0|; w_s = 1, or 1 + c for a confocal capture whose laser
+  term is then 0). Each lane runs a *symbolic* Dr.Jit loop over the laser spots and, inside it,
+  over the SPADs: a_l is evaluated once per laser spot and voxel, so a (laser, SPAD) row of an
+  exhaustive capture costs one distance, as a row of a single or confocal capture does.
+  Captures without that structure (hand-made :class:`Rows`) run as n_rows "lasers" of one
+  SPAD each (the SPAD index then follows the laser index).
+- **Packed gathers.** H is uploaded with each bin next to its successor: for linear
+  interpolation of a complex H, element j of row r holds (Re, Im) of bins j − 1 and j, so one
+  4-float packet gather (Dr.Jit's ``PacketOps``) replaces four scalar gathers, and the zero
+  bins outside the window are part of the table (one mask instead of two). The laser and SPAD
+  geometry (x, y, κ) is gathered as one 4-float packet per loop iteration.
+- **Kernel cache.** Every size and coordinate is an opaque scalar, so the compiled kernel is
+  reused for any grid, capture size, gate time or laser/SPAD layout; only (camera kind,
+  complex/real, interpolation, steady-state) select a different kernel.
+
+Cost: n_vox × n_rows × (one geometry packet, one square root, one H packet) per image. The
+steady-state camera loops over gates inside the kernel, restricted per voxel to the gates g for
+which some row can hit a non-zero bin, so it costs up to N_t times a time-gated image
+(document-level warning: ~10¹¹ gathers for a 910 × 512 image of 64 SPADs × 3333 bins; use a
+coarser grid or ``steady_gate_stride`` > 1, which evaluates every k-th gate).
 A video (several gate times) is a single launch over n_gates × n_vox lanes.
 """
 from __future__ import annotations
@@ -48,13 +61,29 @@ INTERPOLATIONS = Interpolation.values()
 
 
 @dataclass
+class RowGrid:
+    """The separable structure of a capture's rows: row r = l·n_spads + s reads
+    t = c·|l − x_v| + laser_kappa[l] + spad_factor·|s − x_v| + spad_kappa[s] (+ t_g), where
+    spad_factor is 1, or 1 + c when ``confocal`` (the laser spot is the SPAD and the laser term
+    is 0). All float64 NumPy arrays (metres)."""
+
+    lasers: np.ndarray       # (n_lasers, 2)
+    laser_kappa: np.ndarray  # (n_lasers,)
+    spads: np.ndarray        # (n_spads, 2)
+    spad_kappa: np.ndarray   # (n_spads,)
+    confocal: bool = False
+
+
+@dataclass
 class Rows:
-    """Per-row geometry of a capture (see the module docstring). All float64 NumPy arrays."""
+    """Per-row geometry of a capture (see the module docstring). All float64 NumPy arrays;
+    ``grid`` (set by :func:`capture_rows`) gives the separable form the kernel uses."""
 
     spad: np.ndarray    # (n_rows, 2) s_r
     laser: np.ndarray   # (n_rows, 2) l_r
     kappa: np.ndarray   # (n_rows,)   κ_r, device delays (metres)
     H: np.ndarray       # (n_rows, n_bins) the histograms (real or complex)
+    grid: Optional[RowGrid] = None
 
 
 def capture_rows(capture, H=None, laser_delta: float = 1.0) -> Rows:
@@ -63,23 +92,27 @@ def capture_rows(capture, H=None, laser_delta: float = 1.0) -> Rows:
     H = capture.H if H is None else H
     F = 1.0 if capture.first_and_last else 0.0
     x_s0, x_l0 = capture.sensor_origin, capture.laser_origin
-    s = capture.spad_points
+    s = np.asarray(capture.spad_points, dtype=np.float64)
     d_s = np.linalg.norm(s - x_s0, axis=1)
     if capture.mode == "single":
         lp = np.repeat(capture.laser_points[:1], len(s), axis=0)
-        kappa = F * (d_s + laser_delta * np.linalg.norm(lp - x_l0, axis=1))
-        return Rows(s, lp, kappa, np.asarray(H).reshape(len(s), -1))
+        k_l = F * laser_delta * np.linalg.norm(lp[:1] - x_l0, axis=1)
+        kappa = F * d_s + k_l[0]
+        grid = RowGrid(np.asarray(lp[:1], np.float64), k_l, s, F * d_s)
+        return Rows(s, lp, kappa, np.asarray(H).reshape(len(s), -1), grid)
     if capture.mode == "confocal":
         kappa = F * (d_s + laser_delta * np.linalg.norm(s - x_l0, axis=1))
-        return Rows(s, s.copy(), kappa, np.asarray(H).reshape(len(s), -1))
+        grid = RowGrid(np.zeros((1, 2)), np.zeros(1), s, kappa, confocal=True)
+        return Rows(s, s.copy(), kappa, np.asarray(H).reshape(len(s), -1), grid)
     if capture.mode == "exhaustive":
-        L = capture.laser_points
+        L = np.asarray(capture.laser_points, dtype=np.float64)
         nl, ns = len(L), len(s)
         sp = np.tile(s, (nl, 1))
         lp = np.repeat(L, ns, axis=0)
-        kappa = F * (np.tile(d_s, nl) + laser_delta * np.repeat(
-            np.linalg.norm(L - x_l0, axis=1), ns))
-        return Rows(sp, lp, kappa, np.asarray(H).reshape(nl * ns, -1))
+        k_l = F * laser_delta * np.linalg.norm(L - x_l0, axis=1)
+        kappa = np.tile(F * d_s, nl) + np.repeat(k_l, ns)
+        grid = RowGrid(L, k_l, s, F * d_s)
+        return Rows(sp, lp, kappa, np.asarray(H).reshape(nl * ns, -1), grid)
     raise ValueError(f"capture.mode: {capture.mode!r} is not supported")
 
 
@@ -90,31 +123,30 @@ _KERNELS = {}
 # flags as arguments and are wrapped with ``dr.syntax`` in :func:`_make_kernel`.
 
 
-def _sample(T, Hre, Him, row, u, n_bins, linear, complex_):
-    """(re, im) of row ``row`` at the fractional bin coordinate ``u`` (0 outside the window)."""
+def _sample(T, Hp, row, u, n_bins, linear, complex_):
+    """(re, im) of row ``row`` at the fractional bin coordinate ``u`` (0 outside the window),
+    from the packed table ``Hp`` (see :func:`pack_H`)."""
     dr, Float, UInt32, Int32 = T.dr, T.Float, T.UInt32, T.Int32
-    base = row * n_bins
-    nb = Int32(n_bins)
     if linear:
         uf = dr.floor(u)
         w1 = u - uf
-        n0 = Int32(uf)
-        n1 = n0 + 1
-        ok0 = (n0 >= 0) & (n0 < nb)
-        ok1 = (n1 >= 0) & (n1 < nb)
-        i0 = base + UInt32(dr.select(ok0, n0, 0))
-        i1 = base + UInt32(dr.select(ok1, n1, 0))
-        re = (1.0 - w1) * dr.gather(Float, Hre, i0, ok0) + w1 * dr.gather(Float, Hre, i1, ok1)
-        im = Float(0)
+        j = Int32(uf) + 1                     # element j holds bins j − 1 and j
+        ok = (j >= 0) & (j <= Int32(n_bins))
+        i = row * (n_bins + 1) + UInt32(dr.select(ok, j, 0))
         if complex_:
-            im = (1.0 - w1) * dr.gather(Float, Him, i0, ok0) + w1 * dr.gather(Float, Him, i1, ok1)
-        return re, im
+            p = dr.gather(T.Array4f, Hp, i, ok)
+            r0, i0, r1, i1 = p[0], p[1], p[2], p[3]
+            return dr.fma(w1, r1 - r0, r0), dr.fma(w1, i1 - i0, i0)
+        p = dr.gather(T.Array2f, Hp, i, ok)
+        h0, h1 = p[0], p[1]
+        return dr.fma(w1, h1 - h0, h0), Float(0)
     n0 = Int32(dr.floor(u))
-    ok = (n0 >= 0) & (n0 < nb)
-    i0 = base + UInt32(dr.select(ok, n0, 0))
-    re = dr.gather(Float, Hre, i0, ok)
-    im = dr.gather(Float, Him, i0, ok) if complex_ else Float(0)
-    return re, im
+    ok = (n0 >= 0) & (n0 < Int32(n_bins))
+    i = row * n_bins + UInt32(dr.select(ok, n0, 0))
+    if complex_:
+        p = dr.gather(T.Array2f, Hp, i, ok)
+        return p[0], p[1]
+    return dr.gather(Float, Hp, i, ok), Float(0)
 
 
 def _voxel(T, idx, nvox, nx, x0, dx, y0, dy):
@@ -127,39 +159,56 @@ def _voxel(T, idx, nvox, nx, x0, dx, y0, dy):
     return frame, x0 + (Float(ix) + 0.5) * dx, y0 + (Float(iy) + 0.5) * dy
 
 
-def _delay(T, geo, r, vx, vy, cam_c):
-    """|s_r − x_v| + c·|l_r − x_v| + κ_r."""
-    dr, Float = T.dr, T.Float
-    sx, sy, lx, ly, kappa = geo
-    px = dr.gather(Float, sx, r) - vx
-    py = dr.gather(Float, sy, r) - vy
-    qx = dr.gather(Float, lx, r) - vx
-    qy = dr.gather(Float, ly, r) - vy
-    return (dr.sqrt(px * px + py * py) + cam_c * dr.sqrt(qx * qx + qy * qy)
-            + dr.gather(Float, kappa, r))
+def _term(T, geo, k, vx, vy, w):
+    """w·|p_k − x_v| + κ_k for the packed geometry table ``geo`` (x, y, κ, 0 per entry)."""
+    dr = T.dr
+    g = dr.gather(T.Array4f, geo, k)
+    px = g[0] - vx
+    py = g[1] - vy
+    return dr.fma(w, dr.sqrt(dr.fma(px, px, py * py)), g[2])
 
 
-def _gated(T, linear, complex_, Hre, Him, geo, gates, n_rows, n_bins, nx, nvox, n_lanes,
-           x0, dx, y0, dy, cam_c, inv_dt, u_off, g_lo_u, g_hi_u, stride):
-    """Confocal / time-gated camera: Σ_r H_f(r, t_r(x_v) + t_g), one lane per (gate, voxel)."""
+def _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins, linear, complex_,
+           unroll, acc_re, acc_im):
+    """``unroll`` consecutive SPADs of one laser spot (a Python loop: unrolled when traced)."""
+    for k in range(unroll):
+        u = (a + _term(T, sgeo, sk + k, vx, vy, s_w)) * inv_dt - u_off
+        re, im = _sample(T, Hp, row + k, u, n_bins, linear, complex_)
+        acc_re = acc_re + re
+        acc_im = acc_im + im
+    return acc_re, acc_im
+
+
+def _gated(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spads, s_stride,
+           n_bins, nx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt, u_off, g_lo_u,
+           g_hi_u, stride):
+    """Confocal / time-gated camera: Σ_l Σ_s H_f(l·n_s + s, a_l + b_s + t_g), one lane per
+    (gate, voxel); ``n_spads`` is a multiple of ``unroll``."""
     dr, Float, UInt32 = T.dr, T.Float, T.UInt32
     idx = dr.arange(UInt32, n_lanes)
     frame, vx, vy = _voxel(T, idx, nvox, nx, x0, dx, y0, dy)
     tg = dr.gather(Float, gates, frame)
     acc_re = Float(0)
     acc_im = Float(0)
-    r = UInt32(0)
-    while r < n_rows:
-        t = _delay(T, geo, r, vx, vy, cam_c) + tg
-        re, im = _sample(T, Hre, Him, r, t * inv_dt - u_off, n_bins, linear, complex_)
-        acc_re += re
-        acc_im += im
-        r += 1
+    l = UInt32(0)
+    while l < n_lasers:
+        a = _term(T, lgeo, l, vx, vy, cam_c) + tg
+        row = l * n_spads
+        sk = l * s_stride
+        s = UInt32(0)
+        while s < n_spads:
+            acc_re, acc_im = _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins,
+                                    linear, complex_, unroll, acc_re, acc_im)
+            row += unroll
+            sk += unroll
+            s += unroll
+        l += 1
     return acc_re, acc_im
 
 
-def _steady(T, linear, complex_, Hre, Him, geo, gates, n_rows, n_bins, nx, nvox, n_lanes,
-            x0, dx, y0, dy, cam_c, inv_dt, u_off, g_lo_u, g_hi_u, stride):
+def _steady(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spads, s_stride,
+            n_bins, nx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt, u_off, g_lo_u,
+            g_hi_u, stride):
     """Steady-state camera: Σ_g |Σ_r H_f(r, t_r(x_v) + gΔt)|, the gate loop restricted per voxel
     to the g for which some row reads inside the recorded signal u ∈ [g_lo_u, g_hi_u]."""
     dr, Float, UInt32, Int32 = T.dr, T.Float, T.UInt32, T.Int32
@@ -167,12 +216,18 @@ def _steady(T, linear, complex_, Hre, Him, geo, gates, n_rows, n_bins, nx, nvox,
     frame, vx, vy = _voxel(T, idx, nvox, nx, x0, dx, y0, dy)
     dmin = Float(1e30)
     dmax = Float(-1e30)
-    r = UInt32(0)
-    while r < n_rows:
-        ud = _delay(T, geo, r, vx, vy, cam_c) * inv_dt - u_off
-        dmin = dr.minimum(dmin, ud)
-        dmax = dr.maximum(dmax, ud)
-        r += 1
+    l = UInt32(0)
+    while l < n_lasers:
+        a = _term(T, lgeo, l, vx, vy, cam_c)
+        sk = l * s_stride
+        s = UInt32(0)
+        while s < n_spads:
+            ud = (a + _term(T, sgeo, sk, vx, vy, s_w)) * inv_dt - u_off
+            dmin = dr.minimum(dmin, ud)
+            dmax = dr.maximum(dmax, ud)
+            sk += 1
+            s += 1
+        l += 1
     g = Int32(dr.maximum(dr.floor(g_lo_u - dmax), 0.0))
     g_end = Int32(dr.minimum(dr.ceil(g_hi_u - dmin) + 1.0, Float(n_bins)))
     total = Float(0)
@@ -180,16 +235,27 @@ def _steady(T, linear, complex_, Hre, Him, geo, gates, n_rows, n_bins, nx, nvox,
         acc_re = Float(0)
         acc_im = Float(0)
         gf = Float(g)
-        r = UInt32(0)
-        while r < n_rows:
-            u = _delay(T, geo, r, vx, vy, cam_c) * inv_dt - u_off + gf
-            re, im = _sample(T, Hre, Him, r, u, n_bins, linear, complex_)
-            acc_re += re
-            acc_im += im
-            r += 1
+        l = UInt32(0)
+        while l < n_lasers:
+            a = _term(T, lgeo, l, vx, vy, cam_c)
+            row = l * n_spads
+            sk = l * s_stride
+            s = UInt32(0)
+            while s < n_spads:
+                acc_re, acc_im = _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt,
+                                        u_off - gf, n_bins, linear, complex_, unroll, acc_re, acc_im)
+                row += unroll
+                sk += unroll
+                s += unroll
+            l += 1
         total += dr.sqrt(acc_re * acc_re + acc_im * acc_im)
         g += stride
     return total * Float(stride), Float(0)
+
+
+#: SPADs per iteration of the kernel's inner loop (the SPAD count is padded to a multiple with
+#: zero rows, which add exactly 0).
+UNROLL = 4
 
 
 def _make_kernel(T, steady: bool):
@@ -198,6 +264,75 @@ def _make_kernel(T, steady: bool):
     if key not in _KERNELS:
         _KERNELS[key] = T.dr.syntax(_steady if steady else _gated)
     return _KERNELS[key]
+
+
+def pack_H(H: np.ndarray, linear: bool) -> np.ndarray:
+    """The float32 table the kernel gathers from, flattened.
+
+    Linear interpolation: element j = 0 … n_bins of row r holds bins j − 1 and j (zero outside
+    the window): (Re, Im, Re, Im) for a complex H, (H, H) for a real one. Nearest: (Re, Im) per
+    bin, or the bin itself for a real H. Shape before flattening: (n_rows, n_bins + 1, 4 or 2)
+    resp. (n_rows, n_bins, 2 or 1).
+    """
+    H = np.asarray(H)
+    complex_ = np.iscomplexobj(H)
+    n_rows, n_bins = H.shape
+    ch = 2 if complex_ else 1
+    if not linear:
+        if complex_:
+            out = np.empty((n_rows, n_bins, 2), np.float32)
+            out[..., 0] = H.real
+            out[..., 1] = H.imag
+            return out.ravel()
+        return np.ascontiguousarray(H, dtype=np.float32).ravel()
+    out = np.zeros((n_rows, n_bins + 1, 2 * ch), np.float32)
+    if complex_:
+        out[:, 1:, 0] = H.real
+        out[:, 1:, 1] = H.imag
+        out[:, :-1, 2] = H.real
+        out[:, :-1, 3] = H.imag
+    else:
+        out[:, 1:, 0] = H
+        out[:, :-1, 1] = H
+    return out.ravel()
+
+
+def aligned_f32(a: np.ndarray, alignment: int = 64) -> np.ndarray:
+    """A C-contiguous float32 copy of ``a`` (flattened) whose buffer starts on an
+    ``alignment``-byte boundary. Dr.Jit's LLVM backend wraps a NumPy buffer without copying
+    and marks it *unaligned* unless it is; a packet gather from an unaligned source silently
+    falls back to one scalar gather per component (which is why the kernel IR of the same code
+    could differ between calls: it depended on where NumPy's allocator put the array)."""
+    a = np.asarray(a, dtype=np.float32).ravel()
+    pad = alignment // 4
+    buf = np.empty(a.size + pad, np.float32)
+    off = (-buf.ctypes.data % alignment) // 4
+    out = buf[off:off + a.size]
+    out[...] = a
+    return out
+
+
+def _geometry(rows: Rows, unroll: int):
+    """(laser table, SPAD table, n_lasers, n_spads, SPAD index stride, confocal, unroll) of the
+    rows, the SPAD count padded to a multiple of ``unroll`` (1 for rows without a grid)."""
+    g = rows.grid
+    if g is None:   # no separable structure: every row is a "laser" with one SPAD of its own
+        lasers, lk = np.asarray(rows.laser, float), np.asarray(rows.kappa, float)
+        spads, sk = np.asarray(rows.spad, float), np.zeros(len(rows.kappa))
+        n_l, n_s, stride, confocal, unroll = len(lk), 1, 1, False, 1
+    else:
+        lasers, lk, spads, sk = g.lasers, g.laser_kappa, g.spads, g.spad_kappa
+        n_l, n_s, stride, confocal = len(lk), len(sk), 0, bool(g.confocal)
+
+    def table(p, k, n):
+        t = np.zeros((n, 4), np.float32)
+        t[:len(k), 0:2] = p
+        t[:len(k), 2] = k
+        t[len(k):] = t[len(k) - 1]      # padding: a copy of the last entry (finite delays)
+        return t.ravel()
+    n_pad = -(-n_s // unroll) * unroll if stride == 0 else n_s
+    return (table(lasers, lk, n_l), table(spads, sk, len(sk) + n_pad - n_s), n_l, n_s, n_pad,
+            stride, confocal, unroll)
 
 
 def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: float,
@@ -246,9 +381,18 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     y0 = y_m[0] - 0.5 * dy
     linear = interpolation == "linear"
     u_off = t_start_m / delta_t_m + (0.5 if linear else 0.0)
+    cam_c = 1.0 if camera == "confocal" else 0.0
+    lgeo, sgeo, n_l, n_s, n_pad, s_stride, confocal, unroll = _geometry(rows, UNROLL)
+    if n_l * n_s != n_rows:
+        raise ValueError(f"rows.grid: {n_l} lasers x {n_s} SPADs do not match the {n_rows} "
+                         "rows of rows.H (build Rows with capture_rows)")
+    l_w, s_w = (0.0, 1.0 + cam_c) if confocal else (cam_c, 1.0)
 
     # bins that hold any signal (for the steady-state gate range)
-    nz = np.nonzero(np.any(Hc != 0, axis=0))[0]
+    if steady:
+        nz = np.nonzero(np.any(Hc != 0, axis=0))[0]
+    else:
+        nz = np.zeros(0, int)
     if len(nz):
         g_lo_u, g_hi_u = float(nz[0]) - 1.0, float(nz[-1]) + 1.0
     else:
@@ -257,23 +401,24 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     kernel = _make_kernel(T, steady)
     F, U = T.Float, T.UInt32
     op = dr.opaque
-    Hre = F(np.ascontiguousarray(Hc.real, dtype=np.float32).ravel())
-    Him = F(np.ascontiguousarray(Hc.imag, dtype=np.float32).ravel()) if complex_ else F(0)
-    f32 = np.float32
-    geo = (F(rows.spad[:, 0].astype(f32)), F(rows.spad[:, 1].astype(f32)),
-           F(rows.laser[:, 0].astype(f32)), F(rows.laser[:, 1].astype(f32)),
-           F(rows.kappa.astype(f32)))
+    if n_pad != n_s:   # zero rows for the padding SPADs: they add exactly 0
+        Hc = np.concatenate([Hc.reshape(n_l, n_s, n_bins),
+                             np.zeros((n_l, n_pad - n_s, n_bins), Hc.dtype)], axis=1)
+        Hc = Hc.reshape(n_l * n_pad, n_bins)
+    Hp = F(aligned_f32(pack_H(Hc, linear)))
     re, im = kernel(
-        T, linear, complex_, Hre, Him, geo, F(gates.astype(f32)),
-        op(U, n_rows), op(U, n_bins), op(U, nx), op(U, nvox), n_lanes,
+        T, linear, complex_, unroll, Hp, F(aligned_f32(lgeo)), F(aligned_f32(sgeo)),
+        F(gates.astype(np.float32)),
+        op(U, n_l), op(U, n_pad), op(U, s_stride), op(U, n_bins), op(U, nx), op(U, nvox), n_lanes,
         op(F, x0), op(F, dx), op(F, y0), op(F, dy),
-        op(F, 1.0 if camera == "confocal" else 0.0), op(F, 1.0 / delta_t_m), op(F, u_off),
+        op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off),
         op(F, g_lo_u), op(F, g_hi_u), op(T.Int32, int(steady_gate_stride)))
     dr.eval(re, im)
     shape = (len(gates), ny, nx)
     re_np = re.numpy().reshape(shape)
     if steady:
         return None, re_np.astype(np.float32)
-    im_np = im.numpy().reshape(shape) if complex_ else np.zeros(shape, np.float32)
-    field = (re_np + 1j * im_np).astype(np.complex64)
+    field = np.empty(shape, np.complex64)
+    field.real = re_np
+    field.imag = im.numpy().reshape(shape) if complex_ else 0.0
     return field, np.abs(field).astype(np.float32)
