@@ -16,11 +16,15 @@ All times are medians over the rounds, each tool after one untimed warm-up call 
 grid (Dr.Jit kernel compilation for refnlos; imports, caches and allocations for tal).
 """
 
+import os
+import time
+
 import numpy as np
 import pytest
 
 import refnlos
-from _common import REPEATS, median, run_bench, scene, shrink, size, spread, timed
+from _common import (REPEATS, median, run_bench, scene, shrink, size, spread, timed,
+                     with_spads)
 
 EXTENT = (-1.78, 1.78, -1.0, 1.0)
 TAL_GRIDS = [size((256, 144), (16, 9)), size((910, 512), (32, 18))]
@@ -39,6 +43,146 @@ def _capture(mode):
         _CAPS[mode] = refnlos.render(sc, samples=n, mode=mode, estimator="connect", threads=2,
                                      seed=3)
     return _CAPS[mode]
+
+
+ROW_SPADS = size(128, 8)
+ROW_LASERS = size(int(os.environ.get("REFNLOS_BENCH_EXHAUSTIVE_LASERS", "16")), 2)
+
+
+def _row_captures():
+    """(single, exhaustive) captures of the same ROW_SPADS SPADs (Line scene); the exhaustive
+    one keeps the first ROW_LASERS laser spots of a ROW_SPADS × ROW_SPADS render."""
+    if "rows" not in _CAPS:
+        sc = shrink(with_spads(scene("line"), ROW_SPADS), ROW_SPADS)
+        single = refnlos.render(sc, samples=size(20_000, 500), mode="single",
+                                estimator="connect", threads=2, seed=3)
+        ex = refnlos.render(sc, samples=size(100, 20), mode="exhaustive", estimator="connect",
+                            threads=2, seed=3)
+        ex = ex.replace(H=np.ascontiguousarray(ex.H[:ROW_LASERS]),
+                        laser_points=ex.laser_points[:ROW_LASERS],
+                        laser_normals=ex.laser_normals[:ROW_LASERS])
+        _CAPS["rows"] = (single, ex)
+    return _CAPS["rows"]
+
+
+# -- the yardstick: linearly interpolated random gathers over H ----------------------------------
+def _yardstick_body(T, Hre, Him, n_rows, n_bins, n_lanes, span):
+    """|Σ_r H(r, u_r)| with u_r a hashed position in [0, n_bins − 1) per (lane, row): four
+    scalar gathers and two lerps per lane and row, like a plain backprojection's sampling."""
+    dr, Float, UInt32 = T.dr, T.Float, T.UInt32
+    idx = dr.arange(UInt32, n_lanes)
+    acc_re = Float(0)
+    acc_im = Float(0)
+    r = UInt32(0)
+    while r < n_rows:
+        h = idx * 0x9E3779B1 + r * 0x85EBCA77
+        h ^= h >> 15
+        h *= 0x2C1B3C6D
+        h ^= h >> 12
+        u = Float(h >> 8) * span
+        uf = dr.floor(u)
+        w = u - uf
+        i0 = r * n_bins + UInt32(uf)
+        i1 = i0 + 1
+        acc_re += dr.fma(w, dr.gather(Float, Hre, i1) - dr.gather(Float, Hre, i0),
+                         dr.gather(Float, Hre, i0))
+        acc_im += dr.fma(w, dr.gather(Float, Him, i1) - dr.gather(Float, Him, i0),
+                         dr.gather(Float, Him, i0))
+        r += 1
+    return dr.sqrt(acc_re * acc_re + acc_im * acc_im)
+
+
+_YARDSTICK = {}
+
+
+def yardstick(Hf, n_lanes):
+    """Run the yardstick kernel over the complex (n_rows, n_bins) ``Hf`` with ``n_lanes`` lanes
+    (compiled once, every size opaque); returns the evaluated result as NumPy."""
+    from refnlos.runtime.backend import types
+    T = types(None)
+    dr = T.dr
+    if "k" not in _YARDSTICK:
+        _YARDSTICK["k"] = dr.syntax(_yardstick_body)
+    n_rows, n_bins = Hf.shape
+    F, U = T.Float, T.UInt32
+    re = F(np.ascontiguousarray(Hf.real, dtype=np.float32).ravel())
+    im = F(np.ascontiguousarray(Hf.imag, dtype=np.float32).ravel())
+    out = _YARDSTICK["k"](T, re, im, dr.opaque(U, n_rows), dr.opaque(U, n_bins), int(n_lanes),
+                          dr.opaque(F, (n_bins - 1.001) / 2.0 ** 24))
+    dr.eval(out)
+    return out.numpy()
+
+
+def _interleaved(fns, rounds):
+    """Time each function of ``fns`` once per round, alternating (shared-machine noise hits
+    all of them alike); returns one list of wall seconds per function."""
+    out = [[] for _ in fns]
+    for _ in range(rounds):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            out[k].append(time.perf_counter() - t0)
+    return out
+
+
+def test_backprojection_vs_yardstick(record):
+    from refnlos.imaging import filters
+    from refnlos.imaging.backprojection import backproject, capture_rows
+    from refnlos.imaging.reconstruction import voxel_grid
+    cap = _capture("confocal")
+    res = FLATLAND_GRIDS[-1]
+    x_m, y_m = voxel_grid(res, EXTENT)
+    Hf = filters.phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03)
+    rows = capture_rows(cap, Hf)
+    n_rows, nvox = Hf.shape[0], res[0] * res[1]
+
+    def bp():
+        return backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+                           camera="confocal")
+
+    def full():
+        return refnlos.reconstruct(cap, camera="confocal", filter="phasor", wavelength_m=0.03,
+                                   sigma_m=0.03, resolution=res, extent=EXTENT)
+    bp(), full(), yardstick(Hf, nvox)                # compile all three
+    t_bp, t_full, t_y = _interleaved([bp, full, lambda: yardstick(Hf, nvox)], IMG_ROUNDS)
+    per = 1e9 / (n_rows * nvox)
+    ratios = [a / b for a, b in zip(t_bp, t_y)]
+    record.update(kind="imaging_yardstick", resolution=list(res), voxels=nvox, rows=n_rows,
+                  n_bins=Hf.shape[1], runs=IMG_ROUNDS,
+                  backprojection_ns_per_voxel_row=median(t_bp) * per,
+                  yardstick_ns_per_voxel_row=median(t_y) * per,
+                  reconstruct_ns_per_voxel_row=median(t_full) * per,
+                  ratio=median(ratios), ratio_spread=spread(ratios),
+                  backprojection_runs=t_bp, yardstick_runs=t_y, reconstruct_runs=t_full,
+                  reconstructions_per_s=1.0 / median(t_full), target_ratio=1.0)
+    assert np.isfinite(median(ratios))
+
+
+def test_exhaustive_vs_single_per_row(record):
+    single, ex = _row_captures()
+    res = FLATLAND_GRIDS[-1]
+    kw = dict(camera="confocal", filter="phasor", wavelength_m=0.03, sigma_m=0.03,
+              resolution=res, extent=EXTENT)
+    n_single = single.H.shape[0]
+    n_ex = ex.H.shape[0] * ex.H.shape[1]
+    fs = lambda: refnlos.reconstruct(single, **kw)     # noqa: E731
+    fe = lambda: refnlos.reconstruct(ex, **kw)         # noqa: E731
+    fs(), fe()
+    rounds = size(max(REPEATS, 3), 1)
+    t_s, t_e = _interleaved([fs, fe], rounds)
+    nvox = res[0] * res[1]
+    ps = [t / (n_single * nvox) * 1e9 for t in t_s]
+    pe = [t / (n_ex * nvox) * 1e9 for t in t_e]
+    ratios = [b / a for a, b in zip(ps, pe)]
+    record.update(kind="imaging_rows", resolution=list(res), voxels=nvox,
+                  n_spads=int(n_single), n_lasers=int(ex.H.shape[0]), exhaustive_rows=int(n_ex),
+                  n_bins=int(single.H.shape[-1]), runs=rounds,
+                  single_s=median(t_s), exhaustive_s=median(t_e),
+                  single_ns_per_voxel_row=median(ps), exhaustive_ns_per_voxel_row=median(pe),
+                  ratio=median(ratios), ratio_spread=spread(ratios),
+                  exhaustive_128x128_estimate_s=median(pe) * 1e-9 * nvox * 128 * 128,
+                  single_runs=t_s, exhaustive_runs=t_e, target_ratio=1.0)
+    assert np.isfinite(median(ratios))
 
 
 def _tal_data(cap, first_and_last=None):

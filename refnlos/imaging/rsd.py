@@ -34,12 +34,19 @@ from refnlos.imaging.reconstruction import Reconstruction
 
 
 def green_2d(omega: np.ndarray, r: np.ndarray, exact_below: float = 30.0) -> np.ndarray:
-    """G_ω(r) = e^{iπ/4}·√(πω/2)·H₀⁽¹⁾(ωr) (≈ e^{iωr}/√r); broadcasting. Uses scipy's
-    ``hankel1`` for ωr < ``exact_below`` and the 3-term asymptotic series above (rel. error
-    < 1e-6 there)."""
+    """G_ω(r) = e^{iπ/4}·√(πω/2)·H₀⁽¹⁾(ωr) (≈ e^{iωr}/√r) for ω ≥ 0 and G_{−|ω|} = conj(G_{|ω|})
+    (the Green's function of a real time signal), G_0 = 0; broadcasting. Uses scipy's
+    ``hankel1`` for |ω|r < ``exact_below`` and the 3-term asymptotic series above (rel. error
+    < 1e-6 there).
+
+    Negative frequencies occur when the phasor band reaches below 0, i.e. for σ ≲ 0.59 λ
+    (|ω − ω₀| < 3.7/σ kept by :func:`reconstruct_rsd`); √(πω/2) of a negative ω used to turn the
+    whole image into NaN."""
     omega = np.asarray(omega, dtype=np.float64)
     r = np.asarray(r, dtype=np.float64)
-    x = omega * r
+    neg = np.broadcast_to(omega < 0, np.broadcast_shapes(omega.shape, r.shape))
+    omega_abs = np.abs(omega)
+    x = omega_abs * r
     x = np.maximum(x, 1e-12)
     # asymptotic: H0(x) ≈ sqrt(2/(πx)) e^{i(x − π/4)} (1 − i/(8x) − 9/(128x²) + 75i/(1024x³))
     inv = 1.0 / x
@@ -48,9 +55,12 @@ def green_2d(omega: np.ndarray, r: np.ndarray, exact_below: float = 30.0) -> np.
     small = x < exact_below
     if np.any(small):
         xs = x[small]
-        om = np.broadcast_to(omega, x.shape)[small]
+        om = np.broadcast_to(omega_abs, x.shape)[small]
         g[small] = (np.exp(1j * np.pi / 4) * np.sqrt(np.pi * om / 2.0)
                     * scipy.special.hankel1(0, xs))
+    g[np.broadcast_to(omega_abs == 0, x.shape)] = 0.0
+    if np.any(neg):
+        g[neg] = np.conj(g[neg])
     return g
 
 

@@ -1,0 +1,144 @@
+"""The separable, packed-gather backprojection kernel against a float64 NumPy brute force, the
+kernel cache across sizes, and the RSD solver below σ ≈ 0.59 λ (negative frequencies).
+
+Tolerance of the kernel comparison (float32 kernel vs float64 reference), per voxel: the OPL t
+of a row is computed in float32 from float32 voxel and device coordinates, |δt| ≤ 8 ulp(max(t,
+1 m)) (coordinates rounded to 1 ulp, the distances, sums and the fma chain), and the fractional
+bin u = t/Δt − u₀ adds 2 ulp(u); a linearly interpolated sample then moves by at most
+δu·|H[n+1] − H[n]| at the sampled bin n, and the float32 value and the accumulation add
+4·2⁻²⁴·max|H_r|. The bound is the sum of these over the rows, evaluated by the brute force.
+"""
+import numpy as np
+import pytest
+
+from _imaging_synth import point_capture
+from refnlos.imaging import reconstruct, reconstruct_rsd
+from refnlos.imaging.backprojection import Rows, aligned_f32, backproject, capture_rows
+from refnlos.imaging.filters import phasor_filter
+from refnlos.imaging.reconstruction import voxel_grid
+from refnlos.imaging.rsd import green_2d
+
+PTS = [(0.7, 0.1), (0.5, -0.2)]
+
+
+def _brute(rows, x_m, y_m, dt, t0, cam_c, tg, linear):
+    """(Σ_r H(r, |s_r − v| + c|l_r − v| + κ_r + t_g) in float64 row by row (np.interp), the
+    per-voxel float32 error bound of the module docstring)."""
+    X, Y = np.meshgrid(x_m, y_m)
+    V = np.stack([X, Y], -1)
+    n_bins = rows.H.shape[1]
+    centres = t0 + (np.arange(-1, n_bins + 1) + 0.5) * dt
+    out = np.zeros(X.shape, complex)
+    bound = np.zeros(X.shape)
+    for r in range(len(rows.kappa)):
+        t = (np.linalg.norm(V - rows.spad[r], axis=-1)
+             + cam_c * np.linalg.norm(V - rows.laser[r], axis=-1) + rows.kappa[r] + tg)
+        h = np.concatenate([[0], rows.H[r], [0]])
+        u = (t - t0) / dt - (0.5 if linear else 0.0)
+        du = (8 * np.spacing(np.maximum(t, 1.0).astype(np.float32)) / dt
+              + 2 * np.spacing(np.abs(u).astype(np.float32))).astype(float)
+        j = np.clip(np.floor(u).astype(int) + 1, 0, n_bins)          # h[j], h[j + 1]
+        step = np.abs(h[np.minimum(j + 1, n_bins + 1)] - h[j])
+        if not linear:   # nearest: a flip to the neighbour only within δu of a bin edge
+            frac = u - np.floor(u)
+            step = np.where((frac < du) | (frac > 1 - du),
+                            np.maximum(step, np.abs(h[j] - h[np.maximum(j - 1, 0)])), 0.0)
+        bound += du * step + 4 * 2.0 ** -24 * np.abs(rows.H[r]).max()
+        if linear:
+            out += (np.interp(t, centres, h.real, left=0, right=0)
+                    + 1j * np.interp(t, centres, np.imag(h), left=0, right=0))
+        else:
+            k = np.floor((t - t0) / dt).astype(int)
+            ok = (k >= 0) & (k < n_bins)
+            out += np.where(ok, rows.H[r][np.clip(k, 0, n_bins - 1)], 0)
+    return out, bound
+
+
+# 13 SPADs: not a multiple of the kernel's 4-SPAD unrolling (exercises the zero padding)
+@pytest.mark.parametrize("mode,camera,interp,complex_,fl,t_start", [
+    ("single", "confocal", "linear", True, True, 0.0),
+    ("confocal", "confocal", "linear", True, True, 0.4),
+    ("confocal", "time-gated", "linear", False, False, 0.0),
+    ("exhaustive", "confocal", "linear", True, True, 1.5),
+    ("exhaustive", "time-gated", "linear", True, True, 0.0),
+    ("single", "confocal", "nearest", True, True, 0.0),
+    ("exhaustive", "confocal", "nearest", False, True, 0.0),
+])
+def test_kernel_matches_float64_brute_force(mode, camera, interp, complex_, fl, t_start):
+    cap = point_capture(PTS, mode=mode, n_spads=13, n_lasers=3, n_bins=1500, t_start=t_start,
+                        first_and_last=fl, sigma_m=0.01)
+    H = phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03) if complex_ else cap.H.astype(float)
+    rows = capture_rows(cap, H)
+    x_m, y_m = voxel_grid((21, 15), (0.2, 1.1, -0.6, 0.6))
+    tg = 0.05
+    c = 1.0 if camera == "confocal" else 0.0
+    field, mag = backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+                             camera=camera, gate_times_m=[tg], interpolation=interp)
+    ref, tol = _brute(rows, x_m, y_m, cap.delta_t_m, cap.t_start_m, c, tg,
+                      interp == "linear")
+    scale = np.abs(ref).max()
+    assert scale > 0
+    assert np.median(tol) < 1e-3 * scale          # the bound is tight enough to mean something
+    err = np.abs(field[0] - ref)
+    assert np.all(err <= tol), (err.max() / scale, np.max(err / tol))
+    np.testing.assert_allclose(mag[0], np.abs(field[0]), rtol=1e-6)
+    # the same rows without the separable structure (one "laser" per row) give the same field
+    plain = Rows(rows.spad, rows.laser, rows.kappa, rows.H)
+    f2, _ = backproject(plain, x_m, y_m, delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m,
+                        camera=camera, gate_times_m=[tg], interpolation=interp)
+    assert np.all(np.abs(f2[0] - ref) <= tol)
+
+
+def test_kernel_compiled_once_for_all_sizes():
+    """Other grids, SPAD/laser counts, bin counts and gate times reuse the compiled kernel."""
+    import drjit as dr
+    caps = [point_capture(PTS, mode="exhaustive", n_spads=9, n_lasers=2, n_bins=1200),
+            point_capture(PTS, mode="confocal", n_spads=30, n_bins=1500, t_start=0.3),
+            point_capture(PTS, mode="single", n_spads=17, n_bins=900)]
+    grids = [(11, 7), (23, 19), (5, 31)]
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        reconstruct(caps[0], resolution=grids[0], extent=(0.2, 1.1, -0.6, 0.6))   # compile
+        dr.kernel_history()                                                      # clear
+        for cap, res, tg in zip(caps[1:], grids[1:], (0.1, -0.05)):
+            reconstruct(cap, resolution=res, extent=(0.2, 1.1, -0.6, 0.6), gate_time_m=tg)
+        jit = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(jit) >= 2
+    assert all(k["cache_hit"] for k in jit), [k.get("operation_count") for k in jit]
+
+
+def test_aligned_tables():
+    a = np.arange(37, dtype=np.float64) * 0.5
+    for _ in range(5):
+        b = aligned_f32(a)
+        assert b.ctypes.data % 64 == 0 and b.dtype == np.float32
+        np.testing.assert_array_equal(b, a.astype(np.float32))
+
+
+def test_green_function_negative_and_zero_frequency():
+    w = np.array([-300.0, -20.0, 0.0, 20.0, 300.0])[:, None]
+    r = np.array([0.05, 0.5, 2.0])[None, :]
+    g = green_2d(w, r)
+    assert np.all(np.isfinite(g))
+    np.testing.assert_array_equal(g[0], np.conj(g[4]))
+    np.testing.assert_array_equal(g[1], np.conj(g[3]))
+    np.testing.assert_array_equal(g[2], 0.0)
+
+
+@pytest.mark.parametrize("sigma_m", [0.015, 0.01])
+def test_rsd_below_059_lambda(sigma_m):
+    """σ = 0.5 λ and 0.33 λ keep negative frequencies (|ω − ω₀| < 3.7/σ > ω₀): the image used to
+    be all NaN; it must be finite and localise the point like σ = λ does (one voxel)."""
+    p = (0.7, 0.1)
+    cap = point_capture([p], mode="confocal", n_bins=1600)
+    assert 3.717 / sigma_m > 2 * np.pi / 0.03       # the kept band reaches ω < 0
+    rec = reconstruct_rsd(cap, wavelength_m=0.03, sigma_m=sigma_m, depth_range_m=(0.1, 1.0))
+    ref = reconstruct_rsd(cap, wavelength_m=0.03, sigma_m=0.03, depth_range_m=(0.1, 1.0))
+    assert np.all(np.isfinite(rec.image)) and rec.image.max() > 0
+    dz = rec.x_m[1] - rec.x_m[0]
+    dy = rec.y_m[1] - rec.y_m[0]
+    got, want = np.array(rec.peak()), np.array(ref.peak())
+    assert abs(got[0] - want[0]) <= dz + 1e-9 and abs(got[1] - want[1]) <= dy + 1e-9
+    assert abs(got[0] - p[0]) <= 2 * dz and abs(got[1] - p[1]) <= 2 * dy
