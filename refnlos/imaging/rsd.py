@@ -44,24 +44,24 @@ def green_2d(omega: np.ndarray, r: np.ndarray, exact_below: float = 30.0) -> np.
     whole image into NaN."""
     omega = np.asarray(omega, dtype=np.float64)
     r = np.asarray(r, dtype=np.float64)
-    neg = np.broadcast_to(omega < 0, np.broadcast_shapes(omega.shape, r.shape))
-    omega_abs = np.abs(omega)
-    x = omega_abs * r
-    x = np.maximum(x, 1e-12)
+    shape = np.broadcast_shapes(omega.shape, r.shape)
+    w = np.broadcast_to(omega, shape).ravel()
+    rr = np.broadcast_to(r, shape).ravel()
+    w_abs = np.abs(w)
+    x = np.maximum(w_abs * rr, 1e-12)
     # asymptotic: H0(x) ≈ sqrt(2/(πx)) e^{i(x − π/4)} (1 − i/(8x) − 9/(128x²) + 75i/(1024x³))
     inv = 1.0 / x
     series = 1.0 - 1j * inv / 8.0 - 9.0 * inv ** 2 / 128.0 + 75j * inv ** 3 / 1024.0
-    g = np.exp(1j * x) * series / np.sqrt(np.maximum(r, 1e-12))
+    g = np.exp(1j * x) * series / np.sqrt(np.maximum(rr, 1e-12))
     small = x < exact_below
     if np.any(small):
-        xs = x[small]
-        om = np.broadcast_to(omega_abs, x.shape)[small]
-        g[small] = (np.exp(1j * np.pi / 4) * np.sqrt(np.pi * om / 2.0)
-                    * scipy.special.hankel1(0, xs))
-    g[np.broadcast_to(omega_abs == 0, x.shape)] = 0.0
-    if np.any(neg):
-        g[neg] = np.conj(g[neg])
-    return g
+        g[small] = (np.exp(1j * np.pi / 4) * np.sqrt(np.pi * w_abs[small] / 2.0)
+                    * scipy.special.hankel1(0, x[small]))
+    g[w_abs == 0] = 0.0
+    neg = w < 0
+    g[neg] = np.conj(g[neg])
+    g = g.reshape(shape)
+    return g[()] if shape == () else g
 
 
 def reconstruct_rsd(capture, *, wavelength_m: float = 0.03, sigma_m: float = 0.03,
