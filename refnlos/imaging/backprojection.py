@@ -266,35 +266,54 @@ def _make_kernel(T, steady: bool):
     return _KERNELS[key]
 
 
-def pack_H(H: np.ndarray, linear: bool) -> np.ndarray:
-    """The float32 table the kernel gathers from, flattened.
+def _aligned_empty(n: int, alignment: int = 64) -> np.ndarray:
+    """An uninitialised float32 array of ``n`` entries whose buffer starts on an
+    ``alignment``-byte boundary."""
+    buf = np.empty(n + alignment // 4, np.float32)
+    off = (-buf.ctypes.data % alignment) // 4
+    return buf[off:off + n]
+
+
+def pack_H(H: np.ndarray, linear: bool, n_lasers: int = 1, n_pad: int = 0) -> np.ndarray:
+    """The float32 table the kernel gathers from, flattened, in a 64-byte-aligned buffer
+    (see :func:`aligned_f32`).
 
     Linear interpolation: element j = 0 … n_bins of row r holds bins j − 1 and j (zero outside
     the window): (Re, Im, Re, Im) for a complex H, (H, H) for a real one. Nearest: (Re, Im) per
     bin, or the bin itself for a real H. Shape before flattening: (n_rows, n_bins + 1, 4 or 2)
-    resp. (n_rows, n_bins, 2 or 1).
+    resp. (n_rows, n_bins, 2 or 1). ``n_pad`` zero rows are appended after each of the
+    ``n_lasers`` groups of rows (the kernel's SPAD padding).
     """
     H = np.asarray(H)
     complex_ = np.iscomplexobj(H)
     n_rows, n_bins = H.shape
-    ch = 2 if complex_ else 1
+    n_s = n_rows // n_lasers
+    width = (n_bins + 1) * (4 if complex_ else 2) if linear else n_bins * (2 if complex_ else 1)
+    flat = _aligned_empty(n_lasers * (n_s + n_pad) * width)
+    out = flat.reshape(n_lasers, n_s + n_pad, -1)
+    out[:, n_s:] = 0.0
+    Hg = H.reshape(n_lasers, n_s, n_bins)
     if not linear:
         if complex_:
-            out = np.empty((n_rows, n_bins, 2), np.float32)
-            out[..., 0] = H.real
-            out[..., 1] = H.imag
-            return out.ravel()
-        return np.ascontiguousarray(H, dtype=np.float32).ravel()
-    out = np.zeros((n_rows, n_bins + 1, 2 * ch), np.float32)
+            out[:, :n_s, 0::2] = Hg.real
+            out[:, :n_s, 1::2] = Hg.imag
+        else:
+            out[:, :n_s] = Hg
+        return flat
+    o = out[:, :n_s].reshape(n_lasers, n_s, n_bins + 1, -1)
     if complex_:
-        out[:, 1:, 0] = H.real
-        out[:, 1:, 1] = H.imag
-        out[:, :-1, 2] = H.real
-        out[:, :-1, 3] = H.imag
+        o[:, :, 0, 0:2] = 0.0
+        o[:, :, 1:, 0] = Hg.real
+        o[:, :, 1:, 1] = Hg.imag
+        o[:, :, :-1, 2] = Hg.real
+        o[:, :, :-1, 3] = Hg.imag
+        o[:, :, -1, 2:4] = 0.0
     else:
-        out[:, 1:, 0] = H
-        out[:, :-1, 1] = H
-    return out.ravel()
+        o[:, :, 0, 0] = 0.0
+        o[:, :, 1:, 0] = Hg
+        o[:, :, :-1, 1] = Hg
+        o[:, :, -1, 1] = 0.0
+    return flat
 
 
 def aligned_f32(a: np.ndarray, alignment: int = 64) -> np.ndarray:
@@ -304,10 +323,7 @@ def aligned_f32(a: np.ndarray, alignment: int = 64) -> np.ndarray:
     falls back to one scalar gather per component (which is why the kernel IR of the same code
     could differ between calls: it depended on where NumPy's allocator put the array)."""
     a = np.asarray(a, dtype=np.float32).ravel()
-    pad = alignment // 4
-    buf = np.empty(a.size + pad, np.float32)
-    off = (-buf.ctypes.data % alignment) // 4
-    out = buf[off:off + a.size]
+    out = _aligned_empty(a.size, alignment)
     out[...] = a
     return out
 
@@ -401,11 +417,8 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     kernel = _make_kernel(T, steady)
     F, U = T.Float, T.UInt32
     op = dr.opaque
-    if n_pad != n_s:   # zero rows for the padding SPADs: they add exactly 0
-        Hc = np.concatenate([Hc.reshape(n_l, n_s, n_bins),
-                             np.zeros((n_l, n_pad - n_s, n_bins), Hc.dtype)], axis=1)
-        Hc = Hc.reshape(n_l * n_pad, n_bins)
-    Hp = F(aligned_f32(pack_H(Hc, linear)))
+    # zero rows for the padding SPADs (they add exactly 0)
+    Hp = F(pack_H(Hc, linear, n_l, n_pad - n_s))
     re, im = kernel(
         T, linear, complex_, unroll, Hp, F(aligned_f32(lgeo)), F(aligned_f32(sgeo)),
         F(gates.astype(np.float32)),

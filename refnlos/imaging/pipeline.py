@@ -59,10 +59,10 @@ class ReconstructionWarning(UserWarning):
 
 
 #: Bytes of working memory per voxel and frame (kernel outputs re/im, the complex field, the
-#: magnitude and the image copies) and per histogram entry of the filtered H (complex128 plus
-#: the float32 upload).
+#: magnitude and the image copies) and per histogram entry of the filtered H (complex128, the
+#: kernel's packed float32 table of each bin with its successor, and the backend's copy of it).
 BYTES_PER_VOXEL = 40
-BYTES_PER_H_ENTRY = 24
+BYTES_PER_H_ENTRY = 48
 #: Memory a reconstruction may use (bytes); None: the rule of every refnlos memory check,
 #: :data:`refnlos.runtime.resources.DEFAULT_FRACTION` of the available memory.
 MAX_BYTES: Optional[int] = None
@@ -74,9 +74,10 @@ class ReconstructionMemoryError(resources.InsufficientMemoryError, ValueError):
 
 
 #: GPU bytes per voxel and frame (the kernel's re/im float32 outputs) and per entry of H (its
-#: float32 re/im upload), checked against the GPU's free memory for the CUDA backend.
+#: packed float32 upload: re/im of the bin and of its successor), checked against the GPU's
+#: free memory for the CUDA backend.
 GPU_BYTES_PER_VOXEL = 8
-GPU_BYTES_PER_H_ENTRY = 8
+GPU_BYTES_PER_H_ENTRY = 16
 
 
 def check_memory(resolution, n_frames: int, capture, *, available: Optional[int] = None,
