@@ -29,7 +29,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
-TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=5.0, specialise=1.3,
+TARGETS = dict(mitransient=100.0, recon_small=50.0, recon_large=20.0, specialise=1.3,
                vertices_line=50e6, vertices_bunny=20e6)
 
 
@@ -416,6 +416,14 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         head.append([f"reconstructions/s, confocal + phasor, {r['resolution'][0]}×"
                      f"{r['resolution'][1]}", f"≥ {tgt:g}/s", f"{r['per_second']:.3g}/s",
                      _ok(r["per_second"], tgt)])
+    for r in K.get("imaging_yardstick", []):
+        head.append([f"confocal phasor backprojection / random-gather yardstick per voxel and "
+                     f"row, {r['resolution'][0]}×{r['resolution'][1]}", "≤ 1×",
+                     ratio(r["ratio"]), "met" if r["ratio"] <= 1.0 else "**missed**"])
+    for r in K.get("imaging_rows", []):
+        head.append([f"exhaustive / single-spot imaging cost per (laser, SPAD) row, "
+                     f"{r['resolution'][0]}×{r['resolution'][1]}", "≤ 1×", ratio(r["ratio"]),
+                     "met" if r["ratio"] <= 1.0 else "**missed**"])
     for r in tal_rows:
         head.append([f"refnlos vs tal BP, {r['resolution'][0]}×{r['resolution'][1]}", "—",
                      ratio(r["bp_ratio"]), ""])
@@ -682,6 +690,37 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                  fmt_s(r["backprojection_s"])] for r in rates]
         md.append(table(["grid", "voxels", "time", "reconstructions/s", "of which phasor filter",
                          "backprojection + rest"], rows))
+        md.append("")
+    ys, rws = K.get("imaging_yardstick", []), K.get("imaging_rows", [])
+    if ys:
+        md.append("Cost per voxel and capture row (ns), interleaved in one process: the confocal "
+                  "phasor backprojection (kernel alone, and the whole `reconstruct`) against the "
+                  "machine's yardstick, a plain Dr.Jit kernel of linearly interpolated random "
+                  "gathers over the same H_f (four scalar gathers per lane and row). Median "
+                  "[min–max] of the per-round ratios.\n")
+        md.append(table(["grid", "rows", "backprojection", "reconstruct", "yardstick",
+                         "backprojection / yardstick", "reconstructions/s"],
+                        [[f"{r['resolution'][0]}×{r['resolution'][1]}", r["rows"],
+                          f"{r['backprojection_ns_per_voxel_row']:.3g}",
+                          f"{r['reconstruct_ns_per_voxel_row']:.3g}",
+                          f"{r['yardstick_ns_per_voxel_row']:.3g}",
+                          with_spread(ratio(r["ratio"]), lohi=r.get("ratio_spread"), f=ratio),
+                          f"{r['reconstructions_per_s']:.3g}"] for r in ys]))
+        md.append("")
+    if rws:
+        md.append("Exhaustive versus single-spot imaging per (laser, SPAD) row (confocal camera "
+                  "+ phasor filter, whole `reconstruct`, interleaved rounds): the exhaustive "
+                  "capture keeps the first laser spots of a 128 × 128 render.\n")
+        md.append(table(["grid", "single (rows)", "exhaustive (rows)", "single ns/voxel/row",
+                         "exhaustive ns/voxel/row", "exhaustive / single",
+                         "128 × 128 estimate"],
+                        [[f"{r['resolution'][0]}×{r['resolution'][1]}",
+                          f"{fmt_s(r['single_s'])} ({r['n_spads']})",
+                          f"{fmt_s(r['exhaustive_s'])} ({r['exhaustive_rows']})",
+                          f"{r['single_ns_per_voxel_row']:.3g}",
+                          f"{r['exhaustive_ns_per_voxel_row']:.3g}",
+                          with_spread(ratio(r["ratio"]), lohi=r.get("ratio_spread"), f=ratio),
+                          fmt_s(r["exhaustive_128x128_estimate_s"])] for r in rws]))
         md.append("")
 
     # ---- specialisation

@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = {"throughput", "jit", "accuracy", "mitransient", "tal", "tal_pf_dev", "recon_rate",
          "specialise", "culling", "bounces", "memory_render", "memory_imaging",
-         "memory_oversize", "bvh"}
+         "memory_oversize", "bvh", "imaging_yardstick", "imaging_rows"}
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +50,12 @@ def test_every_suite_runs_and_records(smoke_records):
         if r["kind"] == "bvh":
             v = r["vertices_per_s"]
             assert r["sah_vs_median"] == pytest.approx(v["sah"] / v["median"])
+        if r["kind"] in ("imaging_yardstick", "imaging_rows"):
+            assert r["ratio"] > 0 and r["voxels"] > 0
+        if r["kind"] == "imaging_yardstick":
+            assert r["backprojection_ns_per_voxel_row"] > 0 and r["yardstick_ns_per_voxel_row"] > 0
+        if r["kind"] == "imaging_rows":
+            assert r["exhaustive_rows"] == r["n_lasers"] * r["n_spads"]
         if r["kind"] == "memory_oversize":
             assert r["error"] and "exhaustive" in r["error"]
         if r["kind"] == "throughput":
