@@ -149,13 +149,27 @@ def _sample(T, Hp, row, u, n_bins, linear, complex_):
     return dr.gather(Float, Hp, i, ok), Float(0)
 
 
-def _voxel(T, idx, nvox, nx, x0, dx, y0, dy):
-    """(frame, x_v, y_v) of lane ``idx``: lanes run over frames × rows of voxels × columns."""
+#: Voxel tiles: consecutive lanes run over TILE × TILE voxel tiles (TILE along x per SIMD
+#: packet, then the next voxel row of the tile), so that successive packets read nearly the same
+#: bins of each row and find them in the L1 cache (with row-major lanes every gather of a
+#: 910-voxel-wide row touched a new cache line). The grid is padded to whole tiles.
+TILE = 8
+
+
+def _voxel(T, idx, nvox, ntx, x0, dx, y0, dy):
+    """(frame, x_v, y_v) of lane ``idx``: lanes run over frames × tile rows × tile columns ×
+    TILE rows of TILE voxels (``nvox`` lanes per frame, ``ntx`` tiles along x)."""
     Float = T.Float
     frame = idx // nvox
     p = idx - frame * nvox
-    iy = p // nx
-    ix = p - iy * nx
+    tile = p // (TILE * TILE)
+    q = p - tile * (TILE * TILE)
+    ty = tile // ntx
+    tx = tile - ty * ntx
+    jy = q // TILE
+    jx = q - jy * TILE
+    ix = tx * TILE + jx
+    iy = ty * TILE + jy
     return frame, x0 + (Float(ix) + 0.5) * dx, y0 + (Float(iy) + 0.5) * dy
 
 
@@ -179,24 +193,25 @@ def _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins, linear, 
     return acc_re, acc_im
 
 
-def _gated(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spads, s_stride,
-           n_bins, nx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt, u_off, g_lo_u,
-           g_hi_u, stride):
-    """Confocal / time-gated camera: Σ_l Σ_s H_f(l·n_s + s, a_l + b_s + t_g), one lane per
-    (gate, voxel); ``n_spads`` is a multiple of ``unroll``."""
+def _gated(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, acc0_re, acc0_im, l0, l1, s0, s1,
+           n_spads, s_stride, n_bins, ntx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt,
+           u_off, g_lo_u, g_hi_u, stride):
+    """Confocal / time-gated camera: (acc0_re, acc0_im) + Σ_{l0 ≤ l < l1} Σ_{s0 ≤ s < s1}
+    H_f(l·n_spads + s, a_l + b_s + t_g), one lane per (gate, voxel); ``n_spads``, ``s0`` and
+    ``s1`` are multiples of ``unroll``."""
     dr, Float, UInt32 = T.dr, T.Float, T.UInt32
     idx = dr.arange(UInt32, n_lanes)
-    frame, vx, vy = _voxel(T, idx, nvox, nx, x0, dx, y0, dy)
+    frame, vx, vy = _voxel(T, idx, nvox, ntx, x0, dx, y0, dy)
     tg = dr.gather(Float, gates, frame)
-    acc_re = Float(0)
-    acc_im = Float(0)
-    l = UInt32(0)
-    while l < n_lasers:
+    acc_re = Float(acc0_re)
+    acc_im = Float(acc0_im)
+    l = UInt32(l0)
+    while l < l1:
         a = _term(T, lgeo, l, vx, vy, cam_c) + tg
-        row = l * n_spads
-        sk = l * s_stride
-        s = UInt32(0)
-        while s < n_spads:
+        row = l * n_spads + s0
+        sk = l * s_stride + s0
+        s = UInt32(s0)
+        while s < s1:
             acc_re, acc_im = _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins,
                                     linear, complex_, unroll, acc_re, acc_im)
             row += unroll
@@ -206,14 +221,16 @@ def _gated(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spads
     return acc_re, acc_im
 
 
-def _steady(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spads, s_stride,
-            n_bins, nx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt, u_off, g_lo_u,
-            g_hi_u, stride):
+def _steady(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, acc0_re, acc0_im, l0, n_lasers,
+            s0, s1, n_spads, s_stride, n_bins, ntx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w,
+            inv_dt, u_off, g_lo_u, g_hi_u, stride):
     """Steady-state camera: Σ_g |Σ_r H_f(r, t_r(x_v) + gΔt)|, the gate loop restricted per voxel
-    to the g for which some row reads inside the recorded signal u ∈ [g_lo_u, g_hi_u]."""
+    to the g for which some row reads inside the recorded signal u ∈ [g_lo_u, g_hi_u]. Always
+    all rows in one launch (the magnitude is taken per gate): ``acc0_*``, ``l0``, ``s0``, ``s1``
+    are not used."""
     dr, Float, UInt32, Int32 = T.dr, T.Float, T.UInt32, T.Int32
     idx = dr.arange(UInt32, n_lanes)
-    frame, vx, vy = _voxel(T, idx, nvox, nx, x0, dx, y0, dy)
+    frame, vx, vy = _voxel(T, idx, nvox, ntx, x0, dx, y0, dy)
     dmin = Float(1e30)
     dmax = Float(-1e30)
     l = UInt32(0)
@@ -256,6 +273,13 @@ def _steady(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, n_lasers, n_spad
 #: SPADs per iteration of the kernel's inner loop (the SPAD count is padded to a multiple with
 #: zero rows, which add exactly 0).
 UNROLL = 4
+#: Rows per kernel launch (confocal / time-gated cameras). Each lane runs its whole row loop
+#: before the next lanes start, so one launch touches every row of H for every 8 voxels: with
+#: thousands of rows (an exhaustive capture) the rows no longer stay in the core's caches and
+#: every gather waits for memory. Launches over blocks of about this many rows, each adding to
+#: the previous sums (the same additions in the same order, so the same result bit for bit),
+#: keep the cost per row that of a small capture.
+ROWS_PER_LAUNCH = 256
 
 
 def _make_kernel(T, steady: bool):
@@ -351,6 +375,18 @@ def _geometry(rows: Rows, unroll: int):
             stride, confocal, unroll)
 
 
+def _launch_blocks(n_l: int, n_s: int, unroll: int, rows_per_launch: int):
+    """(l0, l1, s0, s1) blocks covering the n_l × n_s rows, in row order, of about
+    ``rows_per_launch`` rows: whole laser spots when a spot has fewer SPADs, else SPAD ranges
+    (multiples of ``unroll``) of one spot."""
+    if n_s >= rows_per_launch:
+        step = max(unroll, rows_per_launch // unroll * unroll)
+        return [(l, l + 1, s, min(s + step, n_s)) for l in range(n_l)
+                for s in range(0, n_s, step)]
+    per = max(1, rows_per_launch // n_s)
+    return [(l, min(l + per, n_l), 0, n_s) for l in range(0, n_l, per)]
+
+
 def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: float,
                 t_start_m: float = 0.0, camera: str = "confocal",
                 gate_times_m: Sequence[float] = (0.0,), interpolation: str = "linear",
@@ -389,7 +425,8 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     if steady:
         gates = np.zeros(1)
     nx, ny = len(x_m), len(y_m)
-    nvox = nx * ny
+    ntx, nty = -(-nx // TILE), -(-ny // TILE)
+    nvox = ntx * nty * TILE * TILE       # lanes per frame (the grid padded to whole tiles)
     n_lanes = nvox * len(gates)
     dx = (x_m[-1] - x_m[0]) / (nx - 1) if nx > 1 else 1.0
     dy = (y_m[-1] - y_m[0]) / (ny - 1) if ny > 1 else 1.0
@@ -419,19 +456,25 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     op = dr.opaque
     # zero rows for the padding SPADs (they add exactly 0)
     Hp = F(pack_H(Hc, linear, n_l, n_pad - n_s))
-    re, im = kernel(
-        T, linear, complex_, unroll, Hp, F(aligned_f32(lgeo)), F(aligned_f32(sgeo)),
-        F(gates.astype(np.float32)),
-        op(U, n_l), op(U, n_pad), op(U, s_stride), op(U, n_bins), op(U, nx), op(U, nvox), n_lanes,
-        op(F, x0), op(F, dx), op(F, y0), op(F, dy),
-        op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off),
-        op(F, g_lo_u), op(F, g_hi_u), op(T.Int32, int(steady_gate_stride)))
-    dr.eval(re, im)
+    args = (F(aligned_f32(lgeo)), F(aligned_f32(sgeo)), F(gates.astype(np.float32)))
+    rest = (op(U, n_pad), op(U, s_stride), op(U, n_bins), op(U, ntx), op(U, nvox), n_lanes,
+            op(F, x0), op(F, dx), op(F, y0), op(F, dy),
+            op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off),
+            op(F, g_lo_u), op(F, g_hi_u), op(T.Int32, int(steady_gate_stride)))
+    re, im = op(F, 0.0, n_lanes), op(F, 0.0, n_lanes)
+    for l0, l1, s0, s1 in ([(0, n_l, 0, n_pad)] if steady else
+                           _launch_blocks(n_l, n_pad, unroll, ROWS_PER_LAUNCH)):
+        re, im = kernel(T, linear, complex_, unroll, Hp, *args, re, im, op(U, l0), op(U, l1),
+                        op(U, s0), op(U, s1), *rest)
+        dr.eval(re, im)
     shape = (len(gates), ny, nx)
-    re_np = re.numpy().reshape(shape)
+
+    def image(v):   # lanes (frame, ty, tx, jy, jx) → (frame, iy, ix), the padding dropped
+        v = v.numpy().reshape(len(gates), nty, ntx, TILE, TILE).transpose(0, 1, 3, 2, 4)
+        return v.reshape(len(gates), nty * TILE, ntx * TILE)[:, :ny, :nx]
     if steady:
-        return None, re_np.astype(np.float32)
+        return None, np.ascontiguousarray(image(re), dtype=np.float32)
     field = np.empty(shape, np.complex64)
-    field.real = re_np
-    field.imag = im.numpy().reshape(shape) if complex_ else 0.0
+    field.real = image(re)
+    field.imag = image(im) if complex_ else 0.0
     return field, np.abs(field).astype(np.float32)

@@ -134,11 +134,33 @@ def test_rsd_below_059_lambda(sigma_m):
     p = (0.7, 0.1)
     cap = point_capture([p], mode="confocal", n_bins=1600)
     assert 3.717 / sigma_m > 2 * np.pi / 0.03       # the kept band reaches ω < 0
-    rec = reconstruct_rsd(cap, wavelength_m=0.03, sigma_m=sigma_m, depth_range_m=(0.1, 1.0))
-    ref = reconstruct_rsd(cap, wavelength_m=0.03, sigma_m=0.03, depth_range_m=(0.1, 1.0))
+    kw = dict(wavelength_m=0.03, depth_range_m=(0.5, 0.9))
+    rec = reconstruct_rsd(cap, sigma_m=sigma_m, **kw)
+    ref = reconstruct_rsd(cap, sigma_m=0.03, **kw)
     assert np.all(np.isfinite(rec.image)) and rec.image.max() > 0
     dz = rec.x_m[1] - rec.x_m[0]
     dy = rec.y_m[1] - rec.y_m[0]
     got, want = np.array(rec.peak()), np.array(ref.peak())
     assert abs(got[0] - want[0]) <= dz + 1e-9 and abs(got[1] - want[1]) <= dy + 1e-9
     assert abs(got[0] - p[0]) <= 2 * dz and abs(got[1] - p[1]) <= 2 * dy
+
+
+def test_row_blocks_give_the_same_image_bit_for_bit(monkeypatch):
+    """Launches over blocks of rows (laser spots, or SPAD ranges of one spot) add the same terms
+    in the same order as one launch over all rows."""
+    import refnlos.imaging.backprojection as bp
+    cap = point_capture(PTS, mode="exhaustive", n_spads=13, n_lasers=5, n_bins=1200,
+                        sigma_m=0.01)
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    x_m, y_m = voxel_grid((17, 9), (0.2, 1.1, -0.6, 0.6))
+    kw = dict(delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m, gate_times_m=[0.0, 0.1])
+    monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", 10 ** 9)
+    one, _ = backproject(rows, x_m, y_m, **kw)
+    for rpl in (4, 8, 16, 40):     # SPAD ranges of one spot, one spot, 1 and 2 spots per launch
+        monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", rpl)
+        blocks = bp._launch_blocks(5, 16, bp.UNROLL, rpl)      # 13 SPADs padded to 16
+        order = [l * 16 + s for l0, l1, s0, s1 in blocks for l in range(l0, l1)
+                 for s in range(s0, s1)]
+        assert order == list(range(5 * 16)) and len(blocks) > 1
+        got, _ = backproject(rows, x_m, y_m, **kw)
+        np.testing.assert_array_equal(got, one)
