@@ -888,9 +888,10 @@ def analysis(K) -> str:
                     "in NumPy; a float32 rfft-based filter (or filtering once per capture and "
                     "caching H_f across reconstructions) would remove most of it."
                     if r["filter_s"] > r["backprojection_s"] else
-                    "The backprojection dominates: it reads two float32 H_f planes per voxel "
-                    "and SPAD on 2 CPU threads; the CUDA backend, a per-SPAD distance table or "
-                    "a coarser-to-finer grid would close it."))
+                    "The backprojection dominates: one distance and one packed H_f gather per "
+                    "voxel and SPAD on 2 CPU threads (see the yardstick table for how it "
+                    "compares with the machine's gather rate); the CUDA backend or a "
+                    "coarser-to-finer grid would close it."))
     mt = (K.get("mitransient") or [None])[0]
     if mt:
         for key, s in mt["summary"].items():

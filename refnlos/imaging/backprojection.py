@@ -35,9 +35,18 @@ Performance design (one kernel launch per image, the voxels are the parallel dim
   4-float packet gather (Dr.Jit's ``PacketOps``) replaces four scalar gathers, and the zero
   bins outside the window are part of the table (one mask instead of two). The laser and SPAD
   geometry (x, y, κ) is gathered as one 4-float packet per loop iteration.
+- **Voxel tiles.** Consecutive lanes cover 8 × 8 voxel tiles (:data:`TILE`), so successive SIMD
+  packets read nearly the same bins of a row from the L1 cache; the grid is padded to whole
+  tiles and the padding dropped on download.
+- **Row blocks.** A lane runs its whole row loop before the next lanes start, so one launch
+  over thousands of rows (an exhaustive capture) would cycle all of H through the caches for
+  every packet of voxels. The confocal and time-gated cameras launch over blocks of about
+  :data:`ROWS_PER_LAUNCH` rows instead, each launch adding to the previous sums (the same
+  additions in the same order: the same image bit for bit), so that a (laser, SPAD) row of an
+  exhaustive capture costs what a row of a single-spot capture costs.
 - **Kernel cache.** Every size and coordinate is an opaque scalar, so the compiled kernel is
-  reused for any grid, capture size, gate time or laser/SPAD layout; only (camera kind,
-  complex/real, interpolation, steady-state) select a different kernel.
+  reused for any grid, capture size, gate time, row block or laser/SPAD layout; only (camera
+  kind, complex/real, interpolation, steady-state) select a different kernel.
 
 Cost: n_vox × n_rows × (one geometry packet, one square root, one H packet) per image. The
 steady-state camera loops over gates inside the kernel, restricted per voxel to the gates g for
@@ -278,8 +287,10 @@ UNROLL = 4
 #: thousands of rows (an exhaustive capture) the rows no longer stay in the core's caches and
 #: every gather waits for memory. Launches over blocks of about this many rows, each adding to
 #: the previous sums (the same additions in the same order, so the same result bit for bit),
-#: keep the cost per row that of a small capture.
-ROWS_PER_LAUNCH = 256
+#: keep the cost per row that of a small capture. 64 measured best on the 2-core EPYC (per row,
+#: 455×256 grid, interleaved: exhaustive 16 × 128 at 64 rows/launch 0.88× a single-spot
+#: 128-SPAD image at 256, at 128 rows 1.07×, at 256 1.09×, all rows at once ~1.5×).
+ROWS_PER_LAUNCH = 64
 
 
 def _make_kernel(T, steady: bool):
