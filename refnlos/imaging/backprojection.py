@@ -401,7 +401,8 @@ def _launch_blocks(n_l: int, n_s: int, unroll: int, rows_per_launch: int):
 def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: float,
                 t_start_m: float = 0.0, camera: str = "confocal",
                 gate_times_m: Sequence[float] = (0.0,), interpolation: str = "linear",
-                steady_gate_stride: int = 1, backend: Optional[str] = None):
+                steady_gate_stride: int = 1, backend: Optional[str] = None,
+                return_phase: bool = False):
     """Backproject the rows onto the voxel grid ``(x_m, y_m)`` (uniform centres).
 
     Parameters
@@ -416,11 +417,13 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     steady_gate_stride : steady-state camera only: evaluate every k-th gate and weight it by k
         (1 = Flatland's sum over all N_t gates; larger values trade accuracy for k× speed).
     backend : ``llvm`` / ``cuda`` / None (``$REFNLOS_BACKEND`` or llvm).
+    return_phase : also return the phase arg(field) (float32 radians; None for steady-state).
 
     Returns
     -------
     (field, magnitude): ``field`` complex64 (n_frames, ny, nx) for the confocal and time-gated
-    cameras (None for steady-state), ``magnitude`` float32 (n_frames, ny, nx).
+    cameras (None for steady-state), ``magnitude`` float32 (n_frames, ny, nx);
+    (field, magnitude, phase) with ``return_phase``.
     """
     if camera not in CAMERAS:
         raise ValueError(f"camera: {camera!r} is not one of {CAMERAS}")
@@ -484,8 +487,15 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
         v = v.numpy().reshape(len(gates), nty, ntx, TILE, TILE).transpose(0, 1, 3, 2, 4)
         return v.reshape(len(gates), nty * TILE, ntx * TILE)[:, :ny, :nx]
     if steady:
-        return None, np.ascontiguousarray(image(re), dtype=np.float32)
+        out = (None, np.ascontiguousarray(image(re), dtype=np.float32))
+        return out + (None,) if return_phase else out
+    # magnitude (and phase) on the backend's threads: |z| and arg z of 466 k voxels cost NumPy
+    # ~5 and ~15 ms on one core, a tenth of a 910 × 512 image
+    mag = dr.sqrt(dr.fma(re, re, im * im))
+    ph = dr.atan2(im, re) if return_phase else None
+    dr.eval(mag, ph) if return_phase else dr.eval(mag)
     field = np.empty(shape, np.complex64)
     field.real = image(re)
     field.imag = image(im) if complex_ else 0.0
-    return field, np.abs(field).astype(np.float32)
+    out = (field, np.ascontiguousarray(image(mag), dtype=np.float32))
+    return out + (np.ascontiguousarray(image(ph), dtype=np.float32),) if return_phase else out

@@ -229,23 +229,28 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
     Hf = _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas,
                      params.get("phasor_method", phasor_method))
     rows = capture_rows(capture, Hf, laser_delta=laser_delta)
-    field, mag = backproject(rows, x_m, y_m, delta_t_m=capture.delta_t_m,
-                             t_start_m=capture.t_start_m, camera=camera,
-                             gate_times_m=[gate_time_m], interpolation=params["interpolation"],
-                             steady_gate_stride=int(steady_gate_stride), backend=backend)
+    out = backproject(
+        rows, x_m, y_m, delta_t_m=capture.delta_t_m, t_start_m=capture.t_start_m,
+        camera=camera, gate_times_m=[gate_time_m], interpolation=params["interpolation"],
+        steady_gate_stride=int(steady_gate_stride), backend=backend,
+        return_phase=filt == "phasor")
+    field, mag, phase = out if len(out) == 3 else out + (None,)
     params.update(gate_time_m=float(gate_time_m), laser_delta=float(laser_delta),
                   steady_gate_stride=int(steady_gate_stride), samples=int(capture.samples))
-    return _finish(field, mag[0], x_m, y_m, camera, filt, params, log_size_px, log_sigma_px)
+    return _finish(field, mag[0], x_m, y_m, camera, filt, params, log_size_px, log_sigma_px,
+                   phase)
 
 
-def _finish(field, mag, x_m, y_m, camera, filt, params, log_size_px, log_sigma_px):
+def _finish(field, mag, x_m, y_m, camera, filt, params, log_size_px, log_sigma_px,
+            phase=None):
     if filt in ("laplacian", "log"):
         img = filters.filter_image(mag, filt, log_size_px, log_sigma_px)
         return Reconstruction(img.astype(np.float32), x_m, y_m, camera, filt, params=params)
     if filt == "phasor" and field is not None:
         f = field[0]
-        return Reconstruction(mag, x_m, y_m, camera, filt, phase=np.angle(f).astype(np.float32),
-                              complex_image=f, params=params)
+        ph = phase[0] if phase is not None else np.angle(f).astype(np.float32)
+        return Reconstruction(mag, x_m, y_m, camera, filt, phase=ph, complex_image=f,
+                              params=params)
     return Reconstruction(mag, x_m, y_m, camera, filt, params=params)
 
 

@@ -164,3 +164,21 @@ def test_row_blocks_give_the_same_image_bit_for_bit(monkeypatch):
         assert order == list(range(5 * 16)) and len(blocks) > 1
         got, _ = backproject(rows, x_m, y_m, **kw)
         np.testing.assert_array_equal(got, one)
+
+
+def test_magnitude_and_phase_from_the_backend():
+    """|field| and arg(field) computed by Dr.Jit equal NumPy's on the downloaded field to float32
+    rounding: |z| to 2 ulp (rtol 2.4e-7), the phase to 4e-6 rad where |z| > 1e-3 max (atan2 of
+    float32 operands: a few ulp of π)."""
+    cap = point_capture(PTS, mode="confocal", n_spads=16, n_bins=1500, sigma_m=0.01)
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    x_m, y_m = voxel_grid((29, 13), (0.2, 1.1, -0.6, 0.6))
+    field, mag, phase = backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, return_phase=True)
+    np.testing.assert_allclose(mag, np.abs(field), rtol=2.4e-7, atol=0)
+    ok = np.abs(field) > 1e-3 * np.abs(field).max()
+    assert ok.mean() > 0.5
+    d = np.angle(np.exp(1j * (phase - np.angle(field))))
+    assert np.abs(d[ok]).max() < 4e-6
+    rec = reconstruct(cap, resolution=(29, 13), extent=(0.2, 1.1, -0.6, 0.6))
+    np.testing.assert_array_equal(rec.phase, phase[0])
+    np.testing.assert_array_equal(rec.image, mag[0])
