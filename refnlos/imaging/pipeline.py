@@ -59,10 +59,10 @@ class ReconstructionWarning(UserWarning):
 
 
 #: Bytes of working memory per voxel and frame (kernel outputs re/im, the complex field, the
-#: magnitude and the image copies) and per histogram entry of the filtered H (complex128 plus
-#: the float32 upload).
+#: magnitude and the image copies) and per histogram entry of the filtered H (complex128, the
+#: kernel's packed float32 table of each bin with its successor, and the backend's copy of it).
 BYTES_PER_VOXEL = 40
-BYTES_PER_H_ENTRY = 24
+BYTES_PER_H_ENTRY = 48
 #: Memory a reconstruction may use (bytes); None: the rule of every refnlos memory check,
 #: :data:`refnlos.runtime.resources.DEFAULT_FRACTION` of the available memory.
 MAX_BYTES: Optional[int] = None
@@ -74,9 +74,10 @@ class ReconstructionMemoryError(resources.InsufficientMemoryError, ValueError):
 
 
 #: GPU bytes per voxel and frame (the kernel's re/im float32 outputs) and per entry of H (its
-#: float32 re/im upload), checked against the GPU's free memory for the CUDA backend.
+#: packed float32 upload: re/im of the bin and of its successor), checked against the GPU's
+#: free memory for the CUDA backend.
 GPU_BYTES_PER_VOXEL = 8
-GPU_BYTES_PER_H_ENTRY = 8
+GPU_BYTES_PER_H_ENTRY = 16
 
 
 def check_memory(resolution, n_frames: int, capture, *, available: Optional[int] = None,
@@ -228,23 +229,28 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
     Hf = _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas,
                      params.get("phasor_method", phasor_method))
     rows = capture_rows(capture, Hf, laser_delta=laser_delta)
-    field, mag = backproject(rows, x_m, y_m, delta_t_m=capture.delta_t_m,
-                             t_start_m=capture.t_start_m, camera=camera,
-                             gate_times_m=[gate_time_m], interpolation=params["interpolation"],
-                             steady_gate_stride=int(steady_gate_stride), backend=backend)
+    out = backproject(
+        rows, x_m, y_m, delta_t_m=capture.delta_t_m, t_start_m=capture.t_start_m,
+        camera=camera, gate_times_m=[gate_time_m], interpolation=params["interpolation"],
+        steady_gate_stride=int(steady_gate_stride), backend=backend,
+        return_phase=filt == "phasor")
+    field, mag, phase = out if len(out) == 3 else out + (None,)
     params.update(gate_time_m=float(gate_time_m), laser_delta=float(laser_delta),
                   steady_gate_stride=int(steady_gate_stride), samples=int(capture.samples))
-    return _finish(field, mag[0], x_m, y_m, camera, filt, params, log_size_px, log_sigma_px)
+    return _finish(field, mag[0], x_m, y_m, camera, filt, params, log_size_px, log_sigma_px,
+                   phase)
 
 
-def _finish(field, mag, x_m, y_m, camera, filt, params, log_size_px, log_sigma_px):
+def _finish(field, mag, x_m, y_m, camera, filt, params, log_size_px, log_sigma_px,
+            phase=None):
     if filt in ("laplacian", "log"):
         img = filters.filter_image(mag, filt, log_size_px, log_sigma_px)
         return Reconstruction(img.astype(np.float32), x_m, y_m, camera, filt, params=params)
     if filt == "phasor" and field is not None:
         f = field[0]
-        return Reconstruction(mag, x_m, y_m, camera, filt, phase=np.angle(f).astype(np.float32),
-                              complex_image=f, params=params)
+        ph = phase[0] if phase is not None else np.angle(f).astype(np.float32)
+        return Reconstruction(mag, x_m, y_m, camera, filt, phase=ph, complex_image=f,
+                              params=params)
     return Reconstruction(mag, x_m, y_m, camera, filt, params=params)
 
 
