@@ -15,7 +15,8 @@ accepted in one place is accepted in every place and means the same thing there.
 >>> Filter.values()
 ('none', 'laplacian', 'log', 'phasor')
 
-This module imports nothing but the standard library; every layer may use it.
+This module imports nothing but the standard library (``MaterialKind`` reads the material
+registry, :mod:`refnlos.materials`, when called); every layer may use it.
 """
 from __future__ import annotations
 
@@ -150,14 +151,48 @@ class PhasorMethod(Choice):
     DIRECT = "direct"
 
 
-class MaterialKind(Choice):
-    """Material types of the scene model (``refnlos.scene.model.MATERIAL_TYPES``)."""
+class MaterialKind:
+    """Material types of the scene model: not an enumeration written here but the material
+    registry (:mod:`refnlos.materials.registry`), so a registered material is a name everywhere.
+    Same interface as :class:`Choice`; aliases are the types' declared aliases plus their
+    Flatland names where those are no plain respelling."""
 
-    DIFFUSE = "diffuse"
-    MIRROR = "mirror"
-    DIELECTRIC = "dielectric"
-    ROUGH_MIRROR = "rough_mirror"
-    ROUGH_DIELECTRIC = "rough_dielectric"
+    field = "material type"
+
+    @classmethod
+    def _types(cls):
+        from .materials import registry  # the registry imports nothing above this module
+
+        return registry.types()
+
+    @classmethod
+    def values(cls) -> Tuple[str, ...]:
+        return tuple(t.name for t in cls._types())
+
+    @classmethod
+    def aliases(cls) -> Dict[str, str]:
+        out = {}
+        for t in cls._types():
+            for a in t.aliases:
+                out[a] = t.name
+        return out
+
+    @classmethod
+    def names(cls) -> Tuple[str, ...]:
+        return cls.values() + tuple(a for a in cls.aliases() if a not in cls.values())
+
+    @classmethod
+    def lookup(cls, value) -> Optional[str]:
+        if not isinstance(value, str):
+            return None
+        key = normalise(value)
+        for t in cls._types():
+            if key == normalise(t.name) or key in {normalise(a) for a in t.aliases}:
+                return t.name
+        return None
+
+    canonical = classmethod(Choice.canonical.__func__)
+    argparse_type = classmethod(Choice.argparse_type.__func__)
 
 
 class LensShape(Choice):
@@ -178,16 +213,16 @@ _ALIASES: Dict[type, Dict[str, str]] = {
     Camera: {"transient": "time-gated", "conventional": "steady-state"},
     Filter: {"laplacian of gaussian": "log", "LoG": "log", "phasor-based": "phasor",
              "phasor fields": "phasor", "pf": "phasor"},
-    MaterialKind: {"lambertian": "diffuse", "glass": "dielectric"},
 }
 
 #: Field name used in error messages (the keyword argument / scene key of the option).
 _FIELDS = {Estimator: "estimator", CaptureMode: "mode", Camera: "camera", Filter: "filter",
            ToneMap: "tone", Backend: "backend", Interpolation: "interpolation",
-           PhasorMethod: "phasor_method", MaterialKind: "material type", LensShape: "shape"}
+           PhasorMethod: "phasor_method", LensShape: "shape"}
 
 #: Every option, by its field name.
 OPTIONS = {f: c for c, f in _FIELDS.items()}
+OPTIONS["material type"] = MaterialKind
 
 _TABLES: Dict[type, Dict[str, str]] = {}
 for _cls, _field in _FIELDS.items():

@@ -2,7 +2,7 @@
 
 Layer order (ARCHITECTURE.md; a module may import its own layer and the layers below it):
 
-    options, runtime  <  scene  <  capture  <  transport  <  noise  <  imaging  <  io  <  plot
+    options, runtime, materials  <  scene  <  capture  <  transport  <  noise  <  imaging  <  io  <  plot
     <  api, checkpointing  <  cli, __main__, compare, studio  <  validation
 
 ``capture`` (the result object) sits below ``transport`` because the renderer builds captures;
@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: (layer name, module-name prefixes) from the bottom up.
 LAYERS = [
-    ("base", ["refnlos.options", "refnlos.runtime"]),
+    ("base", ["refnlos.options", "refnlos.runtime", "refnlos.materials"]),
     ("scene", ["refnlos.scene"]),
     ("capture", ["refnlos.capture"]),
     ("transport", ["refnlos.transport"]),

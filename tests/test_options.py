@@ -108,7 +108,7 @@ def test_flatland_names_mean_what_the_options_say():
                           (F._METHODS, O.CaptureMode)):
         for name, canonical in table.items():
             assert option.lookup(name) == canonical, name
-    for name in F._MATERIALS + F._WALL_MATERIALS:
+    for name in tuple(F._flatland_types()) + tuple(F._flatland_types(wall=True)):
         assert O.MaterialKind.lookup(name) is not None, name
 
 

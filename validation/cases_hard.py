@@ -405,18 +405,20 @@ def fresnel64(cos_i, eta):
 def kernel_fresnel(theta_i, eta, n_u=4096):
     """Reflection fraction of the engine's ``fresnel_scatter`` over a uniform grid of u (= its
     Fresnel factor F to 1/n_u), and whether all outgoing directions are finite unit vectors."""
+    from types import SimpleNamespace
+
+    from refnlos.materials.kernel import fresnel_scatter
     from refnlos.runtime.backend import types
-    from refnlos.transport.bsdf import make_bsdf
 
     T = types(None)
-    b = make_bsdf(T, None)
+    K = SimpleNamespace(dr=T.dr, Float=T.Float, UInt32=T.UInt32, Array2f=T.Array2f)
     th = np.repeat(np.asarray(theta_i, np.float64), n_u)
     u = np.tile((np.arange(n_u) + 0.5) / n_u, len(theta_i))
     # travel direction d hitting a surface with normal m = (0, 1) from above
     d = T.Array2f(T.Float(np.sin(th).astype(np.float32)), T.Float(-np.cos(th).astype(np.float32)))
     m = T.Array2f(T.Float(np.zeros(len(th), np.float32)), T.Float(np.ones(len(th), np.float32)))
-    wo, refr = b["fresnel_scatter"](d, m, T.Float(np.full(len(th), eta, np.float32)),
-                                    T.Float(u.astype(np.float32)))
+    wo, refr = fresnel_scatter(K, d, m, T.Float(np.full(len(th), eta, np.float32)),
+                               T.Float(u.astype(np.float32)))
     T.dr.eval(wo, refr)
     w = np.stack([wo[0].numpy(), wo[1].numpy()], 1).reshape(len(theta_i), n_u, 2)
     F = 1.0 - refr.numpy().reshape(len(theta_i), n_u).mean(1)

@@ -13,18 +13,44 @@ import numpy as np
 
 from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, PointEmitter,
                            Scene, material_kind)
+from ..materials import registry as _materials
 from ._figure import new_axes, save_figure
 
 PathLike = Union[str, os.PathLike]
 
-#: Colour of each material kind (the same in every refnlos figure).
-MATERIAL_COLORS = {
-    "diffuse": "#4d4d4d",
-    "mirror": "#1f77b4",
-    "dielectric": "#17becf",
-    "rough_mirror": "#9467bd",
-    "rough_dielectric": "#2ca02c",
-}
+class _MaterialColours(dict):
+    """Colour of each material kind (the same in every refnlos figure): the registered material
+    types' ``colour`` (:mod:`refnlos.materials`), read live."""
+
+    def _table(self):
+        return {t.name: t.colour for t in _materials.types()}
+
+    def get(self, key, default=None):
+        return self._table().get(key, default)
+
+    def __getitem__(self, key):
+        return self._table()[key]
+
+    def __iter__(self):
+        return iter(self._table())
+
+    def __len__(self):
+        return len(self._table())
+
+    def __contains__(self, key):
+        return key in self._table()
+
+    def items(self):
+        return self._table().items()
+
+    def keys(self):
+        return self._table().keys()
+
+    def values(self):
+        return self._table().values()
+
+
+MATERIAL_COLORS = _MaterialColours()
 WALL_COLOR = "#8c564b"
 LASER_COLOR = "#d62728"
 SENSOR_COLOR = "#ff7f0e"

@@ -50,9 +50,9 @@ from typing import Any, Tuple, Union
 from .errors import decode_scene_text, MISSING, SceneError, did_you_mean
 from .facets import (FLATLAND_GEOMETRY_LENGTH_M, FLATLAND_MODIFIABLE_SEGMENTS, facet_count,
                      flatland_custom_objects, flatland_modified_objects)
-from .model import (CaptureSettings, Dielectric, Diffuse, LaserDevice, Material, Mirror,
-                    ReconstructionSettings, RelayWall, RoughDielectric, RoughMirror, Scene,
-                    SensorDevice, SpadArray)
+from ..materials import registry as _materials
+from .model import (CaptureSettings, Diffuse, LaserDevice, Material, ReconstructionSettings,
+                    RelayWall, Scene, SensorDevice, SpadArray)
 from .toml_io import _float, _Table, _type_name
 from .units import parse_length, parse_light_paths, parse_resolution
 from .validate import MAX_BINS, MAX_SPADS, validate_scene
@@ -77,8 +77,7 @@ _FILTER_KEYS = ("type", "wl", "sigma")
 
 # Flatland's own spellings (this loader reads Flatland's format and accepts exactly what Flatland
 # writes); each maps to the refnlos.options name of the same meaning (tests/test_options.py).
-_MATERIALS = ("Diffuse", "Mirror", "Dielectric", "RoughMirror", "RoughDielectric")
-_WALL_MATERIALS = ("Diffuse", "RoughMirror")
+#: (The material names are the registered types' ``flatland_name``: _flatland_types.)
 _SPREADS = ("Point", "Cone", "Beam", "Laser", "Area")
 _METHODS = {"Non-confocal": "single", "Confocal": "confocal"}
 _CAMERAS = {"Confocal": "confocal", "Time-gated": "time-gated", "Steady-state": "steady-state",
@@ -142,39 +141,57 @@ def _pair(t: _Table, key: str, ints: bool, what: str) -> Tuple[Any, Any]:
     return (v[0], v[1]) if ints else (_float(v[0]), _float(v[1]))
 
 
+def _flatland_types(wall: bool = False) -> dict:
+    """Flatland material name → refnlos material type (the registered types with a Flatland
+    name; on the wall only those the estimators support)."""
+    return {t.flatland_name: t for t in _materials.types()
+            if t.flatland_name and (t.wall_ok or not wall)}
+
+
+def _with(param: str) -> str:
+    return " or ".join(n for n, t in _flatland_types().items()
+                       if param in {p.name for p in t.params})
+
+
 def _hidden_material(st: _Table) -> Material:
-    kind = _choice(st, "hidden_mat", _MATERIALS)
-    rough = kind in ("RoughMirror", "RoughDielectric")
-    glass = kind in ("Dielectric", "RoughDielectric")
+    types = _flatland_types()
+    kind = _choice(st, "hidden_mat", tuple(types))
+    mt = types[kind]
+    names = {p.name for p in mt.params}
+    rough, glass = "roughness" in names, "ior" in names
     if st.has("hidden_roughness") and not rough:
-        raise SceneError(f"is only used with RoughMirror or RoughDielectric (hidden_mat is "
+        raise SceneError(f"is only used with {_with('roughness')} (hidden_mat is "
                          f"{kind!r})", field="scene.hidden_roughness",
                          value=st.raw("hidden_roughness"))
     if st.has("hidden_ior") and not glass:
-        raise SceneError(f"is only used with Dielectric or RoughDielectric (hidden_mat is "
+        raise SceneError(f"is only used with {_with('ior')} (hidden_mat is "
                          f"{kind!r})", field="scene.hidden_ior", value=st.raw("hidden_ior"))
-    r = _positive(st, "hidden_roughness", "a positive roughness", "0.2") if rough else None
-    ior = _positive(st, "hidden_ior", "a positive index of refraction", "1.5",
-                    FLATLAND_DEFAULT_IOR) if glass else None
-    if kind == "Diffuse":
-        return Diffuse(albedo=FLATLAND_HIDDEN_ALBEDO)
-    if kind == "Mirror":
-        return Mirror()
-    if kind == "Dielectric":
-        return Dielectric(ior=ior)
-    if kind == "RoughMirror":
-        return RoughMirror(roughness=r)
-    return RoughDielectric(roughness=r, ior=ior)
+    kw = {}
+    if rough:
+        kw["roughness"] = _positive(st, "hidden_roughness", "a positive roughness", "0.2")
+    if glass:
+        kw["ior"] = _positive(st, "hidden_ior", "a positive index of refraction", "1.5",
+                              FLATLAND_DEFAULT_IOR)
+    if "albedo" in names:
+        kw["albedo"] = FLATLAND_HIDDEN_ALBEDO
+    return mt.cls(**kw)
 
 
 def _wall_material(st: _Table) -> Material:
-    kind = _choice(st, "wall_mat", _WALL_MATERIALS)
-    if kind == "Diffuse":
+    types = _flatland_types(wall=True)
+    kind = _choice(st, "wall_mat", tuple(types))
+    mt = types[kind]
+    if "roughness" not in {p.name for p in mt.params}:
         if st.has("wall_roughness"):
-            raise SceneError("is only used with wall_mat = \"RoughMirror\"",
+            raise SceneError(f"is only used with wall_mat = {_with_wall('roughness')}",
                              field="scene.wall_roughness", value=st.raw("wall_roughness"))
-        return Diffuse(albedo=0.5)
-    return RoughMirror(roughness=_positive(st, "wall_roughness", "a positive roughness", "0.5"))
+        return mt.cls(**({"albedo": 0.5} if mt.albedo_param == "albedo" else {}))
+    return mt.cls(roughness=_positive(st, "wall_roughness", "a positive roughness", "0.5"))
+
+
+def _with_wall(param: str) -> str:
+    return " or ".join(f'"{n}"' for n, t in _flatland_types(wall=True).items()
+                       if param in {p.name for p in t.params})
 
 
 def _hidden_scene(st: _Table):

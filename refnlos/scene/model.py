@@ -23,71 +23,16 @@ Point = Tuple[float, float]
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Diffuse:
-    """Two-sided Lambertian reflector, BRDF f = albedo / 2 (2D)."""
+# The material dataclasses live in their material modules (refnlos.materials, one module per
+# material type, registered once); the scene model re-exports them.
+from ..materials import (BK7_SELLMEIER_B, BK7_SELLMEIER_C, Dielectric, Diffuse,  # noqa: E402
+                         Mirror, RoughDielectric, RoughMirror)
+from ..materials import registry as _materials  # noqa: E402
 
-    albedo: float = 0.5
-
-
-@dataclass(frozen=True)
-class Mirror:
-    """Perfect specular reflector, wo = (-wi.x, wi.y) in the local frame, weight = reflectance."""
-
-    reflectance: float = 1.0
-
-
-@dataclass(frozen=True)
-class Dielectric:
-    """Smooth dielectric interface (Fresnel reflection / refraction).
-
-    ``ior`` is the index of refraction inside the closed shape (outside is 1). When Sellmeier
-    coefficients are given (``sellmeier_b``, ``sellmeier_c``, λ in µm) the index depends on the
-    wavelength, n²(λ) = 1 + Σ B_i λ² / (λ² − C_i), and ``ior`` is ignored by dispersive renders.
-    """
-
-    ior: float = 1.5
-    sellmeier_b: Optional[Tuple[float, float, float]] = None
-    sellmeier_c: Optional[Tuple[float, float, float]] = None
-
-    def ior_at(self, wavelength_um: float) -> float:
-        """Index of refraction at ``wavelength_um`` (µm): Sellmeier when given, else ``ior``."""
-        if self.sellmeier_b is None:
-            return self.ior
-        lam2 = wavelength_um * wavelength_um
-        n2 = 1.0 + sum(b * lam2 / (lam2 - c) for b, c in zip(self.sellmeier_b, self.sellmeier_c))
-        return math.sqrt(n2)
-
-
-#: Schott BK7 Sellmeier coefficients (REFERENCE §3).
-BK7_SELLMEIER_B = (1.03961212, 0.231792344, 1.01046945)
-BK7_SELLMEIER_C = (0.00600069867, 0.0200179144, 103.560653)
-
-
-@dataclass(frozen=True)
-class RoughMirror:
-    """Rough conductor with Tantalum's sech² microfacet normal distribution of width ``roughness``."""
-
-    roughness: float = 0.2
-    reflectance: float = 1.0
-
-
-@dataclass(frozen=True)
-class RoughDielectric:
-    """Rough dielectric interface with Tantalum's sech² microfacet distribution."""
-
-    roughness: float = 0.2
-    ior: float = 1.5
-
-
+#: Any registered material dataclass (the built-ins are listed for type checkers).
 Material = Union[Diffuse, Mirror, Dielectric, RoughMirror, RoughDielectric]
-MATERIAL_TYPES = {
-    "diffuse": Diffuse,
-    "mirror": Mirror,
-    "dielectric": Dielectric,
-    "rough_mirror": RoughMirror,
-    "rough_dielectric": RoughDielectric,
-}
+#: Material type name → dataclass, in kind order: the material registry's live table.
+MATERIAL_TYPES = _materials.TYPES
 
 
 def _canonicalise(obj, **options) -> None:
@@ -108,7 +53,7 @@ def _kind_of(obj, table: dict, what: str) -> str:
 
 def material_kind(material: Material) -> str:
     """The snake_case kind name of a material (``"diffuse"``, ``"rough_mirror"``, ...)."""
-    return _kind_of(material, MATERIAL_TYPES, "material")
+    return _materials.of(material).name
 
 
 # --------------------------------------------------------------------------------------------

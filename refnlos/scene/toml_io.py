@@ -34,11 +34,12 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 from ..options import Camera, CaptureMode, Choice, Estimator, Filter, LensShape, MaterialKind
 from .errors import decode_scene_text, MISSING, SceneError, did_you_mean, join_path
-from .model import (BK7_SELLMEIER_B, BK7_SELLMEIER_C, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
+from ..materials import registry as _materials
+from .model import (MATERIAL_TYPES, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
                     ConeEmitter, Dielectric, Diffuse, LaserDevice, LaserEmitter, Lens, Material,
-                    Mirror, PointEmitter, Polygon, Polyline, Prism, ReconstructionSettings,
-                    RelayWall, RoughDielectric, RoughMirror, Scene, SceneBounds, Segment,
-                    SensorDevice, Shape, SpadArray, material_kind, shape_kind)
+                    PointEmitter, Polygon, Polyline, Prism, ReconstructionSettings,
+                    RelayWall, Scene, SceneBounds, Segment,
+                    SensorDevice, Shape, SpadArray, shape_kind)
 from .units import parse_length, parse_opl
 from .validate import (MAX_BINS, MAX_POINTS, spad_spacing_m, validate_emitter,
                        validate_material, validate_scene, validate_shape)
@@ -72,10 +73,8 @@ def _norm(word: str) -> str:
     return re.sub(r"[\s_\-]+", "_", word.strip().lower())
 
 
-#: Material type name or alias (refnlos.options.MaterialKind) → model class.
-_MATERIAL_CLASSES = {"diffuse": Diffuse, "mirror": Mirror, "dielectric": Dielectric,
-                     "rough_mirror": RoughMirror, "rough_dielectric": RoughDielectric}
-_SELLMEIER_PRESETS = {"bk7": (BK7_SELLMEIER_B, BK7_SELLMEIER_C)}
+#: Material types come from the material registry (refnlos.materials): type name → dataclass.
+_MATERIAL_CLASSES = MATERIAL_TYPES
 _SHAPE_TYPES = ("segment", "segments", "segments_csv", "polyline", "polygon", "box", "circle",
                 "lens", "prism")
 _EMITTER_TYPES = ("point", "cone", "beam", "laser", "area")
@@ -254,13 +253,9 @@ def _number_list(v, path: str, n: int, what: str) -> Tuple[float, ...]:
 # Materials, shapes, emitters
 # --------------------------------------------------------------------------------------------
 
-_MATERIAL_KEYS = {
-    "diffuse": ("type", "albedo"),
-    "mirror": ("type", "reflectance"),
-    "dielectric": ("type", "ior", "sellmeier", "sellmeier_b", "sellmeier_c"),
-    "rough_mirror": ("type", "roughness", "reflectance"),
-    "rough_dielectric": ("type", "roughness", "ior"),
-}
+def _material_keys(mt) -> tuple:
+    """The keys a material table of type ``mt`` may hold: type, its parameters, its presets."""
+    return ("type",) + tuple(p.name for p in mt.params) + tuple(mt.presets)
 
 
 def _material(v, path: str, named: Dict[str, Material]) -> Material:
@@ -279,8 +274,8 @@ def _material(v, path: str, named: Dict[str, Material]) -> Material:
         raise SceneError('must be a material table like { type = "diffuse", albedo = 0.5 } or '
                          f"a material name (got {_type_name(v)})", field=path, value=v)
     if "type" not in v:
-        raise SceneError("is required (one of diffuse, mirror, dielectric, rough_mirror, "
-                         "rough_dielectric)", field=join_path(path, "type"))
+        raise SceneError(f"is required (one of {', '.join(_MATERIAL_CLASSES)})",
+                         field=join_path(path, "type"))
     t0 = v["type"]
     kind = MaterialKind.lookup(t0)
     if kind is None:
@@ -288,31 +283,23 @@ def _material(v, path: str, named: Dict[str, Material]) -> Material:
         raise SceneError("is not a known material type", field=join_path(path, "type"),
                          value=t0, allowed=list(_MATERIAL_CLASSES),
                          fix=f"did you mean '{guess}'?" if guess else None)
-    t = _Table(v, path, _MATERIAL_KEYS[kind])
-    if kind == "diffuse":
-        m = Diffuse(albedo=t.number("albedo", Diffuse.albedo))
-    elif kind == "mirror":
-        m = Mirror(reflectance=t.number("reflectance", Mirror.reflectance))
-    elif kind == "dielectric":
-        b = c = None
-        if t.has("sellmeier"):
-            if t.has("sellmeier_b") or t.has("sellmeier_c"):
-                raise SceneError("give either a sellmeier preset or sellmeier_b/sellmeier_c, "
-                                 "not both", field=t.p("sellmeier"), value=t.raw("sellmeier"))
-            preset = t.enum("sellmeier", list(_SELLMEIER_PRESETS))
-            b, c = _SELLMEIER_PRESETS[preset]
-        if t.has("sellmeier_b"):
-            b = _number_list(t.raw("sellmeier_b"), t.p("sellmeier_b"), 3, "3 numbers B1..B3")
-        if t.has("sellmeier_c"):
-            c = _number_list(t.raw("sellmeier_c"), t.p("sellmeier_c"), 3,
-                             "3 numbers C1..C3 (µm²)")
-        m = Dielectric(ior=t.number("ior", Dielectric.ior), sellmeier_b=b, sellmeier_c=c)
-    elif kind == "rough_mirror":
-        m = RoughMirror(roughness=t.number("roughness", RoughMirror.roughness),
-                        reflectance=t.number("reflectance", RoughMirror.reflectance))
-    else:
-        m = RoughDielectric(roughness=t.number("roughness", RoughDielectric.roughness),
-                            ior=t.number("ior", RoughDielectric.ior))
+    mt = _materials.get(kind)
+    t = _Table(v, path, _material_keys(mt))
+    values = {}
+    for key, presets in mt.presets.items():
+        if t.has(key):
+            names = sorted({p for preset in presets.values() for p in preset})
+            if any(t.has(p) for p in names):
+                raise SceneError(f"give either a {key} preset or {'/'.join(names)}, not both",
+                                 field=t.p(key), value=t.raw(key))
+            values.update(presets[t.enum(key, list(presets))])
+    for p in mt.params:
+        if p.kind == "triple":
+            if t.has(p.name):
+                values[p.name] = _number_list(t.raw(p.name), t.p(p.name), 3, p.what)
+        else:
+            values[p.name] = t.number(p.name, p.default)
+    m = mt.cls(**values)
     validate_material(m, path)
     return m
 
@@ -789,24 +776,12 @@ def _nums(xs) -> str:
 
 
 def _material_inline(m: Material) -> str:
-    kind = material_kind(m)
-    items = [f'type = "{kind}"']
-    if isinstance(m, Diffuse):
-        items.append(f"albedo = {_fnum(m.albedo)}")
-    elif isinstance(m, Mirror):
-        items.append(f"reflectance = {_fnum(m.reflectance)}")
-    elif isinstance(m, Dielectric):
-        items.append(f"ior = {_fnum(m.ior)}")
-        if m.sellmeier_b is not None:
-            items.append(f"sellmeier_b = {_nums(m.sellmeier_b)}")
-        if m.sellmeier_c is not None:
-            items.append(f"sellmeier_c = {_nums(m.sellmeier_c)}")
-    elif isinstance(m, RoughMirror):
-        items.append(f"roughness = {_fnum(m.roughness)}")
-        items.append(f"reflectance = {_fnum(m.reflectance)}")
-    elif isinstance(m, RoughDielectric):
-        items.append(f"roughness = {_fnum(m.roughness)}")
-        items.append(f"ior = {_fnum(m.ior)}")
+    mt = _materials.of(m)
+    items = [f'type = "{mt.name}"']
+    for p in mt.params:
+        x = getattr(m, p.name)
+        if x is not None:
+            items.append(f"{p.name} = {_nums(x) if p.kind == 'triple' else _fnum(x)}")
     return "{ " + ", ".join(items) + " }"
 
 

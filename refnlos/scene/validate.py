@@ -10,14 +10,15 @@ import math
 from numbers import Integral, Real
 from typing import Any, Optional
 
+from ..materials import registry as _materials
 from .errors import MISSING, SceneError, did_you_mean
 import numpy as np
 
 from .geometry import GeometryError, shape_edges
 from .model import (CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS, FILTERS, LENS_SHAPES, AreaEmitter,
-                    BeamEmitter, Box, CaptureSettings, Circle, ConeEmitter, Dielectric, Diffuse,
-                    LaserDevice, LaserEmitter, Lens, Mirror, PointEmitter, Polygon, Polyline,
-                    Prism, ReconstructionSettings, RelayWall, RoughDielectric, RoughMirror, Scene,
+                    BeamEmitter, Box, CaptureSettings, Circle, ConeEmitter,
+                    LaserDevice, LaserEmitter, Lens, PointEmitter, Polygon, Polyline,
+                    Prism, ReconstructionSettings, RelayWall, Scene,
                     SceneBounds, Segment, SensorDevice, SpadArray, shape_kind)
 
 __all__ = ["validate_scene", "validate_material", "validate_shape", "validate_emitter",
@@ -36,8 +37,10 @@ MAX_VOXELS = 1 << 26
 MAX_VOXELS_TEXT = "8192 x 8192"
 #: SPAD and laser points must lie this close to the relay wall segment.
 ON_WALL_TOLERANCE_M = 1e-6
-#: Wall materials the capture estimators support (REFERENCE §4).
-WALL_MATERIALS = (Diffuse, RoughMirror)
+def wall_materials() -> tuple:
+    """The material types the capture estimators support on the relay wall (REFERENCE §4):
+    the non-delta ones with an eval (``MaterialType.wall_ok``)."""
+    return tuple(t for t in _materials.types() if t.wall_ok)
 
 
 def _err(path: str, value: Any, message: str, **kw) -> SceneError:
@@ -142,46 +145,26 @@ def check_points(pts, path: str, min_count: int = 1) -> tuple:
 
 
 def validate_material(m, path: str = "material") -> None:
-    """Check one material (types and ranges)."""
-    if isinstance(m, Diffuse):
-        check_number(m.albedo, f"{path}.albedo", lo=0.0, hi=1.0,
-                     what="an albedo in [0, 1]", example="0.5")
-    elif isinstance(m, Mirror):
-        check_number(m.reflectance, f"{path}.reflectance", lo=0.0, hi=1.0,
-                     what="a reflectance in [0, 1]", example="1.0")
-    elif isinstance(m, Dielectric):
-        check_positive(m.ior, f"{path}.ior", "a positive index of refraction", "1.5")
-        b, c = m.sellmeier_b, m.sellmeier_c
-        if (b is None) != (c is None):
-            missing = "sellmeier_c" if c is None else "sellmeier_b"
-            raise _err(f"{path}.{missing}", None,
-                       "is required when the other Sellmeier coefficients are given "
-                       "(3 numbers each)")
-        if b is not None:
-            for name, arr in (("sellmeier_b", b), ("sellmeier_c", c)):
-                if (not isinstance(arr, (tuple, list)) or len(arr) != 3
-                        or not all(_is_number(v) and _finite(v) for v in arr)):
-                    raise _err(f"{path}.{name}", arr, "must be 3 finite numbers")
-            for lam in (0.38, 0.55, 0.78):
-                try:
-                    n = m.ior_at(lam)
-                except (ValueError, ZeroDivisionError, OverflowError, TypeError):
-                    n = float("nan")
-                if not (isinstance(n, float) and math.isfinite(n) and n > 0):
-                    raise _err(f"{path}.sellmeier_c", c,
-                               f"the Sellmeier formula gives no real positive index at "
-                               f"{lam} µm (C_i are in µm², e.g. BK7's)")
-    elif isinstance(m, RoughMirror):
-        check_positive(m.roughness, f"{path}.roughness", "a positive roughness", "0.2")
-        check_number(m.reflectance, f"{path}.reflectance", lo=0.0, hi=1.0,
-                     what="a reflectance in [0, 1]", example="1.0")
-    elif isinstance(m, RoughDielectric):
-        check_positive(m.roughness, f"{path}.roughness", "a positive roughness", "0.2")
-        check_positive(m.ior, f"{path}.ior", "a positive index of refraction", "1.5")
-    else:
-        raise _err(path, m, "is not a material",
-                   allowed=["diffuse", "mirror", "dielectric", "rough_mirror",
-                            "rough_dielectric"])
+    """Check one material: each parameter against the range its material type declares
+    (:mod:`refnlos.materials`), then the type's own check."""
+    try:
+        mt = _materials.of(m)
+    except TypeError:
+        raise _err(path, m, "is not a material", allowed=list(_materials.TYPES)) from None
+    for p in mt.params:
+        x = getattr(m, p.name)
+        if p.kind == "triple":
+            if x is not None and (not isinstance(x, (tuple, list)) or len(x) != 3
+                                  or not all(_is_number(v) and _finite(v) for v in x)):
+                raise _err(f"{path}.{p.name}", x, "must be 3 finite numbers")
+        else:
+            check_number(x, f"{path}.{p.name}", lo=p.lo, hi=p.hi, lo_open=p.lo_open,
+                         what=p.what, example=p.example)
+    if mt.check is not None:
+        bad = mt.check(m)
+        if bad is not None:
+            name, value, message = bad
+            raise _err(f"{path}.{name}", value, message)
 
 
 def validate_shape(s, path: str = "object", check_geometry: bool = True) -> None:
@@ -296,10 +279,11 @@ def validate_wall(w, path: str = "wall") -> None:
     if tuple(w.p0) == tuple(w.p1):
         raise _err(f"{path}.p1", w.p1, "equals p0: the relay wall needs a positive length")
     validate_material(w.material, f"{path}.material")
-    if not isinstance(w.material, WALL_MATERIALS):
+    walls = wall_materials()
+    if not any(type(w.material) is t.cls for t in walls):
+        names = [t.name for t in walls]
         raise _err(f"{path}.material", w.material,
-                   "the relay wall must be diffuse or rough_mirror (REFERENCE §4)",
-                   allowed=["diffuse", "rough_mirror"])
+                   f"the relay wall must be {' or '.join(names)} (REFERENCE §4)", allowed=names)
 
 
 def spad_spacing_m(spads: SpadArray) -> float:

@@ -23,7 +23,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..runtime.backend import drjit as _drjit
-from .scene_data import KIND_DIFFUSE, KIND_ROUGH_MIRROR
+from ..materials import registry as _materials
 from .intersect import NO_HIT, intersect
 from . import tracer as _tr
 
@@ -41,7 +41,8 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     order = sd.bvh.order if sd.bvh is not None else np.arange(sd.n_segments)
     p0, e, mat = sd.p0[order], sd.e[order], sd.mat[order]
     kinds = sd.kinds[mat]
-    ok = np.isin(kinds, [KIND_DIFFUSE, KIND_ROUGH_MIRROR]) & (order != sd.wall_id)
+    non_delta = [t.kind for t in _materials.types() if not t.is_delta]
+    ok = np.isin(kinds, non_delta) & (order != sd.wall_id)
     ys, segs, dls, tans = [], [], [], []
     for i in np.nonzero(ok)[0]:
         L = float(np.hypot(*e[i]))
@@ -61,9 +62,10 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     spot = np.tile(np.arange(n_spots), n_nodes)
     F32 = lambda a: Float(np.ascontiguousarray(a, np.float32))
     K = SimpleNamespace(
-        T=T, g=g, c=c, b=kernel.b, f=kernel.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
+        T=T, dr=dr, g=g, c=c, f=kernel.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
         Array2f=Array2f, connect=True, mode=kernel.mode, spad_uniform=sd.spad_uniform,
-        wall_rough=kernel.features["wall_rough"], tally=False)
+        materials=kernel.materials, non_delta=[t for t in kernel.materials if not t.is_delta],
+        wall_type=kernel.wall_type, tally=False)
     K.H = dr.zeros(Float, n_rows * n_spads * n_bins)
     y = Array2f(F32(Y[node, 0]), F32(Y[node, 1]))
     seg = UInt32(S[node].astype(np.uint32))
@@ -88,13 +90,8 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     _, hit, _ = intersect(g, spawn, -d, r_ly - 2 * _tr.SPAWN_OFFSET_M - 1e-6, seg, active, True)
     active &= hit == NO_HIT
     beta = intensity * cos_yl / r_ly * dl
-    m = dr.gather(UInt32, g.seg_mat, seg)
-    kind = dr.gather(UInt32, g.mat_kind, m)
-    alb = dr.gather(Float, g.mat_albedo, m)
-    tab = dr.gather(UInt32, g.mat_mf, m)
-    sig = dr.gather(Float, g.mf_sigma, tab)
+    v = _tr.gather_vertex(K, d, seg, None, Float(1.0))
     tau = c.fal * dr.norm(to_dev) + r_ly
-    _tr._connect_all(K, y, d, nf, tau, beta, Float(1.0), l, seg, kind, alb, tab, sig, active,
-                     tangent, dl)
+    _tr._connect_all(K, v, y, tau, beta, l, active, tangent, dl)
     dr.eval(K.H)
     return K.H.numpy().astype(np.float64).reshape(n_rows, n_spads, n_bins)

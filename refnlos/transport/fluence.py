@@ -25,7 +25,8 @@ from ..runtime import backend as _backend
 from .intersect import NO_HIT, intersect
 from .render import batch_seed
 from .scene_data import TransportError, prepare
-from .tracer import make_bsdf, sample_bsdf, sample_wavelength, upload
+from ..materials import registry as _materials
+from .tracer import gather_vertex, sample_bsdf, sample_wavelength, upload
 
 EMITTER_POINT, EMITTER_CONE, EMITTER_BEAM, EMITTER_AREA = range(4)
 
@@ -122,8 +123,9 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     sd = prepare(scene, "single", need_nlos=False, light_points=starts)
     g = upload(T, sd, cells=False)
     features = dict(sd.features)
-    K = SimpleNamespace(T=T, g=g, b=make_bsdf(T, g), f=features, Float=T.Float, UInt32=T.UInt32,
-                        Bool=T.Bool, Array2f=T.Array2f, wall_rough=features["wall_rough"])
+    mats = [t for t in _materials.types() if features[t.flag]]
+    K = SimpleNamespace(T=T, dr=dr, g=g, f=features, Float=T.Float, UInt32=T.UInt32,
+                        Bool=T.Bool, Array2f=T.Array2f, materials=mats)
     Fo = lambda v: dr.opaque(T.Float, float(v))
     K.px = SimpleNamespace(x0=Fo(x0), y1=Fo(y1), sx=Fo(W / (x1 - x0)), sy=Fo(Hh / (y1 - y0)),
                            W=dr.opaque(T.UInt32, W), H=dr.opaque(T.UInt32, Hh),
@@ -268,14 +270,9 @@ def _fluence_paths(K, rng):
         active = found & (k <= K.max_bounces)
         # Scatter at the hit.
         hs = dr.select(found, hit, 0)
-        m = dr.gather(UInt32, g.seg_mat, hs)
-        kind = dr.gather(UInt32, g.mat_kind, m)
-        alb = dr.gather(Float, g.mat_albedo, m)
-        ng = dr.gather(Array2f, g.seg_ng, hs)
-        nf = dr.select(dr.dot(d, ng) < 0, ng, -ng)
-        tab = dr.gather(UInt32, g.mat_mf, m)
-        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, hs, u, n_cur, tab, rng,
-                                           lam)
+        v = gather_vertex(K, d, hs, u, n_cur, lam)
+        ng = v.ng
+        wo, w, delta, n_next = sample_bsdf(K, v, rng)
         beta *= w
         active &= beta > 0
         q = dr.gather(g.Array4f, g.seg_pe, hs)

@@ -6,7 +6,8 @@ microfacet tables of the rough materials, the SPAD / laser-spot geometry, and an
 BVH (:mod:`refnlos.transport.bvh`). Everything is validated here, before any kernel is built, so
 bad input fails with a message that names the field.
 
-Material kinds (``KIND_*``) are small integers; the kernel dispatches on them.
+Material kinds are the registry's kind ids (:mod:`refnlos.materials`), small integers the kernel
+dispatches on; the feature flags ``has_<material>`` say which material code a kernel compiles.
 """
 from __future__ import annotations
 
@@ -16,14 +17,40 @@ from typing import Optional
 import numpy as np
 
 from ..scene.geometry import SegmentSoup, flatten_scene
-from ..scene.model import (Dielectric, Diffuse, Mirror, RoughDielectric, RoughMirror, Scene,
-                           material_kind)
+from ..materials import registry as _materials
+from ..scene.model import Diffuse, Scene, material_kind
 from . import bvh as _bvh
 from . import microfacet as _mf
 
-KIND_DIFFUSE, KIND_MIRROR, KIND_DIELECTRIC, KIND_ROUGH_MIRROR, KIND_ROUGH_DIELECTRIC = range(5)
-_KIND = {Diffuse: KIND_DIFFUSE, Mirror: KIND_MIRROR, Dielectric: KIND_DIELECTRIC,
-         RoughMirror: KIND_ROUGH_MIRROR, RoughDielectric: KIND_ROUGH_DIELECTRIC}
+#: Kind ids of the built-in materials (the registry assigns them: kind = registration order).
+KIND_DIFFUSE, KIND_MIRROR, KIND_DIELECTRIC, KIND_ROUGH_MIRROR, KIND_ROUGH_DIELECTRIC = (
+    _materials.get(n).kind for n in ("diffuse", "mirror", "dielectric", "rough_mirror",
+                                     "rough_dielectric"))
+
+
+def material_features(kinds_used, wall_kind=None, dispersion=False) -> dict:
+    """The kernel feature flags of a scene: ``has_<material>`` for every registered material
+    type (True when a segment, the wall included, uses it), ``has_transmissive`` (any
+    refracting material), ``has_rough`` (any microfacet material), ``wall_kind`` (the wall
+    material's kind id, or None) and ``has_dispersion``."""
+    used = {int(k) for k in kinds_used}
+    f = {t.flag: t.kind in used for t in _materials.types()}
+    f["has_transmissive"] = any(t.transmissive and t.kind in used for t in _materials.types())
+    f["has_rough"] = any(t.rough and t.kind in used for t in _materials.types())
+    f["wall_kind"] = None if wall_kind is None else int(wall_kind)
+    f["has_dispersion"] = bool(dispersion)
+    return f
+
+
+def general_features(features: dict) -> dict:
+    """The flags of the general kernel (``specialise=False``): every material compiled; the
+    wall's material and dispersion stay as the scene has them."""
+    f = dict(features)
+    for t in _materials.types():
+        f[t.flag] = True
+    f["has_transmissive"] = any(t.transmissive for t in _materials.types())
+    f["has_rough"] = any(t.rough for t in _materials.types())
+    return f
 
 #: Wavelength range of dispersive renders (nm): λ is sampled uniformly in it per path.
 WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM = 380.0, 780.0
@@ -149,10 +176,11 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     wall_material = 0
     if wall is not None:
         wm = wall.material
-        if not isinstance(wm, (Diffuse, RoughMirror)):
+        if not _materials.of(wm).wall_ok:
+            ok = " or ".join(repr(t.name) for t in _materials.types() if t.wall_ok)
             raise TransportError(
                 f"wall.material: {material_kind(wm)!r} is not supported for the relay wall; use "
-                "'diffuse' or 'rough_mirror' (the estimators need a non-delta wall BSDF)")
+                f"{ok} (the estimators need a non-delta wall BSDF)")
         mats.append(wm)
         wall_material = len(mats) - 1
         wp0 = np.asarray(wall.p0, float)
@@ -178,24 +206,25 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
         mat = np.zeros(1, np.uint32)
         closed = np.zeros(1, bool)
 
-    kinds = np.array([_KIND[type(m)] for m in mats], np.uint32)
-    albedo = np.array([getattr(m, "albedo", getattr(m, "reflectance", 1.0)) for m in mats], float)
-    ior = np.array([getattr(m, "ior", 1.0) if isinstance(m, (Dielectric, RoughDielectric))
-                    else 1.0 for m in mats], float)
-    for i, m in enumerate(mats):
+    types = [_materials.of(m) for m in mats]
+    kinds = np.array([t.kind for t in types], np.uint32)
+    albedo = np.array([t.albedo(m) for t, m in zip(types, mats)], float)
+    ior = np.array([t.ior(m) for t, m in zip(types, mats)], float)
+    for i, (t, m) in enumerate(zip(types, mats)):
         if not (0.0 <= albedo[i] <= 1.0):
             raise TransportError(f"material {m!r}: albedo/reflectance {albedo[i]} must be in [0, 1]")
-        if isinstance(m, (Dielectric, RoughDielectric)) and not ior[i] >= 1.0:
+        if t.transmissive and not ior[i] >= 1.0:
             raise TransportError(f"material {m!r}: ior {ior[i]} must be >= 1")
-        if isinstance(m, (RoughMirror, RoughDielectric)) and not m.roughness > 0:
+        if t.rough and not m.roughness > 0:
             raise TransportError(f"material {m!r}: roughness must be > 0 (use a smooth material "
                                  "for roughness 0)")
     # Sellmeier dispersion (REFERENCE §3): n²(λ) = 1 + Σ B_i λ² / (λ² − C_i), λ in µm.
     sellmeier = np.zeros((len(mats), 6))
     lam = np.linspace(WAVELENGTH_MIN_NM, WAVELENGTH_MAX_NM, 401) * 1e-3
-    for i, m in enumerate(mats):
-        if isinstance(m, Dielectric) and m.sellmeier_b is not None:
-            Bc, Cc = tuple(m.sellmeier_b), tuple(m.sellmeier_c or ())
+    for i, (t, m) in enumerate(zip(types, mats)):
+        coef = None if t.sellmeier is None else t.sellmeier(m)
+        if coef is not None:
+            Bc, Cc = tuple(coef[:3]), tuple(coef[3:])
             if len(Bc) != 3 or len(Cc) != 3:
                 raise TransportError(f"material {m!r}: sellmeier_b and sellmeier_c need three "
                                      "coefficients each (λ in µm)")
@@ -206,10 +235,10 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
                     f"[{WAVELENGTH_MIN_NM:.0f}, {WAVELENGTH_MAX_NM:.0f}] nm (a pole C_i = λ² in "
                     "range?); check sellmeier_c (µm²)")
             sellmeier[i] = Bc + Cc
-    rough = sorted({float(m.roughness) for m in mats if isinstance(m, (RoughMirror, RoughDielectric))})
+    rough = sorted({float(m.roughness) for t, m in zip(types, mats) if t.rough})
     mf_tables = _mf.build_tables(rough) if rough else None
-    mf_index = np.array([rough.index(float(m.roughness)) if isinstance(m, (RoughMirror, RoughDielectric))
-                         else 0 for m in mats], np.uint32)
+    mf_index = np.array([rough.index(float(m.roughness)) if t.rough else 0
+                         for t, m in zip(types, mats)], np.uint32)
 
     b = scene.bounds
     bmin = np.asarray(b.center, float) - np.asarray(b.half_size, float)
@@ -217,16 +246,9 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     if not np.all(bmax > bmin):
         raise TransportError(f"bounds.half_size: {b.half_size} must be positive")
 
-    features = dict(
-        has_mirror=bool(np.any(kinds[mat] == KIND_MIRROR)),
-        has_dielectric=bool(np.any(np.isin(kinds[mat], [KIND_DIELECTRIC, KIND_ROUGH_DIELECTRIC]))),
-        has_smooth_dielectric=bool(np.any(kinds[mat] == KIND_DIELECTRIC)),
-        has_rough_mirror=bool(np.any(kinds[mat] == KIND_ROUGH_MIRROR)),
-        has_rough_dielectric=bool(np.any(kinds[mat] == KIND_ROUGH_DIELECTRIC)),
-        has_diffuse=bool(np.any(kinds[mat] == KIND_DIFFUSE)),
-        wall_rough=bool(wall is not None and kinds[wall_material] == KIND_ROUGH_MIRROR),
-        has_dispersion=bool(np.any(sellmeier[mat, :3].sum(1) > 0)),
-    )
+    features = material_features(np.unique(kinds[mat]),
+                                 kinds[wall_material] if wall is not None else None,
+                                 bool(np.any(sellmeier[mat, :3].sum(1) > 0)))
 
     # bvh: None (automatic by size), False (brute force), True / "sah" / "median" (build).
     if bvh is not None and not isinstance(bvh, bool) and bvh not in ("sah", "median"):

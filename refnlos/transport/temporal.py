@@ -611,7 +611,7 @@ def build_temporal(scene, *, emitter_profile=None, sensor_profile=None, scatteri
         for mat, prof in scattering_delays.items():
             if type(mat) not in MATERIAL_TYPES.values():
                 raise TransportError(f"scattering_delays: key {mat!r} is not a refnlos material "
-                                     "(Diffuse, Mirror, Dielectric, RoughMirror, RoughDielectric)")
+                                     f"({', '.join(c.__name__ for c in MATERIAL_TYPES.values())})")
             _check_profile(f"scattering_delays[{mat!r}]", prof)
             hits = [i for i, m in enumerate(mats) if m == mat]
             if not hits:

@@ -47,12 +47,11 @@ import numpy as np
 from . import bvh as _bvh
 from . import direction_cells as _cells
 from . import microfacet as _mf
-from .bsdf import make_bsdf
+from ..materials import registry as _materials
 from .extrusion import sample_sec_phi
 from ..runtime.backend import drjit as _drjit
 from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
-from .scene_data import (WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, KIND_DIELECTRIC, KIND_DIFFUSE, KIND_MIRROR, KIND_ROUGH_DIELECTRIC,
-                         KIND_ROUGH_MIRROR, SceneData)
+from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
 #: Spawned rays start this far off the surface (metres) ...
 SPAWN_OFFSET_M = 1e-6
@@ -185,7 +184,7 @@ def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
     # with cull * den > 0 comes from inside and is ignored (light cannot be inside them).
     right = np.stack([e[:, 1], -e[:, 0]], 1)
     orient = np.where(np.sum(right * (n0 + n1), 1) >= 0, 1.0, -1.0)
-    opaque = ~np.isin(sd.kinds[mat], [KIND_DIELECTRIC, KIND_ROUGH_DIELECTRIC])
+    opaque = ~np.isin(sd.kinds[mat], _transmissive_kinds())
     cull = np.where(closed & opaque, orient, 0.0)
     g.seg_aux = F(np.stack([1.0 / L, cull], 1))
     g.seg_ng = F(ng)
@@ -277,11 +276,11 @@ class Kernel:
         self.g = upload(T, sd, cells)
         dr = T.dr
         Float, UInt32 = T.Float, T.UInt32
-        f = dict(sd.features)
-        if not specialise:
-            f = {k: (v if k in ("wall_rough", "has_dispersion") else True)
-                 for k, v in f.items()}
+        f = dict(sd.features) if specialise else general_features(sd.features)
         self.features = f
+        # The material types whose code this kernel compiles (registry order), and the wall's.
+        self.materials = [t for t in _materials.types() if f[t.flag]]
+        self.wall_type = (None if f["wall_kind"] is None else _materials.by_kind(f["wall_kind"]))
         self.n_spads = len(sd.spads)
         self.n_spots = len(sd.laser_spots)
         self.n_rows = self.n_spots if mode == "exhaustive" else 1
@@ -308,7 +307,6 @@ class Kernel:
             box_max=T.Array2f(*[dr.opaque(Float, v) for v in sd.bounds_max]),
             wall_mat=dr.opaque(UInt32, sd.wall_material),
         )
-        self.b = make_bsdf(T, self.g)
         # Vicinity: the wall length inside each SPAD's capture disc, 2r except within r of a
         # wall end (REFERENCE §4: divide by the wall length inside the disc).
         self.g.spad_inv_disc = _opaque_floats(T, 1.0 / disc_lengths(sd, capture_radius_m))
@@ -331,16 +329,18 @@ class Kernel:
 
     # ------------------------------------------------------------------------------------
     def _trace(self, per_spot, initstate, initseq):
-        T, g, c, b = self.T, self.g, self.c, self.b
+        T, g, c = self.T, self.g, self.c
         Float, UInt32 = T.Float, T.UInt32
         n_paths = per_spot * self.n_spots
         n_lanes = min(n_paths, self.lanes)
         K = SimpleNamespace(
-            T=T, g=g, c=c, b=b, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
+            T=T, dr=dr, g=g, c=c, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
-            spad_uniform=self.sd.spad_uniform, wall_rough=self.features["wall_rough"],
-            tally=self.tally, extruded=self.extruded, wavelength_um=self.wavelength_um,
-            tp=self.temporal)
+            spad_uniform=self.sd.spad_uniform, materials=self.materials,
+            non_delta=[t for t in self.materials if not t.is_delta],
+            transmissive=[t for t in self.materials if t.transmissive],
+            wall_type=self.wall_type, tally=self.tally, extruded=self.extruded,
+            wavelength_um=self.wavelength_um, tp=self.temporal)
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(T.Float64 if self.accumulate64 else Float,
@@ -399,13 +399,11 @@ def lane_rng(T, n_lanes: int, initstate: int, initseq: int):
 def _wall_eval(K, i, o):
     """f_wall(i → o) on the wall's front (i: toward the light, o: outgoing direction)."""
     g, c = K.g, K.c
-    alb = dr.gather(K.Float, g.mat_albedo, c.wall_mat)
-    if dr.hint(K.wall_rough, mode='scalar'):
-        tab = dr.gather(K.UInt32, g.mat_mf, c.wall_mat)
-        sig = dr.gather(K.Float, g.mf_sigma, tab)
-        return K.b["eval_rough_mirror"](i, o, c.wall_n, alb, tab, sig)
-    ok = (dr.dot(i, c.wall_n) > 0) & (dr.dot(o, c.wall_n) > 0)
-    return dr.select(ok, 0.5 * alb, 0.0)
+    v = _materials.Vertex(alb=dr.gather(K.Float, g.mat_albedo, c.wall_mat))
+    if dr.hint(K.wall_type.rough, mode='scalar'):
+        v.tab = dr.gather(K.UInt32, g.mat_mf, c.wall_mat)
+        v.sig = dr.gather(K.Float, g.mf_sigma, v.tab)
+    return K.wall_type.eval(K, v, i, o, c.wall_n)
 
 
 def _deposit(K, value, t_rec, row, s, active):
@@ -483,15 +481,19 @@ def _vicinity(K, x, d, tau, beta, l, active, trng=None):
 
 
 @dr.syntax
-def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, active,
-                 tangent=None, dl=None, rng=None, trng=None):
+def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None, trng=None):
     """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l).
+
+    ``v``: the vertex (:class:`refnlos.materials.Vertex`: incoming direction, facing normal,
+    medium index, segment, material kind and parameters); its BSDF is evaluated by the
+    non-delta material types the kernel compiles.
 
     Extruded mode (``rng`` given): each connection segment gets its own 3D length
     r · sec φ (:mod:`.extrusion`). Temporal terms (``trng``, :mod:`.temporal`): each
     connection draws the wall's scattering delay at x_s (if the wall material has one) and a
     sensor delay."""
-    g, c, b = K.g, K.c, K.b
+    g, c = K.g, K.c
+    d, nf, n_cur, seg = v.d, v.nf, v.n_cur, v.seg
     if dr.hint(K.mode == "confocal", mode='scalar'):
         s = K.UInt32(l)
         s_end = K.UInt32(l) + 1
@@ -506,16 +508,15 @@ def _connect_all(K, y, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, act
         pair0 = seg * g.n_spads
     while s < s_end:
         xs = dr.gather(K.Array2f, g.spads, s)
-        v = xs - y
-        r = dr.norm(v)
-        w = v / r
+        to_s = xs - y
+        r = dr.norm(to_s)
+        w = to_s / r
         cos_y = dr.dot(w, nf)
         cos_s = -dr.dot(w, c.wall_n)
         ok = (cos_y > 0) & (cos_s > 0)
-        fy = dr.select(ok, 0.5 * alb, 0.0)
-        if dr.hint(K.f["has_rough_mirror"], mode='scalar'):
-            fr = b["eval_rough_mirror"](-d, w, nf, alb, tab, sig)
-            fy = dr.select(kind == KIND_ROUGH_MIRROR, fr, fy)
+        fy = dr.zeros(K.Float, dr.width(w))
+        for mt in K.non_delta:                # Python loop: the compiled non-delta types
+            fy = dr.select(v.kind == mt.kind, mt.eval(K, v, -d, w, nf), fy)
         ds = dr.gather(K.Float, g.spad_sensor_dist, s)
         fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
         val = beta * fy * cos_y * cos_s / r * fw
@@ -585,20 +586,12 @@ def _trace_paths(K, rng, trng=None):
     while active:
         # ---------------- process vertex x_k (segment `seg`, incoming direction d)
         is_wall = seg == g.wall_id
-        m = dr.gather(UInt32, g.seg_mat, seg)
-        kind = dr.gather(UInt32, g.mat_kind, m)
-        alb = dr.gather(Float, g.mat_albedo, m)
-        ng = dr.gather(Array2f, g.seg_ng, seg)
+        v = gather_vertex(K, d, seg, hit_u, n_cur, lam)
+        m, kind, ng = v.m, v.kind, v.ng
         cos_d = dr.dot(d, ng)
-        nf = dr.select(cos_d < 0, ng, -ng)
-        tab = UInt32(0) + 0 * m
-        sig = Float(1.0) + 0 * alb
-        if dr.hint(f["has_rough_mirror"] or f["has_rough_dielectric"] or K.wall_rough, mode='scalar'):
-            tab = dr.gather(UInt32, g.mat_mf, m)
-            sig = dr.gather(Float, g.mf_sigma, tab)
-        non_delta = kind == KIND_DIFFUSE
-        if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
-            non_delta |= kind == KIND_ROUGH_MIRROR
+        non_delta = dr.full(Bool, False, dr.width(m))
+        for mt in K.non_delta:
+            non_delta |= kind == mt.kind
         if dr.hint(K.extruded, mode='scalar'):
             # The specular chain that ends at this non-delta vertex gets one elevation φ.
             sec = sample_sec_phi(rng)
@@ -618,22 +611,21 @@ def _trace_paths(K, rng, trng=None):
         if dr.hint(K.tally, mode='scalar'):
             dr.scatter_reduce(dr.ReduceOp.Add, K.flux, beta, dr.minimum(k, c.bmax + 1), active)
             # Diagnostic: hits on the inside of a closed opaque shape (a leak).
-            opaque = (kind != KIND_DIELECTRIC) & (kind != KIND_ROUGH_DIELECTRIC)
+            opaque = dr.full(Bool, True, dr.width(kind))
+            for mt in K.transmissive:
+                opaque &= kind != mt.kind
             back = active & (dr.gather(UInt32, g.seg_closed, seg) > 0) & opaque & (cos_d > 0)
             dr.scatter_reduce(dr.ReduceOp.Add, K.back, UInt32(1), UInt32(0), back)
         if dr.hint(K.connect, mode='scalar'):
             do_con = (active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
                       & (k + 1 != c.skip_bounce))
             if dr.hint(K.extruded, mode='scalar'):
-                _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig, do_con,
-                             rng=rng, trng=trng)
+                _connect_all(K, v, x, tau, beta, l, do_con, rng=rng, trng=trng)
             else:
-                _connect_all(K, x, d, nf, tau, beta, n_cur, l, seg, kind, alb, tab, sig,
-                             do_con, trng=trng)
+                _connect_all(K, v, x, tau, beta, l, do_con, trng=trng)
 
         # ---------------- sample the continuation
-        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab,
-                                           rng, lam)
+        wo, w, delta, n_next = sample_bsdf(K, v, rng)
         beta *= w
 
         # ---------------- termination
@@ -720,84 +712,51 @@ def sample_wavelength(K, rng):
     return lo + (hi - lo) * u
 
 
-def sellmeier_ior(K, m, lam, ior):
-    """n(λ) = √(1 + Σ B_i λ² / (λ² − C_i)) of material m (λ in µm) where it has Sellmeier
-    coefficients (Tantalum's function returns n²; this is its square root), else ``ior``."""
+def gather_vertex(K, d, seg, hit_u, n_cur, lam=None):
+    """The :class:`~refnlos.materials.Vertex` of a hit on segment ``seg`` along ``d``: material
+    index, kind and albedo, the geometric normal and its copy facing the incoming side, and —
+    when the kernel compiles a rough material — the microfacet table and roughness."""
     g = K.g
-    l2 = lam * lam
-    n2 = K.Float(1.0) + 0.0 * lam
-    bsum = K.Float(0.0) + 0.0 * lam
-    for i in range(3):
-        b = dr.gather(K.Float, g.mat_sell, m * 6 + i)
-        c = dr.gather(K.Float, g.mat_sell, m * 6 + 3 + i)
-        n2 += b * l2 / (l2 - c)
-        bsum += b
-    return dr.select(bsum > 0, dr.sqrt(dr.maximum(n2, 1.0)), ior)
+    m = dr.gather(K.UInt32, g.seg_mat, seg)
+    alb = dr.gather(K.Float, g.mat_albedo, m)
+    ng = dr.gather(K.Array2f, g.seg_ng, seg)
+    v = _materials.Vertex(d=d, ng=ng, nf=dr.select(dr.dot(d, ng) < 0, ng, -ng), seg=seg,
+                          hit_u=hit_u, n_cur=n_cur, m=m, kind=dr.gather(K.UInt32, g.mat_kind, m),
+                          alb=alb, tab=K.UInt32(0) + 0 * m, sig=K.Float(1.0) + 0 * alb, lam=lam)
+    if dr.hint(any(t.rough for t in K.materials), mode='scalar'):
+        v.tab = dr.gather(K.UInt32, g.mat_mf, m)
+        v.sig = dr.gather(K.Float, g.mf_sigma, v.tab)
+    return v
 
 
-def sample_bsdf(K, kind, m, alb, d, ng, nf, seg, hit_u, n_cur, tab, rng, lam=None):
-    """Sample the continuation at a vertex: (wo, weight, delta, n_next).
+def sample_bsdf(K, v, rng):
+    """Sample the continuation at vertex ``v`` (:class:`~refnlos.materials.Vertex`):
+    (wo, weight, delta, n_next).
 
-    ``kind``/``m``/``alb``: material kind, index, albedo; ``d``: incoming travel direction;
-    ``lam``: the path's wavelength (µm) for Sellmeier dielectrics (None: the fixed ``ior``);
-    ``ng``/``nf``: geometric normal and its copy facing the incoming side; ``hit_u``: position on
-    the segment (shading-normal interpolation); ``n_cur``: current medium index. Only the
-    material code enabled in ``K.f`` is generated.
+    Two uniform numbers are drawn per vertex whatever the material; each material type the
+    kernel compiles (``K.materials``: those the scene uses, :mod:`refnlos.materials`) samples
+    and its result is selected on its lanes.
     """
-    g, f, b = K.g, K.f, K.b
-    Float, Bool, Array2f = K.Float, K.Bool, K.Array2f
-    perp = b["perp"]
-    cos_d = dr.dot(d, ng)
     u1 = rng.next_float32()
     u2 = rng.next_float32()
-    wo, w = b["sample_diffuse"](nf, u1, alb)
-    delta = dr.full(Bool, False, dr.width(u1))
-    n_next = Float(n_cur)
-    if dr.hint(f["has_mirror"], mode='scalar'):
-        wm, wmw = b["sample_mirror"](d, ng, alb)
-        sel = kind == KIND_MIRROR
-        wo = dr.select(sel, wm, wo)
-        w = dr.select(sel, wmw, w)
-        delta |= sel
-    if dr.hint(f["has_rough_mirror"] or K.wall_rough, mode='scalar'):
-        wr, wrw = b["sample_rough_mirror"](d, nf, u1, alb, tab)
-        sel = kind == KIND_ROUGH_MIRROR
-        wo = dr.select(sel, wr, wo)
-        w = dr.select(sel, wrw, w)
-    if dr.hint(f["has_dielectric"], mode='scalar'):
-        sel_s = kind == KIND_DIELECTRIC
-        sel_r = kind == KIND_ROUGH_DIELECTRIC
-        sel = sel_s | sel_r
-        ior = dr.gather(Float, g.mat_ior, m)
-        if dr.hint(lam is not None and f.get("has_dispersion", False), mode='scalar'):
-            ior = sellmeier_ior(K, m, lam, ior)
-        entering = cos_d < 0
-        sn0 = dr.gather(Array2f, g.seg_n0, seg)
-        sn1 = dr.gather(Array2f, g.seg_n1, seg)
-        nsh = dr.normalize(dr.lerp(sn0, sn1, dr.clip(hit_u, 0.0, 1.0)))
-        nn = dr.select(entering, nsh, -nsh)
-        nn = dr.select(dr.dot(d, nn) < 0, nn, nf)
-        n_t = dr.select(entering, ior, 1.0)
-        eta = n_cur / n_t
-        mic = Array2f(nn)
-        wdw = Float(1.0) + 0 * eta
-        tn = perp(nn)
-        if dr.hint(f["has_rough_dielectric"], mode='scalar'):
-            ti = b["local_angle"](-d, nn, tn)
-            tm = b["sample_vndf"](ti, u1, tab)
-            sm, cm = dr.sincos(tm)
-            mic = dr.select(sel_r, cm * nn + sm * tn, nn)
-        wd, refr = b["fresnel_scatter"](d, mic, eta, u2)
-        side = dr.dot(wd, nf)
-        okd = dr.select(refr, side < 0, side > 0)
-        if dr.hint(f["has_rough_dielectric"], mode='scalar'):
-            to = b["local_angle"](wd, dr.select(refr, -nn, nn), tn)
-            wdw = dr.select(sel_r, b["g1"](to, tab), 1.0)
-        wo = dr.select(sel, wd, wo)
-        w = dr.select(sel, dr.select(okd, wdw, 0.0), w)
-        n_next = dr.select(sel & refr, n_t, n_next)
-        delta |= sel
+    wo = dr.zeros(K.Array2f, dr.width(u1))
+    w = dr.zeros(K.Float, dr.width(u1))
+    delta = dr.full(K.Bool, False, dr.width(u1))
+    n_next = K.Float(v.n_cur)
+    for mt in K.materials:                     # Python loop: one code block per material type
+        wo_m, w_m, n_m = mt.sample(K, v, u1, u2)
+        sel = v.kind == mt.kind
+        wo = dr.select(sel, wo_m, wo)
+        w = dr.select(sel, w_m, w)
+        if mt.is_delta:
+            delta |= sel
+        if n_m is not None:
+            n_next = dr.select(sel, n_m, n_next)
     return wo, w, delta, n_next
+
+
+def _transmissive_kinds():
+    return [t.kind for t in _materials.types() if t.transmissive]
 
 
 def _start_path(K, P):

@@ -81,16 +81,21 @@ def test_slab_delay_and_fresnel_transmission():
 def test_fresnel_and_total_internal_reflection():
     """The kernel's Fresnel sampler: refraction frequency = 1 − F(θ) (REFERENCE formula, float64)
     and no refraction beyond the critical angle."""
+    from types import SimpleNamespace
+
+    from refnlos.materials.kernel import fresnel_scatter
+
     sd_run = _Run(_slab_scene(True), 1, 0, "vicinity", None, None, None, None)
-    T, b = sd_run.T, sd_run.kernel.b
+    T = sd_run.T
     dr = T.dr
+    K = SimpleNamespace(dr=dr, Float=T.Float, UInt32=T.UInt32, Array2f=T.Array2f)
     n_u = 20000
     for eta, theta in ((1 / 1.5, 0.3), (1 / 1.5, 1.2), (1.5, 0.5), (1.5, 0.75), (1.5, 1.2)):
         d = T.Array2f(math.sin(theta), -math.cos(theta))
         m = T.Array2f(0.0, 1.0)
         u = (dr.arange(T.Float, n_u) + 0.5) / n_u
         dd = T.Array2f(dr.full(T.Float, d[0][0], n_u), dr.full(T.Float, d[1][0], n_u))
-        wo, refr = b["fresnel_scatter"](dd, m, T.Float(eta), u)
+        wo, refr = fresnel_scatter(K, dd, m, T.Float(eta), u)
         frac = float(dr.sum(T.Float(dr.select(refr, 1.0, 0.0)))[0]) / n_u
         ci = math.cos(theta)
         s2 = eta ** 2 * (1 - ci ** 2)

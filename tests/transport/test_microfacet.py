@@ -34,14 +34,21 @@ def test_white_furnace_kernel_sampler(sigma):
     sc = Scene(objects=(Segment((0, 0.2), (0, -0.2), RoughMirror(sigma, 1.0)),),
                spads=SpadArray(count=2))
     run = _Run(sc, 1, 0, "vicinity", None, None, None, None)
-    T, b = run.T, run.kernel.b
+    from types import SimpleNamespace
+
+    from refnlos.materials import Vertex, rough_mirror
+
+    T = run.T
     dr = T.dr
+    K = SimpleNamespace(dr=dr, g=run.kernel.g, Float=T.Float, UInt32=T.UInt32,
+                        Array2f=T.Array2f)
     n = 200_000
     for ti in (0.2, 0.9, 1.35):
         d = T.Array2f(dr.full(T.Float, math.sin(ti), n), dr.full(T.Float, -math.cos(ti), n))
         nf = T.Array2f(0.0, 1.0)
         u = (dr.arange(T.Float, n) + 0.5) / n
-        wo, w = b["sample_rough_mirror"](d, nf, u, T.Float(1.0), T.UInt32(0))
+        v = Vertex(d=d, nf=nf, alb=T.Float(1.0), tab=T.UInt32(0))
+        wo, w, _ = rough_mirror.sample(K, v, u, None)
         w = w.numpy()
         assert w.max() <= 1.0 + 1e-6
         th_o = np.linspace(-np.pi / 2 + 1e-6, np.pi / 2 - 1e-6, 20001)
