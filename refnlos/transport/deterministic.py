@@ -25,6 +25,7 @@ import numpy as np
 from ..runtime.backend import drjit as _drjit
 from ..materials import registry as _materials
 from .intersect import NO_HIT, intersect
+from .rays import shadow_length, shadow_origin
 from . import tracer as _tr
 
 dr = _drjit()
@@ -86,8 +87,7 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     # Closed opaque shapes are lit from outside only (their shadow rays are back-face culled).
     culled = dr.gather(g.Array2f, g.seg_aux, seg)[1] != 0
     active &= ~culled | (dr.dot(d, ng) < 0)
-    spawn = y + _tr.SPAWN_OFFSET_M * nf
-    _, hit, _ = intersect(g, spawn, -d, r_ly - 2 * _tr.SPAWN_OFFSET_M - 1e-6, seg, active, True)
+    _, hit, _ = intersect(g, shadow_origin(y, nf), -d, shadow_length(r_ly), seg, active, True)
     active &= hit == NO_HIT
     beta = intensity * cos_yl / r_ly * dl
     v = _tr.gather_vertex(K, d, seg, None, Float(1.0))

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .intersect import pseudo_angle
+from .rays import SPAWN_END_MARGIN_M
 
 #: Direction bins over the full circle.
 N_BINS = 1024
@@ -49,8 +50,8 @@ MAX_PIECES = 1024
 #: ``PAD_ULPS`` float32 units of the largest coordinate (scenes far from the origin).
 PAD_M = 3e-6
 PAD_ULPS = 16
-#: The tracer's spawn margin from segment ends (metres; ``tracer.SPAWN_END_MARGIN_M``).
-END_MARGIN_M = 1e-5
+#: The tracer's spawn margin from segment ends (metres; :mod:`.rays`).
+END_MARGIN_M = SPAWN_END_MARGIN_M
 #: Largest (origin pieces × targets) pair count that is built (else the BVH alone is used).
 MAX_PAIRS = 1 << 22
 #: Largest number of list entries (4 bytes each) that is built (else the BVH alone is used):

@@ -23,6 +23,7 @@ from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, 
                            Scene)
 from ..runtime import backend as _backend
 from .intersect import NO_HIT, intersect
+from .rays import BOX_EXIT_SLACK_M, SPAWN_OFFSET_M, box_exit, spawn_on_segment
 from .render import batch_seed
 from .scene_data import TransportError, prepare
 from ..materials import registry as _materials
@@ -201,7 +202,7 @@ def _emit(K, rng):
     side = dr.select((two == 1.0) & (u2 < 0.5), -1.0, 1.0)
     sn = dr.fma(2.0, rng.next_float32(), -1.0)
     cs = dr.safe_sqrt(1.0 - sn * sn)
-    o_a = p + u1 * dvec + 1e-6 * side * nrm
+    o_a = p + u1 * dvec + SPAWN_OFFSET_M * side * nrm
     d_a = side * cs * nrm + sn * t
     o = dr.select(kind == EMITTER_CONE, o_c, dr.select(kind == EMITTER_BEAM, o_b, o_a))
     d = dr.select(kind == EMITTER_CONE, d_c, dr.select(kind == EMITTER_BEAM, d_b, d_a))
@@ -244,7 +245,7 @@ dr = _backend.drjit()
 def _fluence_paths(K, rng):
     """Trace one batch of emitter paths, depositing track lengths into K.img."""
     g = K.g
-    Float, UInt32, Array2f = K.Float, K.UInt32, K.Array2f
+    Float, UInt32 = K.Float, K.UInt32
     o, d = _emit(K, rng)
     width = dr.width(o[0])
     beta = dr.full(Float, 1.0, width) * K.power
@@ -255,12 +256,8 @@ def _fluence_paths(K, rng):
     active = dr.full(K.Bool, True, width)
     lam = sample_wavelength(K, rng) if K.f.get("has_dispersion") else None
     while active:
-        tx = dr.select(d[0] > 0, K.box_max[0] - o[0], K.box_min[0] - o[0]) / d[0]
-        ty = dr.select(d[1] > 0, K.box_max[1] - o[1], K.box_min[1] - o[1]) / d[1]
-        tx = dr.select(d[0] == 0, dr.inf, tx)
-        ty = dr.select(d[1] == 0, dr.inf, ty)
-        t_box = dr.maximum(dr.minimum(tx, ty), 0.0)
-        t, hit, u = intersect(g, o, d, t_box + 1e-5, seg, active)
+        t_box = box_exit(K, K.box_min, K.box_max, o, d)
+        t, hit, u = intersect(g, o, d, t_box + BOX_EXIT_SLACK_M, seg, active)
         found = active & (hit != NO_HIT)
         length = dr.select(found, t, t_box)
         _deposit_track(K, o, d, length, tau, n_cur, beta, active, rng.next_float32())
@@ -275,11 +272,7 @@ def _fluence_paths(K, rng):
         wo, w, delta, n_next = sample_bsdf(K, v, rng)
         beta *= w
         active &= beta > 0
-        q = dr.gather(g.Array4f, g.seg_pe, hs)
-        margin = 1e-5 * dr.gather(Float, g.seg_inv_len, hs)
-        uc = dr.clip(u, dr.minimum(margin, 0.5), dr.maximum(1.0 - margin, 0.5))
-        side_n = dr.select(dr.dot(wo, ng) >= 0, ng, -ng)
-        spawn = Array2f(q[0], q[1]) + uc * Array2f(q[2], q[3]) + 1e-6 * side_n
+        spawn, _ = spawn_on_segment(K, hs, u, ng, wo)
         o = dr.select(active, spawn, x)
         d = dr.select(active, wo, d)
         seg = dr.select(active, hit, seg)

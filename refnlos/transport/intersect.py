@@ -157,7 +157,7 @@ def intersect_cells(g, o, d, t_max, seg, u_seg, active):
     candidate list of its direction cell (:mod:`refnlos.transport.direction_cells`).
 
     ``o`` must be the tracer's spawn point: the segment point at ``u_seg`` (within the spawn
-    margins, ``tracer.SPAWN_END_MARGIN_M``) moved 1 µm off the surface; the lists are padded for
+    margins, :mod:`.rays`) moved 1 µm off the surface; the lists are padded for
     no more. The relay wall is tested first; then the cell's segments in increasing order of
     their distance bound, stopping once the best hit is closer than the next bound. The list
     holds every segment a ray of the cell can hit, so the result is the brute-force closest hit.

@@ -53,10 +53,8 @@ from ..runtime.backend import drjit as _drjit
 from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
-#: Spawned rays start this far off the surface (metres) ...
-SPAWN_OFFSET_M = 1e-6
-#: ... and at least this far from a segment end point (metres, along the segment).
-SPAWN_END_MARGIN_M = 1e-5
+from .rays import (BOX_EXIT_SLACK_M, SPAWN_END_MARGIN_M, SPAWN_OFFSET_M, box_exit,  # noqa: F401
+                   shadow_length, shadow_origin, spawn_on_segment)
 
 
 def dr_opaque_float(T, v):
@@ -502,7 +500,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         s_end = K.UInt32(g.n_spads) + 0 * l
     s = dr.select(active, s, s_end)
     row = _row(K, l)
-    spawn = y + SPAWN_OFFSET_M * nf
+    spawn = shadow_origin(y, nf)
     use_list = dr.full(K.Bool, False, dr.width(y))
     if dr.hint(g.occ is not None, mode='scalar'):
         pair0 = seg * g.n_spads
@@ -521,7 +519,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
         val = beta * fy * cos_y * cos_s / r * fw
         ok &= val > 0
-        t_ray = r - 2 * SPAWN_OFFSET_M - 1e-6
+        t_ray = shadow_length(r)
         if dr.hint(g.occ is not None, mode='scalar'):
             # Exact visibility from the pair's candidate occluders (build_occluder_lists).
             pair = pair0 + s
@@ -642,18 +640,9 @@ def _trace_paths(K, rng, trng=None):
         active &= ~stop
 
         # ---------------- trace the next segment
-        q = dr.gather(g.Array4f, g.seg_pe, seg)
-        e = Array2f(q[2], q[3])
-        margin = SPAWN_END_MARGIN_M * dr.gather(Float, g.seg_inv_len, seg)
-        uc = dr.clip(hit_u, dr.minimum(margin, 0.5), dr.maximum(1.0 - margin, 0.5))
-        side_n = dr.select(dr.dot(wo, ng) >= 0, ng, -ng)
-        spawn = Array2f(q[0], q[1]) + uc * e + SPAWN_OFFSET_M * side_n
-        # Scene box exit (absorbing).
-        tx = dr.select(wo[0] > 0, c.box_max[0] - spawn[0], c.box_min[0] - spawn[0]) / wo[0]
-        ty = dr.select(wo[1] > 0, c.box_max[1] - spawn[1], c.box_min[1] - spawn[1]) / wo[1]
-        tx = dr.select(wo[0] == 0, dr.inf, tx)
-        ty = dr.select(wo[1] == 0, dr.inf, ty)
-        t_box = dr.maximum(dr.minimum(tx, ty), 0.0) + 1e-5  # geometry on the box edge counts
+        spawn, uc = spawn_on_segment(K, seg, hit_u, ng, wo)
+        # Scene box exit (absorbing; geometry on the box edge counts).
+        t_box = box_exit(K, c.box_min, c.box_max, spawn, wo) + BOX_EXIT_SLACK_M
         if dr.hint(g.cells is not None, mode='scalar'):
             t, hit, u = intersect_cells(g, spawn, wo, t_box, seg, uc, active)
         else:
