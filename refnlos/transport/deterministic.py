@@ -18,13 +18,13 @@ through a delta vertex (mirror, glass) keep their vicinity deposits.
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 
 from ..runtime.backend import drjit as _drjit
 from ..materials import registry as _materials
 from .intersect import NO_HIT, intersect
+from .kernel_types import KernelContext
 from .rays import shadow_length, shadow_origin
 from . import tracer as _tr
 
@@ -62,7 +62,7 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     node = np.repeat(np.arange(n_nodes), n_spots)
     spot = np.tile(np.arange(n_spots), n_nodes)
     F32 = lambda a: Float(np.ascontiguousarray(a, np.float32))
-    K = SimpleNamespace(
+    K = KernelContext(
         T=T, dr=dr, g=g, c=c, f=kernel.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
         Array2f=Array2f, connect=True, mode=kernel.mode, spad_uniform=sd.spad_uniform,
         materials=kernel.materials, non_delta=[t for t in kernel.materials if not t.is_delta],

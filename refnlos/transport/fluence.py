@@ -14,7 +14,6 @@ the flux in flight; in a medium of index n, OPL grows n times faster than distan
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
@@ -23,6 +22,7 @@ from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, 
                            Scene)
 from ..runtime import backend as _backend
 from .intersect import NO_HIT, intersect
+from .kernel_types import FluenceContext, PixelGrid
 from .rays import BOX_EXIT_SLACK_M, SPAWN_OFFSET_M, box_exit, spawn_on_segment
 from .render import batch_seed
 from .scene_data import TransportError, prepare
@@ -125,10 +125,10 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     g = upload(T, sd, cells=False)
     features = dict(sd.features)
     mats = [t for t in _materials.types() if features[t.flag]]
-    K = SimpleNamespace(T=T, dr=dr, g=g, f=features, Float=T.Float, UInt32=T.UInt32,
+    K = FluenceContext(T=T, dr=dr, g=g, f=features, Float=T.Float, UInt32=T.UInt32,
                         Bool=T.Bool, Array2f=T.Array2f, materials=mats)
     Fo = lambda v: dr.opaque(T.Float, float(v))
-    K.px = SimpleNamespace(x0=Fo(x0), y1=Fo(y1), sx=Fo(W / (x1 - x0)), sy=Fo(Hh / (y1 - y0)),
+    K.px = PixelGrid(x0=Fo(x0), y1=Fo(y1), sx=Fo(W / (x1 - x0)), sy=Fo(Hh / (y1 - y0)),
                            W=dr.opaque(T.UInt32, W), H=dr.opaque(T.UInt32, Hh),
                            inv_area=Fo(W * Hh / ((x1 - x0) * (y1 - y0))))
     K.box_min = T.Array2f(Fo(sd.bounds_min[0]), Fo(sd.bounds_min[1]))
@@ -255,7 +255,7 @@ def _fluence_paths(K, rng):
     k = dr.zeros(UInt32, width)
     active = dr.full(K.Bool, True, width)
     lam = sample_wavelength(K, rng) if K.f.get("has_dispersion") else None
-    while active:
+    while dr.hint(active, label="refnlos fluence path loop", exclude=[K, g]):
         t_box = box_exit(K, K.box_min, K.box_max, o, d)
         t, hit, u = intersect(g, o, d, t_box + BOX_EXIT_SLACK_M, seg, active)
         found = active & (hit != NO_HIT)

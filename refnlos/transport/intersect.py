@@ -71,7 +71,7 @@ def intersect_brute_force(g, o, d, t_max, exclude, active):
     idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
     u_best = dr.zeros(g.Float, dr.width(t_best))
     i = g.UInt32(0)
-    while active & (i < g.n_seg):
+    while dr.hint(active & (i < g.n_seg), label="refnlos brute-force hit", exclude=[g]):
         t_best, idx, u_best = _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active)
         i += 1
     return t_best, idx, u_best
@@ -112,7 +112,7 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
     go = active & (node < end)
     if dr.hint(any_hit, mode='scalar'):
         go &= idx == NO_HIT
-    while go:
+    while dr.hint(go, label="refnlos BVH traversal", exclude=[g]):
         in_leaf = j < j_end
         visit = ~in_leaf
         item = dr.select(in_leaf, j, node)
@@ -176,7 +176,7 @@ def intersect_cells(g, o, d, t_max, seg, u_seg, active):
     b_num = t_best
     b_den = g.Float(1.0) + 0 * b_num
     u_num = u_best
-    while i < i_end:
+    while dr.hint(i < i_end, label="refnlos cell list", exclude=[g]):
         ent = dr.gather(g.UInt32, g.cell_entry, i)
         j = ent & 0xFFFF
         more = g.Float(ent >> 16) * g.cell_lb_scale * b_den < b_num

@@ -40,8 +40,6 @@ can be negative.
 """
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 
 from . import bvh as _bvh
@@ -53,7 +51,8 @@ from ..runtime.backend import drjit as _drjit
 from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
-from .rays import (BOX_EXIT_SLACK_M, SPAWN_END_MARGIN_M, SPAWN_OFFSET_M, box_exit,  # noqa: F401
+from .kernel_types import KernelConstants, KernelContext, SceneArrays
+from .rays import (BOX_EXIT_SLACK_M, SPAWN_END_MARGIN_M, SPAWN_OFFSET_M, box_exit,  # noqa: F401 (re-exported)
                    shadow_length, shadow_origin, spawn_on_segment)
 
 
@@ -144,7 +143,7 @@ def build_occluder_lists(T, g, n_seg, n_spads):
     return count, lst
 
 
-def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
+def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
     """Upload the scene arrays as opaque Dr.Jit arrays (a new scene with the same feature set
     reuses the compiled kernel). ``cells``: build the direction cells of the path loop's rays
     (:mod:`.direction_cells`) for a scene with a BVH."""
@@ -174,8 +173,8 @@ def upload(T, sd: SceneData, cells: bool = True) -> SimpleNamespace:
         dr.make_opaque(x)
         return x
 
-    g = SimpleNamespace(Array4f=mod.Array4f, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32,
-                        Bool=T.Bool)
+    g = SceneArrays(Array4f=mod.Array4f, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh,
+                    Float=T.Float, UInt32=T.UInt32, Bool=T.Bool)
     g.seg_pe = F(np.concatenate([p0, e], 1))
     g.seg_inv_len = F(1.0 / L)
     # Back-face culling for closed opaque shapes: den = d × e = d · right_normal · |e|; a hit
@@ -286,7 +285,7 @@ class Kernel:
         # Run-time constants as opaque scalars (no recompilation when they change).
         fal = 1.0 if first_and_last else 0.0
         t_max = t_start_m + n_bins * delta_t_m
-        self.c = SimpleNamespace(
+        self.c = KernelConstants(
             bmin=dr.opaque(UInt32, bounce_min), bmax=dr.opaque(UInt32, bounce_max),
             inv_dt=dr.opaque(Float, 1.0 / delta_t_m), t_start=dr.opaque(Float, t_start_m),
             n_bins=dr.opaque(UInt32, n_bins), fal=dr.opaque(Float, fal),
@@ -331,7 +330,7 @@ class Kernel:
         Float, UInt32 = T.Float, T.UInt32
         n_paths = per_spot * self.n_spots
         n_lanes = min(n_paths, self.lanes)
-        K = SimpleNamespace(
+        K = KernelContext(
             T=T, dr=dr, g=g, c=c, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
             Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
             spad_uniform=self.sd.spad_uniform, materials=self.materials,
@@ -468,7 +467,8 @@ def _vicinity(K, x, d, tau, beta, l, active, trng=None):
     t_rec = tau + c.fal * dist_sensor
     row = _row(K, l)
     s = dr.select(active, s, s_end)
-    while s < s_end:
+    while dr.hint(s < s_end, label="refnlos vicinity deposits",
+                  exclude=[K, g, c]):
         xs = dr.gather(K.Array2f, g.spads, s)
         near = dr.norm(x - xs) <= c.radius
         t_dep = t_rec
@@ -504,7 +504,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
     use_list = dr.full(K.Bool, False, dr.width(y))
     if dr.hint(g.occ is not None, mode='scalar'):
         pair0 = seg * g.n_spads
-    while s < s_end:
+    while dr.hint(s < s_end, label="refnlos connections", exclude=[K, g, c, v]):
         xs = dr.gather(K.Array2f, g.spads, s)
         to_s = xs - y
         r = dr.norm(to_s)
@@ -553,7 +553,8 @@ def _blocked_by_list(K, o, d, t_max, exclude, pair, cnt, active):
     t0 = K.Float(t_max)
     none = dr.full(K.UInt32, NO_HIT, dr.width(pair))
     u0 = dr.zeros(K.Float, dr.width(pair))
-    while active & (i < cnt) & ~blocked:
+    while dr.hint(active & (i < cnt) & ~blocked, label="refnlos occluder list",
+                  exclude=[K, g]):
         jseg = dr.gather(K.UInt32, g.occ[1], pair * OCCLUDER_LIST + i)
         _, idx, _ = _seg_test(g, o, d, jseg, t0, none, u0, exclude, True)
         blocked |= idx != NO_HIT
@@ -568,20 +569,27 @@ def _trace_paths(K, rng, trng=None):
     ``trng``: the temporal-delay stream (:mod:`.temporal`; emitter delay at the start of a
     path, scattering delay at every vertex on a delayed material, sensor delay per deposit)."""
     g, c, f = K.g, K.c, K.f
-    Float, UInt32, Bool, Array2f = K.Float, K.UInt32, K.Bool, K.Array2f
-    path = UInt32(0) + 0 * K.first       # index of the lane's current path (0 .. count-1)
+    Float, UInt32, Bool = K.Float, K.UInt32, K.Bool
+
+    # ------------------------------------------------------------ the path loop's state
+    # One lane traces paths first .. first + count − 1 one after the other (regeneration).
+    path = UInt32(0) + 0 * K.first               # the lane's current path (0 .. count − 1)
+    # Vertex x_k of the current path: laser spot l, position x, incoming travel direction d,
+    # OPL so far tau (m), the segment hit and the parameter on it.
     l, x, d, tau, seg, hit_u = _start_path(K, K.first)
     if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
-        tau = tau + K.tp.emitter_delay(trng)
-    beta = dr.full(Float, 1.0, dr.width(l))
-    k = UInt32(1) + 0 * l
-    n_cur = dr.full(Float, 1.0, dr.width(l))
-    prev_delta = dr.full(Bool, True, dr.width(l))
-    chain = dr.zeros(Float, dr.width(l))  # extruded: in-plane OPL since the last non-delta vertex
-    lam = sample_wavelength(K, rng) if f.get("has_dispersion") else None
-    active = K.count > 0
-    nverts = dr.select(active, UInt32(1), UInt32(0))
-    while active:
+        tau = tau + K.tp.emitter_delay(trng)     # emitter delay (second RNG stream)
+    beta = dr.full(Float, 1.0, dr.width(l))      # flux arriving at x_k (unit laser power)
+    k = UInt32(1) + 0 * l                        # vertex number (x1: the laser spot)
+    n_cur = dr.full(Float, 1.0, dr.width(l))     # refractive index of the current medium
+    prev_delta = dr.full(Bool, True, dr.width(l))  # x_{k−1} was a delta vertex (or the laser)
+    chain = dr.zeros(Float, dr.width(l))         # extruded: in-plane OPL since the last
+    #                                              non-delta vertex (committed with one sec φ)
+    lam = sample_wavelength(K, rng) if f.get("has_dispersion") else None  # λ (µm) of the path
+    active = K.count > 0                         # the lane still traces a path
+    nverts = dr.select(active, UInt32(1), UInt32(0))  # vertices traced (statistics)
+    # --------------------------------------------------------------------------------------
+    while dr.hint(active, label="refnlos path loop", exclude=[K, g, c]):
         # ---------------- process vertex x_k (segment `seg`, incoming direction d)
         is_wall = seg == g.wall_id
         v = gather_vertex(K, d, seg, hit_u, n_cur, lam)
