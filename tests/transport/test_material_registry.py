@@ -9,7 +9,7 @@ test renders, loads from TOML and validates like a built-in one, with no other f
   geometry is all black has H ≡ 0 exactly (every recorded path has a hidden vertex), while the
   same scene in Diffuse has H > 0 (a control that the test can fail).
 
-Run time: about 15 s (a few small renders, each compiling its kernel).
+Run time: about 5 s (a few small renders, each compiling its kernel).
 """
 from __future__ import annotations
 
@@ -99,3 +99,29 @@ def test_toy_material_is_a_name_everywhere(toys):
         validate_scene(_with(builtin_scene("Line"), Grey(1.5)))
     # Not allowed on the relay wall? It is non-delta with an eval, so it is.
     validate_scene(dataclasses.replace(sc, wall=dataclasses.replace(sc.wall, material=Grey(0.5))))
+
+
+def test_kernels_compile_only_the_materials_a_scene_uses():
+    """Specialisation through the registry: the specialised kernel of a diffuse scene compiles
+    the diffuse type alone; the general kernel (specialise=False) compiles every registered
+    type; a mixed scene compiles exactly its types (the relay wall's included)."""
+    from refnlos.materials import types
+    from refnlos.runtime.backend import types as backend_types
+    from refnlos.scene.model import Mirror, RoughMirror
+    from refnlos.transport.scene_data import prepare
+    from refnlos.transport.tracer import Kernel
+
+    T = backend_types(None)
+    kw = dict(mode="single", estimator="connect", bounce_min=3, bounce_max=3, delta_t_m=0.01,
+              t_start_m=0.0, n_bins=10, first_and_last=True, capture_radius_m=0.01)
+    sc = builtin_scene("Three segments")
+    assert [t.name for t in Kernel(T, prepare(sc, "single"), **kw).materials] == ["diffuse"]
+    general = Kernel(T, prepare(sc, "single"), specialise=False, **kw)
+    assert [t.name for t in general.materials] == [t.name for t in types()]
+    mixed = dataclasses.replace(sc, objects=(
+        dataclasses.replace(sc.objects[0], material=Mirror()),) + sc.objects[1:],
+        wall=dataclasses.replace(sc.wall, material=RoughMirror(0.3)))
+    k = Kernel(T, prepare(mixed, "single"), **kw)
+    assert [t.name for t in k.materials] == ["diffuse", "mirror", "rough_mirror"]
+    assert k.wall_type.name == "rough_mirror"
+    assert [t.name for t in k.materials if not t.is_delta] == ["diffuse", "rough_mirror"]
