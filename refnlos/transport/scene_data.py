@@ -22,11 +22,6 @@ from ..scene.model import Diffuse, Scene, material_kind
 from . import bvh as _bvh
 from . import microfacet as _mf
 
-#: Kind ids of the built-in materials (the registry assigns them: kind = registration order).
-KIND_DIFFUSE, KIND_MIRROR, KIND_DIELECTRIC, KIND_ROUGH_MIRROR, KIND_ROUGH_DIELECTRIC = (
-    _materials.get(n).kind for n in ("diffuse", "mirror", "dielectric", "rough_mirror",
-                                     "rough_dielectric"))
-
 
 def material_features(kinds_used, wall_kind=None, dispersion=False) -> dict:
     """The kernel feature flags of a scene: ``has_<material>`` for every registered material
