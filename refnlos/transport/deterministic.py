@@ -24,7 +24,6 @@ import numpy as np
 from ..runtime.backend import drjit as _drjit
 from ..materials import registry as _materials
 from .intersect import NO_HIT, intersect
-from .kernel_types import KernelContext
 from .rays import shadow_length, shadow_origin
 from . import tracer as _tr
 
@@ -62,11 +61,9 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     node = np.repeat(np.arange(n_nodes), n_spots)
     spot = np.tile(np.arange(n_spots), n_nodes)
     F32 = lambda a: Float(np.ascontiguousarray(a, np.float32))
-    K = KernelContext(
-        T=T, dr=dr, g=g, c=c, f=kernel.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
-        Array2f=Array2f, connect=True, mode=kernel.mode, spad_uniform=sd.spad_uniform,
-        materials=kernel.materials, non_delta=[t for t in kernel.materials if not t.is_delta],
-        wall_type=kernel.wall_type, tally=False)
+    # The connect estimator's deposits, without temporal terms, extrusion or tallies.
+    K = kernel.context(connect=True, tally=False, extruded=False, tp=None,
+                       wavelength_um=None, acc64=False)
     K.H = dr.zeros(Float, n_rows * n_spads * n_bins)
     y = Array2f(F32(Y[node, 0]), F32(Y[node, 1]))
     seg = UInt32(S[node].astype(np.uint32))

@@ -325,19 +325,29 @@ class Kernel:
         return Hn, int(nv[0])
 
     # ------------------------------------------------------------------------------------
-    def _trace(self, per_spot, initstate, initseq):
-        T, g, c = self.T, self.g, self.c
-        Float, UInt32 = T.Float, T.UInt32
-        n_paths = per_spot * self.n_spots
-        n_lanes = min(n_paths, self.lanes)
+    def context(self, **overrides) -> KernelContext:
+        """The :class:`~refnlos.transport.kernel_types.KernelContext` of a launch of this
+        kernel (its scene arrays, constants and specialisation); ``overrides`` replace fields
+        (the deterministic quadrature: connect only, no temporal terms)."""
+        T = self.T
         K = KernelContext(
-            T=T, dr=dr, g=g, c=c, f=self.features, Float=Float, UInt32=UInt32, Bool=T.Bool,
-            Array2f=T.Array2f, connect=self.estimator == "connect", mode=self.mode,
-            spad_uniform=self.sd.spad_uniform, materials=self.materials,
+            T=T, dr=dr, g=self.g, c=self.c, f=self.features, Float=T.Float, UInt32=T.UInt32,
+            Bool=T.Bool, Array2f=T.Array2f, connect=self.estimator == "connect",
+            mode=self.mode, spad_uniform=self.sd.spad_uniform, materials=self.materials,
             non_delta=[t for t in self.materials if not t.is_delta],
             transmissive=[t for t in self.materials if t.transmissive],
             wall_type=self.wall_type, tally=self.tally, extruded=self.extruded,
             wavelength_um=self.wavelength_um, tp=self.temporal)
+        for k, v in overrides.items():
+            setattr(K, k, v)
+        return K
+
+    def _trace(self, per_spot, initstate, initseq):
+        T = self.T
+        Float, UInt32 = T.Float, T.UInt32
+        n_paths = per_spot * self.n_spots
+        n_lanes = min(n_paths, self.lanes)
+        K = self.context()
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(T.Float64 if self.accumulate64 else Float,
