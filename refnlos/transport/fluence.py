@@ -14,7 +14,6 @@ the flux in flight; in a medium of index n, OPL grows n times faster than distan
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
@@ -23,9 +22,12 @@ from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, 
                            Scene)
 from ..runtime import backend as _backend
 from .intersect import NO_HIT, intersect
+from .kernel_types import FluenceContext, PixelGrid
+from .rays import BOX_EXIT_SLACK_M, SPAWN_OFFSET_M, box_exit, spawn_on_segment
 from .render import batch_seed
 from .scene_data import TransportError, prepare
-from .tracer import make_bsdf, sample_bsdf, sample_wavelength, upload
+from ..materials import registry as _materials
+from .tracer import gather_vertex, sample_bsdf, sample_wavelength, upload
 
 EMITTER_POINT, EMITTER_CONE, EMITTER_BEAM, EMITTER_AREA = range(4)
 
@@ -122,10 +124,11 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     sd = prepare(scene, "single", need_nlos=False, light_points=starts)
     g = upload(T, sd, cells=False)
     features = dict(sd.features)
-    K = SimpleNamespace(T=T, g=g, b=make_bsdf(T, g), f=features, Float=T.Float, UInt32=T.UInt32,
-                        Bool=T.Bool, Array2f=T.Array2f, wall_rough=features["wall_rough"])
+    mats = [t for t in _materials.types() if features[t.flag]]
+    K = FluenceContext(T=T, dr=dr, g=g, f=features, Float=T.Float, UInt32=T.UInt32,
+                        Bool=T.Bool, Array2f=T.Array2f, materials=mats)
     Fo = lambda v: dr.opaque(T.Float, float(v))
-    K.px = SimpleNamespace(x0=Fo(x0), y1=Fo(y1), sx=Fo(W / (x1 - x0)), sy=Fo(Hh / (y1 - y0)),
+    K.px = PixelGrid(x0=Fo(x0), y1=Fo(y1), sx=Fo(W / (x1 - x0)), sy=Fo(Hh / (y1 - y0)),
                            W=dr.opaque(T.UInt32, W), H=dr.opaque(T.UInt32, Hh),
                            inv_area=Fo(W * Hh / ((x1 - x0) * (y1 - y0))))
     K.box_min = T.Array2f(Fo(sd.bounds_min[0]), Fo(sd.bounds_min[1]))
@@ -199,7 +202,7 @@ def _emit(K, rng):
     side = dr.select((two == 1.0) & (u2 < 0.5), -1.0, 1.0)
     sn = dr.fma(2.0, rng.next_float32(), -1.0)
     cs = dr.safe_sqrt(1.0 - sn * sn)
-    o_a = p + u1 * dvec + 1e-6 * side * nrm
+    o_a = p + u1 * dvec + SPAWN_OFFSET_M * side * nrm
     d_a = side * cs * nrm + sn * t
     o = dr.select(kind == EMITTER_CONE, o_c, dr.select(kind == EMITTER_BEAM, o_b, o_a))
     d = dr.select(kind == EMITTER_CONE, d_c, dr.select(kind == EMITTER_BEAM, d_b, d_a))
@@ -242,7 +245,7 @@ dr = _backend.drjit()
 def _fluence_paths(K, rng):
     """Trace one batch of emitter paths, depositing track lengths into K.img."""
     g = K.g
-    Float, UInt32, Array2f = K.Float, K.UInt32, K.Array2f
+    Float, UInt32 = K.Float, K.UInt32
     o, d = _emit(K, rng)
     width = dr.width(o[0])
     beta = dr.full(Float, 1.0, width) * K.power
@@ -252,13 +255,9 @@ def _fluence_paths(K, rng):
     k = dr.zeros(UInt32, width)
     active = dr.full(K.Bool, True, width)
     lam = sample_wavelength(K, rng) if K.f.get("has_dispersion") else None
-    while active:
-        tx = dr.select(d[0] > 0, K.box_max[0] - o[0], K.box_min[0] - o[0]) / d[0]
-        ty = dr.select(d[1] > 0, K.box_max[1] - o[1], K.box_min[1] - o[1]) / d[1]
-        tx = dr.select(d[0] == 0, dr.inf, tx)
-        ty = dr.select(d[1] == 0, dr.inf, ty)
-        t_box = dr.maximum(dr.minimum(tx, ty), 0.0)
-        t, hit, u = intersect(g, o, d, t_box + 1e-5, seg, active)
+    while dr.hint(active, label="refnlos fluence path loop", exclude=[K, g]):
+        t_box = box_exit(K, K.box_min, K.box_max, o, d)
+        t, hit, u = intersect(g, o, d, t_box + BOX_EXIT_SLACK_M, seg, active)
         found = active & (hit != NO_HIT)
         length = dr.select(found, t, t_box)
         _deposit_track(K, o, d, length, tau, n_cur, beta, active, rng.next_float32())
@@ -268,21 +267,12 @@ def _fluence_paths(K, rng):
         active = found & (k <= K.max_bounces)
         # Scatter at the hit.
         hs = dr.select(found, hit, 0)
-        m = dr.gather(UInt32, g.seg_mat, hs)
-        kind = dr.gather(UInt32, g.mat_kind, m)
-        alb = dr.gather(Float, g.mat_albedo, m)
-        ng = dr.gather(Array2f, g.seg_ng, hs)
-        nf = dr.select(dr.dot(d, ng) < 0, ng, -ng)
-        tab = dr.gather(UInt32, g.mat_mf, m)
-        wo, w, delta, n_next = sample_bsdf(K, kind, m, alb, d, ng, nf, hs, u, n_cur, tab, rng,
-                                           lam)
+        v = gather_vertex(K, d, hs, u, n_cur, lam)
+        ng = v.ng
+        wo, w, delta, n_next = sample_bsdf(K, v, rng)
         beta *= w
         active &= beta > 0
-        q = dr.gather(g.Array4f, g.seg_pe, hs)
-        margin = 1e-5 * dr.gather(Float, g.seg_inv_len, hs)
-        uc = dr.clip(u, dr.minimum(margin, 0.5), dr.maximum(1.0 - margin, 0.5))
-        side_n = dr.select(dr.dot(wo, ng) >= 0, ng, -ng)
-        spawn = Array2f(q[0], q[1]) + uc * Array2f(q[2], q[3]) + 1e-6 * side_n
+        spawn, _ = spawn_on_segment(K, hs, u, ng, wo)
         o = dr.select(active, spawn, x)
         d = dr.select(active, wo, d)
         seg = dr.select(active, hit, seg)
