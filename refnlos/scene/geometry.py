@@ -238,20 +238,74 @@ def shape_edges(shape: Shape, circle_segments: int = 256, arc_segments: int = 64
     raise GeometryError(f"unknown shape type {type(shape).__name__}")
 
 
+#: Shortest run of consecutive Segment shapes that :func:`flatten_shapes` converts at once.
+SEGMENT_RUN_MIN = 8
+
+
+def _segment_run(shapes, i):
+    """(p0, p1, n0, n1, count) of the run of Segment shapes starting at ``shapes[i]``, as
+    :func:`shape_edges` gives them one by one, or None (fewer than ``SEGMENT_RUN_MIN``, or
+    points that are not plain pairs of numbers: then each shape goes through
+    :func:`shape_edges`, which reports the bad one)."""
+    k = i
+    while k < len(shapes) and type(shapes[k]) is Segment:
+        k += 1
+    if k - i < SEGMENT_RUN_MIN:
+        return None
+    try:
+        p0 = np.array([sh.p0 for sh in shapes[i:k]], dtype=np.float64)
+        p1 = np.array([sh.p1 for sh in shapes[i:k]], dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if p0.shape != (k - i, 2) or p1.shape != (k - i, 2):
+        return None
+    _check_lengths(p0, p1, "segment")
+    d = p1 - p0
+    L = np.linalg.norm(d, axis=1)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / L[:, None]
+    return p0, p1, n, n.copy(), k - i
+
+
 def flatten_shapes(shapes: Sequence[Shape], circle_segments: int = 256,
                    arc_segments: int = 64) -> SegmentSoup:
     """Flatten a sequence of shapes into one :class:`SegmentSoup`."""
     P0: List[np.ndarray] = []
     P1, N0, N1, MI, SI, CL = [], [], [], [], [], []
     materials: List[Material] = []
-    for i, shape in enumerate(shapes):
-        p0, p1, n0, n1, closed = shape_edges(shape, circle_segments, arc_segments)
-        mat = shape.material
+    shapes = list(shapes)
+    last_mat, last_m = None, -1
+
+    def material_of(mat):
+        nonlocal last_mat, last_m
+        if mat is last_mat:
+            return last_m
         try:
             m = materials.index(mat)
         except ValueError:
             materials.append(mat)
             m = len(materials) - 1
+        last_mat, last_m = mat, m
+        return m
+
+    i = 0
+    while i < len(shapes):
+        run = _segment_run(shapes, i)
+        if run is not None:
+            # A run of plain segments (a Flatland scene is hundreds of them) in one step:
+            # the same arrays, element by element, as shape_edges of each.
+            p0, p1, n0, n1, k = run
+            P0.append(p0)
+            P1.append(p1)
+            N0.append(n0)
+            N1.append(n1)
+            MI.append(np.array([material_of(sh.material) for sh in shapes[i:i + k]], np.int32))
+            SI.append(np.arange(i, i + k, dtype=np.int32))
+            CL.append(np.zeros(k, dtype=bool))
+            i += k
+            continue
+        shape = shapes[i]
+        p0, p1, n0, n1, closed = shape_edges(shape, circle_segments, arc_segments)
+        m = material_of(shape.material)
         P0.append(p0)
         P1.append(p1)
         N0.append(n0)
@@ -259,6 +313,7 @@ def flatten_shapes(shapes: Sequence[Shape], circle_segments: int = 256,
         MI.append(np.full(len(p0), m, dtype=np.int32))
         SI.append(np.full(len(p0), i, dtype=np.int32))
         CL.append(np.full(len(p0), closed, dtype=bool))
+        i += 1
     if not P0:
         z = np.zeros((0, 2))
         return SegmentSoup(z, z.copy(), z.copy(), z.copy(), np.zeros(0, np.int32),

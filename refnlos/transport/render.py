@@ -9,6 +9,7 @@ batch size.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -233,6 +234,41 @@ def check_gpu_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n
             "fewer lanes, or render with backend='llvm'.")
 
 
+_IR_LOCK = threading.Lock()
+_IR_DEPTH = 0
+_IR_SAVED = None
+
+
+@contextlib.contextmanager
+def stable_kernel_ir():
+    """Dr.Jit's packet gathers off while the block traces and launches kernels, then the
+    previous setting back (nested and concurrent blocks: restored when the last one ends).
+
+    Whether Dr.Jit fuses a run of gathers into one packet load depends on run-time state, not
+    on the scene, so successive renders of one scene traced kernels of different IR (the
+    Bunny's connect kernel: 1059–1114 operations, a distinct hash each time) and each warm
+    render recompiled its kernel (0.2–0.5 s on 2 cores). Without packet ops the IR is the same
+    every time and the compiled kernel is found in the cache. The gathered values, and so H,
+    are bit-identical (see :mod:`refnlos.studio.session`, which turns them off for good).
+    """
+    global _IR_DEPTH, _IR_SAVED
+    dr = _backend.drjit()
+    flag = dr.JitFlag.PacketOps
+    with _IR_LOCK:
+        if _IR_DEPTH == 0:
+            _IR_SAVED = bool(dr.flag(flag))
+            if _IR_SAVED:
+                dr.set_flag(flag, False)
+        _IR_DEPTH += 1
+    try:
+        yield
+    finally:
+        with _IR_LOCK:
+            _IR_DEPTH -= 1
+            if _IR_DEPTH == 0 and _IR_SAVED:
+                dr.set_flag(flag, True)
+
+
 class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
@@ -340,7 +376,8 @@ class _Run:
         self.H_det = None
         if det:
             from .deterministic import third_bounce_quadrature
-            self.H_det = third_bounce_quadrature(self.kernel)
+            with stable_kernel_ir():
+                self.H_det = third_bounce_quadrature(self.kernel)
 
     def batches(self):
         """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
@@ -353,7 +390,7 @@ class _Run:
                         threading.current_thread() is threading.main_thread():
                     H, nv = self._run_in_thread(n, s, q)
                 else:
-                    H, nv = self.kernel.run(n, s, q)
+                    H, nv = self._launch(n, s, q)
             except RuntimeError as e:
                 # Ctrl-C while Dr.Jit traces the loop body arrives wrapped in a RuntimeError
                 # ("dr.while_loop(): encountered an exception"): hand it on as what it is.
@@ -366,6 +403,12 @@ class _Run:
                 self.flux = self.kernel.last_flux if self.flux is None else (
                     self.flux + self.kernel.last_flux)
             yield b, n, H, nv
+
+    def _launch(self, n, s, q):
+        """``self.kernel.run(n, s, q)`` with a stable kernel IR (:func:`stable_kernel_ir`), so
+        a warm render finds its kernel in Dr.Jit's cache instead of recompiling it."""
+        with stable_kernel_ir():
+            return self.kernel.run(n, s, q)
 
     def _run_in_thread(self, n, s, q):
         """One kernel launch in a worker thread while the main thread waits in short steps,
@@ -381,7 +424,7 @@ class _Run:
         def work():
             global _RUNNING
             try:
-                box["result"] = self.kernel.run(n, s, q)
+                box["result"] = self._launch(n, s, q)
             except BaseException as e:  # handed to the main thread
                 box["error"] = e
             finally:

@@ -314,7 +314,8 @@ class Kernel:
         self.g.spad_inv_disc = _opaque_floats(T, 1.0 / disc_lengths(sd, capture_radius_m))
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
-            self.g.occ = build_occluder_lists(T, self.g, sd.n_segments, self.n_spads)
+            from .setup_cache import cached_occluder_lists
+            self.g.occ = cached_occluder_lists(T, self.g, sd.n_segments, self.n_spads)
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
