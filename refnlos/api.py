@@ -63,16 +63,18 @@ def render(scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
            reproducible: bool = False, emitter_profile=None, sensor_profile=None,
-           scattering_delays=None, **internal) -> Capture:
+           scattering_delays=None, rel_error: Optional[float] = None,
+           **internal) -> Capture:
     """Render the NLOS measurement H of ``scene`` (full reference:
     :func:`refnlos.transport.render`).
 
     ``samples`` (paths per laser spot; default the scene's), ``seed``, ``estimator``
-    (``vicinity`` | ``connect`` | ``deterministic``), ``mode`` (``single`` | ``confocal`` |
+    (``auto`` | ``vicinity`` | ``connect`` | ``deterministic``), ``mode`` (``single`` | ``confocal`` |
     ``exhaustive``), ``backend`` (``llvm`` | ``cuda``; names and aliases of
     :mod:`refnlos.options`), ``batch_size``, ``threads``, ``progress``, ``callback``,
     ``first_batch`` (resume), ``extruded`` (3D line source), ``reproducible`` (bitwise-identical
-    H), ``emitter_profile`` / ``sensor_profile`` / ``scattering_delays`` (temporal terms).
+    H), ``emitter_profile`` / ``sensor_profile`` / ``scattering_delays`` (temporal terms),
+    ``rel_error`` (stop at this estimated relative standard error of H).
     """
     kw = _forward(locals(), "scene")  # before any other local name exists
     from .transport import render as _render
@@ -87,6 +89,7 @@ def render_progressive(scene, *, samples: Optional[int] = None, seed: Optional[i
                        callback: Optional[Callable] = None, first_batch: int = 0,
                        extruded: bool = False, reproducible: bool = False,
                        emitter_profile=None, sensor_profile=None, scattering_delays=None,
+                       rel_error: Optional[float] = None,
                        **internal) -> Iterator[Capture]:
     """Yield the running estimate of H after each batch (normalised by the paths so far);
     arguments as in :func:`render` (:func:`refnlos.transport.render_progressive`)."""

@@ -106,7 +106,13 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
                    help="vicinity: Flatland's capture disc of radius capture_radius_m (biased, "
                         "O(r)); connect: deterministic connection of every hidden vertex to every "
                         "SPAD (unbiased); deterministic: quadrature for the third bounce + "
-                        "connection for higher orders (default: the scene's)")
+                        "connection for higher orders; auto: per bounce order the cheapest "
+                        "(quadrature for bounce 3, connection for the rest; the default of "
+                        "scenes that name none) (default: the scene's)")
+    p.add_argument("--rel-error", type=float, default=None, metavar="E",
+                   help="stop once the estimated relative standard error of H (rms over SPADs "
+                        "of the steady per-SPAD sum, from the spread of the batches) is <= E, "
+                        "e.g. 0.01; --samples is then the most paths per spot")
     p.add_argument("--mode", **_option(CaptureMode), default=None,
                    help="capture mode (default: the scene's capture.mode)")
     p.add_argument("--backend", **_option(Backend), default=None,
@@ -297,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _render_kwargs(args) -> dict:
     kw = dict(samples=args.samples, seed=args.seed, estimator=args.estimator, mode=args.mode,
               backend=args.backend, batch_size=args.batch_size, threads=args.threads,
-              progress=not args.no_progress)
+              progress=not args.no_progress, rel_error=getattr(args, "rel_error", None))
     if getattr(args, "pulse_fwhm_m", None) is not None or getattr(args, "sensor_fwhm_m", None):
         from .transport.temporal import GaussianProfile
 

@@ -89,8 +89,10 @@ class Choice(str, enum.Enum):
 
 
 class Estimator(Choice):
-    """Capture estimator of the renderer (REFERENCE §4)."""
+    """Capture estimator of the renderer (REFERENCE §4); ``auto``: per bounce order the
+    cheapest (:func:`refnlos.transport.render.resolve_estimator`)."""
 
+    AUTO = "auto"
     VICINITY = "vicinity"
     CONNECT = "connect"
     DETERMINISTIC = "deterministic"

@@ -400,7 +400,8 @@ class CaptureSettings:
     bounce_min, bounce_max : recorded bounce window [min, max] (vertex index of the captured wall
         vertex, Flatland's ``bounces_saved``).
     first_and_last : whether |x0 − x1| and |x_s − x_s0| are part of the recorded time.
-    estimator : ``vicinity`` (Flatland), ``connect`` (deterministic connection to every SPAD) or
+    estimator : ``auto`` (default: bounce-3 quadrature + connection for the other orders),
+        ``vicinity`` (Flatland), ``connect`` (deterministic connection to every SPAD) or
         ``deterministic`` (quadrature for the low orders + Monte Carlo for the rest).
     capture_radius_m : vicinity estimator radius r (at most half the SPAD spacing).
     samples : light paths traced per laser spot.
@@ -415,7 +416,7 @@ class CaptureSettings:
     bounce_min: int = 3
     bounce_max: int = 11
     first_and_last: bool = True
-    estimator: str = "connect"
+    estimator: str = "auto"
     capture_radius_m: float = 0.0035
     samples: int = 1_000_000
     seed: int = 0

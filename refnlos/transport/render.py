@@ -269,6 +269,85 @@ def stable_kernel_ir():
                 dr.set_flag(flag, True)
 
 
+#: Paths per laser spot in one batch of a render with a ``rel_error`` target (when no
+#: batch_size is given): the error is estimated from the spread of the batches.
+REL_ERROR_BATCH = 2048
+#: Batches traced before the first estimate of the error (fewer give too noisy a spread).
+REL_ERROR_MIN_BATCHES = 4
+#: What ``rel_error`` measures (also in the capture metadata, ``rel_error_statistic``).
+REL_ERROR_STATISTIC = (
+    "rms over SPADs (and laser rows) with a non-zero steady sum of the relative standard error "
+    "of the steady per-SPAD sum sum_t H[s, t]; the standard error is the batch-to-batch spread "
+    "of the Monte Carlo part, sqrt(sum_b n_b (S_b - S)^2 / ((B - 1) N)), relative to the total "
+    "S + S_quadrature")
+
+
+def check_rel_error(rel_error):
+    """``rel_error`` as a float in (0, 1), or None; :class:`TransportError` otherwise."""
+    if rel_error is None:
+        return None
+    if isinstance(rel_error, bool) or not isinstance(rel_error, (int, float, np.floating)) or \
+            not (0.0 < float(rel_error) < 1.0):
+        raise TransportError(f"rel_error: {rel_error!r} must be a number in (0, 1), the "
+                             "target relative standard error of H (e.g. 0.01 for 1 %)")
+    return float(rel_error)
+
+
+def resolve_estimator(estimator: str, bounce_min: int, bounce_max: int, *,
+                      extruded: bool = False, temporal: bool = False):
+    """(engine estimator, {bounce order: estimator}) of a requested ``estimator``.
+
+    ``auto`` takes, per bounce order, the cheapest estimator for a given accuracy: the
+    quadrature of :mod:`refnlos.transport.deterministic` for the third bounce (the order it
+    covers; exact up to its cell size, no variance) and the unbiased connection to every SPAD
+    for the other orders; the engine then runs ``deterministic``. Where the quadrature does not
+    apply (bounce 3 outside [bounce_min, bounce_max], ``extruded``, temporal profiles) ``auto``
+    is ``connect``. ``vicinity`` is used only when asked for (Flatland emulation). Bounce-3
+    paths through a delta vertex (mirror, glass) are deposited by the vicinity rule under
+    ``connect`` and ``deterministic`` alike (REFERENCE §4); the map names the estimator of the
+    diffuse paths.
+    """
+    est = estimator
+    if estimator == "auto":
+        est = "deterministic" if (bounce_min <= 3 <= bounce_max and not extruded
+                                  and not temporal) else "connect"
+    per = {}
+    for k in range(int(bounce_min), int(bounce_max) + 1):
+        if est == "deterministic":
+            per[str(k)] = "deterministic" if k == 3 else "connect"
+        else:
+            per[str(k)] = est
+    return est, per
+
+
+def rel_error_estimate(batch_sums, paths, H_det_steady=None) -> float:
+    """The ``rel_error`` statistic (:data:`REL_ERROR_STATISTIC`) of a render so far.
+
+    Parameters
+    ----------
+    batch_sums : list of (n_b, S_b)
+        Paths per spot of batch b and its steady per-SPAD sum (n_rows, n_spads) per path.
+    paths : int
+        Total paths per spot N = sum_b n_b.
+    H_det_steady : (n_rows, n_spads) array, optional
+        Steady sum of the quadrature part (no variance).
+
+    Returns inf with fewer than two batches or no non-zero steady sum.
+    """
+    if len(batch_sums) < 2 or paths <= 0:
+        return float("inf")
+    n = np.array([b[0] for b in batch_sums], np.float64)
+    S = np.stack([b[1] for b in batch_sums])
+    mean = np.tensordot(n, S, 1) / paths
+    var = np.tensordot(n, (S - mean) ** 2, 1) / (len(n) - 1)
+    se = np.sqrt(var / paths)
+    total = mean + (0.0 if H_det_steady is None else H_det_steady)
+    ok = total > 0
+    if not ok.any():
+        return float("inf")
+    return float(np.sqrt(np.mean((se[ok] / total[ok]) ** 2)))
+
+
 class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
@@ -277,13 +356,14 @@ class _Run:
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
                  sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
-                 interruptible=False):
+                 interruptible=False, rel_error=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
         self.scene = scene
         self.mode = CaptureMode.canonical(mode or cap.mode, error=TransportError)
         self.estimator = Estimator.canonical(estimator or cap.estimator, error=TransportError)
+        self.rel_error = check_rel_error(rel_error)
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")
@@ -335,13 +415,21 @@ class _Run:
             raise TransportError(
                 "estimator: 'deterministic' has no extruded (3D line-source) mode; use "
                 "estimator='connect' with extruded=True")
+        self.temporal = build_temporal(
+            scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
+            scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
+        self.used, self.per_bounce = resolve_estimator(
+            self.estimator, cap.bounce_min, cap.bounce_max, extruded=self.extruded,
+            temporal=self.temporal is not None)
         n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
-                            deterministic=self.estimator == "deterministic",
+                            deterministic=self.used == "deterministic",
                             kernel_float64=bool(reproducible), available=available_memory,
                             extra=extra_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
+            if self.rel_error is not None:  # batches small enough to stop early
+                batch_size = max(1, min(batch_size, REL_ERROR_BATCH))
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
@@ -349,18 +437,15 @@ class _Run:
         if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
             check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                                     kernel_float64=bool(reproducible))
-        self.temporal = build_temporal(
-            scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
-            scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
         if self.temporal is not None and self.estimator == "deterministic":
             raise TransportError(
                 "estimator: 'deterministic' (bounce-3 quadrature) cannot sample the temporal "
                 "profiles (emitter_profile / sensor_profile / scattering_delays); use "
                 "estimator='connect'")
-        det = self.estimator == "deterministic" and cap.bounce_min <= 3 <= cap.bounce_max
+        det = self.used == "deterministic" and cap.bounce_min <= 3 <= cap.bounce_max
         self.kernel = Kernel(
             self.T, self.sd, mode=self.mode,
-            estimator="connect" if self.estimator == "deterministic" else self.estimator,
+            estimator="connect" if self.used == "deterministic" else self.used,
             skip_bounce=3 if det else 0,
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
@@ -374,10 +459,16 @@ class _Run:
         self.abandoned = False
         self.n_batches = -(-self.samples // self.batch_size)
         self.H_det = None
+        self.rel_estimate = float("inf")
         if det:
             from .deterministic import third_bounce_quadrature
+            from .setup_cache import cached_quadrature
+
+            params = (cap.delta_t_m, cap.t_start_m, cap.n_bins, cap.first_and_last,
+                      cap.capture_radius_m, specialise)
             with stable_kernel_ir():
-                self.H_det = third_bounce_quadrature(self.kernel)
+                self.H_det = cached_quadrature(
+                    self.kernel, params, lambda: third_bounce_quadrature(self.kernel))
 
     def batches(self):
         """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
@@ -487,7 +578,8 @@ class _Run:
             return np.asarray(pts, np.float64) + off if shifted else pts
 
         meta = dict(
-            estimator=self.estimator, seed=self.seed, samples=int(paths),
+            estimator=self.estimator, estimator_used=self.used,
+            estimator_per_bounce=dict(self.per_bounce), seed=self.seed, samples=int(paths),
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, backend=self.backend,
             batch_size=self.batch_size, elapsed_s=float(elapsed), scene_name=self.scene.name,
             paths_per_second=float(paths * n_l / elapsed) if elapsed > 0 else float("nan"),
@@ -497,6 +589,11 @@ class _Run:
             reproducible=self.reproducible, lanes=self.kernel.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
         )
+        if self.rel_error is not None:
+            meta.update(rel_error_target=self.rel_error,
+                        rel_error_estimate=float(self.rel_estimate),
+                        rel_error_reached=bool(self.rel_estimate <= self.rel_error),
+                        rel_error_statistic=REL_ERROR_STATISTIC)
         if self.temporal is not None:
             meta.update(self.temporal.metadata)   # reprs of the given profiles
         if self.flux is not None:
@@ -523,6 +620,7 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
                        callback: Optional[Callable] = None, first_batch: int = 0,
                        extruded: bool = False, reproducible: bool = False,
                        emitter_profile=None, sensor_profile=None, scattering_delays=None,
+                       rel_error: Optional[float] = None,
                        **internal) -> Iterator[Capture]:
     """Render batch by batch, yielding the running estimate after each batch.
 
@@ -532,7 +630,7 @@ def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Opt
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
-               scattering_delays=scattering_delays, **internal)
+               scattering_delays=scattering_delays, rel_error=rel_error, **internal)
     for acc in _accumulate(run, progress, callback):
         yield run.capture(acc.H_sum, acc.paths, acc.vertices, acc.elapsed,
                           batches_done=acc.done)
@@ -547,9 +645,13 @@ def _accumulate(run, progress, callback):
         paths=0, vertices=0, done=0, elapsed=0.0)
     t0 = time.perf_counter()
     bar = _bar(progress, run)
+    sums = []
+    det_steady = None if run.H_det is None else run.H_det.sum(-1)
     try:
         for b, n, H, nv in run.batches():
             acc.H_sum += H
+            if run.rel_error is not None:
+                sums.append((n, H.sum(-1, dtype=np.float64) / n))
             del H
             acc.paths += n
             acc.vertices += nv
@@ -559,6 +661,11 @@ def _accumulate(run, progress, callback):
             acc.elapsed = time.perf_counter() - t0
             if callback is not None:
                 callback(_info(run, b, acc.paths, acc.vertices, acc.elapsed))
+            if run.rel_error is not None and acc.done >= REL_ERROR_MIN_BATCHES:
+                run.rel_estimate = rel_error_estimate(sums, acc.paths, det_steady)
+                if run.rel_estimate <= run.rel_error:
+                    yield acc
+                    return
             yield acc
     finally:
         if bar is not None:
@@ -584,7 +691,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
            reproducible: bool = False, emitter_profile=None, sensor_profile=None,
-           scattering_delays=None, **internal) -> Capture:
+           scattering_delays=None, rel_error: Optional[float] = None,
+           **internal) -> Capture:
     """Simulate the transient NLOS capture H of ``scene``.
 
     Parameters
@@ -596,7 +704,12 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         Light paths per laser spot (default ``scene.capture.samples``).
     seed : int, optional
         Random seed (default ``scene.capture.seed``).
-    estimator : {"connect", "vicinity", "deterministic"}, optional
+    estimator : {"auto", "connect", "vicinity", "deterministic"}, optional
+        ``auto`` (the default of scenes that name no estimator): per bounce order the cheapest
+        one, the bounce-3 quadrature of ``deterministic`` and ``connect`` for the other orders
+        (``connect`` alone where the quadrature does not apply: extruded, temporal profiles,
+        bounce 3 not recorded); ``metadata["estimator_used"]`` and
+        ``metadata["estimator_per_bounce"]`` record the choice (:func:`resolve_estimator`).
         ``connect``: unbiased deterministic connection of every hidden vertex to every SPAD;
         ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r));
         ``deterministic``: bounce 3 by quadrature over the hidden segments
@@ -665,6 +778,17 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         ``sensor_profile``, ``scattering_delays``). Not available with
         ``estimator="deterministic"``.
 
+    rel_error : float, optional
+        Accuracy target in (0, 1): stop once the estimated relative standard error of H reaches
+        it (``samples`` is then the most paths traced per spot). The statistic: the rms over
+        SPADs (and laser rows) with a non-zero steady sum of the relative standard error of the
+        steady per-SPAD sum S[s] = sum_t H[s, t], the standard error estimated from the spread
+        of the independent batches (:func:`rel_error_estimate`; the quadrature part of
+        ``deterministic`` / ``auto`` has none and counts in the denominator only). The first
+        estimate comes after ``REL_ERROR_MIN_BATCHES`` batches of ``REL_ERROR_BATCH`` paths per
+        spot (unless ``batch_size`` is given). ``metadata`` records ``rel_error_target``,
+        ``rel_error_estimate``, ``rel_error_reached`` and ``rel_error_statistic``.
+
     wavelength_nm : float, optional (keyword)
         Dielectrics with Sellmeier coefficients (REFERENCE §3) are dispersive: each path gets a
         wavelength λ uniform in [380, 780] nm (a white source) and n(λ) = √(n²(λ)) (Tantalum's
@@ -691,7 +815,7 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
-               scattering_delays=scattering_delays, **internal)
+               scattering_delays=scattering_delays, rel_error=rel_error, **internal)
     acc = SimpleNamespace(H_sum=np.zeros((run.kernel.n_rows, len(run.sd.spads),
                                           run.kernel.n_bins)),
                           paths=0, vertices=0, done=0, elapsed=0.0)

@@ -6,7 +6,9 @@ reuses what its set-up computed then, instead of recomputing it:
 - the connect estimator's shadow-ray occluder lists
   (:func:`refnlos.transport.tracer.build_occluder_lists`; ~0.8 s for the Bunny with 128 SPADs
   on 2 cores: one kernel of segments × SPADs × segments lanes);
-- the deterministic estimator's quadrature nodes (:mod:`refnlos.transport.deterministic`).
+- the deterministic estimator's bounce-3 quadrature H (:mod:`refnlos.transport.deterministic`;
+  ~0.25 s for the Bunny with 128 SPADs), keyed by the whole prepared scene data and the
+  capture's bins: it has no random input. Kept only up to :data:`MAX_QUADRATURE_BYTES`.
 
 Each cache is keyed by a SHA-1 of the exact input bytes (float32 segment records and SPAD
 positions as uploaded, the wall index, the build constants and the backend), so a hit returns
@@ -17,6 +19,7 @@ cache keeps the last :data:`CACHE_SIZE` distinct inputs (least recently used evi
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections import OrderedDict
 
@@ -26,15 +29,17 @@ import numpy as np
 CACHE_SIZE = 2
 
 _occluders: "OrderedDict[str, object]" = OrderedDict()
-_nodes: "OrderedDict[str, object]" = OrderedDict()
+_quadrature: "OrderedDict[str, object]" = OrderedDict()
+#: Largest quadrature H (bytes, float64) that is kept.
+MAX_QUADRATURE_BYTES = 64 << 20
 #: Hits and misses per cache (diagnostics; tests read them).
-stats = {"occluders": [0, 0], "nodes": [0, 0]}
+stats = {"occluders": [0, 0], "quadrature": [0, 0]}
 
 
 def clear() -> None:
     """Empty every cache (and reset :data:`stats`)."""
     _occluders.clear()
-    _nodes.clear()
+    _quadrature.clear()
     for v in stats.values():
         v[0] = v[1] = 0
 
@@ -81,15 +86,60 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int):
                    lambda: _tr.build_occluder_lists(T, g, n_seg, n_spads))
 
 
-def cached_nodes(key_parts, build):
-    """The quadrature nodes of :mod:`refnlos.transport.deterministic` for ``key_parts``
-    (hashed with :func:`content_key`), built by ``build()`` on a miss. The cached NumPy arrays
-    are made read-only."""
-    def make():
-        value = build()
-        for a in value:
-            if isinstance(a, np.ndarray):
-                a.setflags(write=False)
-        return value
+def _feed(h, obj, depth=0):
+    """Feed the content of ``obj`` (arrays, dataclasses, objects, containers) to hash ``h``."""
+    if depth > 8:
+        raise ValueError("setup_cache: structure too deep to hash")
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(repr((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        h.update(type(obj).__name__.encode())
+        for f in dataclasses.fields(obj):
+            h.update(f.name.encode())
+            _feed(h, getattr(obj, f.name), depth + 1)
+    elif isinstance(obj, dict):
+        for k in sorted(obj, key=repr):
+            h.update(repr(k).encode())
+            _feed(h, obj[k], depth + 1)
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"(")
+        for v in obj:
+            _feed(h, v, depth + 1)
+        h.update(b")")
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type):
+        h.update(type(obj).__name__.encode())
+        _feed(h, vars(obj), depth + 1)
+    else:
+        h.update(repr(obj).encode())
+    h.update(b"|")
 
-    return _lookup(_nodes, "nodes", content_key("nodes", *key_parts), make)
+
+def deep_key(*parts) -> str:
+    """SHA-1 of the content of ``parts`` (every array, field and attribute, recursively)."""
+    h = hashlib.sha1()
+    for p in parts:
+        _feed(h, p)
+    return h.hexdigest()
+
+
+def cached_quadrature(kernel, params, build):
+    """The bounce-3 quadrature H of ``kernel`` (``build()`` on a miss), keyed by the kernel's
+    prepared scene data (geometry, materials, SPADs, laser spots, devices, BVH), its mode,
+    bins, features and backend and the capture ``params`` (a tuple: bin width, start, count,
+    first_and_last, radius). The returned array is read-only (the caller adds it to H)."""
+    key = deep_key("quadrature", kernel.T.name, kernel.mode, kernel.n_rows, kernel.n_spads,
+                   kernel.n_bins, kernel.n_spots, dict(kernel.features), tuple(params),
+                   kernel.g.occ is not None, kernel.sd)
+    nbytes = 8 * kernel.n_rows * kernel.n_spads * kernel.n_bins
+    if nbytes > MAX_QUADRATURE_BYTES:
+        stats["quadrature"][1] += 1
+        return build()
+
+    def make():
+        H = build()
+        H.setflags(write=False)
+        return H
+
+    return _lookup(_quadrature, "quadrature", key, make)
