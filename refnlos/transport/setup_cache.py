@@ -71,19 +71,17 @@ def _lookup(cache, name, key, build):
     return value
 
 
-def cached_occluder_lists(T, g, n_seg: int, n_spads: int):
-    """:func:`refnlos.transport.tracer.build_occluder_lists` memoised on its inputs: the
-    uploaded float32 segment records ``g.seg_pe`` and SPADs ``g.spads``, the wall index, the
-    list constants and the backend. The lists are evaluated, opaque Dr.Jit arrays, shared by
-    the renders that hit (nothing writes to them)."""
-    from . import tracer as _tr
-
+def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
+    """``build(T, g, n_seg, n_spads)`` (:func:`refnlos.transport.tracer.build_occluder_lists`)
+    memoised on its inputs: the uploaded float32 segment records ``g.seg_pe`` and SPADs
+    ``g.spads``, the wall index, the list ``constants`` (list length, padding, build limit)
+    and the backend. The lists are evaluated, opaque Dr.Jit arrays, shared by the renders that
+    hit (nothing writes to them)."""
     key = content_key("occluders", T.name, int(n_seg), int(n_spads),
                       np.asarray(g.seg_pe.numpy()), np.asarray(g.spads.numpy()),
                       int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else g.wall_id,
-                      _tr.OCCLUDER_LIST, _tr.OCCLUDER_PAD_M, _tr.OCCLUDER_BUILD_MAX)
-    return _lookup(_occluders, "occluders", key,
-                   lambda: _tr.build_occluder_lists(T, g, n_seg, n_spads))
+                      tuple(constants))
+    return _lookup(_occluders, "occluders", key, lambda: build(T, g, n_seg, n_spads))
 
 
 def _feed(h, obj, depth=0):

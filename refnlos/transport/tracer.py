@@ -315,7 +315,9 @@ class Kernel:
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
             from .setup_cache import cached_occluder_lists
-            self.g.occ = cached_occluder_lists(T, self.g, sd.n_segments, self.n_spads)
+            self.g.occ = cached_occluder_lists(
+                T, self.g, sd.n_segments, self.n_spads, build_occluder_lists,
+                (OCCLUDER_LIST, OCCLUDER_PAD_M, OCCLUDER_BUILD_MAX))
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
