@@ -65,7 +65,11 @@ def test_render_pulse_and_sensor_profiles(files, tmp_path):
                      sensor_profile=GaussianProfile(fwhm_m=0.02))
     assert np.max(np.abs(cap.H - ref.H)) <= 1e-6 * float(ref.H.max())
     assert "GaussianProfile" in str(cap.metadata["emitter_profile"])
-    delta = read_capture(cap_path)
+    # The profiles make estimator "auto" resolve to connect: the delta-pulse reference with
+    # the same spatial paths is the connect render (the fixture's capture is auto's
+    # quadrature + connect).
+    assert cap.metadata["estimator_used"] == "connect"
+    delta = api.render(_scene(), estimator="connect")
     np.testing.assert_allclose(cap.H.sum(-1), delta.H.sum(-1), rtol=1e-4)
     assert cap.H.max() < 0.8 * delta.H.max()
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.fft
-import scipy.ndimage
+
+# scipy.fft / scipy.ndimage are imported where they are used (~0.7 s at import otherwise).
 
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))  # 2.35482
 
@@ -77,6 +77,7 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.
     ``method``: ``"direct"`` (loop over the 2m + 1 taps, vectorised over rows and bins) or
     ``"fft"`` (scipy.fft, zero-padded to a fast length ≥ N + 2m).
     """
+    import scipy.fft
     H = np.asarray(H)
     kernel = np.asarray(kernel)
     if kernel.ndim != 1 or len(kernel) % 2 != 1:
@@ -178,6 +179,7 @@ def filter_image(image: np.ndarray, name: str, log_size_px: int = 45,
     Both are correlations with edge mode ``nearest``; the LoG uses ``−fspecial('log')`` so that
     bright blobs stay positive.
     """
+    import scipy.ndimage
     image = np.asarray(image, dtype=np.float64)
     if name == "laplacian":
         k = laplacian_kernel()

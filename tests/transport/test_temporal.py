@@ -33,8 +33,10 @@ REF_T0, REF_T1 = 4.5, 6.5      # the reference window holds all of bounces 3 and
 
 
 def _scene(objects, bounce, t_start, n_bins, dt=DT, **cap):
+    # connect: the profiles need it (auto resolves to it only when a profile is given), and
+    # these tests compare renders with and without profiles on the same paths.
     kw = dict(bounce_min=bounce, bounce_max=bounce, delta_t_m=dt, t_start_m=t_start,
-              n_bins=n_bins)
+              n_bins=n_bins, estimator="connect")
     kw.update(cap)
     return Scene(name="temporal", objects=objects, spads=SpadArray(count=4),
                  capture=CaptureSettings(**kw))

@@ -1,0 +1,167 @@
+"""estimator="auto", the rel_error target and the set-up caches (issue 17).
+
+Each test compares against an independent expectation: auto against the sum of its parts
+rendered separately with other seeds; rel_error's stopping point against the spread of
+independent renders; cached set-up against a fresh build; vectorised flattening against the
+per-shape function.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from refnlos.scene import load_scene
+from refnlos.scene.geometry import flatten_shapes, shape_edges
+from refnlos.transport import render
+from refnlos.transport import setup_cache
+from refnlos.transport.render import (REL_ERROR_STATISTIC, TransportError, resolve_estimator,
+                                      stable_kernel_ir)
+
+FLATLAND_BUNNY = "/work/shared/data/flatland/article_scenes/fig6/Non-confocal setup.json"
+
+
+def _bunny(**capture):
+    s = load_scene("Bunny")
+    return dataclasses.replace(s, capture=dataclasses.replace(s.capture, **capture))
+
+
+def _steady(cap):
+    return np.asarray(cap.H, np.float64).sum(-1)
+
+
+def test_builtin_scene_defaults_to_auto_and_records_per_bounce():
+    s = _bunny()
+    assert s.capture.estimator == "auto"
+    cap = render(s, samples=2000, seed=1)
+    m = cap.metadata
+    assert m["estimator"] == "auto" and m["estimator_used"] == "deterministic"
+    assert m["estimator_per_bounce"] == {str(k): ("deterministic" if k == 3 else "connect")
+                                         for k in range(s.capture.bounce_min,
+                                                        s.capture.bounce_max + 1)}
+    # Where the quadrature does not apply, auto is connect; vicinity only when asked.
+    assert resolve_estimator("auto", 4, 9) == ("connect", {str(k): "connect"
+                                                           for k in range(4, 10)})
+    assert resolve_estimator("auto", 3, 5, extruded=True)[0] == "connect"
+    assert resolve_estimator("auto", 3, 5, temporal=True)[0] == "connect"
+    assert resolve_estimator("vicinity", 3, 4)[1] == {"3": "vicinity", "4": "vicinity"}
+    ext = render(s, samples=500, seed=1, extruded=True)
+    assert ext.metadata["estimator_used"] == "connect"
+
+
+def test_auto_equals_quadrature_third_bounce_plus_connect_higher_orders():
+    """auto (bounces 3..11) against deterministic bounce 3 alone + connect bounces 4..11 with
+    other seeds. Per SPAD, the steady sums of 8 independent renders on each side give the
+    standard errors; the difference of the means divided by the combined error is a
+    t-like variable (7 dof per side): |z| of the sum over SPADs < 5 (two-sided p ~ 1e-3 for
+    t_7) and the rms of the per-SPAD z < 2 (expected ~1.2)."""
+    s = _bunny()
+    n, k = 6000, 8
+    auto = np.stack([_steady(render(s, samples=n, seed=1 + i)) for i in range(k)])
+    det3 = _steady(render(_bunny(bounce_min=3, bounce_max=3), samples=1, seed=0,
+                          estimator="deterministic"))
+    hi = np.stack([_steady(render(_bunny(bounce_min=4), samples=n, seed=101 + i,
+                                  estimator="connect")) for i in range(k)])
+    ref = det3[None] + hi
+    assert det3.sum() > 0.5 * auto.mean(0).sum()       # bounce 3 is most of the signal
+    d = auto.mean(0) - ref.mean(0)
+    se = np.sqrt(auto.var(0, ddof=1) / k + ref.var(0, ddof=1) / k)
+    ok = se > 0
+    z = d[ok] / se[ok]
+    tot = auto.sum(-1)
+    tref = ref.sum(-1)
+    z_tot = (tot.mean() - tref.mean()) / np.sqrt(tot.var(ddof=1) / k + tref.var(ddof=1) / k)
+    assert abs(z_tot) < 5, z_tot
+    assert np.sqrt(np.mean(z ** 2)) < 2.0, np.sqrt(np.mean(z ** 2))
+
+
+def test_rel_error_stops_near_target_against_independent_seeds():
+    """connect with rel_error = 0.5 %: the render stops with its own estimate <= target; the
+    real relative error of renders of that many paths, from the spread of 8 independent
+    seeds (rms over SPADs of std/mean of the steady per-SPAD sum), is within a factor 2 of
+    the target (the 8-seed spread itself is good to ~10 % after the rms over 64 SPADs)."""
+    s = _bunny()
+    target = 0.005
+    cap = render(s, samples=10 ** 6, seed=11, estimator="connect", rel_error=target)
+    m = cap.metadata
+    assert m["rel_error_reached"] and m["rel_error_estimate"] <= target
+    assert m["rel_error_statistic"] == REL_ERROR_STATISTIC
+    n = cap.samples
+    assert n < 10 ** 6 and n % 2048 == 0
+    S = np.stack([_steady(render(s, samples=n, seed=500 + i, estimator="connect"))
+                  for i in range(8)])
+    mean = S.mean(0)
+    ok = mean > 0
+    real = float(np.sqrt(np.mean((S.std(0, ddof=1)[ok] / mean[ok]) ** 2)))
+    assert target / 2 <= real <= 2 * target, (real, target, n)
+
+
+def test_rel_error_auto_needs_fewer_paths_than_connect():
+    s = _bunny()
+    a = render(s, samples=10 ** 6, seed=3, rel_error=0.005)
+    c = render(s, samples=10 ** 6, seed=3, estimator="connect", rel_error=0.005)
+    assert a.metadata["rel_error_reached"] and c.metadata["rel_error_reached"]
+    # auto's bounce 3 has no variance: the same target takes fewer paths.
+    assert a.samples < c.samples
+
+
+@pytest.mark.parametrize("bad", [0, 1.5, -0.1, "0.01", True])
+def test_rel_error_bad_value_is_a_clear_error(bad):
+    with pytest.raises(TransportError, match="rel_error"):
+        render(_bunny(), samples=10, rel_error=bad)
+
+
+@pytest.mark.parametrize("estimator", ["connect", "deterministic"])
+def test_cached_setup_gives_bit_identical_H(estimator):
+    """A render after a cache hit equals the render after a fresh build, bit for bit
+    (reproducible accumulation, one thread: the only run-to-run difference left would be
+    the cache)."""
+    s = load_scene(FLATLAND_BUNNY)
+    kw = dict(samples=1500, seed=4, estimator=estimator, reproducible=True, threads=1,
+              batch_size=500)
+    setup_cache.clear()
+    first = render(s, **kw).H
+    hits = dict((k, v[0]) for k, v in setup_cache.stats.items())
+    second = render(s, **kw).H
+    assert setup_cache.stats["occluders"][0] == hits["occluders"] + 1
+    if estimator == "deterministic":
+        assert setup_cache.stats["quadrature"][0] == hits["quadrature"] + 1
+    assert np.array_equal(first, second)
+    setup_cache.clear()
+    third = render(s, **kw).H            # a fresh build again
+    assert np.array_equal(first, third)
+
+
+def test_cache_keys_follow_the_spads_and_stay_bounded():
+    setup_cache.clear()
+    s = _bunny()
+    for count in (16, 17, 18):             # three SPAD sets: three distinct keys
+        sp = dataclasses.replace(s.spads, count=count)
+        render(dataclasses.replace(s, spads=sp), samples=200, seed=0, estimator="connect")
+    assert setup_cache.stats["occluders"] == [0, 3]
+    assert len(setup_cache._occluders) == setup_cache.CACHE_SIZE
+
+
+def test_vectorised_flattening_equals_per_shape_edges():
+    s = load_scene(FLATLAND_BUNNY)
+    soup = flatten_shapes(s.objects)
+    parts = [shape_edges(sh) for sh in s.objects]
+    for k, name in enumerate(("p0", "p1", "n0", "n1")):
+        assert np.array_equal(getattr(soup, name), np.concatenate([p[k] for p in parts])), name
+    assert np.array_equal(soup.shape_index,
+                          np.repeat(np.arange(len(parts)), [len(p[0]) for p in parts]))
+    mats = list(soup.materials)
+    assert [mats[i] for i in soup.material_index] == [sh.material for sh, p in
+                                                      zip(s.objects, parts) for _ in p[0]]
+
+
+def test_stable_kernel_ir_restores_the_flag():
+    from refnlos.runtime.backend import drjit
+
+    dr = drjit()
+    before = dr.flag(dr.JitFlag.PacketOps)
+    with stable_kernel_ir():
+        assert not dr.flag(dr.JitFlag.PacketOps)
+        with stable_kernel_ir():
+            assert not dr.flag(dr.JitFlag.PacketOps)
+        assert not dr.flag(dr.JitFlag.PacketOps)
+    assert dr.flag(dr.JitFlag.PacketOps) == before
