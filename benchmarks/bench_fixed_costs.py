@@ -26,9 +26,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BUNNY = "/work/shared/data/flatland/article_scenes/fig6/Non-confocal setup.json"
-if not Path(BUNNY).is_file():
-    BUNNY = str(ROOT / "scenes" / "flatland" / "article_scenes" / "fig6" / "Non-confocal setup.json")
+BUNNY = str(ROOT / "scenes" / "flatland" / "article_scenes" / "fig6" / "Non-confocal setup.json")
 
 CONFIGS = [
     ("connect 1e4", dict(estimator="connect", samples=10_000)),

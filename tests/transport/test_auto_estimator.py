@@ -6,6 +6,7 @@ independent renders; cached set-up against a fresh build; vectorised flattening 
 per-shape function.
 """
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +18,8 @@ from refnlos.transport import setup_cache
 from refnlos.transport.render import (REL_ERROR_STATISTIC, TransportError, resolve_estimator,
                                       stable_kernel_ir)
 
-FLATLAND_BUNNY = "/work/shared/data/flatland/article_scenes/fig6/Non-confocal setup.json"
+FLATLAND_BUNNY = str(Path(__file__).resolve().parents[2] / "scenes" / "flatland" /
+                     "article_scenes" / "fig6" / "Non-confocal setup.json")
 
 
 def _bunny(**capture):
@@ -92,6 +94,7 @@ def test_rel_error_stops_near_target_against_independent_seeds():
     mean = S.mean(0)
     ok = mean > 0
     real = float(np.sqrt(np.mean((S.std(0, ddof=1)[ok] / mean[ok]) ** 2)))
+    print(f"rel_error target {target}, stopped at {n} paths, real {real:.4f}")
     assert target / 2 <= real <= 2 * target, (real, target, n)
 
 
