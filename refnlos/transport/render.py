@@ -271,7 +271,7 @@ def stable_kernel_ir():
 
 #: Paths per laser spot in one batch of a render with a ``rel_error`` target (when no
 #: batch_size is given): the error is estimated from the spread of the batches.
-REL_ERROR_BATCH = 2048
+REL_ERROR_BATCH = 1024
 #: Batches traced before the first estimate of the error (fewer give too noisy a spread).
 REL_ERROR_MIN_BATCHES = 4
 #: What ``rel_error`` measures (also in the capture metadata, ``rel_error_statistic``).

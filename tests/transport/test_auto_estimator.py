@@ -15,7 +15,7 @@ from refnlos.scene import load_scene
 from refnlos.scene.geometry import flatten_shapes, shape_edges
 from refnlos.transport import render
 from refnlos.transport import setup_cache
-from refnlos.transport.render import (REL_ERROR_STATISTIC, TransportError, resolve_estimator,
+from refnlos.transport.render import (REL_ERROR_BATCH, REL_ERROR_STATISTIC, TransportError, resolve_estimator,
                                       stable_kernel_ir)
 
 FLATLAND_BUNNY = str(Path(__file__).resolve().parents[2] / "scenes" / "flatland" /
@@ -88,7 +88,7 @@ def test_rel_error_stops_near_target_against_independent_seeds():
     assert m["rel_error_reached"] and m["rel_error_estimate"] <= target
     assert m["rel_error_statistic"] == REL_ERROR_STATISTIC
     n = cap.samples
-    assert n < 10 ** 6 and n % 2048 == 0
+    assert n < 10 ** 6 and n % REL_ERROR_BATCH == 0
     S = np.stack([_steady(render(s, samples=n, seed=500 + i, estimator="connect"))
                   for i in range(8)])
     mean = S.mean(0)
