@@ -157,7 +157,7 @@ class _Render:
     path-weighted mean of the two, both normalised per path, as
     :func:`refnlos.imaging.progressive` combines independent batches):
 
-    - ``connect`` estimator: a *quick* run first, without the shadow-ray occluder lists
+    - ``connect`` or ``auto`` estimator: a *quick* run first, without the shadow-ray occluder lists
       (``occluder_lists=False``: the same exact visibility through the BVH). Building the lists
       costs ~0.8 s per geometry for the Bunny (780 segments × 64 SPADs × 780 segments) and
       would delay the first image of every edit; the quick run's batches are slower, but a
@@ -175,7 +175,7 @@ class _Render:
         self.total = int(scene.capture.samples)
         self.n_max = max(1, (1 << 20) // max(1, scene.spads.n_spads))
         self.bs_main = self._clamp(bs_main)
-        self.quick = scene.capture.estimator == "connect"
+        self.quick = scene.capture.estimator in ("connect", "auto")   # auto: connect + quadrature
         self.bs = self._clamp(bs_quick) if self.quick else self.bs_main
         self.phase = "quick" if self.quick else "main"
         self.base = None          # (H·paths float64, paths, elapsed_s) of the first run
