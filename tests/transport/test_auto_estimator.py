@@ -168,3 +168,12 @@ def test_stable_kernel_ir_restores_the_flag():
             assert not dr.flag(dr.JitFlag.PacketOps)
         assert not dr.flag(dr.JitFlag.PacketOps)
     assert dr.flag(dr.JitFlag.PacketOps) == before
+
+
+def test_auto_is_the_deterministic_engine_bit_for_bit():
+    """Where auto resolves to the quadrature + connect, it runs exactly the deterministic
+    estimator: same seed, same H (reproducible accumulation, one thread)."""
+    s = _bunny()
+    kw = dict(samples=1000, seed=9, reproducible=True, threads=1, batch_size=500)
+    assert np.array_equal(render(s, estimator="auto", **kw).H,
+                          render(s, estimator="deterministic", **kw).H)
