@@ -317,7 +317,8 @@ def _render_kwargs(args) -> dict:
 #: Scene-model field of each command-line option (for messages naming the option).
 _FIELD_OPTIONS = {
     "capture.samples": "--samples", "capture.seed": "--seed", "capture.estimator": "--estimator",
-    "capture.mode": "--mode", "reconstruction.camera": "--camera",
+    "capture.mode": "--mode", "capture.rel_error": "--rel-error",
+    "reconstruction.camera": "--camera",
     "reconstruction.filter": "--filter", "reconstruction.wavelength_m": "--wavelength-m",
     "reconstruction.sigma_m": "--sigma-m", "reconstruction.resolution": "--grid",
     "reconstruction.extent": "--extent", "reconstruction.gate_time_m": "--gate-time-m",
@@ -344,7 +345,8 @@ def _validated_overrides(scene, args):
     from .scene.model import ReconstructionSettings, Scene
     from .scene.validate import validate_reconstruction, validate_scene
 
-    cap_over = {k: getattr(args, k, None) for k in ("samples", "seed", "estimator", "mode")}
+    cap_over = {k: getattr(args, k, None) for k in ("samples", "seed", "estimator", "mode",
+                                                     "rel_error")}
     cap_over = {k: v for k, v in cap_over.items() if v is not None}
     rec_over = _recon_overrides(args)
     try:

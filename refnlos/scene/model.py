@@ -407,6 +407,9 @@ class CaptureSettings:
     samples : light paths traced per laser spot.
     seed : random seed.
     laser_points : laser spots for exhaustive captures (default: the SPAD points).
+    rel_error : optional accuracy target in (0, 1): stop the render once the estimated relative
+        standard error of H reaches it (``samples`` is then the most paths per spot;
+        :func:`refnlos.transport.render`'s ``rel_error``).
     """
 
     mode: str = "single"
@@ -421,6 +424,7 @@ class CaptureSettings:
     samples: int = 1_000_000
     seed: int = 0
     laser_points: Optional[Tuple[Point, ...]] = None
+    rel_error: Optional[float] = None
 
     def __post_init__(self):
         # Aliases ("non-confocal", ...) become the canonical names of refnlos.options; an

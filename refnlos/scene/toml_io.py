@@ -513,7 +513,7 @@ _TOP_KEYS = ("format_version", "name", "description", "materials", "objects", "e
              "spads", "laser", "sensor", "capture", "reconstruction", "bounds")
 _CAPTURE_KEYS = ("mode", "delta_t_m", "t_start_m", "n_bins", "t_max_m", "bounce_min",
                  "bounce_max", "bounces", "first_and_last", "estimator", "capture_radius_m",
-                 "samples", "seed", "laser_points")
+                 "samples", "seed", "laser_points", "rel_error")
 _RECON_KEYS = ("camera", "filter", "resolution", "extent", "gate_time_m", "wavelength_m",
                "sigma_m", "log_size_px", "log_sigma_px")
 
@@ -577,7 +577,8 @@ def _capture(t: Optional[_Table], spads: SpadArray) -> CaptureSettings:
         estimator=t.enum("estimator", Estimator, d.estimator),
         capture_radius_m=radius,
         samples=t.integer("samples", d.samples), seed=t.integer("seed", d.seed),
-        laser_points=t.points("laser_points", None))
+        laser_points=t.points("laser_points", None),
+        rel_error=t.number("rel_error", None))
 
 
 def _reconstruction(t: Optional[_Table]) -> ReconstructionSettings:
@@ -895,6 +896,8 @@ def dumps_toml(scene: Scene) -> str:
             f"seed = {int(c.seed)}"]
     if c.laser_points is not None:
         out.append(f"laser_points = {_pts(c.laser_points)}")
+    if c.rel_error is not None:
+        out.append(f"rel_error = {_fnum(c.rel_error)}")
     r = scene.reconstruction
     out += ["", "[reconstruction]", f"camera = {_toml_str(r.camera)}",
             f"filter = {_toml_str(r.filter)}",

@@ -365,6 +365,11 @@ def validate_capture(c, path: str = "capture") -> None:
               what="a positive number of light paths", example="1000000")
     check_int(c.seed, f"{path}.seed", lo=0, hi=(1 << 64) - 1,
               what="a non-negative 64-bit integer", example="0")
+    rel = getattr(c, "rel_error", None)
+    if rel is not None and (isinstance(rel, bool) or not isinstance(rel, (int, float))
+                            or not 0.0 < float(rel) < 1.0):
+        raise _err(f"{path}.rel_error", rel, "must be a number in (0, 1), the target relative "
+                   "standard error of H (e.g. 0.01 for 1 %)")
     if c.laser_points is not None:
         check_points(c.laser_points, f"{path}.laser_points", 1)
         if len(c.laser_points) > MAX_SPADS:

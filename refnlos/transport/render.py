@@ -363,7 +363,8 @@ class _Run:
         self.scene = scene
         self.mode = CaptureMode.canonical(mode or cap.mode, error=TransportError)
         self.estimator = Estimator.canonical(estimator or cap.estimator, error=TransportError)
-        self.rel_error = check_rel_error(rel_error)
+        self.rel_error = check_rel_error(
+            rel_error if rel_error is not None else getattr(cap, "rel_error", None))
         self.samples = int(cap.samples if samples is None else samples)
         if self.samples < 1:
             raise TransportError(f"samples: {self.samples} must be >= 1 light paths per spot")

@@ -177,3 +177,20 @@ def test_auto_is_the_deterministic_engine_bit_for_bit():
     kw = dict(samples=1000, seed=9, reproducible=True, threads=1, batch_size=500)
     assert np.array_equal(render(s, estimator="auto", **kw).H,
                           render(s, estimator="deterministic", **kw).H)
+
+
+def test_rel_error_from_the_scene_file():
+    """capture.rel_error in TOML round-trips, is validated like every field, and stops the
+    render (its own estimate at or below the target; fewer paths than samples)."""
+    from refnlos.scene import dumps_toml, loads_toml
+    from refnlos.scene.errors import SceneError
+
+    text = dumps_toml(_bunny(rel_error=0.01))
+    assert "rel_error = 0.01" in text
+    s = loads_toml(text)
+    assert s.capture.rel_error == 0.01
+    cap = render(s, samples=10 ** 6, seed=2)
+    assert cap.metadata["rel_error_target"] == 0.01
+    assert cap.metadata["rel_error_estimate"] <= 0.01 and cap.samples < 10 ** 6
+    with pytest.raises(SceneError, match="capture.rel_error"):
+        loads_toml(text.replace("rel_error = 0.01", "rel_error = 1.5"))
