@@ -13,6 +13,20 @@ ratio and the paths traced. Scene: Flatland's fig6 Non-confocal Bunny (128 SPADs
 3–11, Δt 3 mm); 10^4 paths. ``auto`` and ``rel_error`` only exist in this checkout (skipped
 in a baseline without them). Also timed: ``import refnlos.imaging`` and a ``refnlos --help``
 process, fresh interpreters.
+
+Measured 2026-12-16 on the shared 2-core EPYC (load average 2.4–3.5; 7 rounds, median
+[min–max], s; baseline = main 3e40b26, which lacks these changes), warm, fig6 Bunny 128 SPADs:
+
+=================  ===================  ===================  ==========================
+10^4 paths         main wall            this branch wall      this branch wall / engine
+=================  ===================  ===================  ==========================
+connect            1.494 [1.190–1.625]  0.203 [0.185–0.221]  1.16
+deterministic      1.440 [1.110–1.704]  0.154 [0.144–0.163]  1.26
+auto               —                    0.152 [0.145–0.161]  1.25
+=================  ===================  ===================  ==========================
+
+To 1 % (rel_error=0.01): connect 0.522 [0.244–0.672] s (16 384 paths), auto 0.127
+[0.122–0.136] s (4 096 paths, the minimum of 4 batches): auto / connect = 0.24.
 """
 from __future__ import annotations
 
