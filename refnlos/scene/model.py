@@ -345,12 +345,16 @@ class CaptureSettings:
     bounce_min, bounce_max : recorded bounce window [min, max] (vertex index of the captured wall
         vertex, Flatland's ``bounces_saved``).
     first_and_last : whether |x0 − x1| and |x_s − x_s0| are part of the recorded time.
-    estimator : ``vicinity`` (Flatland), ``connect`` (deterministic connection to every SPAD) or
+    estimator : ``auto`` (default: bounce-3 quadrature + connection for the other orders),
+        ``vicinity`` (Flatland), ``connect`` (deterministic connection to every SPAD) or
         ``deterministic`` (quadrature for the low orders + Monte Carlo for the rest).
     capture_radius_m : vicinity estimator radius r (at most half the SPAD spacing).
     samples : light paths traced per laser spot.
     seed : random seed.
     laser_points : laser spots for exhaustive captures (default: the SPAD points).
+    rel_error : optional accuracy target in (0, 1): stop the render once the estimated relative
+        standard error of H reaches it (``samples`` is then the most paths per spot;
+        :func:`refnlos.transport.render`'s ``rel_error``).
     """
 
     mode: str = "single"
@@ -360,11 +364,12 @@ class CaptureSettings:
     bounce_min: int = 3
     bounce_max: int = 11
     first_and_last: bool = True
-    estimator: str = "connect"
+    estimator: str = "auto"
     capture_radius_m: float = 0.0035
     samples: int = 1_000_000
     seed: int = 0
     laser_points: Optional[Tuple[Point, ...]] = None
+    rel_error: Optional[float] = None
 
     def __post_init__(self):
         # Aliases ("non-confocal", ...) become the canonical names of refnlos.options; an
