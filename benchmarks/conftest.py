@@ -38,6 +38,8 @@ def record(request):
     if "benchmark" in request.fixturenames:
         d = request.getfixturevalue("benchmark").extra_info   # same dict: lands in the JSON
     yield d
+    if not d:   # skipped before measuring anything
+        return
     entry = {"nodeid": request.node.nodeid, "name": request.node.name,
              "module": request.node.module.__name__.rsplit(".", 1)[-1], **d}
     _RECORDS.append(entry)

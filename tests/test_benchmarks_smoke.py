@@ -18,7 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = {"throughput", "jit", "accuracy", "mitransient", "tal", "tal_pf_dev", "recon_rate",
          "specialise", "culling", "bounces", "memory_render", "memory_imaging",
-         "memory_oversize", "bvh", "imaging_yardstick", "imaging_rows"}
+         "memory_oversize", "bvh", "imaging_yardstick", "imaging_rows", "auto_accuracy",
+         "fig6_e2e"}
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +57,12 @@ def test_every_suite_runs_and_records(smoke_records):
             assert r["backprojection_ns_per_voxel_row"] > 0 and r["yardstick_ns_per_voxel_row"] > 0
         if r["kind"] == "imaging_rows":
             assert r["exhaustive_rows"] == r["n_lasers"] * r["n_spads"]
+        if r["kind"] == "auto_accuracy":
+            assert all(0 <= p["steady_rms"] and p["time_s"] > 0 for p in r["points"])
+            if r["estimator"] == "auto":   # the resolution is recorded per bounce order
+                assert r["resolved"] in ("deterministic", "connect") and r["per_bounce"]
+        if r["kind"] == "fig6_e2e":
+            assert 0 < r["render_s"] < r["wall_s"] and r["cli_s"] > 0
         if r["kind"] == "memory_oversize":
             assert r["error"] and "exhaustive" in r["error"]
         if r["kind"] == "throughput":

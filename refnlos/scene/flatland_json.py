@@ -29,8 +29,9 @@ Mapping to the scene model (following Flatland's ``SceneData`` and ``SceneGenera
 - ``capture``: ``Non-confocal`` → mode ``single``, ``Confocal`` → ``confocal``; ``num_spads``
   SPADs at the cell centres of ``spad_boundaries`` (y on the wall x = 1.2);
   n_bins = max_time / delta_t (9.999 / 0.003 = 3333); ``bounces_saved`` → [bounce_min,
-  bounce_max] (inclusive); ``sample_count`` → samples. Estimator ``connect`` (unbiased), with
-  Flatland's capture radius 3.5 mm, at most half the SPAD spacing, filled in for ``vicinity``.
+  bounce_max] (inclusive); ``sample_count`` → samples. Estimator ``auto`` (refnlos's default: the bounce-3 quadrature and
+  unbiased ``connect`` for the other orders; Flatland names none), with Flatland's capture radius
+  3.5 mm, at most half the SPAD spacing, filled in for ``vicinity``.
 - ``reconstruction``: resolution ``"WxH"``, camera ``Confocal``/``Time-gated``/``Steady-state``,
   gate time = ``instant`` × delta_t (or ``time``), filter ``None``/``Laplacian``/``Laplacian of
   Gaussian`` (``LoG``)/``Phasor-based`` (``Phasor Fields``) with ``wl`` and ``sigma``.
@@ -387,7 +388,7 @@ def _scene(data: Any, source: str) -> Scene:
         sensor=SensorDevice(origin=sensor_origin),
         capture=CaptureSettings(mode=mode, delta_t_m=dt, t_start_m=0.0, n_bins=n_bins,
                                 bounce_min=bmin, bounce_max=bmax, first_and_last=True,
-                                estimator="connect", capture_radius_m=radius, samples=samples,
+                                estimator="auto", capture_radius_m=radius, samples=samples,
                                 seed=0),
         reconstruction=ReconstructionSettings(
             camera=camera, filter=filt, resolution=res, extent=dr.extent, gate_time_m=gate,

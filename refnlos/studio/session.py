@@ -45,59 +45,6 @@ def stable_kernel_ir() -> None:
     if dr.flag(dr.JitFlag.PacketOps):
         dr.set_flag(dr.JitFlag.PacketOps, False)
 
-_FLATTEN_LOCK = threading.Lock()
-#: (scene.objects, keyword items, SegmentSoup) of the last flattened scenes, newest first.
-_FLATTEN_CACHE: list = []
-#: The engine's flatten_scene (set by share_flattened_geometry).
-_FLATTEN_ORIGINAL = None
-#: ``.on`` is True in the studio's session threads: only they use the cache.
-_STUDIO_THREAD = threading.local()
-
-
-def share_flattened_geometry() -> None:
-    """Flatten a render's geometry once instead of three times, in the studio's threads.
-
-    A render flattens its scene's shapes into segments in ``check_precision``, in ``prepare``
-    and in ``_warn_suspicious`` (``refnlos/transport``), each time from the same scene object:
-    3 × 0.06–0.13 s for the Bunny's 779 segments, most of an edit's set-up. The studio wraps
-    :func:`refnlos.scene.geometry.flatten_scene` (where the transport looks it up) with a cache
-    keyed on the *identity* of ``scene.objects`` (a tuple of frozen shapes, kept alive by the
-    cache, so an id is never reused while cached): the same tuple gives the same soup, any
-    edit gives a new tuple and a new flatten. The soup's arrays are only read by the engine.
-    Only the session threads of the studio (``_STUDIO_THREAD.on``) use the cache; any other
-    caller in the process (the CLI, the API, tests) gets the engine's function's result, as
-    without the studio.
-    """
-    global _FLATTEN_ORIGINAL
-    from ..scene import geometry
-    from ..transport import scene_data
-
-    if getattr(geometry.flatten_scene, "studio_shared", False):
-        return
-    original = _FLATTEN_ORIGINAL = geometry.flatten_scene
-
-    def flatten_scene(scene, **kw):
-        if not getattr(_STUDIO_THREAD, "on", False):
-            return _FLATTEN_ORIGINAL(scene, **kw)
-        objs, key = scene.objects, tuple(sorted(kw.items()))
-        with _FLATTEN_LOCK:
-            for o, k, soup in _FLATTEN_CACHE:
-                if o is objs and k == key:
-                    return soup
-        soup = _FLATTEN_ORIGINAL(scene, **kw)
-        with _FLATTEN_LOCK:
-            _FLATTEN_CACHE.insert(0, (objs, key, soup))
-            del _FLATTEN_CACHE[4:]
-        return soup
-
-    flatten_scene.studio_shared = True
-    flatten_scene.__wrapped__ = original
-    flatten_scene.__doc__ = original.__doc__
-    geometry.flatten_scene = flatten_scene
-    if getattr(scene_data, "flatten_scene", None) is original:
-        scene_data.flatten_scene = flatten_scene
-
-
 class _TicketLock:
     """A first-come-first-served lock: tabs waiting for the engine take turns (a plain Lock
     lets the thread that just released it take it again at once)."""
@@ -237,7 +184,6 @@ class _Render:
         self.batch_paths = self.bs
         self.t_start = time.perf_counter()
         stable_kernel_ir()
-        share_flattened_geometry()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
         self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,
@@ -371,7 +317,6 @@ class Session:
     def _loop(self) -> None:
         gen = None
         t_edit = None
-        _STUDIO_THREAD.on = True     # this thread's renders share their flattened geometry
         try:
             while True:
                 with self._cond:

@@ -31,7 +31,7 @@ def test_huge_grid_fails_fast_naming_the_grid():
     assert time.perf_counter() - t0 < 2.0          # nothing was allocated or traced
     # the estimate is the documented per-voxel cost times the grid (plus the filtered H)
     need = check_memory((910, 512), 1, cap)
-    assert need == 40 * 910 * 512 + 24 * cap.H.size
+    assert need == 40 * 910 * 512 + 48 * cap.H.size   # documented: 40 B per voxel, 48 B per H entry
 
 
 def test_video_memory_counts_frames():
@@ -41,7 +41,7 @@ def test_video_memory_counts_frames():
     cap = _capture()
     old = im.MAX_BYTES
     try:
-        im.MAX_BYTES = 40 * 100 * 100 * 10 + 24 * cap.H.size      # exactly 10 frames fit
+        im.MAX_BYTES = im.BYTES_PER_VOXEL * 100 * 100 * 10 + im.BYTES_PER_H_ENTRY * cap.H.size      # exactly 10 frames fit
         reconstruct_video(cap, np.zeros(10), resolution=(100, 100), filter="none")
         with pytest.raises(ValueError, match="11 frame"):
             reconstruct_video(cap, np.zeros(11), resolution=(100, 100), filter="none")

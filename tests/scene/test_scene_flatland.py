@@ -23,7 +23,7 @@ def test_loads(path):
     s = load_flatland_json(path)
     assert s.is_nlos and len(s.objects) >= 1
     assert s.capture.delta_t_m == 0.003 and s.capture.n_bins == 3333  # 9.999 / 0.003
-    assert s.capture.estimator == "connect"
+    assert s.capture.estimator == "auto"  # Flatland names none: refnlos's default
     assert s.capture.capture_radius_m == 0.0035  # Flatland's radius < half spacing 7.8 mm
     assert s.wall.p0 == (1.2, -1.0) and s.wall.p1 == (1.2, 1.0)
     assert load_scene(path) == s

@@ -5,7 +5,7 @@ configurations.
 
 For every Flatland JSON configuration of Figs. 4–12 (``data/flatland/article_scenes``), the scene is
 loaded with :func:`refnlos.load_scene`, rendered with exactly its capture block (sample count,
-bounces, capture method, Δt, N_t; estimator: the loader's default ``connect``, see below) and
+bounces, capture method, Δt, N_t; estimator: the loader's default ``auto``, see below) and
 reconstructed with exactly its reconstruction block (camera, filter, λ, σ, 910 × 512 grid, gate
 time). Two supplementary experiments follow the paper's supplement: Fig. 13 (sensor noise on the
 Bunny) and Fig. 14 (exhaustive capture vs single-point illumination of the Bunny).
@@ -17,10 +17,11 @@ committed, reproducible by the command), and the figure's quantitative checks. `
 is the gallery; ``output/metrics.json`` the numbers.
 
 Estimator. Flatland's own estimator is the *vicinity* estimator (a path vertex within r = 3.5 mm
-of a SPAD deposits into it). The Flatland JSON loader selects refnlos's ``connect`` estimator
-(every hidden-scene vertex connected to every SPAD, unbiased); the two agree in expectation up to
-the O(r) vicinity bias (tests/transport), and ``connect`` has far less variance at the same sample
-count, so the gallery uses it.
+of a SPAD deposits into it). The Flatland JSON loader selects refnlos's default ``auto``
+estimator: the third bounce by deterministic quadrature (no variance) and every other order by
+``connect`` (every hidden-scene vertex connected to every SPAD, unbiased); they agree with the
+vicinity estimator in expectation up to its O(r) bias (tests/transport) at far less variance for
+the same sample count, so the gallery uses them.
 
 Quantitative checks. Every figure has one or more :class:`Check` with a threshold derived from
 the physics of the experiment (stated in ``Check.rule``); the helpers ``band_energy_fraction``,

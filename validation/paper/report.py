@@ -294,9 +294,10 @@ DIFFERENCES = """\
   number at any sample count (the `--samples-scale` previews have the same H as the full run, only
   noisier).
 - **Estimator.** Flatland deposits path vertices that land within r = 3.5 mm of a SPAD (vicinity
-  estimator, biased by O(r)). The gallery uses the loader's default, refnlos's unbiased `connect`
-  estimator (every hidden-scene vertex connected to every SPAD with a visibility test), which
-  agrees with the vicinity estimator in expectation (tests/transport) at much lower variance.
+  estimator, biased by O(r)). The gallery uses the loader's default, refnlos's `auto` estimator: the
+  third bounce by deterministic quadrature (no variance) and the other orders by the unbiased
+  `connect` estimator (every hidden-scene vertex connected to every SPAD with a visibility test);
+  both agree with the vicinity estimator in expectation (tests/transport) at much lower variance.
 - **Rough-mirror relay wall (Fig. 12).** Flatland's wall pdf hard-codes the roughness σ = 0.5 and
   evaluates it at the wrong angle, so its 'σ = 0.2' and 'σ = 0.4' walls are not the walls the
   configuration names. refnlos uses the configured roughness (`wall_roughness` 0.2 / 0.4) in its
