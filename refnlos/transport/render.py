@@ -589,6 +589,12 @@ class _Run:
             threads=self.threads, bvh=sd.bvh is not None, first_batch=self.first_batch,
             reproducible=self.reproducible, lanes=self.kernel.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
+            # specialisation: the material / effect branches compiled into the kernel, and
+            # those left out because the scene does not use them (all in with specialise=False)
+            kernel_features=sorted(k for k, v in self.kernel.features.items()
+                                   if k.startswith("has_") and v),
+            kernel_left_out=sorted(k for k, v in self.kernel.features.items()
+                                   if k.startswith("has_") and not v),
         )
         if self.rel_error is not None:
             meta.update(rel_error_target=self.rel_error,

@@ -125,3 +125,20 @@ def test_kernels_compile_only_the_materials_a_scene_uses():
     assert [t.name for t in k.materials] == ["diffuse", "mirror", "rough_mirror"]
     assert k.wall_type.name == "rough_mirror"
     assert [t.name for t in k.materials if not t.is_delta] == ["diffuse", "rough_mirror"]
+
+
+def test_capture_metadata_names_the_compiled_and_left_out_branches():
+    """Independent expectation: the Line is all diffuse, so with specialisation only the diffuse
+    branch is compiled and every other material type of the registry is left out; the general
+    kernel (specialise=False) leaves out none of them."""
+    import refnlos
+    from refnlos import materials
+
+    sc = refnlos.load_scene("Line")
+    cap = refnlos.render(sc, samples=500, estimator="connect")
+    flags = {t.flag for t in materials.types()}
+    assert cap.metadata["kernel_features"] == ["has_diffuse"]
+    assert flags - {"has_diffuse"} <= set(cap.metadata["kernel_left_out"])
+    gen = refnlos.render(sc, samples=500, estimator="connect", specialise=False)
+    assert flags <= set(gen.metadata["kernel_features"])
+    assert not flags & set(gen.metadata["kernel_left_out"])
