@@ -2,8 +2,11 @@
 the paper's fig6 Bunny end to end (issue #17).
 
 Error measure (issue #17's "rms steady error per SPAD"): with S_s = Σ_t H[s, t] the steady
-signal of SPAD s, ``steady_rms = sqrt(mean_s ((S_s − S_ref,s) / S_ref,s)²)`` over the SPADs with
-S_ref,s > 0; also the transient relative L2 error of H. Time: the wall time of a warm
+signal of SPAD s, ``steady_rms = sqrt(mean_s (S_s − S_ref,s)²) / sqrt(mean_s S_ref,s²)`` (the
+curves and the times to 1 % / 5 % use it); also recorded: the per-SPAD relative
+``sqrt(mean_s ((S_s − S_ref,s) / S_ref,s)²)`` (what ``rel_error`` targets; dominated by the
+darkest SPADs behind glass) and the transient relative L2 error of H. At each sample count the
+estimators are timed interleaved, so their ratios are side by side. Time: the wall time of a warm
 ``refnlos.render`` call (same scene and sample count rendered once before, so compiled kernels
 and geometry caches are warm — fixed costs per call included), median over the repeats.
 
@@ -38,16 +41,26 @@ import refnlos
 from _common import (ROOT, SMOKE, interp_time_to, median, reps_for, rel_l2, scene, shrink, size,
                      spread, with_capture, with_spads)
 
-TIME_CAP_S = size(4.0, 0.05)
+TIME_CAP_S = size(3.0, 0.05)
 N0 = size(1_000, 300)
 N_MAX = size(1_000 * 4 ** 8, 1_200)
 STOP_ERROR = 0.003
-REF_PATHS = size(2_000_000, 4_000)
+REF_PATHS = dict(bunny=size(2_000_000, 4_000), lenses=size(8_000_000, 4_000))
 FIG6 = ROOT / "scenes" / "flatland" / "article_scenes" / "fig6" / "Non-confocal setup.json"
 
 
 def steady_rms(H, ref) -> float:
-    """rms over SPADs of the relative error of the steady (time-summed) signal."""
+    """rms over SPADs of the steady-signal error, relative to the rms steady signal:
+    sqrt(mean_s (S_s − S_ref,s)²) / sqrt(mean_s S_ref,s²) (robust to SPADs that see almost
+    nothing, which dominate a per-SPAD relative error behind glass)."""
+    s = np.asarray(H, np.float64).reshape(-1, np.shape(H)[-1]).sum(-1)
+    r = np.asarray(ref, np.float64).reshape(-1, np.shape(ref)[-1]).sum(-1)
+    return float(np.sqrt(np.mean((s - r) ** 2) / max(np.mean(r ** 2), 1e-300)))
+
+
+def steady_rel_rms(H, ref) -> float:
+    """rms over SPADs of the per-SPAD relative steady error (SPADs with S_ref,s > 0): the
+    quantity ``rel_error`` targets."""
     s = np.asarray(H, np.float64).reshape(-1, np.shape(H)[-1]).sum(-1)
     r = np.asarray(ref, np.float64).reshape(-1, np.shape(ref)[-1]).sum(-1)
     ok = r > 0
@@ -80,7 +93,7 @@ def _reference(key, sc):
 
         ref, err = third_bounce(sc), 0.0
     else:
-        half = REF_PATHS // 2
+        half = REF_PATHS[key] // 2
         a = refnlos.render(sc, samples=half, estimator="connect", seed=7001).H
         b = refnlos.render(sc, samples=half, estimator="connect", seed=7002).H
         ref = 0.5 * (a + b)
@@ -96,47 +109,65 @@ ESTIMATORS = ("auto", "connect", "deterministic", "vicinity")
 
 
 @pytest.mark.parametrize("key", list(SCENES))
-@pytest.mark.parametrize("estimator", ESTIMATORS)
-def test_auto_accuracy_vs_time(record, key, estimator):
+def test_auto_accuracy_vs_time(record, key):
+    """One curve per estimator; at each sample count the estimators whose curve goes on are
+    timed interleaved (rep-major), so the ratios between them are side by side."""
     sc = SCENES[key]()
-    if estimator == "deterministic" and sc.capture.bounce_max != 3:
-        pytest.skip("deterministic covers the third bounce only")
+    ests = [e for e in ESTIMATORS if not (e == "deterministic" and sc.capture.bounce_max != 3)]
     ref, ref_err = _reference(key, sc)
-    points = []
+    curves = {e: dict(points=[], resolved=None, per_bounce=None) for e in ests}
     n = N0
     while n <= N_MAX:
-        first = refnlos.render(sc, samples=n, estimator=estimator, seed=999)   # warm-up
-        resolved = first.metadata.get("estimator_used", first.metadata.get("estimator"))
-        per_bounce = first.metadata.get("estimator_per_bounce")
-        errs, terrs, times, engine = [], [], [], []
-        for rep in range(reps_for(points[-1]["time_s"] if points else None)):
-            t0 = time.perf_counter()
-            cap = refnlos.render(sc, samples=n, estimator=estimator, seed=2000 + rep)
-            times.append(time.perf_counter() - t0)
-            engine.append(float(cap.metadata.get("elapsed_s", float("nan"))))
-            errs.append(steady_rms(cap.H, ref))
-            terrs.append(rel_l2(cap.H, ref))
-        points.append(dict(samples=n, steady_rms=median(errs), transient_l2=median(terrs),
-                           time_s=median(times), time_spread=spread(times),
-                           engine_s=median(engine), errors=errs, times=times))
-        if points[-1]["steady_rms"] < STOP_ERROR or points[-1]["time_s"] > TIME_CAP_S:
+        live = [e for e in ests if not curves[e].get("done")]
+        if not live:
             break
-        if resolved == "deterministic" and sc.capture.bounce_max == 3 and len(points) >= 3:
-            break   # quadrature only: the error does not fall with the samples
+        for e in live:                                   # warm-up at this very sample count
+            first = refnlos.render(sc, samples=n, estimator=e, seed=999)
+            curves[e]["resolved"] = first.metadata.get("estimator_used",
+                                                       first.metadata.get("estimator"))
+            curves[e]["per_bounce"] = first.metadata.get("estimator_per_bounce")
+        last = max((curves[e]["points"][-1]["time_s"] for e in live if curves[e]["points"]),
+                   default=None)
+        runs = {e: dict(errs=[], rel=[], terrs=[], times=[], engine=[]) for e in live}
+        for rep in range(reps_for(last)):
+            for e in live:
+                t0 = time.perf_counter()
+                cap = refnlos.render(sc, samples=n, estimator=e, seed=2000 + rep)
+                r = runs[e]
+                r["times"].append(time.perf_counter() - t0)
+                r["engine"].append(float(cap.metadata.get("elapsed_s", float("nan"))))
+                r["errs"].append(steady_rms(cap.H, ref))
+                r["rel"].append(steady_rel_rms(cap.H, ref))
+                r["terrs"].append(rel_l2(cap.H, ref))
+        for e in live:
+            r, c = runs[e], curves[e]
+            c["points"].append(dict(samples=n, steady_rms=median(r["errs"]),
+                                    steady_rel_rms=median(r["rel"]),
+                                    transient_l2=median(r["terrs"]), time_s=median(r["times"]),
+                                    time_spread=spread(r["times"]), engine_s=median(r["engine"]),
+                                    errors=r["errs"], times=r["times"]))
+            p = c["points"][-1]
+            if (p["steady_rms"] < STOP_ERROR or p["time_s"] > TIME_CAP_S
+                    or (c["resolved"] == "deterministic" and sc.capture.bounce_max == 3
+                        and len(c["points"]) >= 3)):
+                c["done"] = True   # (quadrature only: the error does not fall with samples)
         n *= 4
-    e = [p["steady_rms"] for p in points]
-    t = [p["time_s"] for p in points]
-    record.update(kind="auto_accuracy", scene=key, scene_name=sc.name, estimator=estimator,
-                  resolved=resolved, per_bounce=per_bounce, n_spads=sc.spads.count,
+    out = {}
+    for e, c in curves.items():
+        e_ = [p["steady_rms"] for p in c["points"]]
+        t_ = [p["time_s"] for p in c["points"]]
+        out[e] = dict(resolved=c["resolved"], per_bounce=c["per_bounce"], points=c["points"],
+                      time_to_1pct_s=interp_time_to(e_, t_, 0.01),
+                      time_to_5pct_s=interp_time_to(e_, t_, 0.05))
+    record.update(kind="auto_accuracy", scene=key, scene_name=sc.name, n_spads=sc.spads.count,
                   bounces=[sc.capture.bounce_min, sc.capture.bounce_max],
-                  reference="analytic" if key == "line" else f"connect {REF_PATHS} paths",
-                  reference_steady_rms=ref_err, points=points,
-                  time_to_1pct_s=interp_time_to(e, t, 0.01),
-                  time_to_5pct_s=interp_time_to(e, t, 0.05))
-    assert all(np.isfinite(p["steady_rms"]) for p in points)
-    if estimator == "connect" and not SMOKE and len(points) >= 3:
+                  reference="analytic" if key == "line" else f"connect {REF_PATHS[key]} paths",
+                  reference_steady_rms=ref_err, curves=out)
+    assert all(np.isfinite(p["steady_rms"]) for c in out.values() for p in c["points"])
+    pts = out["connect"]["points"]
+    if not SMOKE and len(pts) >= 3:
         # unbiased: the error falls like N^-1/2 (×0.5 per ×4 samples, ± MC scatter)
-        assert points[-1]["steady_rms"] < 0.7 * points[0]["steady_rms"]
+        assert pts[-1]["steady_rms"] < 0.7 * pts[0]["steady_rms"]
 
 
 # -- fig6 Bunny end to end -----------------------------------------------------------------------
@@ -167,6 +198,16 @@ def test_fig6_end_to_end(record):
         renders.append(t1 - t0)
         recons.append(t2 - t1)
         engines.append(float(cap.metadata.get("elapsed_s", float("nan"))))
+    # the same with an accuracy target instead of the configured path count
+    refnlos.render(sc, rel_error=0.01)                # warm-up
+    tgt_walls, tgt_paths, tgt_est = [], [], []
+    for rep in range(3 if not SMOKE else 1):
+        t0 = time.perf_counter()
+        c = refnlos.render(sc, seed=200 + rep, rel_error=0.01)
+        refnlos.reconstruct(c)
+        tgt_walls.append(time.perf_counter() - t0)
+        tgt_paths.append(int(c.samples))
+        tgt_est.append(float(c.metadata.get("rel_error_estimate", float("nan"))))
     cli = []
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -189,5 +230,8 @@ def test_fig6_end_to_end(record):
                   samples=int(cap.samples), resolution=list(sc.reconstruction.resolution),
                   wall_s=median(walls), wall_spread=spread(walls), render_s=median(renders),
                   engine_s=median(engines), reconstruct_s=median(recons),
-                  cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli)
+                  cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli,
+                  rel_error_target=0.01, rel_error_wall_s=median(tgt_walls),
+                  rel_error_walls=tgt_walls, rel_error_paths=tgt_paths,
+                  rel_error_estimates=tgt_est)
     assert np.isfinite(record["wall_s"])

@@ -226,10 +226,16 @@ AUTO_SCENES = (("line", "Line, bounce 3, 64 SPADs, vs analytic"),
                ("lenses", "Glass circle + Line (dielectric), bounces 3–5, vs long connect"))
 
 
+def median_int(xs):
+    xs = sorted(int(x) for x in xs)
+    return xs[len(xs) // 2] if xs else 0
+
+
 def _auto_by_scene(K):
     out = {}
     for r in K.get("auto_accuracy", []):
-        out.setdefault(r["scene"], {})[r["estimator"]] = r
+        out[r["scene"]] = {e: dict(c, estimator=e, reference_steady_rms=r["reference_steady_rms"])
+                           for e, c in r["curves"].items()}
     return out
 
 
@@ -284,6 +290,12 @@ def _auto_headline(K):
                      f"≤ {TARGETS['fig6_cli_s']:g} s",
                      with_spread(fmt_s(r["cli_s"]), r.get("cli_runs"), f=fmt_s),
                      _ok(1 / r["cli_s"], 1 / TARGETS["fig6_cli_s"])])
+        if r.get("rel_error_wall_s"):
+            rows.append(["fig6 Bunny end to end with `rel_error=0.01` (render + 910×512), warm",
+                         f"≤ {TARGETS['fig6_warm_s']:g} s",
+                         with_spread(fmt_s(r["rel_error_wall_s"]), r.get("rel_error_walls"),
+                                     f=fmt_s) + f" ({median_int(r['rel_error_paths']):,} paths)",
+                         _ok(1 / r["rel_error_wall_s"], 1 / TARGETS["fig6_warm_s"])])
         q = r["render_s"] / r["engine_s"] if r.get("engine_s") else None
         if q:
             rows.append(["fig6 warm default render: wall time / engine time",
@@ -297,13 +309,16 @@ def auto_section(K) -> list:
     if not S and not K.get("fig6_e2e"):
         return []
     md = ["## Accuracy per second of the default estimator (auto)\n"]
-    md.append("`benchmarks/bench_auto.py`. Error: rms over SPADs of the relative error of the "
-              "steady (time-summed) signal per SPAD, against the reference named per scene "
-              "(its own error, estimated from two independent halves, in the last column). "
-              "Time: the wall time of a warm `render()` call (scene and sample count rendered "
-              "once before: compiled kernels and geometry caches warm; everything else per call "
-              "included), median over the seeds [min–max]. Samples ×4 per step from 1 000 "
-              "until the error is < 0.3 % or a render takes > 4 s. `auto` resolves per bounce "
+    md.append("`benchmarks/bench_auto.py`. Error (*steady rms*): the rms over SPADs of the "
+              "error of the steady (time-summed) signal per SPAD, relative to the rms steady "
+              "signal, against the reference named per scene (its own error, estimated from two "
+              "independent halves, in the last column); *per-SPAD relative*: the rms of each "
+              "SPAD's relative steady error (what `rel_error` targets; dominated by the darkest "
+              "SPADs). Time: the wall time of a warm `render()` call (scene and sample count "
+              "rendered once before: compiled kernels and geometry caches warm; everything else "
+              "per call included), median over the seeds [min–max]; at each sample count the "
+              "estimators are timed interleaved (side by side). Samples ×4 per step from 1 000 "
+              "until the steady rms is < 0.3 % or a render takes > 3 s. `auto` resolves per bounce "
               "order (column *resolved*: the engine estimator, and which orders the quadrature "
               "covers).\n")
     md.append("![auto accuracy vs time](auto_accuracy.png)\n")
@@ -326,13 +341,13 @@ def auto_section(K) -> list:
             rows.append([title if est == "auto" else "", est, res,
                          f"{pts[0]['samples']:,} … {pts[-1]['samples']:,}",
                          with_spread(f"{pts[-1]['steady_rms']:.3g}", pts[-1].get("errors")),
-                         f"{pts[-1]['transient_l2']:.3g}",
+                         f"{pts[-1]['steady_rel_rms']:.3g}", f"{pts[-1]['transient_l2']:.3g}",
                          with_spread(fmt_s(pts[-1]["time_s"]), pts[-1].get("times"), f=fmt_s),
                          fmt_s(t5) if t5 else "not reached", fmt_s(t1) if t1 else "not reached",
                          f"{r.get('reference_steady_rms', 0):.2g}"])
     if rows:
         md.append(table(["scene", "estimator", "resolved", "paths", "last steady rms",
-                         "last transient L2", "last time", "time to 5 %", "time to 1 %",
+                         "last per-SPAD relative", "last transient L2", "last time", "time to 5 %", "time to 1 %",
                          "reference's error"], rows))
         md.append("")
     for r in K.get("fig6_e2e", []):
@@ -343,7 +358,12 @@ def auto_section(K) -> list:
                   f"{fmt_s(r['render_s'])} of which engine {fmt_s(r['engine_s'])}, reconstruction "
                   f"{fmt_s(r['reconstruct_s'])}); as a fresh `refnlos run` process (Dr.Jit's "
                   f"kernel cache on disk warm) "
-                  f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}.\n")
+                  f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}." + (
+                      f" With `rel_error=0.01` instead of the configured path count (the render "
+                      f"stops at an estimated 1 % per-SPAD steady standard error): "
+                      f"{with_spread(fmt_s(r['rel_error_wall_s']), r.get('rel_error_walls'), f=fmt_s)}"
+                      f" end to end, {median_int(r['rel_error_paths']):,} paths."
+                      if r.get("rel_error_wall_s") else "") + "\n")
     return md
 
 
@@ -1104,6 +1124,16 @@ def analysis(K) -> str:
             "kernels), so the general kernel is only slightly slower there; the spread "
             "columns of the specialisation table show how much these ratios move between the "
             "runs of this measurement.")
+    for r in K.get("fig6_e2e", []):
+        if r["wall_s"] > TARGETS["fig6_warm_s"]:
+            out.append(
+                f"- **fig6 end to end {fmt_s(r['wall_s'])} > {TARGETS['fig6_warm_s']:g} s warm**: the "
+                f"render is {fmt_s(r['render_s'])}, of which the engine {fmt_s(r['engine_s'])} — "
+                f"the configuration's {r['samples']:,} paths, whose bounces 4–11 `auto` still "
+                "traces with `connect` (the quadrature covers bounce 3 only); fixed costs are "
+                "gone (wall ≈ engine). The accuracy target (`rel_error`) row shows what the "
+                "same answer to 1 % costs; the fresh process adds start-up, the uncached "
+                "direction cells, occluder lists and quadrature of a new process.")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"

@@ -58,9 +58,10 @@ def test_every_suite_runs_and_records(smoke_records):
         if r["kind"] == "imaging_rows":
             assert r["exhaustive_rows"] == r["n_lasers"] * r["n_spads"]
         if r["kind"] == "auto_accuracy":
-            assert all(0 <= p["steady_rms"] and p["time_s"] > 0 for p in r["points"])
-            if r["estimator"] == "auto":   # the resolution is recorded per bounce order
-                assert r["resolved"] in ("deterministic", "connect") and r["per_bounce"]
+            for c in r["curves"].values():
+                assert all(0 <= p["steady_rms"] and p["time_s"] > 0 for p in c["points"])
+            a = r["curves"]["auto"]   # the resolution is recorded per bounce order
+            assert a["resolved"] in ("deterministic", "connect") and a["per_bounce"]
         if r["kind"] == "fig6_e2e":
             assert 0 < r["render_s"] < r["wall_s"] and r["cli_s"] > 0
         if r["kind"] == "memory_oversize":
