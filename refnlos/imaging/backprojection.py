@@ -357,10 +357,7 @@ def aligned_f32(a: np.ndarray, alignment: int = 64) -> np.ndarray:
     and marks it *unaligned* unless it is; a packet gather from an unaligned source silently
     falls back to one scalar gather per component (which is why the kernel IR of the same code
     could differ between calls: it depended on where NumPy's allocator put the array)."""
-    a = np.asarray(a, dtype=np.float32).ravel()
-    out = _aligned_empty(a.size, alignment)
-    out[...] = a
-    return out
+    return _backend.aligned_array(a, np.float32, alignment)
 
 
 def _geometry(rows: Rows, unroll: int):

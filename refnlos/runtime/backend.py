@@ -25,6 +25,8 @@ import sys
 from types import SimpleNamespace
 from typing import Optional, Tuple
 
+import numpy as np
+
 MIN_LLVM_MAJOR = 17
 _SEARCH_GLOBS = (
     "/usr/lib/x86_64-linux-gnu/libLLVM.so.*",
@@ -229,3 +231,21 @@ def gpu_memory(device: Optional[int] = None) -> Optional[Tuple[int, int]]:
             pass
     text = _run_nvidia_smi()
     return None if text is None else parse_nvidia_smi(text, device)
+
+
+def aligned_array(a, dtype, alignment: int = 64) -> np.ndarray:
+    """A C-contiguous, flattened copy of ``a`` as ``dtype`` whose buffer starts on an
+    ``alignment``-byte boundary.
+
+    Dr.Jit's LLVM backend wraps a NumPy buffer without copying and annotates the kernel's loads
+    from it with the buffer's actual alignment (``align 1`` or ``align 32``), so the IR — and the
+    kernel-cache key — of the same code would depend on where NumPy's allocator put an input
+    array: a lane-indexed input made from NumPy recompiled the kernel on every new geometry.
+    Inputs copied through this function always give the same IR."""
+    a = np.asarray(a, dtype=dtype).ravel()
+    item = a.dtype.itemsize
+    buf = np.empty(a.size + alignment // item + 1, a.dtype)
+    off = (-buf.ctypes.data % alignment) // item
+    out = buf[off:off + a.size]
+    out[...] = a
+    return out

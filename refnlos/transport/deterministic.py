@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from ..runtime.backend import drjit as _drjit
+from ..runtime.backend import aligned_array, drjit as _drjit
 from ..materials import registry as _materials
 from .intersect import NO_HIT, intersect
 from .rays import shadow_length, shadow_origin
@@ -60,16 +60,17 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     # Lanes: node-major × laser spot.
     node = np.repeat(np.arange(n_nodes), n_spots)
     spot = np.tile(np.arange(n_spots), n_nodes)
-    F32 = lambda a: Float(np.ascontiguousarray(a, np.float32))
+    # lane inputs in aligned buffers: the same IR (kernel-cache hit) for every geometry
+    F32 = lambda a: Float(aligned_array(a, np.float32))  # noqa: E731
     # The connect estimator's deposits, without temporal terms, extrusion or tallies.
     K = kernel.context(connect=True, tally=False, extruded=False, tp=None,
                        wavelength_um=None, acc64=False)
     K.H = dr.zeros(Float, n_rows * n_spads * n_bins)
     y = Array2f(F32(Y[node, 0]), F32(Y[node, 1]))
-    seg = UInt32(S[node].astype(np.uint32))
+    seg = UInt32(aligned_array(S[node], np.uint32))
     dl = F32(DL[node])
     tangent = Array2f(F32(TG[node, 0]), F32(TG[node, 1]))
-    l = UInt32(spot.astype(np.uint32))
+    l = UInt32(aligned_array(spot, np.uint32))
     x_l = dr.gather(Array2f, g.spots, l)
     to_dev = x_l - c.laser_origin
     d_laser = to_dev / dr.norm(to_dev)

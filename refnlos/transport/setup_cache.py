@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -34,14 +35,18 @@ _quadrature: "OrderedDict[str, object]" = OrderedDict()
 MAX_QUADRATURE_BYTES = 64 << 20
 #: Hits and misses per cache (diagnostics; tests read them).
 stats = {"occluders": [0, 0], "quadrature": [0, 0]}
+#: Renders in several threads of one process (studio tabs, a threaded Dask worker) share the
+#: caches: lookups and insertions hold this lock (a build runs outside it).
+_LOCK = threading.Lock()
 
 
 def clear() -> None:
     """Empty every cache (and reset :data:`stats`)."""
-    _occluders.clear()
-    _quadrature.clear()
-    for v in stats.values():
-        v[0] = v[1] = 0
+    with _LOCK:
+        _occluders.clear()
+        _quadrature.clear()
+        for v in stats.values():
+            v[0] = v[1] = 0
 
 
 def content_key(*parts) -> str:
@@ -59,15 +64,17 @@ def content_key(*parts) -> str:
 
 
 def _lookup(cache, name, key, build):
-    if key in cache:
-        cache.move_to_end(key)
-        stats[name][0] += 1
-        return cache[key]
-    stats[name][1] += 1
+    with _LOCK:
+        if key in cache:
+            cache.move_to_end(key)
+            stats[name][0] += 1
+            return cache[key]
+        stats[name][1] += 1
     value = build()
-    cache[key] = value
-    while len(cache) > CACHE_SIZE:
-        cache.popitem(last=False)
+    with _LOCK:
+        cache[key] = value
+        while len(cache) > CACHE_SIZE:
+            cache.popitem(last=False)
     return value
 
 

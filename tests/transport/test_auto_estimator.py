@@ -194,3 +194,32 @@ def test_rel_error_from_the_scene_file():
     assert cap.metadata["rel_error_estimate"] <= 0.01 and cap.samples < 10 ** 6
     with pytest.raises(SceneError, match="capture.rel_error"):
         loads_toml(text.replace("rel_error = 0.01", "rel_error = 1.5"))
+
+
+def test_quadrature_kernel_is_reused_across_geometry_edits():
+    """Lane inputs of the bounce-3 quadrature come from NumPy; Dr.Jit annotates the loads with
+    the buffer's actual alignment, so unaligned copies made the IR (and the kernel-cache key)
+    depend on the allocator and recompiled the quadrature at every geometry edit. With aligned
+    inputs, moved geometry reuses the compiled kernel: expectation 0 compilations after the
+    first render (Dr.Jit's own kernel history)."""
+    from refnlos.runtime.backend import aligned_array, drjit
+    from refnlos.transport.render import _shift
+
+    for n, dt in ((1, np.float32), (7, np.float32), (33, np.uint32), (1000, np.float64)):
+        a = aligned_array(np.arange(n), dt)
+        assert a.ctypes.data % 64 == 0 and a.dtype == dt and np.array_equal(a, np.arange(n))
+    dr = drjit()
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        sc = load_scene("Three segments")
+        compiled = []
+        for d in (0.0, 0.002, 0.004, 0.006):
+            s2 = dataclasses.replace(sc, objects=tuple(_shift(o, d, 0.0) for o in sc.objects))
+            dr.kernel_history()
+            render(s2, samples=500, estimator="deterministic", threads=1)
+            h = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+            compiled.append(sum(1 for k in h if not k.get("cache_hit")))
+        assert compiled[1:] == [0, 0, 0], compiled
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
