@@ -156,8 +156,9 @@ def cell_task(capture_path: str, gt, cell: dict) -> dict:
 
 
 def git_commit() -> str:
-    """The commit of the refnlos checkout (``-dirty`` when it has uncommitted changes to
-    tracked files), or ``unknown``."""
+    """The commit of the refnlos checkout (``-dirty`` when the code a study runs — the package
+    ``refnlos/`` and the built-in ``scenes/`` — has uncommitted changes to tracked files; other
+    files being rewritten, e.g. another report, do not count), or ``unknown``."""
     import subprocess
 
     root = Path(__file__).resolve().parents[2]
@@ -165,8 +166,8 @@ def git_commit() -> str:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
                              text=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=10).stdout.strip()
+                                "--untracked-files=no", "--", "refnlos", "scenes"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return (sha or "unknown") + ("-dirty" if sha and dirty else "")
