@@ -22,11 +22,12 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from ..capture import Capture
+from ..materials import registry as _materials
 from ..options import CaptureMode, Estimator
 from ..scene.model import Scene
 from ..runtime import backend as _backend
 from ..runtime.resources import check_memory
-from .scene_data import TransportError, prepare
+from .scene_data import TransportError, general_features, prepare
 from .temporal import build_temporal
 from .tracer import Kernel
 
@@ -164,12 +165,14 @@ def translate_scene(scene: Scene, dx: float, dy: float) -> Scene:
     return _shift(scene, float(dx), float(dy))
 
 
-def check_precision(scene: Scene) -> None:
+def check_precision(scene: Scene, soup=None) -> None:
     """Warn when the largest coordinate's float32 spacing exceeds
-    :data:`PRECISION_FRACTION` of the time bin or the capture radius."""
+    :data:`PRECISION_FRACTION` of the time bin or the capture radius. ``soup``:
+    ``flatten_scene(scene)`` when the caller has it."""
     from ..scene.geometry import flatten_scene
 
-    soup = flatten_scene(scene)
+    if soup is None:
+        soup = flatten_scene(scene)
     pts = [np.abs(soup.p0).max() if len(soup) else 0.0,
            np.abs(soup.p1).max() if len(soup) else 0.0]
     for d in (scene.laser.origin, scene.sensor.origin):
@@ -185,13 +188,21 @@ def check_precision(scene: Scene) -> None:
             "smaller or the bins wider", PrecisionWarning, stacklevel=4)
 
 
-def _warn_suspicious(scene: Scene, sd) -> None:
-    """SceneWarnings for geometry on the relay wall and blocked device legs."""
+def _warn_suspicious(scene: Scene, sd, soup=None) -> None:
+    """SceneWarnings for geometry on the relay wall and blocked device legs (the notes are
+    memoised on the geometry: :func:`refnlos.transport.setup_cache.cached_notes`)."""
     from ..scene.geometry import flatten_scene
     from ..scene.validate import SceneWarning, suspicious_scene_notes
+    from .setup_cache import cached_notes
 
-    for note in suspicious_scene_notes(scene, flatten_scene(scene), sd.spads, sd.laser_spots,
-                                       sd.laser_origin, sd.sensor_origin):
+    if soup is None:
+        soup = flatten_scene(scene)
+    w = scene.wall
+    points = (np.zeros((0, 2)) if w is None else np.array([w.p0, w.p1], float), sd.spads,
+              sd.laser_spots, sd.laser_origin, sd.sensor_origin)
+    notes = cached_notes(soup, points, lambda: suspicious_scene_notes(
+        scene, soup, sd.spads, sd.laser_spots, sd.laser_origin, sd.sensor_origin))
+    for note in notes:
         warnings.warn(f"scene {scene.name!r}: {note}", SceneWarning, stacklevel=4)
 
 
@@ -356,7 +367,7 @@ class _Run:
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
                  sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
-                 interruptible=False, rel_error=None):
+                 interruptible=False, rel_error=None, internal_force_trace=False):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -401,9 +412,12 @@ class _Run:
         self.offset = scene_offset(scene)
         traced = translate_scene(scene, -self.offset[0], -self.offset[1]) \
             if self.offset != (0.0, 0.0) else scene
-        check_precision(traced)
-        self.sd = prepare(traced, self.mode, bvh=bvh)
-        _warn_suspicious(traced, self.sd)
+        from ..scene.geometry import flatten_scene
+
+        soup = flatten_scene(traced)   # once: precision check, scene data, notes
+        check_precision(traced, soup)
+        self.sd = prepare(traced, self.mode, bvh=bvh, soup=soup)
+        _warn_suspicious(traced, self.sd, soup)
         n_spots = len(self.sd.laser_spots)
         n_rows = n_spots if self.mode == "exhaustive" else 1
         self.first_batch = int(first_batch)
@@ -444,9 +458,9 @@ class _Run:
                 "profiles (emitter_profile / sensor_profile / scattering_delays); use "
                 "estimator='connect'")
         det = self.used == "deterministic" and cap.bounce_min <= 3 <= cap.bounce_max
-        self.kernel = Kernel(
-            self.T, self.sd, mode=self.mode,
-            estimator="connect" if self.used == "deterministic" else self.used,
+        self._kernel = None
+        self._kernel_kw = dict(
+            mode=self.mode, estimator="connect" if self.used == "deterministic" else self.used,
             skip_bounce=3 if det else 0,
             bounce_min=cap.bounce_min, bounce_max=cap.bounce_max, delta_t_m=cap.delta_t_m,
             t_start_m=cap.t_start_m, n_bins=cap.n_bins, first_and_last=cap.first_and_last,
@@ -454,6 +468,22 @@ class _Run:
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
             wavelength_nm=wavelength_nm, accumulate64=bool(reproducible),
             temporal=self.temporal, cells=cells)
+        # What the kernel would report, known before it is built.
+        self.n_rows, self.n_bins = n_rows, int(cap.n_bins)
+        self.lanes = n_lanes
+        self.features = dict(self.sd.features) if specialise else \
+            general_features(self.sd.features)
+        # Nothing left to the Monte Carlo paths: the window is bounce 3 alone, the quadrature
+        # covers it, and no delta material (the only bounce-3 paths the quadrature leaves to
+        # the tracer, see refnlos.transport.deterministic) is in the scene. The kernel's H
+        # would be exactly zero: it is not launched (metadata["paths_traced"] = 0), and it is
+        # not even built when the quadrature is in the cache.
+        delta = [t.kind for t in _materials.types() if t.is_delta]
+        self.trace = not (det and cap.bounce_min == cap.bounce_max == 3 and not tally
+                          and not np.isin(self.sd.kinds[self.sd.mat], delta).any()
+                          and not internal_force_trace)
+        if self.trace:
+            self.kernel  # built now: its errors come before any work
         self.flux = None
         self.backhits = 0
         self.interruptible = bool(interruptible)
@@ -467,16 +497,33 @@ class _Run:
 
             params = (cap.delta_t_m, cap.t_start_m, cap.n_bins, cap.first_and_last,
                       cap.capture_radius_m, specialise)
-            with stable_kernel_ir():
-                self.H_det = cached_quadrature(
-                    self.kernel, params, lambda: third_bounce_quadrature(self.kernel))
+
+            def build():
+                with stable_kernel_ir():
+                    return third_bounce_quadrature(self.kernel)
+
+            self.H_det = cached_quadrature(
+                self.T.name, self.mode, self.n_rows, len(self.sd.spads), self.n_bins,
+                len(self.sd.laser_spots), self.features, params, self.sd, build)
+
+    @property
+    def kernel(self) -> Kernel:
+        """The compiled :class:`~refnlos.transport.tracer.Kernel` of this render (built on
+        first use)."""
+        if self._kernel is None:
+            self._kernel = Kernel(self.T, self.sd, **self._kernel_kw)
+        return self._kernel
 
     def batches(self):
-        """Yield (batch index, paths per spot in it, H sum of the batch, vertices)."""
+        """Yield (batch index, paths per spot in it, H sum of the batch, vertices); the H sum
+        is None when the Monte Carlo part is known to be zero (``self.trace`` False)."""
         for i in range(self.n_batches):
             b = self.first_batch + i
             n = min(self.batch_size, self.samples - i * self.batch_size)
             s, q = batch_seed(self.seed, b)
+            if not self.trace:
+                yield b, n, None, 0
+                continue
             try:
                 if self.interruptible and \
                         threading.current_thread() is threading.main_thread():
@@ -555,7 +602,9 @@ class _Run:
     def capture(self, H_sum, paths, vertices, elapsed, interrupted=False,
                 batches_done=0) -> Capture:
         sd, cap = self.sd, self.scene.capture
-        if self.H_det is not None and self.H_det.size != H_sum.size:
+        if self.H_det is not None and not self.trace:
+            H = self.H_det.astype(np.float32)   # H_sum is zero: 0 / paths + H_det
+        elif self.H_det is not None and self.H_det.size != H_sum.size:
             H = (H_sum / max(paths, 1) + self.H_det).astype(np.float32)
         elif self.H_det is not None:
             # (H_sum / paths + H_det) in float64, rounded once to float32, in blocks: the same
@@ -585,15 +634,16 @@ class _Run:
             batch_size=self.batch_size, elapsed_s=float(elapsed), scene_name=self.scene.name,
             paths_per_second=float(paths * n_l / elapsed) if elapsed > 0 else float("nan"),
             vertices=int(vertices), version=_version(), mode=self.mode,
+            paths_traced=int(paths) if self.trace else 0,
             capture_radius_m=cap.capture_radius_m, interrupted=bool(interrupted),
             threads=self.threads, bvh=sd.bvh is not None, first_batch=self.first_batch,
-            reproducible=self.reproducible, lanes=self.kernel.lanes,
+            reproducible=self.reproducible, lanes=self.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
             # specialisation: the material / effect branches compiled into the kernel, and
             # those left out because the scene does not use them (all in with specialise=False)
-            kernel_features=sorted(k for k, v in self.kernel.features.items()
+            kernel_features=sorted(k for k, v in self.features.items()
                                    if k.startswith("has_") and v),
-            kernel_left_out=sorted(k for k, v in self.kernel.features.items()
+            kernel_left_out=sorted(k for k, v in self.features.items()
                                    if k.startswith("has_") and not v),
         )
         if self.rel_error is not None:
@@ -648,7 +698,7 @@ def _accumulate(run, progress, callback):
     updated in place: H_sum, paths, vertices, done, elapsed). Shared by :func:`render` and
     :func:`render_progressive`; a KeyboardInterrupt propagates to the caller."""
     acc = SimpleNamespace(
-        H_sum=np.zeros((run.kernel.n_rows, len(run.sd.spads), run.kernel.n_bins)),
+        H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)),
         paths=0, vertices=0, done=0, elapsed=0.0)
     t0 = time.perf_counter()
     bar = _bar(progress, run)
@@ -656,9 +706,11 @@ def _accumulate(run, progress, callback):
     det_steady = None if run.H_det is None else run.H_det.sum(-1)
     try:
         for b, n, H, nv in run.batches():
-            acc.H_sum += H
+            if H is not None:   # None: a batch of the Monte Carlo part that is zero
+                acc.H_sum += H
             if run.rel_error is not None:
-                sums.append((n, H.sum(-1, dtype=np.float64) / n))
+                sums.append((n, np.zeros(acc.H_sum.shape[:-1]) if H is None
+                             else H.sum(-1, dtype=np.float64) / n))
             del H
             acc.paths += n
             acc.vertices += nv
@@ -823,8 +875,7 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                scattering_delays=scattering_delays, rel_error=rel_error, **internal)
-    acc = SimpleNamespace(H_sum=np.zeros((run.kernel.n_rows, len(run.sd.spads),
-                                          run.kernel.n_bins)),
+    acc = SimpleNamespace(H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)),
                           paths=0, vertices=0, done=0, elapsed=0.0)
     interrupted = False
     signum = None

@@ -11,6 +11,7 @@ dispatches on; the feature flags ``has_<material>`` say which material code a ke
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -21,6 +22,7 @@ from ..materials import registry as _materials
 from ..scene.model import Diffuse, Scene, material_kind
 from . import bvh as _bvh
 from . import microfacet as _mf
+from .setup_cache import cached_bvh
 
 
 def material_features(kinds_used, wall_kind=None, dispersion=False) -> dict:
@@ -147,19 +149,22 @@ def laser_spots(scene: Scene, mode: str) -> np.ndarray:
 
 
 def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
-            bvh=None, light_points=None) -> SceneData:
+            bvh=None, light_points=None, soup: SegmentSoup = None) -> SceneData:
     """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture.
 
     ``light_points``: where light paths start (default: the laser spots); closed shapes that
     contain one are not back-face culled. ``bvh``: None picks brute force up to
     ``BRUTE_FORCE_MAX_SEGMENTS`` segments and a median-split BVH above; False forces brute
     force; True / ``"median"`` or ``"sah"`` force a BVH of that build
-    (:func:`refnlos.transport.bvh.build`).
+    (:func:`refnlos.transport.bvh.build`; memoised on the segments,
+    :func:`refnlos.transport.setup_cache.cached_bvh`). ``soup``: ``flatten_scene(scene)`` when
+    the caller has it already (it is not recomputed).
     """
     if need_nlos and scene.wall is None:
         raise TransportError("scene.wall: render() needs a relay wall (an NLOS scene); for a "
                              "scene with free emitters use render_fluence()")
-    soup: SegmentSoup = flatten_scene(scene)
+    if soup is None:
+        soup = flatten_scene(scene)
     mats = list(soup.materials)
     wall = scene.wall
     p0 = soup.p0
@@ -259,11 +264,12 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
             # tree; the kernel tests it on its own before the traversal. ``order`` still
             # covers every segment, the wall last.
             hidden = np.arange(len(p0)) != wall_id
-            tree = _bvh.build(p0[hidden], p0[hidden] + e[hidden], method=method)
-            tree.order = np.concatenate([np.nonzero(hidden)[0][tree.order], [wall_id]])
-            tree.separate_wall = True
+            tree = cached_bvh(p0[hidden], p0[hidden] + e[hidden], method)
+            tree = dataclasses.replace(
+                tree, order=np.concatenate([np.nonzero(hidden)[0][tree.order], [wall_id]]),
+                separate_wall=True)
         else:
-            tree = _bvh.build(p0, p0 + e, method=method)
+            tree = cached_bvh(p0, p0 + e, method)
 
     if wall is not None:
         spads = np.asarray(scene.spads.positions(), float).reshape(-1, 2)

@@ -6,6 +6,10 @@ reuses what its set-up computed then, instead of recomputing it:
 - the connect estimator's shadow-ray occluder lists
   (:func:`refnlos.transport.tracer.build_occluder_lists`; ~0.8 s for the Bunny with 128 SPADs
   on 2 cores: one kernel of segments × SPADs × segments lanes);
+- the BVH over the hidden segments (:func:`refnlos.transport.bvh.build`: a Python build,
+  ~20 ms for the Bunny's 779 segments, the largest fixed cost of a warm render);
+- the scene's physically-suspicious notes (:func:`refnlos.scene.validate.suspicious_scene_notes`,
+  segments × device legs);
 - the deterministic estimator's bounce-3 quadrature H (:mod:`refnlos.transport.deterministic`;
   ~0.25 s for the Bunny with 128 SPADs), keyed by the whole prepared scene data and the
   capture's bins: it has no random input. Kept only up to :data:`MAX_QUADRATURE_BYTES`.
@@ -31,10 +35,12 @@ CACHE_SIZE = 2
 
 _occluders: "OrderedDict[str, object]" = OrderedDict()
 _quadrature: "OrderedDict[str, object]" = OrderedDict()
+_bvhs: "OrderedDict[str, object]" = OrderedDict()
+_notes: "OrderedDict[str, object]" = OrderedDict()
 #: Largest quadrature H (bytes, float64) that is kept.
 MAX_QUADRATURE_BYTES = 64 << 20
 #: Hits and misses per cache (diagnostics; tests read them).
-stats = {"occluders": [0, 0], "quadrature": [0, 0]}
+stats = {"occluders": [0, 0], "quadrature": [0, 0], "bvh": [0, 0], "notes": [0, 0]}
 #: Renders in several threads of one process (studio tabs, a threaded Dask worker) share the
 #: caches: lookups and insertions hold this lock (a build runs outside it).
 _LOCK = threading.Lock()
@@ -45,6 +51,8 @@ def clear() -> None:
     with _LOCK:
         _occluders.clear()
         _quadrature.clear()
+        _bvhs.clear()
+        _notes.clear()
         for v in stats.values():
             v[0] = v[1] = 0
 
@@ -91,6 +99,26 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
     return _lookup(_occluders, "occluders", key, lambda: build(T, g, n_seg, n_spads))
 
 
+def cached_bvh(p0, p1, method):
+    """``bvh.build(p0, p1, method=method)`` memoised on the float64 end points and the method.
+    The tree is shared by the renders that hit: callers must not modify it (replace fields
+    with ``dataclasses.replace``)."""
+    from . import bvh as _bvh
+
+    p0 = np.asarray(p0, float)
+    p1 = np.asarray(p1, float)
+    key = content_key("bvh", str(method), _bvh.LEAF_SIZE, p0, p1)
+    return _lookup(_bvhs, "bvh", key, lambda: _bvh.build(p0, p1, method=method))
+
+
+def cached_notes(soup, points, build):
+    """``build()`` (a list of warning texts) memoised on the hidden segments ``soup``
+    (end points) and ``points`` (a tuple of arrays: the wall, SPADs, laser spots, devices)."""
+    key = content_key("notes", np.asarray(soup.p0, float), np.asarray(soup.p1, float),
+                      *[np.asarray(p, float) for p in points])
+    return list(_lookup(_notes, "notes", key, lambda: tuple(build())))
+
+
 def _feed(h, obj, depth=0):
     """Feed the content of ``obj`` (arrays, dataclasses, objects, containers) to hash ``h``."""
     if depth > 8:
@@ -129,15 +157,16 @@ def deep_key(*parts) -> str:
     return h.hexdigest()
 
 
-def cached_quadrature(kernel, params, build):
-    """The bounce-3 quadrature H of ``kernel`` (``build()`` on a miss), keyed by the kernel's
-    prepared scene data (geometry, materials, SPADs, laser spots, devices, BVH), its mode,
-    bins, features and backend and the capture ``params`` (a tuple: bin width, start, count,
-    first_and_last, radius). The returned array is read-only (the caller adds it to H)."""
-    key = deep_key("quadrature", kernel.T.name, kernel.mode, kernel.n_rows, kernel.n_spads,
-                   kernel.n_bins, kernel.n_spots, dict(kernel.features), tuple(params),
-                   kernel.g.occ is not None, kernel.sd)
-    nbytes = 8 * kernel.n_rows * kernel.n_spads * kernel.n_bins
+def cached_quadrature(backend, mode, n_rows, n_spads, n_bins, n_spots, features, params, sd,
+                      build):
+    """The bounce-3 quadrature H of a render (``build()`` on a miss), keyed by its prepared
+    scene data ``sd`` (geometry, materials, SPADs, laser spots, devices, BVH), its mode, rows,
+    SPADs, bins, laser spots, kernel ``features`` and backend name, and the capture ``params``
+    (a tuple: bin width, start, count, first_and_last, radius, specialise). The returned array
+    is read-only (the caller adds it to H)."""
+    key = deep_key("quadrature", str(backend), mode, int(n_rows), int(n_spads), int(n_bins),
+                   int(n_spots), dict(features), tuple(params), sd)
+    nbytes = 8 * int(n_rows) * int(n_spads) * int(n_bins)
     if nbytes > MAX_QUADRATURE_BYTES:
         stats["quadrature"][1] += 1
         return build()

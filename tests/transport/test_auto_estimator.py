@@ -223,3 +223,51 @@ def test_quadrature_kernel_is_reused_across_geometry_edits():
         assert compiled[1:] == [0, 0, 0], compiled
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, old)
+
+
+def test_bounce3_only_auto_skips_the_zero_monte_carlo_part_bit_for_bit():
+    """Bounce 3 alone in a scene without delta materials: the quadrature is the whole answer,
+    the kernel (whose deposits would all be skipped) is not launched. Expectation: the render
+    that launches it anyway (``internal_force_trace``) gives the same H bit for bit, and a
+    scene with a mirror still traces (its bounce-3 paths through the mirror are Monte Carlo)."""
+    from refnlos.scene.model import Mirror, Polyline
+
+    s = _bunny(bounce_min=3, bounce_max=3)
+    skipped = render(s, samples=3000, seed=3)
+    traced = render(s, samples=3000, seed=3, internal_force_trace=True)
+    assert skipped.metadata["paths_traced"] == 0 and traced.metadata["paths_traced"] == 3000
+    assert skipped.samples == traced.samples == 3000
+    assert np.array_equal(skipped.H, traced.H) and skipped.H.sum() > 0
+    # rel_error: no Monte Carlo part, so the estimated error is 0 after the minimum batches
+    r = render(s, samples=10 ** 6, seed=3, rel_error=0.01)
+    assert r.metadata["rel_error_estimate"] == 0.0 and r.samples < 10 ** 6
+    assert np.array_equal(r.H, skipped.H)
+    # a mirror in the scene: bounce-3 paths through it are traced
+    w = s.wall
+    mirror = Polyline(points=((w.p0[0] + 0.3, w.p0[1] + 0.5), (w.p0[0] + 0.5, w.p0[1] + 0.6)),
+                      material=Mirror())
+    sm = dataclasses.replace(s, objects=tuple(s.objects) + (mirror,))
+    assert render(sm, samples=500, seed=3).metadata["paths_traced"] == 500
+
+
+def test_bvh_cache_hit_equals_a_fresh_build():
+    """The BVH is memoised on the segments: a second prepare hits and gives the same tree as
+    a build with the cache emptied (every array equal), and a moved segment misses."""
+    from refnlos.transport.scene_data import prepare
+
+    s = load_scene(FLATLAND_BUNNY)
+    setup_cache.clear()
+    a = prepare(s, "confocal")
+    b = prepare(s, "confocal")
+    assert setup_cache.stats["bvh"] == [1, 1]
+    setup_cache.clear()
+    c = prepare(s, "confocal")
+    for t in (b, c):
+        for f in ("box", "start", "count", "escape", "order"):
+            assert np.array_equal(getattr(a.bvh, f), getattr(t.bvh, f)), f
+        assert t.bvh.separate_wall == a.bvh.separate_wall
+    assert a.bvh.order[-1] == a.wall_id   # the wall stays last (a copy, not the cached tree)
+    from refnlos.transport.render import translate_scene
+
+    prepare(translate_scene(s, 1e-3, 0.0), "confocal")
+    assert setup_cache.stats["bvh"] == [0, 2]
