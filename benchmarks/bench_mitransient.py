@@ -9,12 +9,18 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
 
 - **Steady state** (time-integrated H per SPAD): reference = the analytic third bounce
   (``third_bounce_steady``; for mitransient the finite-height version
-  ``third_bounce_steady_finite_height``, so neither curve carries a bias). refnlos's curve is
-  the flatland render, whose time integral is the z-invariant 3D steady state exactly (the
+  ``third_bounce_steady_finite_height``, so neither curve carries a bias). refnlos's curves
+  (its default estimator, ``auto`` = the bounce-3 quadrature, and plain ``connect``, Monte
+  Carlo against Monte Carlo) are the flatland render, whose time integral is the z-invariant 3D steady state exactly (the
   extruded transient has a heavy delay tail, ∝ τ⁻⁴, part of which leaves the 10 m window).
 - **Transient** H[s, t] (only with the extruded mode): reference = one long refnlos extruded
   render; its own error, from two independent halves, is recorded as ``ref_error`` and removed
   in quadrature from the measured errors (``transient_error``; raw values are kept).
+
+The Bunny (:func:`test_refnlos_vs_mitransient_bunny`: 779 segments, 128 SPADs, bounce 3,
+steady state only) compares the same way against a long refnlos ``connect`` render (the
+analytic value has no occlusion); mitransient's reference is that render × κ, κ the
+finite-height factor of the unoccluded analytic steady state at ±10 m (≈ 0.998).
 
 Times are wall-clock per call, each point after one untimed warm-up call at that point's own
 size (refnlos paths, mitransient spp: no recompile inside the timed calls, the same for both
@@ -116,10 +122,14 @@ def test_refnlos_vs_mitransient(record):
         return float(np.sqrt(max(e * e - ref_err * ref_err, 0.0)))
 
     # steady state: the flatland render (its time integral is the 3D steady state exactly,
-    # REFERENCE §7; the extruded transient's heavy delay tail leaves the 10 m window)
-    def refnlos_steady(n, seed):
-        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed).H
-        return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
+    # REFERENCE §7; the extruded transient's heavy delay tail leaves the 10 m window), with
+    # refnlos's default estimator (auto: the bounce-3 quadrature) and with plain connect
+    # (Monte Carlo against Monte Carlo)
+    def refnlos_steady_with(estimator):
+        def fn(n, seed):
+            H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
+            return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
+        return fn
 
     def refnlos_transient(n, seed):
         H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed,
@@ -140,7 +150,10 @@ def test_refnlos_vs_mitransient(record):
             return out
         return fn
 
-    curves = {"refnlos_steady": _curve(refnlos_steady, R_N0, R_NMAX, "steady_error")}
+    curves = {"refnlos_steady": _curve(refnlos_steady_with("auto"), R_N0, R_NMAX,
+                                       "steady_error"),
+              "refnlos_steady_connect": _curve(refnlos_steady_with("connect"), R_N0, R_NMAX,
+                                               "steady_error")}
     if extruded:
         curves["refnlos_transient"] = _curve(refnlos_transient, 4 * R_N0, R_NMAX,
                                              "transient_error")
@@ -166,12 +179,14 @@ def test_refnlos_vs_mitransient(record):
     best_h = min(steady_by_height, key=best_key)
 
     summary, last_measured = {}, {}
-    for quantity in ("steady", "transient"):
-        rc = curves.get(f"refnlos_{quantity}")
+    for quantity, rkey in (("steady", "refnlos_steady"),
+                           ("steady (connect)", "refnlos_steady_connect"),
+                           ("transient", "refnlos_transient")):
+        rc = curves.get(rkey)
         if rc is None:
             continue
-        ek = f"{quantity}_error"
-        m_curve = steady_by_height[best_h] if quantity == "steady" else curves["mitransient"]
+        ek = "transient_error" if quantity == "transient" else "steady_error"
+        m_curve = curves["mitransient"] if quantity == "transient" else steady_by_height[best_h]
         mc = [p for p in m_curve if p.get(ek) is not None]
         # the ratio at mitransient's largest measured point, no extrapolation: its error there
         # and the time refnlos's measured curve needs for that error
@@ -182,13 +197,13 @@ def test_refnlos_vs_mitransient(record):
             error=last[ek] if last else None, mitransient_s=last["time_s"] if last else None,
             mitransient_spp=last["samples"] if last else None, refnlos_s=tr_last,
             ratio=(last["time_s"] / tr_last) if (last and tr_last) else None,
-            half_height_m=best_h if quantity == "steady" else HALF_HEIGHT_M)
+            half_height_m=HALF_HEIGHT_M if quantity == "transient" else best_h)
         for target in (0.05, 0.01):
             tr = interp_time_to([p[ek] for p in rc], [p["time_s"] for p in rc], target)
             tm = interp_time_to([p[ek] for p in mc], [p["time_s"] for p in mc], target)
             summary[f"{quantity}@{target:g}"] = dict(
                 refnlos_s=tr, mitransient_s=tm,
-                half_height_m=best_h if quantity == "steady" else HALF_HEIGHT_M,
+                half_height_m=HALF_HEIGHT_M if quantity == "transient" else best_h,
                 ratio=(tm / tr) if (tr and tm) else None,
                 mitransient_extrapolated_s=_extrapolate([p[ek] for p in mc],
                                                         [p["time_s"] for p in mc], target),
@@ -209,7 +224,7 @@ def test_refnlos_vs_mitransient(record):
         for c in curves.values():
             k = "transient_error" if "transient_error" in c[0] and "steady_error" not in c[0] \
                 else "steady_error"
-            assert c[-1][k] < c[0][k]
+            assert len(c) == 1 or c[-1][k] < c[0][k]   # one point: below STOP at once
 
 
 def _min_wall_distance(sc) -> float:
@@ -232,3 +247,107 @@ def _extrapolate(errors, times, target):
     if not errors or min(errors) <= target:
         return None
     return float(times[-1] * (errors[-1] / target) ** 2)
+
+
+BUNNY_REF_PATHS = size(2_000_000, 4_000)
+KAPPA_SPADS = size(16, 2)
+
+
+def _bunny():
+    from _common import with_spads
+
+    return shrink(with_capture(with_spads(scene("bunny"), 128), bounce_min=3, bounce_max=3),
+                  n_spads=16)
+
+
+def _kappa(sc, half_height_m):
+    """Finite-height factor per SPAD, finite(h) / infinite steady state of the unoccluded
+    analytic third bounce, computed on KAPPA_SPADS SPADs over the same span and interpolated
+    linearly in the SPAD position (κ is smooth along the wall; the full set costs minutes)."""
+    import dataclasses
+
+    from validation import analytic
+    from validation import extruded_mitsuba as em
+
+    few = dataclasses.replace(sc, spads=dataclasses.replace(sc.spads, count=min(
+        KAPPA_SPADS, sc.spads.count), points=None))
+    k = em.third_bounce_steady_finite_height(few, half_height_m) / \
+        analytic.third_bounce_steady(few)
+    t = np.asarray(sc.wall.tangent, float)
+    u_few = np.asarray(few.spads.positions(), float) @ t
+    u = np.asarray(sc.spads.positions(), float) @ t
+    o = np.argsort(u_few)
+    return np.interp(u, u_few[o], np.asarray(k, float)[o])
+
+
+def test_refnlos_vs_mitransient_bunny(record):
+    """The Bunny (occluding, 779 segments, 128 SPADs), steady state, bounce 3: refnlos's
+    default (auto) and connect against mitransient at ±10 m (transient_path, max_depth 3)."""
+    pytest.importorskip("mitsuba")
+    pytest.importorskip("mitransient")
+    from validation import extruded_mitsuba as em
+
+    sc = _bunny()
+    half = BUNNY_REF_PATHS // 2
+    a = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=77).H
+    b = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=78).H
+    sa, sb = (np.asarray(x, np.float64).sum(-1) for x in (a, b))
+    ref = 0.5 * (sa + sb)
+    ref_err = float(np.linalg.norm(sa - sb) / (2 * np.linalg.norm(ref)))
+    kappa = _kappa(sc, HALF_HEIGHT_M)
+
+    def corrected(e):
+        return float(np.sqrt(max(e * e - ref_err * ref_err, 0.0)))
+
+    def refnlos_with(estimator):
+        def fn(n, seed):
+            H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
+            e = rel_l2(np.asarray(H, np.float64).sum(-1), ref)
+            return {"steady_error_raw": e, "steady_error": corrected(e)}
+        return fn
+
+    def mitsuba(spp, seed):
+        _, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True, max_depth=3,
+                                   half_height_m=HALF_HEIGHT_M)
+        e = rel_l2(st, kappa * ref)
+        return {"steady_error_raw": e, "steady_error": corrected(e)}
+
+    curves = {"refnlos_steady": _curve(refnlos_with("auto"), R_N0, R_NMAX, "steady_error"),
+              "refnlos_steady_connect": _curve(refnlos_with("connect"), R_N0, R_NMAX,
+                                               "steady_error"),
+              "mitransient": _curve(mitsuba, M_SPP0, M_SPPMAX, "steady_error")}
+
+    def t_to(c, target):
+        return interp_time_to([p["steady_error"] for p in c], [p["time_s"] for p in c], target)
+
+    summary, last_measured = {}, {}
+    mc = curves["mitransient"]
+    for quantity, rkey in (("steady", "refnlos_steady"),
+                           ("steady (connect)", "refnlos_steady_connect")):
+        rc = curves[rkey]
+        last = mc[-1]
+        tr_last = t_to(rc, last["steady_error"])
+        last_measured[quantity] = dict(
+            error=last["steady_error"], mitransient_s=last["time_s"],
+            mitransient_spp=last["samples"], refnlos_s=tr_last,
+            ratio=(last["time_s"] / tr_last) if tr_last else None, half_height_m=HALF_HEIGHT_M)
+        for target in (0.05, 0.01):
+            tr, tm = t_to(rc, target), t_to(mc, target)
+            summary[f"{quantity}@{target:g}"] = dict(
+                refnlos_s=tr, mitransient_s=tm, half_height_m=HALF_HEIGHT_M,
+                ratio=(tm / tr) if (tr and tm) else None,
+                mitransient_extrapolated_s=_extrapolate([p["steady_error"] for p in mc],
+                                                        [p["time_s"] for p in mc], target),
+                refnlos_extrapolated_s=_extrapolate([p["steady_error"] for p in rc],
+                                                    [p["time_s"] for p in rc], target))
+    record.update(kind="mitransient_bunny", scene=sc.name, runs=REPEATS,
+                  runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
+                  kappa_min=float(kappa.min()), kappa_max=float(kappa.max()),
+                  settings="transient_path, max_depth 3, 1 mm strip emitter (area sampling), "
+                           "warm-up at every point's size",
+                  ref_paths=BUNNY_REF_PATHS, ref_error=ref_err, curves=curves, summary=summary,
+                  last_measured=last_measured, n_spads=sc.spads.count, n_bins=sc.capture.n_bins)
+    assert all(curves.values())
+    if not SMOKE:
+        assert mc[-1]["steady_error"] < mc[0]["steady_error"]
+        assert curves["refnlos_steady"][0]["steady_error"] < 0.01   # the quadrature

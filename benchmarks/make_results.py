@@ -460,9 +460,12 @@ def plot_mitransient(m, path):
     fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 4.2),
                              squeeze=False)
     for ax, q in zip(axes[0], quantities):
-        for who, pts, style in (("refnlos" + (" (extruded=True)" if q == "transient" else
-                                              " (flatland)"), c[f"refnlos_{q}"], "o-"),
-                                ("mitransient", c["mitransient"], "s-")):
+        series = [("refnlos" + (" (extruded=True)" if q == "transient" else
+                                " default (auto: quadrature)"), c[f"refnlos_{q}"], "o-")]
+        if q == "steady" and "refnlos_steady_connect" in c:
+            series.append(("refnlos connect", c["refnlos_steady_connect"], "^-"))
+        series.append(("mitransient", c["mitransient"], "s-"))
+        for who, pts, style in series:
             pts = [p for p in pts if p.get(f"{q}_error") is not None]
             ax.loglog([p["time_s"] for p in pts], [max(p[f"{q}_error"], 1e-5) for p in pts],
                       style, label=who, ms=4)
@@ -470,7 +473,7 @@ def plot_mitransient(m, path):
             ax.axhline(lvl, color="grey", lw=0.6, ls=":")
         ax.set_xlabel("wall-clock time per call (s)")
         ax.set_ylabel("relative L2 error")
-        ax.set_title(f"{q} H, Line extruded to 3D", fontsize=9)
+        ax.set_title(f"{q} H, {m.get('scene', 'Line')} extruded to 3D", fontsize=9)
         ax.grid(True, which="both", alpha=0.2)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -581,11 +584,14 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
     rates = sorted(K.get("recon_rate", []), key=lambda r: r["voxels"])
     spec = K.get("specialise", [])
     tal_rows = sorted(K.get("tal", []), key=lambda r: r["resolution"][0])
-    if mt:
-        for key, s in mt["summary"].items():
+    for rec in (mt, (K.get("mitransient_bunny") or [None])[0]):
+        if not rec:
+            continue
+        for key, s in rec["summary"].items():
             q, tgt = key.split("@")
             rr, ex = _mt_ratio(s)
-            head.append([f"refnlos vs mitransient, {q} H to {float(tgt):.0%}",
+            head.append([f"refnlos vs mitransient, {rec.get('scene', 'Line')}, {q} H to "
+                         f"{float(tgt):.0%}",
                          f"≥ {TARGETS['mitransient']:.0f}×",
                          ratio(rr) + (" (extrapolated)" if ex else ""),
                          _ok(rr, TARGETS["mitransient"])])
@@ -776,7 +782,9 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         md.append("- **Steady state** (time-integrated H per SPAD) against the analytic third "
                   "bounce (for mitransient its finite-height version, so neither carries a "
                   "bias). refnlos: the flatland render, whose time integral *is* the 3D steady "
-                  "state (REFERENCE §7).")
+                  "state (REFERENCE §7), with its default estimator (`auto`: the bounce-3 "
+                  "quadrature, rows *steady*) and with plain `connect` (Monte Carlo against "
+                  "Monte Carlo, rows *steady (connect)*).")
         if mt["extruded"]:
             md.append("- **Transient** H[s, t]: refnlos `render(..., extruded=True)` (per-segment "
                       "line-source delays). Reference = a long refnlos extruded render "
@@ -830,6 +838,47 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         md.append("\n<details><summary>all points</summary>\n")
         md.append(table(["curve", "paths (refnlos) / spp per SPAD (mitransient)", "time",
                          "steady error", "transient error", "transient error (raw)"], rows))
+        md.append("\n</details>\n")
+    mb = (K.get("mitransient_bunny") or [None])[0]
+    if mb:
+        md.append("### The Bunny (occluding geometry), steady state\n")
+        md.append(f"`bench_mitransient.py::test_refnlos_vs_mitransient_bunny`: Flatland's Bunny "
+                  f"(779 segments), {mb['n_spads']} SPADs × {mb['n_bins']} bins, bounce 3, "
+                  f"extruded ±{mb['half_height_m']:g} m for mitransient ({mb['settings']}). "
+                  "Reference: a long refnlos `connect` render "
+                  f"({mb['ref_paths']:,} paths; its own steady error {mb['ref_error']:.2g} from "
+                  "two independent halves, removed in quadrature from every measured error); "
+                  "mitransient's reference is that × κ, the finite-height factor of the "
+                  f"unoccluded analytic steady state ({mb['kappa_min']:.5f} … "
+                  f"{mb['kappa_max']:.5f}). Same timing rules as the Line.\n")
+        md.append("![mitransient, Bunny](mitransient_bunny.png)\n")
+        rows = []
+        for key, s in mb["summary"].items():
+            q, tgt = key.split("@")
+            r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
+            m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
+            r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
+            m_txt = fmt_s(m_t) if m_t else (f"≈ {fmt_s(m_x)} (extrap.)" if m_x else "—")
+            rr = _mt_ratio(s)
+            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
+                         ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
+        md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
+                         "mitransient / refnlos"], rows))
+        lm = mb.get("last_measured") or {}
+        md.append("\nAt mitransient's largest measured point:\n")
+        md.append(table(["H", "mitransient spp/SPAD", "its error", "mitransient time",
+                         "refnlos time, same error", "mitransient / refnlos"],
+                        [[q, f"{v['mitransient_spp']:,}", fmt(v.get("error")),
+                          fmt_s(v.get("mitransient_s")), fmt_s(v.get("refnlos_s")),
+                          ratio(v.get("ratio"))] for q, v in lm.items()]))
+        rows = [[name, f"{p['samples']:,}", with_spread(fmt_s(p["time_s"]), p.get("times"),
+                                                         f=fmt_s),
+                 with_spread(fmt(p.get("steady_error")), p.get("steady_error_runs"), f=fmt),
+                 fmt(p.get("steady_error_raw"))]
+                for name, pts in mb["curves"].items() for p in pts]
+        md.append("\n<details><summary>all points</summary>\n")
+        md.append(table(["curve", "paths / spp per SPAD", "time", "steady error",
+                         "steady error (raw)"], rows))
         md.append("\n</details>\n")
 
     # ---- imaging
@@ -1073,15 +1122,17 @@ def analysis(K) -> str:
                     "voxel and SPAD on 2 CPU threads (see the yardstick table for how it "
                     "compares with the machine's gather rate); the CUDA backend or a "
                     "coarser-to-finer grid would close it."))
-    mt = (K.get("mitransient") or [None])[0]
-    if mt:
+    for mt in ((K.get("mitransient") or [None])[0], (K.get("mitransient_bunny") or [None])[0]):
+        if not mt:
+            continue
         for key, s in mt["summary"].items():
             rr, ex = _mt_ratio(s)
             if rr is not None and rr < TARGETS["mitransient"]:
                 q, tgt = key.split("@")
                 r_t = s["refnlos_s"] or s.get("refnlos_extrapolated_s")
                 out.append(
-                    f"- **mitransient ratio, {q} H to {float(tgt):.0%}**: {rr:.3g}× < "
+                    f"- **mitransient ratio, {mt.get('scene', 'Line')}, {q} H to "
+                    f"{float(tgt):.0%}**: {rr:.3g}× < "
                     f"{TARGETS['mitransient']:.0f}×{' (extrapolated)' if ex else ''}; refnlos "
                     f"needs {fmt_s(r_t)}. " + (
                         "At a few milliseconds a refnlos call is dominated by fixed costs "
@@ -1174,6 +1225,8 @@ def main(argv=None):
         plot_throughput(K["throughput"], a.out / "throughput.png")
     if K.get("mitransient"):
         plot_mitransient(K["mitransient"][0], a.out / "mitransient.png")
+    if K.get("mitransient_bunny"):
+        plot_mitransient(K["mitransient_bunny"][0], a.out / "mitransient_bunny.png")
     if K.get("memory_imaging") or K.get("recon_rate"):
         plot_imaging_memory((K.get("memory_imaging") or [None])[0],
                             sorted(K.get("recon_rate", []), key=lambda r: r["voxels"]),

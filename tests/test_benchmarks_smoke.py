@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 KINDS = {"throughput", "jit", "accuracy", "mitransient", "tal", "tal_pf_dev", "recon_rate",
          "specialise", "culling", "bounces", "memory_render", "memory_imaging",
          "memory_oversize", "bvh", "imaging_yardstick", "imaging_rows", "auto_accuracy",
-         "fig6_e2e"}
+         "fig6_e2e", "mitransient_bunny"}
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_every_suite_runs_and_records(smoke_records):
     kinds = {r["kind"] for r in records}
     missing = KINDS - kinds
     # mitransient / tal are optional extras: only they may be missing (skipped)
-    assert missing <= {"mitransient", "tal", "tal_pf_dev"}, missing
+    assert missing <= {"mitransient", "mitransient_bunny", "tal", "tal_pf_dev"}, missing
     for r in records:
         if r["kind"] == "throughput":
             assert r["paths_per_s"] > 0 and r["vertices_per_s"] >= r["paths_per_s"]
