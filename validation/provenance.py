@@ -26,6 +26,7 @@ ENGINE = ("refnlos/scene", "refnlos/transport", "refnlos/imaging", "refnlos/capt
           "refnlos/noise.py",
           "refnlos/api.py",       # render / reconstruct / load_scene as the reports call them
           "refnlos/runtime",      # the Dr.Jit backend choice (split out of transport/)
+          "refnlos/materials",    # material kernels (sample / eval) the tracer compiles
           "refnlos/options.py")   # option names and aliases the loaders and kernels resolve
 
 #: report file -> the paths it measures (git pathspecs relative to the repository root)
