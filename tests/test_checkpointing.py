@@ -25,10 +25,12 @@ BATCH = 50_000
 
 
 def _scene(samples=SAMPLES):
+    # connect: a bounce-3-only render with the default (auto) is the quadrature alone and does
+    # not trace paths, so it would finish at once
     return Scene(name="ckpt", objects=(Segment((0.0, 0.2), (0.0, -0.2)),),
                  spads=SpadArray(count=8),
                  capture=CaptureSettings(bounce_min=3, bounce_max=3, n_bins=400, t_start_m=4.8,
-                                         samples=samples, seed=5))
+                                         samples=samples, seed=5, estimator="connect"))
 
 
 @pytest.fixture

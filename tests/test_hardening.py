@@ -306,7 +306,9 @@ def _wait_for(path, proc, timeout=60.0):
 def slow_scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("slow")
     p = d / "slow.toml"
-    p.write_text(dumps_toml(_scene(SLOW, seed=5)), encoding="utf-8")
+    # connect: bounce 3 alone with the default (auto) is the quadrature, which traces no
+    # paths and finishes at once; these tests need a render that runs for seconds
+    p.write_text(dumps_toml(_scene(SLOW, seed=5, estimator="connect")), encoding="utf-8")
     return p
 
 
@@ -328,7 +330,7 @@ def test_sigterm_and_sighup_keep_a_marked_partial_result(tmp_path, slow_scene, s
     assert 0 < cap.samples < SLOW and cap.samples % BATCH == 0
     assert f"interrupted by {signal.Signals(sig).name}" in stdout
     # correctly normalised: the per-path estimate of a clean render of the same paths
-    clean = render(_scene(cap.samples, seed=5), batch_size=BATCH)
+    clean = render(_scene(cap.samples, seed=5, estimator="connect"), batch_size=BATCH)
     scale = float(np.abs(clean.H).max())
     assert np.max(np.abs(cap.H - clean.H)) <= 1e-5 * scale
 
