@@ -214,7 +214,22 @@ def validate_shape(s, path: str = "object", check_geometry: bool = True) -> None
         raise _err(path, s, "is not a shape",
                    allowed=["segment", "polyline", "polygon", "box", "circle", "lens", "prism"])
     validate_material(s.material, f"{path}.material")
-    if check_geometry:
+    if check_geometry and isinstance(s, Segment):
+        # the outline check below, in scalar arithmetic (a Flatland scene has hundreds of
+        # segments; NumPy per segment cost ~0.15 ms each): finite end points, a non-zero
+        # length and a finite unit normal
+        dx = float(s.p1[0]) - float(s.p0[0])
+        dy = float(s.p1[1]) - float(s.p0[1])
+        length = math.hypot(dx, dy)
+        if not (math.isfinite(length) and math.isfinite(dx / length if length else math.inf)
+                and math.isfinite(dy / length if length else math.inf)):
+            raise _err(path, MISSING, "segment: its outline or normals are not finite (sizes "
+                                      "too large or too small?)" if length else
+                       "segment: its outline has zero-length edges (sizes too small?)")
+        if not length > 0:
+            raise _err(path, MISSING, "segment: its outline has zero-length edges (sizes too "
+                                      "small?)")
+    elif check_geometry:
         try:
             with np.errstate(all="ignore"):
                 edges = shape_edges(s)

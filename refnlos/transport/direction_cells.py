@@ -234,10 +234,36 @@ CACHE_SIZE = 2
 _cache: "OrderedDict[str, DirectionCells | None]" = OrderedDict()
 
 
+def _from_disk(key):
+    """The cells stored by an earlier process (:mod:`refnlos.runtime.disk_cache`), None when
+    that build found the scene too large, False when nothing is stored."""
+    from ..runtime import disk_cache
+
+    z = disk_cache.load("direction_cells", key)
+    if z is None:
+        return False
+    if bool(z["none"]):
+        return None
+    return DirectionCells(origin=z["origin"], start=z["start"], entry=z["entry"],
+                          lb_scale_m=float(z["lb_scale_m"]), n_bins=int(z["n_bins"]))
+
+
+def _to_disk(key, cells):
+    from ..runtime import disk_cache
+
+    if cells is None:
+        disk_cache.store("direction_cells", key, dict(none=np.bool_(True)))
+    else:
+        disk_cache.store("direction_cells", key, dict(
+            none=np.bool_(False), origin=cells.origin, start=cells.start, entry=cells.entry,
+            lb_scale_m=np.float64(cells.lb_scale_m), n_bins=np.int64(cells.n_bins)))
+
+
 def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
     """:func:`build` with the default parameters, memoised on the geometry (the last
     ``CACHE_SIZE`` distinct geometries): repeated renders of one scene build it once
-    (~0.4 s for the Bunny on 2 cores)."""
+    (~0.4 s for the Bunny on 2 cores), and a fresh process finds it on disk
+    (:mod:`refnlos.runtime.disk_cache`)."""
     p0 = np.ascontiguousarray(p0, float)
     e = np.ascontiguousarray(e, float)
     params = (wall_id, N_BINS, PIECE_M, PAD_M, PAD_ULPS, END_MARGIN_M, MAX_PAIRS, MAX_CELLS,
@@ -246,7 +272,10 @@ def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]
-    cells = build(p0, e, wall_id, T=T)
+    cells = _from_disk(key)
+    if cells is False:             # not on disk: build (and store for the next process)
+        cells = build(p0, e, wall_id, T=T)
+        _to_disk(key, cells)
     _cache[key] = cells
     while len(_cache) > CACHE_SIZE:
         _cache.popitem(last=False)

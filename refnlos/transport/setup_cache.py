@@ -14,6 +14,8 @@ reuses what its set-up computed then, instead of recomputing it:
   ~0.25 s for the Bunny with 128 SPADs), keyed by the whole prepared scene data and the
   capture's bins: it has no random input. Kept only up to :data:`MAX_QUADRATURE_BYTES`.
 
+The quadrature H is also kept on disk for later processes (:mod:`refnlos.runtime.disk_cache`).
+
 Each cache is keyed by a SHA-1 of the exact input bytes (float32 segment records and SPAD
 positions as uploaded, the wall index, the build constants and the backend), so a hit returns
 what the build would return for these inputs: H stays bit-identical (up to the order of the
@@ -172,7 +174,14 @@ def cached_quadrature(backend, mode, n_rows, n_spads, n_bins, n_spots, features,
         return build()
 
     def make():
-        H = build()
+        from ..runtime import disk_cache
+
+        z = disk_cache.load("quadrature", key)    # an earlier process's build
+        if z is not None and z["H"].shape == (int(n_rows), int(n_spads), int(n_bins)):
+            H = np.array(z["H"], np.float64)
+        else:
+            H = np.asarray(build(), np.float64)
+            disk_cache.store("quadrature", key, dict(H=H))
         H.setflags(write=False)
         return H
 
