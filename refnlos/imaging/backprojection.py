@@ -20,40 +20,45 @@ Sampling H at an OPL t: ``linear`` interpolates between bin centres t_start + (n
 Flatland's linearly filtered texture does), ``nearest`` takes the bin that contains t. Outside the
 recorded window H is 0.
 
-Performance design (one kernel launch per image, the voxels are the parallel dimension):
+Performance design (the voxels are the parallel dimension):
 
 - **Separable delays.** The OPL splits into a laser term and a SPAD term,
   t = a_l(x_v) + b_s(x_v) with a_l = c·|l − x_v| + κ_l and b_s = w_s·|s − x_v| + κ_s
   (κ_l = F·δ|l − x_l0|, κ_s = F·|s − x_s0|; w_s = 1, or 1 + c for a confocal capture whose laser
-  term is then 0). Each lane runs a *symbolic* Dr.Jit loop over the laser spots and, inside it,
-  over the SPADs: a_l is evaluated once per laser spot and voxel, so a (laser, SPAD) row of an
-  exhaustive capture costs one distance, as a row of a single or confocal capture does.
-  Captures without that structure (hand-made :class:`Rows`) run as n_rows "lasers" of one
-  SPAD each (the SPAD index then follows the laser index).
+  term is then 0). a_l is evaluated once per laser spot, voxel and launch, so a (laser, SPAD)
+  row of an exhaustive capture costs one distance, as a row of a single or confocal capture
+  does. Captures without that structure (hand-made :class:`Rows`) run every row as its own
+  laser spot and SPAD (two distances per row).
+- **Unrolled row runs, geometry as kernel parameters** (confocal and time-gated cameras). A
+  launch covers a run of up to :data:`BLOCK` rows of one laser spot, unrolled in Python; each
+  row's SPAD (x, y, κ) and H row offset are opaque scalars of the launch, so the kernel has no
+  loop, no per-row geometry gather, and compiles once per run length (32, then a tail of 16,
+  8, 4, 2, 1) whatever the coordinates or sizes. Runs add to the previous sums in row order
+  (the same additions as one loop over all rows: the same image bit for bit). Each lane runs
+  a launch's rows before the next lanes start, so runs also keep the rows a launch touches in
+  the core's caches: a (laser, SPAD) row of an exhaustive capture costs what a row of a
+  single-spot capture costs. The steady-state camera keeps one symbolic-loop launch over all
+  rows (its magnitude is taken per gate inside the kernel) with the geometry gathered.
 - **Packed gathers.** H is uploaded with each bin next to its successor: for linear
   interpolation of a complex H, element j of row r holds (Re, Im) of bins j − 1 and j, so one
   4-float packet gather (Dr.Jit's ``PacketOps``) replaces four scalar gathers, and the zero
-  bins outside the window are part of the table (one mask instead of two). The laser and SPAD
-  geometry (x, y, κ) is gathered as one 4-float packet per loop iteration.
+  bins outside the window are part of the table. A zero *sentinel* element per row takes the
+  samples outside the window, so the gather needs no mask (a masked packet gather cost ~20 %).
 - **Voxel tiles.** Consecutive lanes cover 8 × 8 voxel tiles (:data:`TILE`), so successive SIMD
   packets read nearly the same bins of a row from the L1 cache; the grid is padded to whole
-  tiles and the padding dropped on download.
-- **Row blocks.** A lane runs its whole row loop before the next lanes start, so one launch
-  over thousands of rows (an exhaustive capture) would cycle all of H through the caches for
-  every packet of voxels. The confocal and time-gated cameras launch over blocks of about
-  :data:`ROWS_PER_LAUNCH` rows instead, each launch adding to the previous sums (the same
-  additions in the same order: the same image bit for bit), so that a (laser, SPAD) row of an
-  exhaustive capture costs what a row of a single-spot capture costs.
-- **Kernel cache.** Every size and coordinate is an opaque scalar, so the compiled kernel is
-  reused for any grid, capture size, gate time, row block or laser/SPAD layout; only (camera
-  kind, complex/real, interpolation, steady-state) select a different kernel.
+  tiles. One download kernel gathers the lanes back into image order (index cached per grid
+  shape), computes |z| and arg z and writes them, with the field, into one float32 buffer
+  that NumPy views without a copy.
+- **Kernel cache.** Every size and coordinate is an opaque scalar, so the compiled kernels are
+  reused for any grid, capture size, gate time or laser/SPAD layout; only (camera kind,
+  complex/real, interpolation, steady-state, run length) select a different kernel.
 
-Cost: n_vox × n_rows × (one geometry packet, one square root, one H packet) per image. The
+Cost: n_vox × n_rows × (one square root, one H packet) per image. The
 steady-state camera loops over gates inside the kernel, restricted per voxel to the gates g for
 which some row can hit a non-zero bin, so it costs up to N_t times a time-gated image
 (document-level warning: ~10¹¹ gathers for a 910 × 512 image of 64 SPADs × 3333 bins; use a
 coarser grid or ``steady_gate_stride`` > 1, which evaluates every k-th gate).
-A video (several gate times) is a single launch over n_gates × n_vox lanes.
+A video (several gate times) runs n_gates × n_vox lanes per launch.
 """
 from __future__ import annotations
 
@@ -202,31 +207,62 @@ def _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins, linear, 
     return acc_re, acc_im
 
 
-def _gated(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, acc0_re, acc0_im, l0, l1, s0, s1,
-           n_spads, s_stride, n_bins, ntx, nvox, n_lanes, x0, dx, y0, dy, cam_c, s_w, inv_dt,
-           u_off, g_lo_u, g_hi_u, stride):
-    """Confocal / time-gated camera: (acc0_re, acc0_im) + Σ_{l0 ≤ l < l1} Σ_{s0 ≤ s < s1}
-    H_f(l·n_spads + s, a_l + b_s + t_g), one lane per (gate, voxel); ``n_spads``, ``s0`` and
-    ``s1`` are multiples of ``unroll``."""
+def _sample_flat(T, Hp, base, u, n_bins, sentinel, linear, complex_):
+    """(re, im) at the fractional bin coordinate ``u`` of the row whose packed elements start at
+    ``base``, from a table with a zero *sentinel* element per row (:func:`pack_H` with
+    ``sentinel=True``, ``sentinel`` = its index in the row): the index of a sample outside the
+    window points at it, so the gather needs no mask (the same value, 0, as a masked one)."""
+    dr, Float, UInt32, Int32 = T.dr, T.Float, T.UInt32, T.Int32
+    if linear:
+        uf = dr.floor(u)
+        w1 = u - uf
+        j = Int32(uf) + 1                     # element j holds bins j − 1 and j
+        ok = (j >= 0) & (j <= Int32(n_bins))
+        i = base + UInt32(dr.select(ok, j, sentinel))
+        if complex_:
+            p = dr.gather(T.Array4f, Hp, i)
+            r0, i0, r1, i1 = p[0], p[1], p[2], p[3]
+            return dr.fma(w1, r1 - r0, r0), dr.fma(w1, i1 - i0, i0)
+        p = dr.gather(T.Array2f, Hp, i)
+        h0, h1 = p[0], p[1]
+        return dr.fma(w1, h1 - h0, h0), None
+    n0 = Int32(dr.floor(u))
+    ok = (n0 >= 0) & (n0 < Int32(n_bins))
+    i = base + UInt32(dr.select(ok, n0, sentinel))
+    if complex_:
+        p = dr.gather(T.Array2f, Hp, i)
+        return p[0], p[1]
+    return dr.gather(Float, Hp, i), None
+
+
+def _gated(T, linear, complex_, Hp, gates, acc_re, acc_im, lasers, slots, n_bins, sentinel,
+           ntx, nvox, n_lanes, x0, dx, y0, dy, l_w, s_w, inv_dt, u_off):
+    """Confocal / time-gated camera, one launch over a block of rows unrolled in Python:
+    (acc_re, acc_im) + Σ_k H_f(row_k, a_{l(k)} + b_k + t_g), one lane per (gate, voxel).
+
+    ``lasers``: (x, y, κ) opaque scalars per laser spot of the block, ``slots``: per row
+    (index of its laser in ``lasers``, SPAD x, y, κ, packed start of its H row) with the
+    geometry as opaque scalars too, so the compiled kernel depends only on the block's length
+    and laser pattern (not on coordinates or sizes). The laser term a_l = l_w·|l − x_v| + κ_l
+    is evaluated once per laser of the block, b_k = s_w·|s_k − x_v| + κ_k per row; the sums
+    are in row order (the same additions as one loop over all rows)."""
     dr, Float, UInt32 = T.dr, T.Float, T.UInt32
     idx = dr.arange(UInt32, n_lanes)
     frame, vx, vy = _voxel(T, idx, nvox, ntx, x0, dx, y0, dy)
     tg = dr.gather(Float, gates, frame)
-    acc_re = Float(acc0_re)
-    acc_im = Float(acc0_im)
-    l = UInt32(l0)
-    while l < l1:
-        a = _term(T, lgeo, l, vx, vy, cam_c) + tg
-        row = l * n_spads + s0
-        sk = l * s_stride + s0
-        s = UInt32(s0)
-        while s < s1:
-            acc_re, acc_im = _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins,
-                                    linear, complex_, unroll, acc_re, acc_im)
-            row += unroll
-            sk += unroll
-            s += unroll
-        l += 1
+    a = []
+    for lx, ly, lk in lasers:
+        px = lx - vx
+        py = ly - vy
+        a.append(dr.fma(l_w, dr.sqrt(dr.fma(px, px, py * py)), lk) + tg)
+    for li, sx, sy, sk, base in slots:
+        px = sx - vx
+        py = sy - vy
+        u = (a[li] + dr.fma(s_w, dr.sqrt(dr.fma(px, px, py * py)), sk)) * inv_dt - u_off
+        re, im = _sample_flat(T, Hp, base, u, n_bins, sentinel, linear, complex_)
+        acc_re = acc_re + re
+        if im is not None:
+            acc_im = acc_im + im
     return acc_re, acc_im
 
 
@@ -279,25 +315,29 @@ def _steady(T, linear, complex_, unroll, Hp, lgeo, sgeo, gates, acc0_re, acc0_im
     return total * Float(stride), Float(0)
 
 
-#: SPADs per iteration of the kernel's inner loop (the SPAD count is padded to a multiple with
-#: zero rows, which add exactly 0).
+#: SPADs per iteration of the steady-state kernel's inner loop (the SPAD count is padded to a
+#: multiple with zero rows, which add exactly 0).
 UNROLL = 4
-#: Rows per kernel launch (confocal / time-gated cameras). Each lane runs its whole row loop
-#: before the next lanes start, so one launch touches every row of H for every 8 voxels: with
-#: thousands of rows (an exhaustive capture) the rows no longer stay in the core's caches and
-#: every gather waits for memory. Launches over blocks of about this many rows, each adding to
-#: the previous sums (the same additions in the same order, so the same result bit for bit),
-#: keep the cost per row that of a small capture. 64 measured best on the 2-core EPYC (per row,
-#: 455×256 grid, interleaved: exhaustive 16 × 128 at 64 rows/launch 0.88× a single-spot
-#: 128-SPAD image at 256, at 128 rows 1.07×, at 256 1.09×, all rows at once ~1.5×).
-ROWS_PER_LAUNCH = 64
+#: Rows per launch of the confocal / time-gated kernel, unrolled in Python with every row's
+#: geometry an opaque scalar of the launch: no per-row geometry gather, no loop, and an
+#: unmasked H gather (the zero sentinel of :func:`pack_H`). A laser spot's rows run as blocks
+#: of BLOCK rows and a binary tail (16, 8, 4, 2, 1), so at most six kernel lengths per camera
+#: kind are compiled, whatever the SPAD count. Each lane runs a launch's rows before the next
+#: lanes start, so blocks also keep the rows a launch touches in the core's caches (an
+#: exhaustive capture costs per row what a small one does). Measured on the 2-core EPYC
+#: (910 × 512, 64 SPADs, interleaved, machine shared): the symbolic-loop kernel with gathered
+#: geometry and masked gathers 1.9× the time of 32-row unrolled launches.
+BLOCK = 32
 
 
 def _make_kernel(T, steady: bool):
-    """The ``dr.syntax``-wrapped kernel (built once per backend and camera kind)."""
+    """The kernel body: ``dr.syntax``-wrapped for the steady-state camera (built once per
+    backend), plain Python (unrolled rows) for the others."""
+    if not steady:
+        return _gated
     key = (T.name, steady)
     if key not in _KERNELS:
-        _KERNELS[key] = T.dr.syntax(_steady if steady else _gated)
+        _KERNELS[key] = T.dr.syntax(_steady)
     return _KERNELS[key]
 
 
@@ -309,7 +349,8 @@ def _aligned_empty(n: int, alignment: int = 64) -> np.ndarray:
     return buf[off:off + n]
 
 
-def pack_H(H: np.ndarray, linear: bool, n_lasers: int = 1, n_pad: int = 0) -> np.ndarray:
+def pack_H(H: np.ndarray, linear: bool, n_lasers: int = 1, n_pad: int = 0,
+           sentinel: bool = False) -> np.ndarray:
     """The float32 table the kernel gathers from, flattened, in a 64-byte-aligned buffer
     (see :func:`aligned_f32`).
 
@@ -317,25 +358,30 @@ def pack_H(H: np.ndarray, linear: bool, n_lasers: int = 1, n_pad: int = 0) -> np
     the window): (Re, Im, Re, Im) for a complex H, (H, H) for a real one. Nearest: (Re, Im) per
     bin, or the bin itself for a real H. Shape before flattening: (n_rows, n_bins + 1, 4 or 2)
     resp. (n_rows, n_bins, 2 or 1). ``n_pad`` zero rows are appended after each of the
-    ``n_lasers`` groups of rows (the kernel's SPAD padding).
+    ``n_lasers`` groups of rows (the kernel's SPAD padding). ``sentinel``: one more element of
+    zeros at the end of every row (index n_bins + 1 resp. n_bins), which out-of-window samples
+    of the unmasked gather read.
     """
     H = np.asarray(H)
     complex_ = np.iscomplexobj(H)
     n_rows, n_bins = H.shape
     n_s = n_rows // n_lasers
-    width = (n_bins + 1) * (4 if complex_ else 2) if linear else n_bins * (2 if complex_ else 1)
-    flat = _aligned_empty(n_lasers * (n_s + n_pad) * width)
-    out = flat.reshape(n_lasers, n_s + n_pad, -1)
+    n_el = n_bins + (1 if linear else 0)            # elements per row before the sentinel
+    k = (4 if complex_ else 2) if linear else (2 if complex_ else 1)
+    n_tot = n_el + (1 if sentinel else 0)
+    flat = _aligned_empty(n_lasers * (n_s + n_pad) * n_tot * k)
+    out = flat.reshape(n_lasers, n_s + n_pad, n_tot, k)
     out[:, n_s:] = 0.0
+    out[:, :, n_el:] = 0.0                          # the sentinel
     Hg = H.reshape(n_lasers, n_s, n_bins)
+    o = out[:, :n_s, :n_el]                         # a view: writes land in ``flat``
     if not linear:
         if complex_:
-            out[:, :n_s, 0::2] = Hg.real
-            out[:, :n_s, 1::2] = Hg.imag
+            o[..., 0] = Hg.real
+            o[..., 1] = Hg.imag
         else:
-            out[:, :n_s] = Hg
+            o[..., 0] = Hg
         return flat
-    o = out[:, :n_s].reshape(n_lasers, n_s, n_bins + 1, -1)
     if complex_:
         o[:, :, 0, 0:2] = 0.0
         o[:, :, 1:, 0] = Hg.real
@@ -383,16 +429,95 @@ def _geometry(rows: Rows, unroll: int):
             stride, confocal, unroll)
 
 
-def _launch_blocks(n_l: int, n_s: int, unroll: int, rows_per_launch: int):
-    """(l0, l1, s0, s1) blocks covering the n_l × n_s rows, in row order, of about
-    ``rows_per_launch`` rows: whole laser spots when a spot has fewer SPADs, else SPAD ranges
-    (multiples of ``unroll``) of one spot."""
-    if n_s >= rows_per_launch:
-        step = max(unroll, rows_per_launch // unroll * unroll)
-        return [(l, l + 1, s, min(s + step, n_s)) for l in range(n_l)
-                for s in range(0, n_s, step)]
-    per = max(1, rows_per_launch // n_s)
-    return [(l, min(l + per, n_l), 0, n_s) for l in range(0, n_l, per)]
+def _runs(n: int, block: int):
+    """(start, length) runs covering range(n) in order: runs of ``block``, then a tail of
+    decreasing powers of two (so few distinct lengths occur)."""
+    out, s, b = [], 0, 1 << max(int(block), 1).bit_length()
+    while n - s >= block:
+        out.append((s, block))
+        s += block
+    while s < n:
+        while b > n - s:
+            b //= 2
+        out.append((s, b))
+        s += b
+    return out
+
+
+def _launches(rows: Rows, row_elems: int, block: int):
+    """(lasers, slots) of every launch of the confocal / time-gated kernel, in row order
+    (see :func:`_gated`): per laser spot of the separable grid, runs of its SPADs; for rows
+    without a grid (every row its own laser spot and SPAD), runs of rows. Coordinates and
+    delays rounded to float32 (what the kernel computes with); ``row_elems`` packed elements
+    per H row."""
+    f32 = lambda a: np.asarray(a, np.float64).astype(np.float32).tolist()   # noqa: E731
+    g = rows.grid
+    out = []
+    if g is None:
+        lx, ly, lk = f32(rows.laser[:, 0]), f32(rows.laser[:, 1]), f32(rows.kappa)
+        sx, sy = f32(rows.spad[:, 0]), f32(rows.spad[:, 1])
+        for r0, n in _runs(len(lk), block):
+            out.append(([(lx[r], ly[r], lk[r]) for r in range(r0, r0 + n)],
+                        [(k, sx[r], sy[r], 0.0, r * row_elems)
+                         for k, r in enumerate(range(r0, r0 + n))]))
+        return out
+    lx, ly, lk = f32(g.lasers[:, 0]), f32(g.lasers[:, 1]), f32(g.laser_kappa)
+    sx, sy, sk = f32(g.spads[:, 0]), f32(g.spads[:, 1]), f32(g.spad_kappa)
+    n_s = len(sk)
+    for l in range(len(lk)):
+        for s0, n in _runs(n_s, block):
+            out.append(([(lx[l], ly[l], lk[l])],
+                        [(0, sx[s], sy[s], sk[s], (l * n_s + s) * row_elems)
+                         for s in range(s0, s0 + n)]))
+    return out
+
+
+_UNTILE = {}
+
+
+def _untile_index(T, n_frames: int, nx: int, ny: int):
+    """UInt32 lane of every output voxel (frame, iy, ix) in image order (lanes run over frames ×
+    tile rows × tile columns × TILE × TILE, see :func:`_voxel`); built once per grid shape."""
+    key = (T.name, n_frames, nx, ny)
+    if key not in _UNTILE:
+        ntx, nty = -(-nx // TILE), -(-ny // TILE)
+        f, iy, ix = np.meshgrid(np.arange(n_frames), np.arange(ny), np.arange(nx), indexing="ij")
+        lane = ((f * (nty * ntx) + (iy // TILE) * ntx + ix // TILE) * (TILE * TILE)
+                + (iy % TILE) * TILE + ix % TILE)
+        if len(_UNTILE) >= 8:
+            _UNTILE.clear()
+        _UNTILE[key] = T.UInt32(lane.ravel().astype(np.uint32))
+    return _UNTILE[key]
+
+
+def _download(T, re, im, n_frames: int, nx: int, ny: int, field: bool, phase: bool):
+    """One kernel: the lanes in image order, |z| (and arg z) of z = re + i·im on the backend's
+    threads, written into one float32 buffer; returns NumPy views of it: (field complex64 or
+    None, magnitude float32, phase float32 or None), each (n_frames, ny, nx). Without
+    ``field``, ``re`` itself is the magnitude (steady-state camera)."""
+    dr, U = T.dr, T.UInt32
+    n = n_frames * ny * nx
+    lane = _untile_index(T, n_frames, nx, ny)
+    p = dr.arange(U, n)
+    vr = dr.gather(T.Float, re, lane)
+    if not field:
+        buf = vr
+    else:
+        vi = dr.gather(T.Float, im, lane)
+        buf = dr.empty(T.Float, (4 if phase else 3) * n)
+        n2 = dr.opaque(U, 2 * n)            # opaque: one compiled kernel for every grid size
+        dr.scatter(buf, vr, 2 * p)
+        dr.scatter(buf, vi, 2 * p + 1)
+        dr.scatter(buf, dr.sqrt(dr.fma(vr, vr, vi * vi)), p + n2)
+        if phase:
+            dr.scatter(buf, dr.atan2(vi, vr), p + n2 + dr.opaque(U, n))
+    dr.eval(buf)
+    a = buf.numpy()
+    shape = (n_frames, ny, nx)
+    if not field:
+        return None, a.reshape(shape), None
+    return (a[:2 * n].view(np.complex64).reshape(shape), a[2 * n:3 * n].reshape(shape),
+            a[3 * n:].reshape(shape) if phase else None)
 
 
 def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: float,
@@ -446,53 +571,61 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     linear = interpolation == "linear"
     u_off = t_start_m / delta_t_m + (0.5 if linear else 0.0)
     cam_c = 1.0 if camera == "confocal" else 0.0
-    lgeo, sgeo, n_l, n_s, n_pad, s_stride, confocal, unroll = _geometry(rows, UNROLL)
+    l_w, s_w = cam_c, 1.0
+    if rows.grid is not None and rows.grid.confocal:
+        l_w, s_w = 0.0, 1.0 + cam_c
+    n_l = len(rows.grid.laser_kappa) if rows.grid is not None else n_rows
+    n_s = len(rows.grid.spad_kappa) if rows.grid is not None else 1
     if n_l * n_s != n_rows:
         raise ValueError(f"rows.grid: {n_l} lasers x {n_s} SPADs do not match the {n_rows} "
                          "rows of rows.H (build Rows with capture_rows)")
-    l_w, s_w = (0.0, 1.0 + cam_c) if confocal else (cam_c, 1.0)
-
-    # bins that hold any signal (for the steady-state gate range)
+    F, U, I = T.Float, T.UInt32, T.Int32
+    op = dr.opaque
+    geo = (op(U, ntx), op(U, nvox), n_lanes, op(F, x0), op(F, dx), op(F, y0), op(F, dy))
+    gates_f = F(gates.astype(np.float32))
     if steady:
-        nz = np.nonzero(np.any(Hc != 0, axis=0))[0]
-    else:
-        nz = np.zeros(0, int)
+        re = _steady_image(T, rows, Hc, linear, complex_, gates_f, geo, cam_c, delta_t_m, u_off,
+                           steady_gate_stride)
+        _, mag, _ = _download(T, re, None, 1, nx, ny, False, False)
+        return (None, mag, None) if return_phase else (None, mag)
+    Hp = F(pack_H(Hc, linear, sentinel=True))
+    row_elems = n_bins + (2 if linear else 1)
+    re, im = op(F, 0.0, n_lanes), op(F, 0.0, n_lanes)
+    consts = (op(U, n_bins), op(I, row_elems - 1)) + geo + (
+        op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off))
+    for lasers, slots in _launches(rows, row_elems, BLOCK):
+        lasers = [tuple(op(F, v) for v in las) for las in lasers]
+        slots = [(li, op(F, sx), op(F, sy), op(F, sk), op(U, base))
+                 for li, sx, sy, sk, base in slots]
+        re, im = _gated(T, linear, complex_, Hp, gates_f, re, im, lasers, slots, *consts)
+        dr.eval(re, im)
+    field, mag, phase = _download(T, re, im, len(gates), nx, ny, True, return_phase)
+    return (field, mag, phase) if return_phase else (field, mag)
+
+
+def _steady_image(T, rows, Hc, linear, complex_, gates_f, geo, cam_c, delta_t_m, u_off,
+                  steady_gate_stride):
+    """The steady-state camera's lanes (one symbolic-loop launch over all rows)."""
+    dr = T.dr
+    F, U = T.Float, T.UInt32
+    op = dr.opaque
+    n_bins = Hc.shape[1]
+    lgeo, sgeo, n_l, n_s, n_pad, s_stride, confocal, unroll = _geometry(rows, UNROLL)
+    l_w, s_w = (0.0, 1.0 + cam_c) if confocal else (cam_c, 1.0)
+    # bins that hold any signal (the gate range)
+    nz = np.nonzero(np.any(Hc != 0, axis=0))[0]
     if len(nz):
         g_lo_u, g_hi_u = float(nz[0]) - 1.0, float(nz[-1]) + 1.0
     else:
         g_lo_u, g_hi_u = 0.0, -1.0
-
-    kernel = _make_kernel(T, steady)
-    F, U = T.Float, T.UInt32
-    op = dr.opaque
+    kernel = _make_kernel(T, True)
+    n_lanes = geo[2]
     # zero rows for the padding SPADs (they add exactly 0)
     Hp = F(pack_H(Hc, linear, n_l, n_pad - n_s))
-    args = (F(aligned_f32(lgeo)), F(aligned_f32(sgeo)), F(gates.astype(np.float32)))
-    rest = (op(U, n_pad), op(U, s_stride), op(U, n_bins), op(U, ntx), op(U, nvox), n_lanes,
-            op(F, x0), op(F, dx), op(F, y0), op(F, dy),
-            op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off),
-            op(F, g_lo_u), op(F, g_hi_u), op(T.Int32, int(steady_gate_stride)))
-    re, im = op(F, 0.0, n_lanes), op(F, 0.0, n_lanes)
-    for l0, l1, s0, s1 in ([(0, n_l, 0, n_pad)] if steady else
-                           _launch_blocks(n_l, n_pad, unroll, ROWS_PER_LAUNCH)):
-        re, im = kernel(T, linear, complex_, unroll, Hp, *args, re, im, op(U, l0), op(U, l1),
-                        op(U, s0), op(U, s1), *rest)
-        dr.eval(re, im)
-    shape = (len(gates), ny, nx)
-
-    def image(v):   # lanes (frame, ty, tx, jy, jx) → (frame, iy, ix), the padding dropped
-        v = v.numpy().reshape(len(gates), nty, ntx, TILE, TILE).transpose(0, 1, 3, 2, 4)
-        return v.reshape(len(gates), nty * TILE, ntx * TILE)[:, :ny, :nx]
-    if steady:
-        out = (None, np.ascontiguousarray(image(re), dtype=np.float32))
-        return out + (None,) if return_phase else out
-    # magnitude (and phase) on the backend's threads: |z| and arg z of 466 k voxels cost NumPy
-    # ~5 and ~15 ms on one core, a tenth of a 910 × 512 image
-    mag = dr.sqrt(dr.fma(re, re, im * im))
-    ph = dr.atan2(im, re) if return_phase else None
-    dr.eval(mag, ph) if return_phase else dr.eval(mag)
-    field = np.empty(shape, np.complex64)
-    field.real = image(re)
-    field.imag = image(im) if complex_ else 0.0
-    out = (field, np.ascontiguousarray(image(mag), dtype=np.float32))
-    return out + (np.ascontiguousarray(image(ph), dtype=np.float32),) if return_phase else out
+    re, _ = kernel(T, linear, complex_, unroll, Hp, F(aligned_f32(lgeo)), F(aligned_f32(sgeo)),
+                   gates_f, op(F, 0.0, n_lanes), op(F, 0.0, n_lanes), op(U, 0), op(U, n_l),
+                   op(U, 0), op(U, n_pad), op(U, n_pad), op(U, s_stride), op(U, n_bins), *geo,
+                   op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off),
+                   op(F, g_lo_u), op(F, g_hi_u), op(T.Int32, int(steady_gate_stride)))
+    dr.eval(re)
+    return re

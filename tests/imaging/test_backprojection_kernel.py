@@ -90,9 +90,13 @@ def test_kernel_matches_float64_brute_force(mode, camera, interp, complex_, fl, 
 
 
 def test_kernel_compiled_once_for_all_sizes():
-    """Other grids, SPAD/laser counts, bin counts and gate times reuse the compiled kernel."""
+    """Other grids, SPAD/laser counts, bin counts and gate times reuse the compiled kernels:
+    the confocal / time-gated kernel depends only on its run length (BLOCK = 32 rows, then a
+    tail of 16, 8, 4, 2, 1), all of which a capture of 63 SPADs per laser spot compiles."""
     import drjit as dr
-    caps = [point_capture(PTS, mode="exhaustive", n_spads=9, n_lasers=2, n_bins=1200),
+    import refnlos.imaging.backprojection as bp
+    assert bp.BLOCK == 32
+    caps = [point_capture(PTS, mode="exhaustive", n_spads=63, n_lasers=2, n_bins=1200),
             point_capture(PTS, mode="confocal", n_spads=30, n_bins=1500, t_start=0.3),
             point_capture(PTS, mode="single", n_spads=17, n_bins=900)]
     grids = [(11, 7), (23, 19), (5, 31)]
@@ -146,24 +150,32 @@ def test_rsd_below_059_lambda(sigma_m):
 
 
 def test_row_blocks_give_the_same_image_bit_for_bit(monkeypatch):
-    """Launches over blocks of rows (laser spots, or SPAD ranges of one spot) add the same terms
-    in the same order as one launch over all rows."""
+    """Launches over runs of rows (BLOCK rows, then a tail of powers of two) add the same terms
+    in the same order as one launch over all rows of a spot: any BLOCK gives the same field bit
+    for bit, with and without the separable grid."""
     import refnlos.imaging.backprojection as bp
     cap = point_capture(PTS, mode="exhaustive", n_spads=13, n_lasers=5, n_bins=1200,
                         sigma_m=0.01)
     rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    plain = Rows(rows.spad, rows.laser, rows.kappa, rows.H)
     x_m, y_m = voxel_grid((17, 9), (0.2, 1.1, -0.6, 0.6))
     kw = dict(delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m, gate_times_m=[0.0, 0.1])
-    monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", 10 ** 9)
-    one, _ = backproject(rows, x_m, y_m, **kw)
-    for rpl in (4, 8, 16, 40):     # SPAD ranges of one spot, one spot, 1 and 2 spots per launch
-        monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", rpl)
-        blocks = bp._launch_blocks(5, 16, bp.UNROLL, rpl)      # 13 SPADs padded to 16
-        order = [l * 16 + s for l0, l1, s0, s1 in blocks for l in range(l0, l1)
-                 for s in range(s0, s1)]
-        assert order == list(range(5 * 16)) and len(blocks) > 1
+    monkeypatch.setattr(bp, "BLOCK", 64)
+    one, _ = backproject(rows, x_m, y_m, **kw)           # runs of 8, 4 and 1 SPADs per spot
+    assert [len(slots) for _, slots in bp._launches(rows, 1, 64)] == [8, 4, 1] * 5
+    for block in (1, 4, 5, 8):
+        runs = bp._runs(13, block)
+        assert [s for s0, n in runs for s in range(s0, s0 + n)] == list(range(13))
+        assert all(n == block or (n < block and n & (n - 1) == 0) for _, n in runs)
+        monkeypatch.setattr(bp, "BLOCK", block)
         got, _ = backproject(rows, x_m, y_m, **kw)
         np.testing.assert_array_equal(got, one)
+    # rows without the grid: every row its own spot and SPAD, runs over all 65 rows
+    flat = {}
+    for block in (64, 7):
+        monkeypatch.setattr(bp, "BLOCK", block)
+        flat[block], _ = backproject(plain, x_m, y_m, **kw)
+    np.testing.assert_array_equal(flat[7], flat[64])
 
 
 def test_magnitude_and_phase_from_the_backend():
