@@ -70,12 +70,16 @@ def phasor_kernel(delta_t_m: float, wavelength_m: float = 0.03, sigma_m: float =
     return np.exp(-t * t / (2.0 * sigma_m * sigma_m)) * np.exp(2j * np.pi * t / wavelength_m)
 
 
-def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.ndarray:
+def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
+                  single: bool = False) -> np.ndarray:
     """Linear convolution of every row of ``H`` (last axis = time) with an odd-length kernel,
     "same" alignment: out[..., n] = Σ_k H[..., n − k] · kernel[k + m]. Zero outside the window.
 
     ``method``: ``"direct"`` (loop over the 2m + 1 taps, vectorised over rows and bins) or
     ``"fft"`` (scipy.fft, zero-padded to a fast length ≥ N + 2m).
+    ``single``: with ``"fft"``, transforms in float32 and a complex64 / float32 result (what
+    the float32 backprojection kernel consumes; relative error ~3·10⁻⁷ of max|out| for
+    Flatland's 64 × 3333 H, ~5× faster on 2 cores); ignored by ``"direct"``.
     """
     import scipy.fft
     H = np.asarray(H)
@@ -85,6 +89,10 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.
     n = H.shape[-1]
     m = len(kernel) // 2
     out_dtype = np.result_type(H.dtype, kernel.dtype, np.float64)
+    single = bool(single) and method == "fft"
+    real_t = np.float32 if single else np.float64
+    if single:
+        out_dtype = np.complex64 if np.issubdtype(out_dtype, np.complexfloating) else np.float32
     if method == "direct":
         out = np.zeros(H.shape, dtype=out_dtype)
         src = H.astype(out_dtype, copy=False)
@@ -102,10 +110,12 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.
         complex_out = np.iscomplexobj(kernel) or np.iscomplexobj(H)
         if complex_out and not np.iscomplexobj(H):
             # Real data, complex kernel: one real FFT of H, two real inverse FFTs (half the
-            # work of complex transforms of H), threaded over rows.
-            Fh = scipy.fft.rfft(H.astype(np.float64, copy=False), L, axis=-1, workers=-1)
-            kr = np.ascontiguousarray(kernel.real, dtype=np.float64)
-            ki = np.ascontiguousarray(kernel.imag, dtype=np.float64)
+            # work of complex transforms of H), threaded over rows, at a fast length for real
+            # transforms (3456 instead of 3402 for 3333 + 60 bins: 1.3× faster).
+            L = scipy.fft.next_fast_len(n + 2 * m, real=True)
+            Fh = scipy.fft.rfft(H.astype(real_t, copy=False), L, axis=-1, workers=-1)
+            kr = np.ascontiguousarray(kernel.real, dtype=real_t)
+            ki = np.ascontiguousarray(kernel.imag, dtype=real_t)
             re = scipy.fft.irfft(Fh * scipy.fft.rfft(kr, L), L, axis=-1, workers=-1)
             im = scipy.fft.irfft(Fh * scipy.fft.rfft(ki, L), L, axis=-1, workers=-1)
             out = np.empty(H.shape, dtype=out_dtype)
@@ -113,25 +123,31 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft") -> np.
             out.imag = im[..., m:m + n]
             return out
         if complex_out:
-            Fh = scipy.fft.fft(H.astype(np.complex128, copy=False), L, axis=-1)
-            Fk = scipy.fft.fft(kernel.astype(np.complex128), L)
+            ct = np.complex64 if single else np.complex128
+            Fh = scipy.fft.fft(H.astype(ct, copy=False), L, axis=-1)
+            Fk = scipy.fft.fft(kernel.astype(ct), L)
             full = scipy.fft.ifft(Fh * Fk, axis=-1)
         else:
-            full = scipy.fft.irfft(scipy.fft.rfft(H.astype(np.float64), L, axis=-1)
-                                   * scipy.fft.rfft(kernel.astype(np.float64), L), L, axis=-1)
+            full = scipy.fft.irfft(scipy.fft.rfft(H.astype(real_t), L, axis=-1)
+                                   * scipy.fft.rfft(kernel.astype(real_t), L), L, axis=-1)
         return full[..., m:m + n].astype(out_dtype, copy=False)
     raise ValueError(f"method: {method!r} is not one of 'direct', 'fft'")
 
 
 def phasor_filter(H: np.ndarray, delta_t_m: float, wavelength_m: float = 0.03,
                   sigma_m: float = 0.03, support_sigmas: float = 3.0,
-                  method: str = "fft") -> np.ndarray:
-    """Phasor-field filtered histogram H_f = H ⊛ K along time (complex128, same shape as H).
+                  method: str = "fft", single: bool = False) -> np.ndarray:
+    """Phasor-field filtered histogram H_f = H ⊛ K along time (complex128, same shape as H;
+    complex64 with ``single``).
 
-    See :func:`phasor_kernel` for the parameters; ``method`` as in :func:`convolve_time`.
+    See :func:`phasor_kernel` for the parameters; ``method`` and ``single`` as in
+    :func:`convolve_time`.
     """
     K = phasor_kernel(delta_t_m, wavelength_m, sigma_m, support_sigmas)
-    return convolve_time(np.asarray(H, dtype=np.float64), K, method=method)
+    H = np.asarray(H)
+    if not (single and method == "fft"):
+        H = H.astype(np.float64, copy=False)
+    return convolve_time(H, K, method=method, single=single)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -173,9 +173,12 @@ def _settings(capture, camera, filter, wavelength_m, sigma_m, cycles, resolution
 
 
 def _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas, phasor_method):
+    """The H the kernel reads: phasor-filtered (``fft``: float32 transforms, complex64, as the
+    float32 kernel consumes it; ``direct``: the float64 reference sum) or as captured."""
     if filt == "phasor":
         return filters.phasor_filter(capture.H, capture.delta_t_m, wavelength_m, sigma,
-                                     support_sigmas=support_sigmas, method=phasor_method)
+                                     support_sigmas=support_sigmas, method=phasor_method,
+                                     single=phasor_method == "fft")
     return capture.H
 
 

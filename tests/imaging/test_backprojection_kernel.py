@@ -14,7 +14,7 @@ import pytest
 from _imaging_synth import point_capture
 from refnlos.imaging import reconstruct, reconstruct_rsd
 from refnlos.imaging.backprojection import Rows, aligned_f32, backproject, capture_rows
-from refnlos.imaging.filters import phasor_filter
+from refnlos.imaging.filters import phasor_filter, phasor_kernel
 from refnlos.imaging.reconstruction import voxel_grid
 from refnlos.imaging.rsd import green_2d
 
@@ -183,7 +183,8 @@ def test_magnitude_and_phase_from_the_backend():
     rounding: |z| to 2 ulp (rtol 2.4e-7), the phase to 4e-6 rad where |z| > 1e-3 max (atan2 of
     float32 operands: a few ulp of π)."""
     cap = point_capture(PTS, mode="confocal", n_spads=16, n_bins=1500, sigma_m=0.01)
-    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    # the filtered H reconstruct() computes (float32 transforms), so that rec equals it exactly
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03, single=True))
     x_m, y_m = voxel_grid((29, 13), (0.2, 1.1, -0.6, 0.6))
     field, mag, phase = backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, return_phase=True)
     np.testing.assert_allclose(mag, np.abs(field), rtol=2.4e-7, atol=0)
@@ -194,3 +195,29 @@ def test_magnitude_and_phase_from_the_backend():
     rec = reconstruct(cap, resolution=(29, 13), extent=(0.2, 1.1, -0.6, 0.6))
     np.testing.assert_array_equal(rec.phase, phase[0])
     np.testing.assert_array_equal(rec.image, mag[0])
+
+
+def test_reconstruct_single_precision_filter_matches_float64():
+    """reconstruct() filters H with float32 transforms: its image equals the backprojection of
+    the float64-filtered H to 1e-5 of the image maximum (issue 17's criterion), and within the
+    derived bound: each filtered bin of row r is within e_r = 4·2⁻²⁴·log2 L·max|H_f,r|
+    (L the real-FFT length; test_filters), a linearly interpolated sample moves by at most
+    e_r, so a voxel moves by ≤ Σ_r e_r, plus the float32 accumulation of n_rows terms rounding
+    differently (n_rows·2⁻²⁴·|voxel|)."""
+    cap = point_capture(PTS[:1], mode="confocal", n_spads=32, n_bins=1500, sigma_m=0.01)
+    ext = (0.2, 1.1, -0.6, 0.6)
+    rec = reconstruct(cap, resolution=(45, 31), extent=ext)
+    Hf = phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03)
+    assert Hf.dtype == np.complex128
+    x_m, y_m = voxel_grid((45, 31), ext)
+    _, mag = backproject(capture_rows(cap, Hf), x_m, y_m, delta_t_m=cap.delta_t_m,
+                         t_start_m=cap.t_start_m)
+    err = np.abs(rec.image - mag[0])
+    peak = mag[0].max()
+    import scipy.fft
+    m = len(phasor_kernel(cap.delta_t_m, 0.03, 0.03)) // 2
+    L = scipy.fft.next_fast_len(cap.H.shape[1] + 2 * m, real=True)
+    bound = (4 * 2.0 ** -24 * np.log2(L) * np.abs(Hf).max(axis=1).sum()
+             + Hf.shape[0] * 2.0 ** -24 * mag[0])
+    assert np.all(err <= bound)
+    assert err.max() <= 1e-5 * peak

@@ -85,6 +85,26 @@ def test_phasor_direct_equals_fft():
         assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a))   # in fact to rounding
 
 
+def test_phasor_single_precision_fft():
+    """``single=True`` (float32 transforms, what reconstruct() feeds the float32 kernel) equals
+    the float64 direct sum to float32 FFT rounding: pocketfft's error grows like ε·log2 L per
+    transform (ε = 2⁻²⁴, L = 3456 for 3333 + 60 bins), three transforms and a product, so the
+    bound is 4·ε·log2 L ≈ 3·10⁻⁶ of max|H_f| (measured ~3·10⁻⁷)."""
+    rng = np.random.default_rng(2)
+    H = (rng.random((8, 3333)) * (rng.random((8, 3333)) < 0.05)).astype(np.float32)
+    for lam, sig in [(0.03, 0.03), (0.02, 0.06)]:
+        a = filters.phasor_filter(H, 0.003, lam, sig, method="direct")
+        b = filters.phasor_filter(H, 0.003, lam, sig, method="fft", single=True)
+        assert b.dtype == np.complex64 and b.shape == H.shape
+        assert np.max(np.abs(a - b)) <= 4 * 2.0 ** -24 * np.log2(3456) * np.max(np.abs(a))
+        # a real kernel (Gaussian only): float32 result of the same accuracy
+        K = filters.phasor_kernel(0.003, lam, sig).real
+        c = filters.convolve_time(H, K, method="direct")
+        d = filters.convolve_time(H, K, method="fft", single=True)
+        assert d.dtype == np.float32
+        assert np.max(np.abs(c - d)) <= 4 * 2.0 ** -24 * np.log2(3456) * np.max(np.abs(c))
+
+
 def test_phasor_filter_of_a_delta_is_the_kernel():
     # linear, "same"-aligned convolution: a delta at bin 100 returns K centred there, and a
     # delta at bin 2 is truncated (not wrapped around)
