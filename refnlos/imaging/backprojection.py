@@ -210,15 +210,16 @@ def _spads(T, Hp, sgeo, a, row, sk, vx, vy, s_w, inv_dt, u_off, n_bins, linear, 
 def _sample_flat(T, Hp, base, u, n_bins, sentinel, linear, complex_):
     """(re, im) at the fractional bin coordinate ``u`` of the row whose packed elements start at
     ``base``, from a table with a zero *sentinel* element per row (:func:`pack_H` with
-    ``sentinel=True``, ``sentinel`` = its index in the row): the index of a sample outside the
-    window points at it, so the gather needs no mask (the same value, 0, as a masked one)."""
-    dr, Float, UInt32, Int32 = T.dr, T.Float, T.UInt32, T.Int32
+    ``sentinel=True``; ``sentinel`` = its index in the row, n_bins + 1 resp. n_bins): the
+    element index is clamped to it with one unsigned minimum (a negative index wraps above
+    it), so samples outside the window read 0 (as a masked gather would) without a mask.
+    ``n_bins`` is unused (the sentinel encodes it). ``im`` is None for a real H."""
+    dr, UInt32, Int32 = T.dr, T.UInt32, T.Int32
     if linear:
         uf = dr.floor(u)
         w1 = u - uf
-        j = Int32(uf) + 1                     # element j holds bins j − 1 and j
-        ok = (j >= 0) & (j <= Int32(n_bins))
-        i = base + UInt32(dr.select(ok, j, sentinel))
+        # element j = ⌊u⌋ + 1 holds bins j − 1 and j; valid for 0 ≤ j ≤ n_bins
+        i = base + dr.minimum(UInt32(Int32(uf) + 1), sentinel)
         if complex_:
             p = dr.gather(T.Array4f, Hp, i)
             r0, i0, r1, i1 = p[0], p[1], p[2], p[3]
@@ -226,13 +227,11 @@ def _sample_flat(T, Hp, base, u, n_bins, sentinel, linear, complex_):
         p = dr.gather(T.Array2f, Hp, i)
         h0, h1 = p[0], p[1]
         return dr.fma(w1, h1 - h0, h0), None
-    n0 = Int32(dr.floor(u))
-    ok = (n0 >= 0) & (n0 < Int32(n_bins))
-    i = base + UInt32(dr.select(ok, n0, sentinel))
+    i = base + dr.minimum(UInt32(Int32(dr.floor(u))), sentinel)   # valid 0 ≤ n < n_bins
     if complex_:
         p = dr.gather(T.Array2f, Hp, i)
         return p[0], p[1]
-    return dr.gather(Float, Hp, i), None
+    return dr.gather(T.Float, Hp, i), None
 
 
 def _gated(T, linear, complex_, Hp, gates, acc_re, acc_im, lasers, slots, n_bins, sentinel,
@@ -579,7 +578,7 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     if n_l * n_s != n_rows:
         raise ValueError(f"rows.grid: {n_l} lasers x {n_s} SPADs do not match the {n_rows} "
                          "rows of rows.H (build Rows with capture_rows)")
-    F, U, I = T.Float, T.UInt32, T.Int32
+    F, U = T.Float, T.UInt32
     op = dr.opaque
     geo = (op(U, ntx), op(U, nvox), n_lanes, op(F, x0), op(F, dx), op(F, y0), op(F, dy))
     gates_f = F(gates.astype(np.float32))
@@ -591,7 +590,7 @@ def backproject(rows: Rows, x_m: np.ndarray, y_m: np.ndarray, *, delta_t_m: floa
     Hp = F(pack_H(Hc, linear, sentinel=True))
     row_elems = n_bins + (2 if linear else 1)
     re, im = op(F, 0.0, n_lanes), op(F, 0.0, n_lanes)
-    consts = (op(U, n_bins), op(I, row_elems - 1)) + geo + (
+    consts = (op(U, n_bins), op(U, row_elems - 1)) + geo + (
         op(F, l_w), op(F, s_w), op(F, 1.0 / delta_t_m), op(F, u_off))
     for lasers, slots in _launches(rows, row_elems, BLOCK):
         lasers = [tuple(op(F, v) for v in las) for las in lasers]
