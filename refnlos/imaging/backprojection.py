@@ -476,17 +476,23 @@ _UNTILE = {}
 
 def _untile_index(T, n_frames: int, nx: int, ny: int):
     """UInt32 lane of every output voxel (frame, iy, ix) in image order (lanes run over frames ×
-    tile rows × tile columns × TILE × TILE, see :func:`_voxel`); built once per grid shape."""
-    key = (T.name, n_frames, nx, ny)
+    tile rows × tile columns × TILE × TILE, see :func:`_voxel`). One frame's index is built
+    once per grid shape (a few entries kept); a video's is that index offset per frame."""
+    key = (T.name, nx, ny)
     if key not in _UNTILE:
-        ntx, nty = -(-nx // TILE), -(-ny // TILE)
-        f, iy, ix = np.meshgrid(np.arange(n_frames), np.arange(ny), np.arange(nx), indexing="ij")
-        lane = ((f * (nty * ntx) + (iy // TILE) * ntx + ix // TILE) * (TILE * TILE)
-                + (iy % TILE) * TILE + ix % TILE)
+        ntx = -(-nx // TILE)
+        iy, ix = np.divmod(np.arange(ny * nx), nx)
+        lane = (((iy // TILE) * ntx + ix // TILE) * (TILE * TILE)
+                + (iy % TILE) * TILE + ix % TILE).astype(np.uint32)
         if len(_UNTILE) >= 8:
             _UNTILE.clear()
-        _UNTILE[key] = T.UInt32(lane.ravel().astype(np.uint32))
-    return _UNTILE[key]
+        _UNTILE[key] = (lane, T.UInt32(lane))
+    lane, lane_dr = _UNTILE[key]
+    if n_frames == 1:
+        return lane_dr
+    nvox = -(-nx // TILE) * -(-ny // TILE) * TILE * TILE
+    frames = np.arange(n_frames, dtype=np.uint32)[:, None] * np.uint32(nvox)
+    return T.UInt32((frames + lane[None, :]).ravel())
 
 
 def _download(T, re, im, n_frames: int, nx: int, ny: int, field: bool, phase: bool):

@@ -221,3 +221,34 @@ def test_reconstruct_single_precision_filter_matches_float64():
              + Hf.shape[0] * 2.0 ** -24 * mag[0])
     assert np.all(err <= bound)
     assert err.max() <= 1e-5 * peak
+
+
+def test_untile_index_cache_and_video_frames():
+    """The download's lane index (cached per grid shape) equals a fresh build and the tile
+    layout of the kernel's lanes written out by hand; each frame of a 3-gate video equals the
+    single-gate image at that gate bit for bit (the per-frame offsets of the index)."""
+    import refnlos.imaging.backprojection as bp
+    from refnlos.runtime.backend import types
+    T = types(None)
+    nx, ny = 21, 10                                   # not whole tiles: padding is dropped
+    bp._UNTILE.clear()
+    fresh = bp._untile_index(T, 1, nx, ny).numpy().copy()
+    hit = bp._untile_index(T, 1, nx, ny).numpy()
+    np.testing.assert_array_equal(hit, fresh)
+    ntx = -(-nx // bp.TILE)
+    want = [((iy // 8) * ntx + ix // 8) * 64 + (iy % 8) * 8 + ix % 8
+            for iy in range(ny) for ix in range(nx)]
+    np.testing.assert_array_equal(fresh, want)
+    video = bp._untile_index(T, 3, nx, ny).numpy()
+    nvox = ntx * -(-ny // 8) * 64
+    np.testing.assert_array_equal(video, np.concatenate([fresh + f * nvox for f in range(3)]))
+    cap = point_capture(PTS, mode="single", n_spads=13, n_bins=1200, sigma_m=0.01)
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    x_m, y_m = voxel_grid((nx, ny), (0.2, 1.1, -0.6, 0.6))
+    kw = dict(delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m, camera="time-gated")
+    gates = [0.0, 0.05, -0.1]
+    field, mag = backproject(rows, x_m, y_m, gate_times_m=gates, **kw)
+    for g, tg in enumerate(gates):
+        f1, m1 = backproject(rows, x_m, y_m, gate_times_m=[tg], **kw)
+        np.testing.assert_array_equal(field[g], f1[0])
+        np.testing.assert_array_equal(mag[g], m1[0])
