@@ -449,7 +449,9 @@ def _launches(rows: Rows, row_elems: int, block: int):
     without a grid (every row its own laser spot and SPAD), runs of rows. Coordinates and
     delays rounded to float32 (what the kernel computes with); ``row_elems`` packed elements
     per H row."""
-    f32 = lambda a: np.asarray(a, np.float64).astype(np.float32).tolist()   # noqa: E731
+    def f32(a):
+        return np.asarray(a, np.float64).astype(np.float32).tolist()
+
     g = rows.grid
     out = []
     if g is None:
