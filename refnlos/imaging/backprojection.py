@@ -455,15 +455,17 @@ def _launches(rows: Rows, row_elems: int, block: int):
     g = rows.grid
     out = []
     if g is None:
-        lx, ly, lk = f32(rows.laser[:, 0]), f32(rows.laser[:, 1]), f32(rows.kappa)
-        sx, sy = f32(rows.spad[:, 0]), f32(rows.spad[:, 1])
+        lp, sp = np.asarray(rows.laser, np.float64), np.asarray(rows.spad, np.float64)
+        lx, ly, lk = f32(lp[:, 0]), f32(lp[:, 1]), f32(rows.kappa)
+        sx, sy = f32(sp[:, 0]), f32(sp[:, 1])
         for r0, n in _runs(len(lk), block):
             out.append(([(lx[r], ly[r], lk[r]) for r in range(r0, r0 + n)],
                         [(k, sx[r], sy[r], 0.0, r * row_elems)
                          for k, r in enumerate(range(r0, r0 + n))]))
         return out
-    lx, ly, lk = f32(g.lasers[:, 0]), f32(g.lasers[:, 1]), f32(g.laser_kappa)
-    sx, sy, sk = f32(g.spads[:, 0]), f32(g.spads[:, 1]), f32(g.spad_kappa)
+    lp, sp = np.asarray(g.lasers, np.float64), np.asarray(g.spads, np.float64)
+    lx, ly, lk = f32(lp[:, 0]), f32(lp[:, 1]), f32(g.laser_kappa)
+    sx, sy, sk = f32(sp[:, 0]), f32(sp[:, 1]), f32(g.spad_kappa)
     n_s = len(sk)
     for l in range(len(lk)):
         for s0, n in _runs(n_s, block):
