@@ -14,7 +14,7 @@ import pytest
 from _imaging_synth import point_capture
 from refnlos.imaging import reconstruct, reconstruct_rsd
 from refnlos.imaging.backprojection import Rows, aligned_f32, backproject, capture_rows
-from refnlos.imaging.filters import phasor_filter
+from refnlos.imaging.filters import phasor_filter, phasor_kernel
 from refnlos.imaging.reconstruction import voxel_grid
 from refnlos.imaging.rsd import green_2d
 
@@ -90,9 +90,13 @@ def test_kernel_matches_float64_brute_force(mode, camera, interp, complex_, fl, 
 
 
 def test_kernel_compiled_once_for_all_sizes():
-    """Other grids, SPAD/laser counts, bin counts and gate times reuse the compiled kernel."""
+    """Other grids, SPAD/laser counts, bin counts and gate times reuse the compiled kernels:
+    the confocal / time-gated kernel depends only on its run length (BLOCK = 32 rows, then a
+    tail of 16, 8, 4, 2, 1), all of which a capture of 63 SPADs per laser spot compiles."""
     import drjit as dr
-    caps = [point_capture(PTS, mode="exhaustive", n_spads=9, n_lasers=2, n_bins=1200),
+    import refnlos.imaging.backprojection as bp
+    assert bp.BLOCK == 32
+    caps = [point_capture(PTS, mode="exhaustive", n_spads=63, n_lasers=2, n_bins=1200),
             point_capture(PTS, mode="confocal", n_spads=30, n_bins=1500, t_start=0.3),
             point_capture(PTS, mode="single", n_spads=17, n_bins=900)]
     grids = [(11, 7), (23, 19), (5, 31)]
@@ -146,24 +150,32 @@ def test_rsd_below_059_lambda(sigma_m):
 
 
 def test_row_blocks_give_the_same_image_bit_for_bit(monkeypatch):
-    """Launches over blocks of rows (laser spots, or SPAD ranges of one spot) add the same terms
-    in the same order as one launch over all rows."""
+    """Launches over runs of rows (BLOCK rows, then a tail of powers of two) add the same terms
+    in the same order as one launch over all rows of a spot: any BLOCK gives the same field bit
+    for bit, with and without the separable grid."""
     import refnlos.imaging.backprojection as bp
     cap = point_capture(PTS, mode="exhaustive", n_spads=13, n_lasers=5, n_bins=1200,
                         sigma_m=0.01)
     rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    plain = Rows(rows.spad, rows.laser, rows.kappa, rows.H)
     x_m, y_m = voxel_grid((17, 9), (0.2, 1.1, -0.6, 0.6))
     kw = dict(delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m, gate_times_m=[0.0, 0.1])
-    monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", 10 ** 9)
-    one, _ = backproject(rows, x_m, y_m, **kw)
-    for rpl in (4, 8, 16, 40):     # SPAD ranges of one spot, one spot, 1 and 2 spots per launch
-        monkeypatch.setattr(bp, "ROWS_PER_LAUNCH", rpl)
-        blocks = bp._launch_blocks(5, 16, bp.UNROLL, rpl)      # 13 SPADs padded to 16
-        order = [l * 16 + s for l0, l1, s0, s1 in blocks for l in range(l0, l1)
-                 for s in range(s0, s1)]
-        assert order == list(range(5 * 16)) and len(blocks) > 1
+    monkeypatch.setattr(bp, "BLOCK", 64)
+    one, _ = backproject(rows, x_m, y_m, **kw)           # runs of 8, 4 and 1 SPADs per spot
+    assert [len(slots) for _, slots in bp._launches(rows, 1, 64)] == [8, 4, 1] * 5
+    for block in (1, 4, 5, 8):
+        runs = bp._runs(13, block)
+        assert [s for s0, n in runs for s in range(s0, s0 + n)] == list(range(13))
+        assert all(n == block or (n < block and n & (n - 1) == 0) for _, n in runs)
+        monkeypatch.setattr(bp, "BLOCK", block)
         got, _ = backproject(rows, x_m, y_m, **kw)
         np.testing.assert_array_equal(got, one)
+    # rows without the grid: every row its own spot and SPAD, runs over all 65 rows
+    flat = {}
+    for block in (64, 7):
+        monkeypatch.setattr(bp, "BLOCK", block)
+        flat[block], _ = backproject(plain, x_m, y_m, **kw)
+    np.testing.assert_array_equal(flat[7], flat[64])
 
 
 def test_magnitude_and_phase_from_the_backend():
@@ -171,7 +183,8 @@ def test_magnitude_and_phase_from_the_backend():
     rounding: |z| to 2 ulp (rtol 2.4e-7), the phase to 4e-6 rad where |z| > 1e-3 max (atan2 of
     float32 operands: a few ulp of π)."""
     cap = point_capture(PTS, mode="confocal", n_spads=16, n_bins=1500, sigma_m=0.01)
-    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    # the filtered H reconstruct() computes (float32 transforms), so that rec equals it exactly
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03, single=True))
     x_m, y_m = voxel_grid((29, 13), (0.2, 1.1, -0.6, 0.6))
     field, mag, phase = backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, return_phase=True)
     np.testing.assert_allclose(mag, np.abs(field), rtol=2.4e-7, atol=0)
@@ -182,3 +195,60 @@ def test_magnitude_and_phase_from_the_backend():
     rec = reconstruct(cap, resolution=(29, 13), extent=(0.2, 1.1, -0.6, 0.6))
     np.testing.assert_array_equal(rec.phase, phase[0])
     np.testing.assert_array_equal(rec.image, mag[0])
+
+
+def test_reconstruct_single_precision_filter_matches_float64():
+    """reconstruct() filters H with float32 transforms: its image equals the backprojection of
+    the float64-filtered H to 1e-5 of the image maximum (issue 17's criterion), and within the
+    derived bound: each filtered bin of row r is within e_r = 4·2⁻²⁴·log2 L·max|H_f,r|
+    (L the real-FFT length; test_filters), a linearly interpolated sample moves by at most
+    e_r, so a voxel moves by ≤ Σ_r e_r, plus the float32 accumulation of n_rows terms rounding
+    differently (n_rows·2⁻²⁴·|voxel|)."""
+    cap = point_capture(PTS[:1], mode="confocal", n_spads=32, n_bins=1500, sigma_m=0.01)
+    ext = (0.2, 1.1, -0.6, 0.6)
+    rec = reconstruct(cap, resolution=(45, 31), extent=ext)
+    Hf = phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03)
+    assert Hf.dtype == np.complex128
+    x_m, y_m = voxel_grid((45, 31), ext)
+    _, mag = backproject(capture_rows(cap, Hf), x_m, y_m, delta_t_m=cap.delta_t_m,
+                         t_start_m=cap.t_start_m)
+    err = np.abs(rec.image - mag[0])
+    peak = mag[0].max()
+    import scipy.fft
+    m = len(phasor_kernel(cap.delta_t_m, 0.03, 0.03)) // 2
+    L = scipy.fft.next_fast_len(cap.H.shape[1] + 2 * m, real=True)
+    bound = (4 * 2.0 ** -24 * np.log2(L) * np.abs(Hf).max(axis=1).sum()
+             + Hf.shape[0] * 2.0 ** -24 * mag[0])
+    assert np.all(err <= bound)
+    assert err.max() <= 1e-5 * peak
+
+
+def test_untile_index_cache_and_video_frames():
+    """The download's lane index (cached per grid shape) equals a fresh build and the tile
+    layout of the kernel's lanes written out by hand; each frame of a 3-gate video equals the
+    single-gate image at that gate bit for bit (the per-frame offsets of the index)."""
+    import refnlos.imaging.backprojection as bp
+    from refnlos.runtime.backend import types
+    T = types(None)
+    nx, ny = 21, 10                                   # not whole tiles: padding is dropped
+    bp._UNTILE.clear()
+    fresh = bp._untile_index(T, 1, nx, ny).numpy().copy()
+    hit = bp._untile_index(T, 1, nx, ny).numpy()
+    np.testing.assert_array_equal(hit, fresh)
+    ntx = -(-nx // bp.TILE)
+    want = [((iy // 8) * ntx + ix // 8) * 64 + (iy % 8) * 8 + ix % 8
+            for iy in range(ny) for ix in range(nx)]
+    np.testing.assert_array_equal(fresh, want)
+    video = bp._untile_index(T, 3, nx, ny).numpy()
+    nvox = ntx * -(-ny // 8) * 64
+    np.testing.assert_array_equal(video, np.concatenate([fresh + f * nvox for f in range(3)]))
+    cap = point_capture(PTS, mode="single", n_spads=13, n_bins=1200, sigma_m=0.01)
+    rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03))
+    x_m, y_m = voxel_grid((nx, ny), (0.2, 1.1, -0.6, 0.6))
+    kw = dict(delta_t_m=cap.delta_t_m, t_start_m=cap.t_start_m, camera="time-gated")
+    gates = [0.0, 0.05, -0.1]
+    field, mag = backproject(rows, x_m, y_m, gate_times_m=gates, **kw)
+    for g, tg in enumerate(gates):
+        f1, m1 = backproject(rows, x_m, y_m, gate_times_m=[tg], **kw)
+        np.testing.assert_array_equal(field[g], f1[0])
+        np.testing.assert_array_equal(mag[g], m1[0])
