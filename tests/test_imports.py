@@ -188,7 +188,8 @@ t0 = time.perf_counter()
 import importlib
 importlib.import_module(sys.argv[1])
 print(json.dumps({"modules": sorted(m for m in sys.modules
-                                    if m.split(".")[0] in ("refnlos", "validation", "drjit")),
+                                    if m.split(".")[0] in ("refnlos", "validation", "drjit",
+                                                           "scipy")),
                   "s": time.perf_counter() - t0}))
 """
 
@@ -234,6 +235,13 @@ def test_imaging_does_not_load_the_tracer_or_drjit(alone):
         "refnlos.runtime.backend", "refnlos.runtime.resources", "refnlos.capture"]
     for name in plain:
         assert "drjit" not in alone[name], name
+
+
+def test_package_imaging_and_cli_do_not_load_scipy(alone):
+    """scipy (~0.15 s of a process start) is imported by the functions that use it."""
+    for name in ("refnlos", "refnlos.api", "refnlos.cli", "refnlos.imaging",
+                 "refnlos.imaging.pipeline", "refnlos.transport"):
+        assert not [m for m in alone[name] if m.split(".")[0] == "scipy"], name
 
 
 def test_cli_and_package_do_not_load_validation(alone):

@@ -18,7 +18,6 @@ FFT, crop to the SPADs × the depth range.
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft
 
 from refnlos.imaging.planar import device_delays, planar_wall, resample_rows, to_image
 from refnlos.imaging.reconstruction import Reconstruction
@@ -65,6 +64,8 @@ def reconstruct_fk(capture, *, laser_delta: float = 1.0, max_depth_m=None,
     :class:`Reconstruction` (camera ``"fk"``, filter ``"none"``) on x = depth along the wall
     normal (spacing Δt/2) and y = SPAD positions.
     """
+    import scipy.fft  # here, not at module level: ~0.15 s of every import
+
     wall, psi, tau = confocal_tau_data(capture, laser_delta, max_depth_m)
     N, M = psi.shape
     if amplitude_scaling:

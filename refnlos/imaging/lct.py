@@ -26,7 +26,6 @@ for lateral offsets |j| < N, normalised to unit L2 norm; arrays zero-padded to (
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft
 
 from refnlos.imaging.fk import confocal_tau_data
 from refnlos.imaging.planar import resample_rows, device_delays, to_image
@@ -52,6 +51,8 @@ def reconstruct_lct(capture, *, snr: float = 1e-1, method: str = "wiener",
     :class:`Reconstruction` (camera ``"lct"``, filter ``"none"``): x = depth along the wall
     normal (spacing Δt/2), y = SPAD positions.
     """
+    import scipy.fft  # here, not at module level: ~0.15 s of every import
+
     if method not in ("wiener", "backprojection"):
         raise ValueError(f"method: {method!r} is not one of 'wiener', 'backprojection'")
     if not (np.isfinite(snr) and snr > 0):

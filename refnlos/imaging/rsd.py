@@ -25,8 +25,6 @@ from __future__ import annotations
 from typing import Optional, Sequence
 
 import numpy as np
-import scipy.fft
-import scipy.special
 
 from refnlos.imaging import filters
 from refnlos.imaging.planar import device_delays, planar_wall, to_image
@@ -42,6 +40,8 @@ def green_2d(omega: np.ndarray, r: np.ndarray, exact_below: float = 30.0) -> np.
     Negative frequencies occur when the phasor band reaches below 0, i.e. for σ ≲ 0.59 λ
     (|ω − ω₀| < 3.7/σ kept by :func:`reconstruct_rsd`); √(πω/2) of a negative ω used to turn the
     whole image into NaN."""
+    import scipy.special
+
     omega = np.asarray(omega, dtype=np.float64)
     r = np.asarray(r, dtype=np.float64)
     shape = np.broadcast_shapes(omega.shape, r.shape)
@@ -88,6 +88,8 @@ def reconstruct_rsd(capture, *, wavelength_m: float = 0.03, sigma_m: float = 0.0
     :class:`Reconstruction` (camera ``"rsd"``, filter ``"phasor"``): x along the wall normal
     (voxel depths), y along the wall (SPAD positions ± pad).
     """
+    import scipy.fft  # here, not at module level: ~0.15 s of every import
+
     if capture.mode not in ("single", "confocal"):
         raise ValueError(f"capture.mode: RSD supports 'single' and 'confocal' captures, got "
                          f"{capture.mode!r} (use reconstruct() for exhaustive captures)")
