@@ -184,7 +184,8 @@ def _fig6():
 def test_fig6_end_to_end(record):
     """The paper's fig6 non-confocal Bunny as configured (its samples, bounces 3–11, its
     910×512 phasor reconstruction) with the default estimator: warm in one process, and as a
-    fresh ``refnlos run`` process (Dr.Jit's kernel cache warm, then a cold one once)."""
+    fresh ``refnlos run`` process (Dr.Jit's kernel cache warm; refnlos's set-up cache on disk
+    cold once, then warm), also with ``--rel-error 0.01``."""
     sc = _fig6()
     refnlos.reconstruct(refnlos.render(sc))           # warm-up
     walls, renders, engines, recons = [], [], [], []
@@ -208,29 +209,40 @@ def test_fig6_end_to_end(record):
         tgt_walls.append(time.perf_counter() - t0)
         tgt_paths.append(int(c.samples))
         tgt_est.append(float(c.metadata.get("rel_error_estimate", float("nan"))))
-    cli = []
+    cli, cli_tgt, cli_cold = [], [], None
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     cfg = FIG6
     with tempfile.TemporaryDirectory(prefix="refnlos-fig6-") as d:
+        # a private set-up cache (refnlos.runtime.disk_cache): the first process finds it
+        # empty (direction cells and quadrature built), the next ones find them on disk
+        env["REFNLOS_SETUP_CACHE_DIR"] = str(Path(d) / "setup-cache")
         if SMOKE:
             cfg = Path(d) / "fig6.toml"
             from refnlos.scene.toml_io import dumps_toml
 
             cfg.write_text(dumps_toml(sc), encoding="utf-8")
-        for rep in range(1 if SMOKE else 3):
+
+        def run(rep, *extra):
             t0 = time.perf_counter()
             p = subprocess.run([sys.executable, "-m", "refnlos", "run", str(cfg), "-o",
-                                str(Path(d) / f"run{rep}")], capture_output=True, text=True,
-                               env=env, cwd=d, timeout=600)
-            cli.append(time.perf_counter() - t0)
+                                str(Path(d) / f"run{rep}"), *extra], capture_output=True,
+                               text=True, env=env, cwd=d, timeout=600)
             assert p.returncode == 0, p.stderr[-2000:]
+            return time.perf_counter() - t0
+
+        cli_cold = run("cold")
+        for rep in range(1 if SMOKE else 3):
+            cli.append(run(rep))
+            cli_tgt.append(run(f"t{rep}", "--rel-error", "0.01"))
     record.update(kind="fig6_e2e", scene=sc.name, estimator=cap.metadata.get("estimator"),
                   estimator_used=cap.metadata.get("estimator_used"),
                   samples=int(cap.samples), resolution=list(sc.reconstruction.resolution),
                   wall_s=median(walls), wall_spread=spread(walls), render_s=median(renders),
                   engine_s=median(engines), reconstruct_s=median(recons),
                   cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli,
+                  cli_setup_cache_cold_s=cli_cold, cli_rel_error_s=median(cli_tgt),
+                  cli_rel_error_spread=spread(cli_tgt), cli_rel_error_runs=cli_tgt,
                   rel_error_target=0.01, rel_error_wall_s=median(tgt_walls),
                   rel_error_walls=tgt_walls, rel_error_paths=tgt_paths,
                   rel_error_estimates=tgt_est)

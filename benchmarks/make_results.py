@@ -290,6 +290,12 @@ def _auto_headline(K):
                      f"≤ {TARGETS['fig6_cli_s']:g} s",
                      with_spread(fmt_s(r["cli_s"]), r.get("cli_runs"), f=fmt_s),
                      _ok(1 / r["cli_s"], 1 / TARGETS["fig6_cli_s"])])
+        if r.get("cli_rel_error_s"):
+            rows.append(["fig6 Bunny end to end with `--rel-error 0.01`, fresh `refnlos run` "
+                         "process", f"≤ {TARGETS['fig6_cli_s']:g} s",
+                         with_spread(fmt_s(r["cli_rel_error_s"]), r.get("cli_rel_error_runs"),
+                                     f=fmt_s), _ok(1 / r["cli_rel_error_s"],
+                                                   1 / TARGETS["fig6_cli_s"])])
         if r.get("rel_error_wall_s"):
             rows.append(["fig6 Bunny end to end with `rel_error=0.01` (render + 910×512), warm",
                          f"≤ {TARGETS['fig6_warm_s']:g} s",
@@ -357,8 +363,14 @@ def auto_section(K) -> list:
                   f"{with_spread(fmt_s(r['wall_s']), r.get('walls'), f=fmt_s)} (render "
                   f"{fmt_s(r['render_s'])} of which engine {fmt_s(r['engine_s'])}, reconstruction "
                   f"{fmt_s(r['reconstruct_s'])}); as a fresh `refnlos run` process (Dr.Jit's "
-                  f"kernel cache on disk warm) "
-                  f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}." + (
+                  f"kernel cache and refnlos's set-up cache on disk warm) "
+                  f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}" + (
+                      f", {fmt_s(r['cli_setup_cache_cold_s'])} for the first process, which "
+                      "finds the set-up cache empty (builds the direction cells and the "
+                      "quadrature)" if r.get("cli_setup_cache_cold_s") else "") + (
+                      f"; with `--rel-error 0.01` "
+                      f"{with_spread(fmt_s(r['cli_rel_error_s']), r.get('cli_rel_error_runs'), f=fmt_s)}"
+                      if r.get("cli_rel_error_s") else "") + "." + (
                       f" With `rel_error=0.01` instead of the configured path count (the render "
                       f"stops at an estimated 1 % per-SPAD steady standard error): "
                       f"{with_spread(fmt_s(r['rel_error_wall_s']), r.get('rel_error_walls'), f=fmt_s)}"
@@ -1183,8 +1195,8 @@ def analysis(K) -> str:
                 f"the configuration's {r['samples']:,} paths, whose bounces 4–11 `auto` still "
                 "traces with `connect` (the quadrature covers bounce 3 only); fixed costs are "
                 "gone (wall ≈ engine). The accuracy target (`rel_error`) row shows what the "
-                "same answer to 1 % costs; the fresh process adds start-up, the uncached "
-                "direction cells, occluder lists and quadrature of a new process.")
+                "same answer to 1 % costs; the fresh process adds start-up (imports, "
+                "kernel tracing, the set-up cache read from disk).")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
