@@ -323,6 +323,29 @@ def flatten_shapes(shapes: Sequence[Shape], circle_segments: int = 256,
                        tuple(materials), np.concatenate(CL))
 
 
+#: flatten_scene's memo: id(objects tuple) -> (that tuple, keywords, soup); a few entries.
+_FLAT_MEMO: "dict" = {}
+FLAT_MEMO_SIZE = 4
+
+
 def flatten_scene(scene: Scene, **kw) -> SegmentSoup:
-    """The hidden-scene geometry of ``scene`` as segments (the relay wall is not included)."""
-    return flatten_shapes(scene.objects, **kw)
+    """The hidden-scene geometry of ``scene`` as segments (the relay wall is not included).
+
+    Memoised on the identity of ``scene.objects`` (an immutable tuple of frozen shapes; the
+    memo holds a reference to it, so the id cannot be reused while it is kept): renders of one
+    scene object flatten it once. The returned arrays are read-only, shared by those calls.
+    """
+    objects = scene.objects
+    if type(objects) is not tuple:
+        return flatten_shapes(objects, **kw)
+    hit = _FLAT_MEMO.get(id(objects))
+    if hit is not None and hit[0] is objects and hit[1] == kw:
+        return hit[2]
+    soup = flatten_shapes(objects, **kw)
+    for a in (soup.p0, soup.p1, soup.n0, soup.n1, soup.material_index, soup.shape_index,
+              soup.closed):
+        a.setflags(write=False)
+    if len(_FLAT_MEMO) >= FLAT_MEMO_SIZE:
+        _FLAT_MEMO.pop(next(iter(_FLAT_MEMO)), None)
+    _FLAT_MEMO[id(objects)] = (objects, dict(kw), soup)
+    return soup

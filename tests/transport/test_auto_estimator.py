@@ -271,3 +271,23 @@ def test_bvh_cache_hit_equals_a_fresh_build():
 
     prepare(translate_scene(s, 1e-3, 0.0), "confocal")
     assert setup_cache.stats["bvh"] == [0, 2]
+
+
+def test_flatten_memo_is_exact_and_read_only():
+    """flatten_scene is memoised on the identity of the objects tuple: the same scene object
+    gives the same (read-only) soup; an equal scene built anew is flattened again to the
+    same arrays; an edited scene gets its own geometry."""
+    from refnlos.scene.geometry import flatten_scene
+    from refnlos.transport.render import translate_scene
+
+    s = load_scene(FLATLAND_BUNNY)
+    a = flatten_scene(s)
+    assert flatten_scene(s) is a
+    with pytest.raises(ValueError):
+        a.p0[0, 0] = 1.0                                  # shared: read-only
+    fresh = flatten_shapes(s.objects)
+    for name in ("p0", "p1", "n0", "n1", "material_index", "shape_index", "closed"):
+        assert np.array_equal(getattr(a, name), getattr(fresh, name)), name
+    moved = translate_scene(s, 0.01, 0.0)
+    b = flatten_scene(moved)
+    assert b is not a and np.allclose(b.p0, a.p0 + [0.01, 0.0])
