@@ -17,9 +17,9 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
   render; its own error, from two independent halves, is recorded as ``ref_error`` and removed
   in quadrature from the measured errors (``transient_error``; raw values are kept).
 
-The Bunny (:func:`test_refnlos_vs_mitransient_bunny`: 779 segments, 128 SPADs, bounce 3,
-steady state only) compares the same way against a long refnlos ``connect`` render (the
-analytic value has no occlusion); mitransient's reference is that render × κ, κ the
+The Bunny (:func:`test_refnlos_vs_mitransient_bunny`: 779 segments, 128 SPADs, bounce 3)
+compares the same way: the steady state against a long refnlos ``connect`` render (the
+analytic value has no occlusion), the transient against a long extruded render; mitransient's reference is that render × κ, κ the
 finite-height factor of the unoccluded analytic steady state at ±10 m (≈ 0.998).
 
 Times are wall-clock per call, each point after one untimed warm-up call at that point's own
@@ -281,10 +281,14 @@ def _kappa(sc, half_height_m):
 
 
 def test_refnlos_vs_mitransient_bunny(record):
-    """The Bunny (occluding, 779 segments, 128 SPADs), steady state, bounce 3: refnlos's
-    default (auto) and connect against mitransient at ±10 m (transient_path, max_depth 3)."""
+    """The Bunny (occluding, 779 segments, 128 SPADs), bounce 3: steady state (refnlos's
+    default, auto, and connect) and transient (refnlos extruded connect; reference a long
+    extruded render) against mitransient at ±10 m (transient_path, max_depth 3)."""
+    import importlib.util
+
     pytest.importorskip("mitsuba")
-    pytest.importorskip("mitransient")
+    if importlib.util.find_spec("mitransient") is None:   # importing it needs a variant set
+        pytest.skip("mitransient is not installed")
     from validation import extruded_mitsuba as em
 
     sc = _bunny()
@@ -295,9 +299,25 @@ def test_refnlos_vs_mitransient_bunny(record):
     ref = 0.5 * (sa + sb)
     ref_err = float(np.linalg.norm(sa - sb) / (2 * np.linalg.norm(ref)))
     kappa = _kappa(sc, HALF_HEIGHT_M)
+    # transient reference: a long refnlos extruded render (line-source delays), two halves
+    ta = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=79,
+                        extruded=True).H.astype(np.float64)
+    tb = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=80,
+                        extruded=True).H.astype(np.float64)
+    ref_t = 0.5 * (ta + tb)
+    ref_err_t = float(np.linalg.norm(ta - tb) / (2 * np.linalg.norm(ref_t)))
+    t_max = sc.capture.t_start_m + sc.capture.n_bins * sc.capture.delta_t_m
+    h_min = float(np.sqrt(max(t_max ** 2 - (2 * _min_wall_distance(sc)) ** 2, 0.0)))
 
-    def corrected(e):
-        return float(np.sqrt(max(e * e - ref_err * ref_err, 0.0)))
+    def corrected(e, err=None):
+        err = ref_err if err is None else err
+        return float(np.sqrt(max(e * e - err * err, 0.0)))
+
+    def refnlos_transient(n, seed):
+        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed,
+                           extruded=True).H
+        e = rel_l2(H, ref_t)
+        return {"transient_error_raw": e, "transient_error": corrected(e, ref_err_t)}
 
     def refnlos_with(estimator):
         def fn(n, seed):
@@ -307,45 +327,53 @@ def test_refnlos_vs_mitransient_bunny(record):
         return fn
 
     def mitsuba(spp, seed):
-        _, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True, max_depth=3,
-                                   half_height_m=HALF_HEIGHT_M)
+        tr, st = em.render_extruded(sc, spp=spp, seed=seed, return_steady=True, max_depth=3,
+                                    half_height_m=HALF_HEIGHT_M)
         e = rel_l2(st, kappa * ref)
-        return {"steady_error_raw": e, "steady_error": corrected(e)}
+        et = rel_l2(tr, ref_t)
+        return {"steady_error_raw": e, "steady_error": corrected(e),
+                "transient_error_raw": et, "transient_error": corrected(et, ref_err_t)}
 
     curves = {"refnlos_steady": _curve(refnlos_with("auto"), R_N0, R_NMAX, "steady_error"),
               "refnlos_steady_connect": _curve(refnlos_with("connect"), R_N0, R_NMAX,
                                                "steady_error"),
+              "refnlos_transient": _curve(refnlos_transient, 4 * R_N0, R_NMAX,
+                                          "transient_error"),
               "mitransient": _curve(mitsuba, M_SPP0, M_SPPMAX, "steady_error")}
 
-    def t_to(c, target):
-        return interp_time_to([p["steady_error"] for p in c], [p["time_s"] for p in c], target)
+    def t_to(c, ek, target):
+        return interp_time_to([p[ek] for p in c], [p["time_s"] for p in c], target)
 
     summary, last_measured = {}, {}
     mc = curves["mitransient"]
     for quantity, rkey in (("steady", "refnlos_steady"),
-                           ("steady (connect)", "refnlos_steady_connect")):
+                           ("steady (connect)", "refnlos_steady_connect"),
+                           ("transient", "refnlos_transient")):
         rc = curves[rkey]
+        ek = "transient_error" if quantity == "transient" else "steady_error"
         last = mc[-1]
-        tr_last = t_to(rc, last["steady_error"])
+        tr_last = t_to(rc, ek, last[ek])
         last_measured[quantity] = dict(
-            error=last["steady_error"], mitransient_s=last["time_s"],
+            error=last[ek], mitransient_s=last["time_s"],
             mitransient_spp=last["samples"], refnlos_s=tr_last,
             ratio=(last["time_s"] / tr_last) if tr_last else None, half_height_m=HALF_HEIGHT_M)
         for target in (0.05, 0.01):
-            tr, tm = t_to(rc, target), t_to(mc, target)
+            tr, tm = t_to(rc, ek, target), t_to(mc, ek, target)
             summary[f"{quantity}@{target:g}"] = dict(
                 refnlos_s=tr, mitransient_s=tm, half_height_m=HALF_HEIGHT_M,
                 ratio=(tm / tr) if (tr and tm) else None,
-                mitransient_extrapolated_s=_extrapolate([p["steady_error"] for p in mc],
+                mitransient_extrapolated_s=_extrapolate([p[ek] for p in mc],
                                                         [p["time_s"] for p in mc], target),
-                refnlos_extrapolated_s=_extrapolate([p["steady_error"] for p in rc],
+                refnlos_extrapolated_s=_extrapolate([p[ek] for p in rc],
                                                     [p["time_s"] for p in rc], target))
     record.update(kind="mitransient_bunny", scene=sc.name, runs=REPEATS,
                   runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
                   kappa_min=float(kappa.min()), kappa_max=float(kappa.max()),
                   settings="transient_path, max_depth 3, 1 mm strip emitter (area sampling), "
                            "warm-up at every point's size",
-                  ref_paths=BUNNY_REF_PATHS, ref_error=ref_err, curves=curves, summary=summary,
+                  ref_paths=BUNNY_REF_PATHS, ref_error=ref_err, ref_error_transient=ref_err_t,
+                  transient_min_half_height_m=h_min, t_max_m=t_max, curves=curves,
+                  summary=summary,
                   last_measured=last_measured, n_spads=sc.spads.count, n_bins=sc.capture.n_bins)
     assert all(curves.values())
     if not SMOKE:

@@ -853,7 +853,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         md.append("\n</details>\n")
     mb = (K.get("mitransient_bunny") or [None])[0]
     if mb:
-        md.append("### The Bunny (occluding geometry), steady state\n")
+        md.append("### The Bunny (occluding geometry)\n")
         md.append(f"`bench_mitransient.py::test_refnlos_vs_mitransient_bunny`: Flatland's Bunny "
                   f"(779 segments), {mb['n_spads']} SPADs × {mb['n_bins']} bins, bounce 3, "
                   f"extruded ±{mb['half_height_m']:g} m for mitransient ({mb['settings']}). "
@@ -862,7 +862,13 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "two independent halves, removed in quadrature from every measured error); "
                   "mitransient's reference is that × κ, the finite-height factor of the "
                   f"unoccluded analytic steady state ({mb['kappa_min']:.5f} … "
-                  f"{mb['kappa_max']:.5f}). Same timing rules as the Line.\n")
+                  f"{mb['kappa_max']:.5f}). Transient: refnlos `render(..., extruded=True)` "
+                  "(connect) against a long extruded render of as many paths (its own error "
+                  f"{mb.get('ref_error_transient', float('nan')):.2g}, removed likewise); "
+                  f"±{mb['half_height_m']:g} m holds every path of the "
+                  f"{mb.get('t_max_m', 0):g} m window (needs ≥ "
+                  f"{mb.get('transient_min_half_height_m', 0):.2f} m). Same timing rules as "
+                  "the Line.\n")
         md.append("![mitransient, Bunny](mitransient_bunny.png)\n")
         rows = []
         for key, s in mb["summary"].items():
@@ -886,11 +892,14 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         rows = [[name, f"{p['samples']:,}", with_spread(fmt_s(p["time_s"]), p.get("times"),
                                                          f=fmt_s),
                  with_spread(fmt(p.get("steady_error")), p.get("steady_error_runs"), f=fmt),
-                 fmt(p.get("steady_error_raw"))]
+                 fmt(p.get("steady_error_raw")),
+                 with_spread(fmt(p.get("transient_error")), p.get("transient_error_runs"),
+                             f=fmt), fmt(p.get("transient_error_raw"))]
                 for name, pts in mb["curves"].items() for p in pts]
         md.append("\n<details><summary>all points</summary>\n")
         md.append(table(["curve", "paths / spp per SPAD", "time", "steady error",
-                         "steady error (raw)"], rows))
+                         "steady error (raw)", "transient error", "transient error (raw)"],
+                        rows))
         md.append("\n</details>\n")
 
     # ---- imaging
