@@ -6,7 +6,8 @@ signal of SPAD s, ``steady_rms = sqrt(mean_s (S_s − S_ref,s)²) / sqrt(mean_s 
 curves and the times to 1 % / 5 % use it); also recorded: the per-SPAD relative
 ``sqrt(mean_s ((S_s − S_ref,s) / S_ref,s)²)`` (what ``rel_error`` targets; dominated by the
 darkest SPADs behind glass) and the transient relative L2 error of H. At each sample count the
-estimators are timed interleaved, so their ratios are side by side. Time: the wall time of a warm
+estimators are timed interleaved (their order rotated every repeat), so their ratios are side
+by side. Time: the wall time of a warm
 ``refnlos.render`` call (same scene and sample count rendered once before, so compiled kernels
 and geometry caches are warm — fixed costs per call included), median over the repeats.
 
@@ -130,7 +131,10 @@ def test_auto_accuracy_vs_time(record, key):
                    default=None)
         runs = {e: dict(errs=[], rel=[], terrs=[], times=[], engine=[]) for e in live}
         for rep in range(reps_for(last)):
-            for e in live:
+            # interleaved, the order rotated every repeat (the first of a round is not always
+            # the same estimator)
+            k = rep % len(live)
+            for e in live[k:] + live[:k]:
                 t0 = time.perf_counter()
                 cap = refnlos.render(sc, samples=n, estimator=e, seed=2000 + rep)
                 r = runs[e]

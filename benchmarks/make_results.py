@@ -323,7 +323,7 @@ def auto_section(K) -> list:
               "SPADs). Time: the wall time of a warm `render()` call (scene and sample count "
               "rendered once before: compiled kernels and geometry caches warm; everything else "
               "per call included), median over the seeds [min–max]; at each sample count the "
-              "estimators are timed interleaved (side by side). Samples ×4 per step from 1 000 "
+              "estimators are timed interleaved, their order rotated every repeat (side by side). Samples ×4 per step from 1 000 "
               "until the steady rms is < 0.3 % or a render takes > 3 s. `auto` resolves per bounce "
               "order (column *resolved*: the engine estimator, and which orders the quadrature "
               "covers).\n")
