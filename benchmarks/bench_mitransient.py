@@ -108,13 +108,7 @@ def test_refnlos_vs_mitransient(record):
 
     ref_H, ref_err = None, None
     if extruded:
-        half = REF_PATHS // 2
-        a = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=77,
-                           extruded=True).H.astype(np.float64)
-        b = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=78,
-                           extruded=True).H.astype(np.float64)
-        ref_H = 0.5 * (a + b)
-        ref_err = float(np.linalg.norm(a - b) / (2 * np.linalg.norm(ref_H)))
+        ref_H, ref_err = _two_halves(sc, REF_PATHS, (77, 78), extruded=True)
 
     def corrected(e):
         """Error against the true H: the reference's own (independent) error removed in
@@ -227,6 +221,15 @@ def test_refnlos_vs_mitransient(record):
             assert len(c) == 1 or c[-1][k] < c[0][k]   # one point: below STOP at once
 
 
+def _two_halves(sc, paths, seeds, **kw):
+    """(reference H, its own relative L2 error): the mean of two independent connect renders
+    of paths / 2 each; ‖a − b‖ / 2 has the standard deviation of the mean."""
+    a, b = (refnlos.render(sc, samples=paths // 2, estimator="connect", threads=2, seed=s,
+                           **kw).H.astype(np.float64) for s in seeds)
+    ref = 0.5 * (a + b)
+    return ref, float(np.linalg.norm(a - b) / (2 * np.linalg.norm(ref)))
+
+
 def _min_wall_distance(sc) -> float:
     """Smallest distance of the hidden geometry's end points from the relay wall's line (both
     legs of a bounce-3 path are at least this long)."""
@@ -300,12 +303,7 @@ def test_refnlos_vs_mitransient_bunny(record):
     ref_err = float(np.linalg.norm(sa - sb) / (2 * np.linalg.norm(ref)))
     kappa = _kappa(sc, HALF_HEIGHT_M)
     # transient reference: a long refnlos extruded render (line-source delays), two halves
-    ta = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=79,
-                        extruded=True).H.astype(np.float64)
-    tb = refnlos.render(sc, samples=half, estimator="connect", threads=2, seed=80,
-                        extruded=True).H.astype(np.float64)
-    ref_t = 0.5 * (ta + tb)
-    ref_err_t = float(np.linalg.norm(ta - tb) / (2 * np.linalg.norm(ref_t)))
+    ref_t, ref_err_t = _two_halves(sc, BUNNY_REF_PATHS, (79, 80), extruded=True)
     t_max = sc.capture.t_start_m + sc.capture.n_bins * sc.capture.delta_t_m
     h_min = float(np.sqrt(max(t_max ** 2 - (2 * _min_wall_distance(sc)) ** 2, 0.0)))
 

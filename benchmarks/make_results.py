@@ -813,18 +813,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "target, the time is extrapolated from its last point with error ∝ t^-1/2 "
                   "and marked.\n")
         md.append("![mitransient](mitransient.png)\n")
-        rows = []
-        for key, s in mt["summary"].items():
-            q, tgt = key.split("@")
-            r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
-            m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
-            r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
-            m_txt = fmt_s(m_t) if m_t else (f"≈ {fmt_s(m_x)} (extrap.)" if m_x else "—")
-            rr = _mt_ratio(s)
-            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
-                         ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
-        md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
-                         "mitransient / refnlos"], rows))
+        md.append(_mt_summary_table(mt["summary"]))
         lm = mt.get("last_measured") or {}
         if lm:
             md.append("\nWithout extrapolation — the ratio at mitransient's largest measured "
@@ -870,18 +859,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   f"{mb.get('transient_min_half_height_m', 0):.2f} m). Same timing rules as "
                   "the Line.\n")
         md.append("![mitransient, Bunny](mitransient_bunny.png)\n")
-        rows = []
-        for key, s in mb["summary"].items():
-            q, tgt = key.split("@")
-            r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
-            m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
-            r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
-            m_txt = fmt_s(m_t) if m_t else (f"≈ {fmt_s(m_x)} (extrap.)" if m_x else "—")
-            rr = _mt_ratio(s)
-            rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
-                         ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
-        md.append(table(["H", "rel. L2 target", "refnlos", "mitransient",
-                         "mitransient / refnlos"], rows))
+        md.append(_mt_summary_table(mb["summary"]))
         lm = mb.get("last_measured") or {}
         md.append("\nAt mitransient's largest measured point:\n")
         md.append(table(["H", "mitransient spp/SPAD", "its error", "mitransient time",
@@ -1106,6 +1084,22 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
               "# smoke (tiny, < 1 min): REFNLOS_BENCH_SMOKE=1 python3 -m pytest benchmarks "
               "--benchmark-disable\n```\n")
     return "\n".join(md)
+
+
+def _mt_summary_table(summary) -> str:
+    """The times to each target and their ratio (extrapolated values marked)."""
+    rows = []
+    for key, s in summary.items():
+        q, tgt = key.split("@")
+        r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
+        m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
+        r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
+        m_txt = fmt_s(m_t) if m_t else (f"≈ {fmt_s(m_x)} (extrap.)" if m_x else "—")
+        rr = _mt_ratio(s)
+        rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
+                     ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
+    return table(["H", "rel. L2 target", "refnlos", "mitransient", "mitransient / refnlos"],
+                 rows)
 
 
 def _mt_ratio(s):
