@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import statistics
 import math
 import os
 import platform
@@ -252,6 +253,28 @@ def _auto_best_single(curves, level):
     return best
 
 
+def _paired_ratios(curve_a, curve_b, level):
+    """Per-round ratios of the interpolated times to ``level`` % of two curves measured in the
+    same rounds (bench_auto times the estimators interleaved, their order rotated every round):
+    round r's time of each point gives round r's curve; its time to the level is interpolated
+    on the (median) errors. Returns the list of ratios a / b (rounds where both reach it)."""
+    from _common import interp_time_to
+
+    out = []
+    pa, pb = curve_a["points"], curve_b["points"]
+    if not pa or not pb:
+        return out
+    n = min(min(len(p["times"]) for p in pa), min(len(p["times"]) for p in pb))
+    for r in range(n):
+        ta = interp_time_to([p["steady_rms"] for p in pa], [p["times"][r] for p in pa],
+                            level / 100)
+        tb = interp_time_to([p["steady_rms"] for p in pb], [p["times"][r] for p in pb],
+                            level / 100)
+        if ta and tb:
+            out.append(ta / tb)
+    return out
+
+
 def _auto_headline(K):
     rows = []
     S = _auto_by_scene(K)
@@ -274,14 +297,19 @@ def _auto_headline(K):
             best = _auto_best_single(c, lvl)
             ta = c["auto"].get(f"time_to_{lvl}pct_s")
             if best and ta:
-                q = ta / best[1]
+                # side by side: the median of the per-round ratios (the ratio of the two
+                # medians alongside; at a few ms per render the rounds are bimodal)
+                pr = _paired_ratios(c["auto"], c[best[0]], lvl)
+                q = float(statistics.median(pr)) if pr else ta / best[1]
                 if worst is None or q > worst[0]:
-                    worst = (q, key, lvl, best[0])
+                    worst = (q, key, lvl, best[0], pr, ta / best[1])
     if worst:
+        q, key, lvl, best, pr, qm = worst
         rows.append(["default (auto) vs the best single estimator, time to 5 % / 1 % (worst "
-                     "scene)", f"≤ {TARGETS['auto_vs_best']}×",
-                     f"{worst[0]:.3g}× ({worst[1]}, {worst[2]} %, best: {worst[3]})",
-                     _ok(1 / worst[0], 1 / TARGETS["auto_vs_best"])])
+                     "scene; median of the per-round ratios)", f"≤ {TARGETS['auto_vs_best']}×",
+                     f"{q:.3g}×" + (f" [{min(pr):.3g}×–{max(pr):.3g}×]" if pr else "")
+                     + f" ({key}, {lvl} %, best: {best}; ratio of the medians {qm:.3g}×)",
+                     _ok(1 / q, 1 / TARGETS["auto_vs_best"])])
     for r in K.get("fig6_e2e", []):
         rows.append(["fig6 Bunny end to end (render + 910×512), warm", f"≤ {TARGETS['fig6_warm_s']:g} s",
                      with_spread(fmt_s(r["wall_s"]), r.get("walls"), f=fmt_s),
