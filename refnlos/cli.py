@@ -545,11 +545,60 @@ def cmd_reconstruct(args) -> int:
     return 0
 
 
+def _scene_png_child(scene, path: str) -> None:
+    """Body of the process that draws ``scene.png`` (:func:`_draw_scene_png`)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
+    from .plot.scene import save_scene_png
+
+    save_scene_png(scene, path)
+
+
+def _draw_scene_png(scene, path: Path):
+    """Start drawing ``path`` (the scene's picture) in a forked process that runs beside the
+    render, and return it; :func:`_drawn` waits for it. The picture does not depend on the
+    render, and making it (matplotlib's import and the PNG) takes ~1.1 s, about half of a
+    ``refnlos run`` of the fig6 Bunny to 1 %. Where a fork is not safe, the picture is drawn
+    here, before the render, and None is returned: no ``fork`` (Windows) or macOS (its system
+    libraries do not survive it), or another thread or Dr.Jit (its thread pool) already
+    running in this process (as when ``main()`` is called from a program or a test)."""
+    import threading
+
+    if sys.platform.startswith("linux") and "drjit" not in sys.modules and \
+            threading.active_count() == 1:
+        import multiprocessing as mp
+
+        sys.stdout.flush()   # nothing buffered is copied into the child (and written twice)
+        sys.stderr.flush()
+        proc = mp.get_context("fork").Process(target=_scene_png_child, args=(scene, str(path)),
+                                              name="refnlos scene.png", daemon=True)
+        proc.start()
+        return proc
+    from .plot.scene import save_scene_png
+
+    save_scene_png(scene, path)
+    print(f"wrote {path}")
+    return None
+
+
+def _drawn(proc, scene, path: Path) -> None:
+    """Wait for the drawing process of :func:`_draw_scene_png`; when it failed, draw the
+    picture here (its error is then raised as any other)."""
+    if proc is None:
+        return
+    proc.join()
+    if proc.exitcode != 0:
+        from .plot.scene import save_scene_png
+
+        save_scene_png(scene, path)
+    print(f"wrote {path}")
+
+
 def cmd_run(args) -> int:
     from . import api
     from .checkpointing import stop_signals_raise
     from .io.paths import check_output_folder
-    from .plot.scene import save_scene_png
 
     source = _input_file(args.config)
     scene = api.load_scene(args.config)
@@ -562,10 +611,12 @@ def cmd_run(args) -> int:
     overlay = api.load_scene(args.overlay) if args.overlay else None
     with _locks([out / "capture.h5"]):
         text, fmt = api.scene_source_text(args.config)
-        save_scene_png(scene, out / "scene.png")
-        print(f"wrote {out / 'scene.png'}")
-        with stop_signals_raise():
-            cap = api.render(scene, interruptible=True, **_render_kwargs(args))
+        drawing = _draw_scene_png(scene, out / "scene.png")
+        try:
+            with stop_signals_raise():
+                cap = api.render(scene, interruptible=True, **_render_kwargs(args))
+        finally:
+            _drawn(drawing, scene, out / "scene.png")
         cap.metadata.update(scene_text=text, scene_format=fmt)
         partial = bool(cap.metadata.get("interrupted"))
         if partial and cap.samples == 0:

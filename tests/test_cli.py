@@ -118,6 +118,29 @@ def test_run_writes_everything(capsys, files, tmp_path):
     assert read_capture(tmp_path / "out" / "capture.h5").samples == 10_000
 
 
+def test_run_process_draws_the_scene_beside_the_render(files, tmp_path):
+    """`refnlos run` as a process draws scene.png in a forked child while it renders: the
+    picture is pixel for pixel the one drawn in this process, it is announced once, and
+    the child is gone when the command returns."""
+    from PIL import Image
+
+    from refnlos.plot.scene import save_scene_png
+
+    d, scene, _ = files
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "refnlos", "run", str(scene), "-o", str(out),
+                        "--samples", "2000", "--no-progress", *GRID],
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.count("scene.png") == 1, p.stdout
+    save_scene_png(api.load_scene(scene), tmp_path / "here.png")
+    a = np.asarray(Image.open(out / "scene.png"))
+    b = np.asarray(Image.open(tmp_path / "here.png"))
+    assert a.shape == b.shape and np.array_equal(a, b)
+    assert not list(out.glob("*.tmp*")), list(out.iterdir())
+
+
 def test_noise_photon_budget(capsys, files, tmp_path):
     d, scene, cap_path = files
     out = tmp_path / "noisy.h5"

@@ -194,3 +194,31 @@ def test_former_module_paths_are_the_runtime_modules():
     import refnlos.transport.resources as old_r
 
     assert old_b is B and old_r is R
+
+
+def test_recent_memory_reading_is_reused_only_for_small_plans(monkeypatch):
+    """check_memory reads the limits again unless a reading of less than RECENT_S ago exists
+    and the plan needs at most RECENT_SHARE of it."""
+    calls = []
+
+    def reading(device="host"):
+        calls.append(device)
+        return 16 << 30
+
+    now = [1000.0]
+    monkeypatch.setattr(R, "available_device_memory_bytes", reading)
+    monkeypatch.setattr(R.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(R, "_recent", {})
+    small, large = [("a", 1 << 30)], [("a", (1 << 30) + 1)]   # 16 GiB / 16 = 1 GiB
+    R.check_memory(small)
+    R.check_memory(small)
+    assert len(calls) == 1                          # reused
+    R.check_memory(large)
+    assert len(calls) == 2                          # above the share: read again
+    now[0] += R.RECENT_S
+    R.check_memory(small)
+    assert len(calls) == 3                          # too old: read again
+    R.check_memory(small, device="cuda")
+    assert calls[-1] == "cuda"                      # per device
+    with pytest.raises(R.InsufficientMemoryError):
+        R.check_memory([("a", 15 << 30)])           # a fresh reading refuses what cannot fit

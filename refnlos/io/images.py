@@ -203,10 +203,52 @@ def _colormap(cmap: str):
                              "'inferno', 'gray', 'twilight')") from None
 
 
+#: Colour tables of the colormaps used in this process: name → (N, 3) uint8.
+_LUTS: Dict[str, np.ndarray] = {}
+
+
+def _colormap_lut(cmap: str) -> np.ndarray:
+    """The (N, 3) uint8 colour table of the matplotlib colormap ``cmap`` (N entries, 256 for
+    most). Importing matplotlib costs ~0.15 s of a short command, so the table is kept in the
+    on-disk set-up cache (:mod:`refnlos.runtime.disk_cache`, keyed by the name and
+    matplotlib's version) and a later process reads it from there."""
+    lut = _LUTS.get(cmap)
+    if lut is not None:
+        return lut
+    from importlib.metadata import PackageNotFoundError, version
+
+    from ..runtime import disk_cache
+
+    try:
+        key = f"{cmap}|matplotlib {version('matplotlib')}"
+    except PackageNotFoundError:
+        key = None
+    z = disk_cache.load("colormap", key) if key is not None else None
+    if z is not None and z["lut"].dtype == np.uint8 and z["lut"].ndim == 2 and \
+            z["lut"].shape[1] == 3 and len(z["lut"]):
+        lut = np.array(z["lut"])
+    else:
+        cm = _colormap(cmap)
+        lut = np.ascontiguousarray(cm(np.arange(cm.N), bytes=True)[:, :3])
+        if key is not None:
+            disk_cache.store("colormap", key, dict(lut=lut))
+    _LUTS[cmap] = lut
+    return lut
+
+
 def colorize(values01: np.ndarray, cmap: str = "hot") -> np.ndarray:
-    """(ny, nx) values in [0, 1] → (ny, nx, 3) uint8 RGB through a matplotlib colormap."""
-    rgba = _colormap(cmap)(np.asarray(values01, dtype=np.float64), bytes=True)
-    return np.ascontiguousarray(rgba[..., :3])
+    """(ny, nx) values in [0, 1] → (ny, nx, 3) uint8 RGB through a matplotlib colormap: the
+    value v picks entry ⌊v·N⌋ of its N-entry table (v = 1: the last), as the colormap does;
+    NaN is black."""
+    lut = _colormap_lut(cmap)
+    n = len(lut)
+    v = np.asarray(values01, dtype=np.float64)
+    bad = ~np.isfinite(v)
+    xa = np.clip(np.where(bad, 0.0, v) * n, 0, n - 1).astype(np.intp)
+    rgb = lut[xa]
+    if bad.any():
+        rgb[bad] = 0
+    return rgb
 
 
 def _y_up(rgb: np.ndarray, y_m: Optional[np.ndarray]) -> np.ndarray:

@@ -14,6 +14,7 @@ The module is self-contained so that other packages (imaging, the CLI) can use i
 from __future__ import annotations
 
 import os
+import time
 from typing import Optional, Sequence, Tuple
 
 #: Fraction of the available memory a single render may plan to use.
@@ -155,6 +156,31 @@ def format_bytes(n: float) -> str:
     return f"{n:.1f} TiB"  # pragma: no cover
 
 
+#: A reading of the available memory is reused for this long (seconds) by
+#: :func:`check_memory` for plans below :data:`RECENT_SHARE` of it: reading the limits costs
+#: ~0.5 ms (five files under /proc and /sys), the most of a warm millisecond render.
+RECENT_S = 1.0
+#: Largest share of a recent reading that a plan may need for the reading to be reused.
+RECENT_SHARE = 1.0 / 16.0
+_recent: "dict" = {}
+
+
+def _available(device: str, total: int) -> Optional[int]:
+    """:func:`available_device_memory_bytes` of ``device``, or its reading of less than
+    :data:`RECENT_S` ago when ``total`` is far below it (:data:`RECENT_SHARE`). The check is a
+    guard against plans that cannot fit, not a reservation (what other processes use can
+    change between any reading and the allocation); a plan of a sixteenth of what was free a
+    second ago is not the one it is there to stop."""
+    now = time.monotonic()
+    hit = _recent.get(device)
+    if hit is not None and now - hit[0] < RECENT_S and hit[1] is not None and \
+            total <= RECENT_SHARE * hit[1]:
+        return hit[1]
+    avail = available_device_memory_bytes(device)
+    _recent[device] = (now, avail)
+    return avail
+
+
 def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
                  fix: str = "", available: Optional[int] = None,
                  fraction: float = DEFAULT_FRACTION, error=InsufficientMemoryError,
@@ -187,7 +213,7 @@ def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
         The total planned bytes.
     """
     total = int(sum(int(b) for _, b in items))
-    avail = available_device_memory_bytes(device) if available is None else int(available)
+    avail = _available(device, total) if available is None else int(available)
     if avail is None:
         return total
     if total > fraction * avail:

@@ -24,10 +24,12 @@ import numpy as np
 from ..capture import Capture
 from ..materials import registry as _materials
 from ..options import CaptureMode, Estimator
+from ..scene.geometry import flatten_scene
 from ..scene.model import Scene
 from ..runtime import backend as _backend
 from ..runtime.resources import check_memory
 from .scene_data import TransportError, general_features, prepare
+from .setup_cache import register_memo
 from .temporal import build_temporal
 from .tracer import Kernel
 
@@ -169,8 +171,6 @@ def check_precision(scene: Scene, soup=None) -> None:
     """Warn when the largest coordinate's float32 spacing exceeds
     :data:`PRECISION_FRACTION` of the time bin or the capture radius. ``soup``:
     ``flatten_scene(scene)`` when the caller has it."""
-    from ..scene.geometry import flatten_scene
-
     if soup is None:
         soup = flatten_scene(scene)
     pts = [np.abs(soup.p0).max() if len(soup) else 0.0,
@@ -188,20 +188,31 @@ def check_precision(scene: Scene, soup=None) -> None:
             "smaller or the bins wider", PrecisionWarning, stacklevel=4)
 
 
+#: Notes of frozen (memoised) scene data: id → (scene data, soup, wall, notes).
+_NOTES: "dict" = register_memo({})
+
+
 def _warn_suspicious(scene: Scene, sd, soup=None) -> None:
     """SceneWarnings for geometry on the relay wall and blocked device legs (the notes are
     memoised on the geometry: :func:`refnlos.transport.setup_cache.cached_notes`)."""
-    from ..scene.geometry import flatten_scene
     from ..scene.validate import SceneWarning, suspicious_scene_notes
     from .setup_cache import cached_notes
 
     if soup is None:
         soup = flatten_scene(scene)
-    w = scene.wall
-    points = (np.zeros((0, 2)) if w is None else np.array([w.p0, w.p1], float), sd.spads,
-              sd.laser_spots, sd.laser_origin, sd.sensor_origin)
-    notes = cached_notes(soup, points, lambda: suspicious_scene_notes(
-        scene, soup, sd.spads, sd.laser_spots, sd.laser_origin, sd.sensor_origin))
+    hit = _NOTES.get(id(sd))
+    if hit is not None and hit[0] is sd and hit[1] is soup and hit[2] is scene.wall:
+        notes = hit[3]   # the memoised scene data of prepare(): same segments, same points
+    else:
+        w = scene.wall
+        points = (np.zeros((0, 2)) if w is None else np.array([w.p0, w.p1], float), sd.spads,
+                  sd.laser_spots, sd.laser_origin, sd.sensor_origin)
+        notes = cached_notes(soup, points, lambda: suspicious_scene_notes(
+            scene, soup, sd.spads, sd.laser_spots, sd.laser_origin, sd.sensor_origin))
+        if not sd.spads.flags.writeable and not sd.laser_spots.flags.writeable:
+            if len(_NOTES) >= 4:
+                _NOTES.pop(next(iter(_NOTES)), None)
+            _NOTES[id(sd)] = (sd, soup, scene.wall, notes)
     for note in notes:
         warnings.warn(f"scene {scene.name!r}: {note}", SceneWarning, stacklevel=4)
 
@@ -359,6 +370,24 @@ def rel_error_estimate(batch_sums, paths, H_det_steady=None) -> float:
     return float(np.sqrt(np.mean((se[ok] / total[ok]) ** 2)))
 
 
+#: float32 copies of read-only float64 arrays (the cached bounce-3 quadrature H): id → (the
+#: array, its float32 copy). Held, so the id is not reused while kept.
+_F32: "dict" = register_memo({})
+
+
+def _float32_copy(a: np.ndarray) -> np.ndarray:
+    """A new, writable ``a.astype(float32)``; the conversion of a read-only ``a`` (which cannot
+    change) is done once and then copied (a copy takes ~0.45× the conversion's time)."""
+    if a.flags.writeable:
+        return a.astype(np.float32)
+    hit = _F32.get(id(a))
+    if hit is None or hit[0] is not a:
+        if len(_F32) >= 2:
+            _F32.pop(next(iter(_F32)), None)
+        hit = _F32[id(a)] = (a, a.astype(np.float32))
+    return hit[1].copy()
+
+
 class _Run:
     """Validated parameters and the compiled kernel of one render."""
 
@@ -412,8 +441,6 @@ class _Run:
         self.offset = scene_offset(scene)
         traced = translate_scene(scene, -self.offset[0], -self.offset[1]) \
             if self.offset != (0.0, 0.0) else scene
-        from ..scene.geometry import flatten_scene
-
         soup = flatten_scene(traced)   # once: precision check, scene data, notes
         check_precision(traced, soup)
         self.sd = prepare(traced, self.mode, bvh=bvh, soup=soup)
@@ -478,10 +505,10 @@ class _Run:
         # the tracer, see refnlos.transport.deterministic) is in the scene. The kernel's H
         # would be exactly zero: it is not launched (metadata["paths_traced"] = 0), and it is
         # not even built when the quadrature is in the cache.
-        delta = [t.kind for t in _materials.types() if t.is_delta]
+        # (features: has_<material> is True for every material a segment uses)
+        delta = any(self.sd.features.get(t.flag) for t in _materials.types() if t.is_delta)
         self.trace = not (det and cap.bounce_min == cap.bounce_max == 3 and not tally
-                          and not np.isin(self.sd.kinds[self.sd.mat], delta).any()
-                          and not internal_force_trace)
+                          and not delta and not internal_force_trace)
         if self.trace:
             self.kernel  # built now: its errors come before any work
         self.flux = None
@@ -603,7 +630,7 @@ class _Run:
                 batches_done=0) -> Capture:
         sd, cap = self.sd, self.scene.capture
         if self.H_det is not None and not self.trace:
-            H = self.H_det.astype(np.float32)   # H_sum is zero: 0 / paths + H_det
+            H = _float32_copy(self.H_det)   # H_sum is zero: 0 / paths + H_det
         elif self.H_det is not None and self.H_det.size != H_sum.size:
             H = (H_sum / max(paths, 1) + self.H_det).astype(np.float32)
         elif self.H_det is not None:
@@ -698,18 +725,18 @@ def _accumulate(run, progress, callback):
     updated in place: H_sum, paths, vertices, done, elapsed). Shared by :func:`render` and
     :func:`render_progressive`; a KeyboardInterrupt propagates to the caller."""
     acc = SimpleNamespace(
-        H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)),
+        H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)) if run.trace else None,
         paths=0, vertices=0, done=0, elapsed=0.0)
     t0 = time.perf_counter()
     bar = _bar(progress, run)
     sums = []
-    det_steady = None if run.H_det is None else run.H_det.sum(-1)
+    det_steady = None if run.H_det is None or run.rel_error is None else run.H_det.sum(-1)
     try:
         for b, n, H, nv in run.batches():
             if H is not None:   # None: a batch of the Monte Carlo part that is zero
                 acc.H_sum += H
             if run.rel_error is not None:
-                sums.append((n, np.zeros(acc.H_sum.shape[:-1]) if H is None
+                sums.append((n, np.zeros((run.n_rows, len(run.sd.spads))) if H is None
                              else H.sum(-1, dtype=np.float64) / n))
             del H
             acc.paths += n
@@ -875,8 +902,9 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                scattering_delays=scattering_delays, rel_error=rel_error, **internal)
-    acc = SimpleNamespace(H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)),
-                          paths=0, vertices=0, done=0, elapsed=0.0)
+    acc = SimpleNamespace(
+        H_sum=np.zeros((run.n_rows, len(run.sd.spads), run.n_bins)) if run.trace else None,
+        paths=0, vertices=0, done=0, elapsed=0.0)
     interrupted = False
     signum = None
     t0 = time.perf_counter()

@@ -22,7 +22,7 @@ from ..materials import registry as _materials
 from ..scene.model import Diffuse, Scene, material_kind
 from . import bvh as _bvh
 from . import microfacet as _mf
-from .setup_cache import cached_bvh
+from .setup_cache import cached_bvh, register_memo
 
 
 def material_features(kinds_used, wall_kind=None, dispersion=False) -> dict:
@@ -148,9 +148,31 @@ def laser_spots(scene: Scene, mode: str) -> np.ndarray:
     return np.asarray(pts, float).reshape(-1, 2)
 
 
+#: Prepared scene data of the last few renders (see :func:`prepare`): id of the segment soup →
+#: (the inputs it was built from, the SceneData).
+_PREP_MEMO: "dict" = register_memo({})
+PREP_MEMO_SIZE = 4
+
+
+def _memo_inputs(scene: Scene, soup: SegmentSoup):
+    """What :func:`prepare` reads from a scene besides ``mode`` and ``bvh``: the segment soup
+    and the scene's (frozen) wall, bounds, SPADs, laser, sensor and laser points, or None when
+    one of them is mutable (a list or an array of laser points), which is not memoised."""
+    lp = scene.capture.laser_points
+    if lp is not None and type(lp) is not tuple:
+        return None
+    return (soup, scene.wall, scene.bounds, scene.spads, scene.laser, scene.sensor, lp)
+
+
 def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
             bvh=None, light_points=None, soup: SegmentSoup = None) -> SceneData:
     """Validate ``scene`` and build the :class:`SceneData` of a ``mode`` capture.
+
+    Renders of one scene object prepare it once: with the memoised ``soup`` of
+    :func:`~refnlos.scene.geometry.flatten_scene` and no ``light_points``, the result is
+    memoised on the identity of the soup and of the scene's frozen parts (the memo holds them,
+    so their ids are not reused while it is kept), with ``mode`` and ``bvh``. Its arrays are
+    then read-only, shared by those renders.
 
     ``light_points``: where light paths start (default: the laser spots); closed shapes that
     contain one are not back-face culled. ``bvh``: None picks brute force up to
@@ -165,6 +187,27 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
                              "scene with free emitters use render_fluence()")
     if soup is None:
         soup = flatten_scene(scene)
+    inputs = _memo_inputs(scene, soup) if light_points is None and (
+        bvh is None or isinstance(bvh, (bool, str))) else None
+    if inputs is not None:
+        hit = _PREP_MEMO.get(id(soup))
+        if hit is not None and hit[1] == (mode, need_nlos, bvh) and \
+                all(a is b for a, b in zip(hit[0], inputs)):
+            return hit[2]
+    sd = _prepare(scene, mode, need_nlos, bvh, light_points, soup)
+    if inputs is not None:
+        for f in dataclasses.fields(sd):
+            v = getattr(sd, f.name)
+            if isinstance(v, np.ndarray):
+                v.setflags(write=False)
+        if len(_PREP_MEMO) >= PREP_MEMO_SIZE:
+            _PREP_MEMO.pop(next(iter(_PREP_MEMO)), None)
+        _PREP_MEMO[id(soup)] = (inputs, (mode, need_nlos, bvh), sd)
+    return sd
+
+
+def _prepare(scene, mode, need_nlos, bvh, light_points, soup) -> SceneData:
+    """:func:`prepare` without the memo."""
     mats = list(soup.materials)
     wall = scene.wall
     p0 = soup.p0

@@ -48,9 +48,23 @@ stats = {"occluders": [0, 0], "quadrature": [0, 0], "bvh": [0, 0], "notes": [0, 
 _LOCK = threading.Lock()
 
 
+#: Identity memos of other modules (prepared scene data, its notes, ...), emptied by
+#: :func:`clear` with these caches (:func:`register_memo`).
+_MEMOS: list = []
+
+
+def register_memo(memo: dict) -> dict:
+    """Have :func:`clear` empty ``memo`` too; returns it."""
+    _MEMOS.append(memo)
+    return memo
+
+
 def clear() -> None:
-    """Empty every cache (and reset :data:`stats`)."""
+    """Empty every cache and memo (and reset :data:`stats`)."""
     with _LOCK:
+        for m in _MEMOS:
+            m.clear()
+        _SD_KEYS.clear()
         _occluders.clear()
         _quadrature.clear()
         _bvhs.clear()
@@ -159,6 +173,34 @@ def deep_key(*parts) -> str:
     return h.hexdigest()
 
 
+#: deep_key of frozen scene data (every array read-only, as :func:`prepare` memoises them):
+#: id → (the object, its key); the object is held, so its id is not reused while kept.
+_SD_KEYS: "dict" = {}
+SD_KEYS_SIZE = 4
+
+
+def _frozen(obj) -> bool:
+    """Every array field of the dataclass ``obj`` is read-only (its content cannot change)."""
+    return all(not (isinstance(v, np.ndarray) and v.flags.writeable)
+               for v in (getattr(obj, f.name) for f in dataclasses.fields(obj)))
+
+
+def scene_data_key(sd) -> str:
+    """``deep_key(sd)``, memoised on the identity of ``sd`` when it is frozen (the memoised
+    result of :func:`refnlos.transport.scene_data.prepare`): the ~0.4 ms hash of the
+    Bunny's arrays is taken once per prepared scene, not at every render."""
+    hit = _SD_KEYS.get(id(sd))
+    if hit is not None and hit[0] is sd:
+        return hit[1]
+    key = deep_key(sd)
+    if dataclasses.is_dataclass(sd) and _frozen(sd):
+        with _LOCK:
+            if len(_SD_KEYS) >= SD_KEYS_SIZE:
+                _SD_KEYS.pop(next(iter(_SD_KEYS)), None)
+            _SD_KEYS[id(sd)] = (sd, key)
+    return key
+
+
 def cached_quadrature(backend, mode, n_rows, n_spads, n_bins, n_spots, features, params, sd,
                       build):
     """The bounce-3 quadrature H of a render (``build()`` on a miss), keyed by its prepared
@@ -166,8 +208,9 @@ def cached_quadrature(backend, mode, n_rows, n_spads, n_bins, n_spots, features,
     SPADs, bins, laser spots, kernel ``features`` and backend name, and the capture ``params``
     (a tuple: bin width, start, count, first_and_last, radius, specialise). The returned array
     is read-only (the caller adds it to H)."""
-    key = deep_key("quadrature", str(backend), mode, int(n_rows), int(n_spads), int(n_bins),
-                   int(n_spots), dict(features), tuple(params), sd)
+    key = content_key("quadrature", str(backend), str(mode), int(n_rows), int(n_spads),
+                      int(n_bins), int(n_spots), sorted(dict(features).items()),
+                      tuple(params), scene_data_key(sd))
     nbytes = 8 * int(n_rows) * int(n_spads) * int(n_bins)
     if nbytes > MAX_QUADRATURE_BYTES:
         stats["quadrature"][1] += 1

@@ -209,3 +209,30 @@ def test_real_reconstruction_classes(tmp_path):
                                      y_m, "time-gated", "none")
     save_video(tmp_path / "v.gif", video)
     assert Image.open(tmp_path / "v.gif").n_frames == 3
+
+
+@pytest.mark.parametrize("cmap", ["hot", "gray", "inferno", "twilight", "tab10"])
+def test_colorize_is_the_matplotlib_colormap(cmap):
+    """colorize's table lookup gives matplotlib's colours byte for byte (edges, NaN → black)."""
+    rng = np.random.default_rng(3)
+    v = rng.random((60, 70))
+    v.flat[:7] = [0.0, 1.0, 0.5, np.nextafter(1.0, 0.0), 1e-12, np.nan, 0.999999]
+    want = matplotlib.colormaps[cmap](v, bytes=True)[..., :3]
+    assert np.array_equal(images.colorize(v, cmap), want)
+
+
+def test_colormap_table_comes_from_the_disk_cache(tmp_path):
+    """A second process finds the colour table on disk and does not import matplotlib."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, REFNLOS_SETUP_CACHE_DIR=str(tmp_path / "cache"),
+               PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    code = ("import sys, numpy as np; from refnlos.io.images import colorize; "
+            "c = colorize(np.linspace(0, 1, 9)[None], 'inferno'); "
+            "print(int(c.sum()), 'matplotlib' in sys.modules)")
+    out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=120).stdout.split() for _ in range(2)]
+    assert out[0][1] == "True" and out[1] == [out[0][0], "False"], out

@@ -251,14 +251,15 @@ def test_bounce3_only_auto_skips_the_zero_monte_carlo_part_bit_for_bit():
 
 
 def test_bvh_cache_hit_equals_a_fresh_build():
-    """The BVH is memoised on the segments: a second prepare hits and gives the same tree as
-    a build with the cache emptied (every array equal), and a moved segment misses."""
+    """The BVH is memoised on the segments: a second prepare (another mode: the prepared
+    data itself is memoised per mode) hits and gives the same tree as a build with the cache
+    emptied (every array equal), and a moved segment misses."""
     from refnlos.transport.scene_data import prepare
 
     s = load_scene(FLATLAND_BUNNY)
     setup_cache.clear()
     a = prepare(s, "confocal")
-    b = prepare(s, "confocal")
+    b = prepare(s, "single")
     assert setup_cache.stats["bvh"] == [1, 1]
     setup_cache.clear()
     c = prepare(s, "confocal")
@@ -271,6 +272,39 @@ def test_bvh_cache_hit_equals_a_fresh_build():
 
     prepare(translate_scene(s, 1e-3, 0.0), "confocal")
     assert setup_cache.stats["bvh"] == [0, 2]
+
+
+def test_prepare_memo_is_exact_and_read_only():
+    """prepare() is memoised on the identity of the scene's frozen parts: the same scene
+    object gives the same read-only SceneData; after setup_cache.clear(), or for an equal
+    scene built anew, it is prepared again to equal arrays; another mode, a changed SPAD
+    array or a list of laser points (mutable) is prepared anew."""
+    import dataclasses as dc
+
+    from refnlos.scene.model import SpadArray
+    from refnlos.transport.scene_data import prepare
+
+    s = load_scene(FLATLAND_BUNNY)
+    a = prepare(s, "confocal")
+    assert prepare(s, "confocal") is a
+    with pytest.raises(ValueError):
+        a.spads[0, 0] = 1.0                               # shared: read-only
+    setup_cache.clear()
+    fresh = [prepare(s, "confocal"), prepare(load_scene(FLATLAND_BUNNY), "confocal")]
+    for b in fresh:
+        assert b is not a
+        for f in dc.fields(a):
+            va, vb = getattr(a, f.name), getattr(b, f.name)
+            if isinstance(va, np.ndarray):
+                assert np.array_equal(va, vb), f.name
+    assert prepare(s, "single") is not a
+    fewer = dc.replace(s, spads=SpadArray(count=16, start=s.spads.start, end=s.spads.end))
+    assert len(prepare(fewer, "confocal").spads) == 16
+    pts = list(s.spads.positions()[:3])
+    lp = dc.replace(s, capture=dc.replace(s.capture, laser_points=pts))
+    c = prepare(lp, "exhaustive")
+    assert prepare(lp, "exhaustive") is not c and len(c.laser_spots) == 3
+    assert c.spads.flags.writeable                        # not memoised: not shared
 
 
 def test_flatten_memo_is_exact_and_read_only():
