@@ -135,6 +135,9 @@ class KernelContext:
     first: Any = None
     count: Any = None
     per_spot: Any = None
+    # connect estimator, compacted: the path loop records its connecting vertices here and a
+    # second launch connects them (tracer.ConnectionRecords); None: connect inside the loop
+    records: Any = None
 
 
 @dataclass

@@ -31,7 +31,7 @@ from ..runtime.resources import check_memory
 from .scene_data import TransportError, general_features, prepare
 from .setup_cache import register_memo
 from .temporal import build_temporal
-from .tracer import Kernel
+from .tracer import Kernel, record_buffer_bytes
 
 #: True once a kernel launch was abandoned by an interruption (its worker thread still runs
 #: in Dr.Jit): the command line then ends the process with ``os._exit`` after writing its
@@ -396,7 +396,8 @@ class _Run:
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
                  sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
-                 interruptible=False, rel_error=None, internal_force_trace=False):
+                 interruptible=False, rel_error=None, internal_force_trace=False,
+                 compact=True):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -464,10 +465,6 @@ class _Run:
             self.estimator, cap.bounce_min, cap.bounce_max, extruded=self.extruded,
             temporal=self.temporal is not None)
         n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
-        check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
-                            deterministic=self.used == "deterministic",
-                            kernel_float64=bool(reproducible), available=available_memory,
-                            extra=extra_memory)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
             if self.rel_error is not None:  # batches small enough to stop early
@@ -475,6 +472,16 @@ class _Run:
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
+        extra = list(extra_memory)
+        if self.used != "vicinity" and not self.extruded and self.temporal is None:
+            # the connecting vertices of a batch, recorded for the connection launch
+            extra.append(("connection vertex buffer", record_buffer_bytes(
+                self.batch_size * n_spots, cap.bounce_max,
+                self.sd.features.get("has_dispersion", False))))
+        check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
+                            deterministic=self.used == "deterministic",
+                            kernel_float64=bool(reproducible), available=available_memory,
+                            extra=extra)
         self.n_spots = n_spots
         if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
             check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
@@ -494,7 +501,7 @@ class _Run:
             capture_radius_m=cap.capture_radius_m, specialise=specialise, tally=tally,
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
             wavelength_nm=wavelength_nm, accumulate64=bool(reproducible),
-            temporal=self.temporal, cells=cells)
+            temporal=self.temporal, cells=cells, compact=compact)
         # What the kernel would report, known before it is built.
         self.n_rows, self.n_bins = n_rows, int(cap.n_bins)
         self.lanes = n_lanes
@@ -885,6 +892,10 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         False, ``"median"`` or ``"sah"``. ``cells=False``: the path loop's rays traverse the
         BVH instead of the direction cells (:mod:`refnlos.transport.direction_cells`); both
         give the same closest hits.
+    compact : bool (keyword; comparisons and tests)
+        ``False``: the connect estimator connects inside the path loop instead of recording
+        the connecting vertices for a second launch (:class:`refnlos.transport.tracer.
+        ConnectionRecords`); the same deposits, summed in another order.
 
     Returns
     -------

@@ -18,7 +18,11 @@ Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2
   delta (mirror, dielectric, rough dielectric, the laser itself) is recorded by the vicinity rule,
   so every (path, bounce) is counted exactly once. Shadow rays test only the candidate
   occluders of their (segment, SPAD) pair (:func:`build_occluder_lists`; exact), the BVH only
-  for pairs with many candidates.
+  for pairs with many candidates. The path loop only *records* its connecting vertices
+  (:class:`ConnectionRecords`); a second launch connects them, one lane per vertex, so the
+  loop over the SPADs runs on full SIMD packets (in the path loop, one lane in five connects on
+  the Bunny, and each packet ran the SPAD loop for the few that did). Extruded and temporal
+  renders, which draw random numbers per connection, connect inside the path loop.
 
 Confocal: lane → spot l = SPAD l, deposits only into SPAD l. Exhaustive: lane → spot l, deposits
 into H[l, s, t]. Paths stop past ``bounce_max`` (or one earlier in connect mode once nothing more
@@ -254,12 +258,16 @@ class Kernel:
     specialise : compile only the material code the scene uses (False: the general kernel).
     temporal : a :class:`~refnlos.transport.temporal.TemporalSpec` (emitter / sensor profiles,
         scattering delays) or None; its code is compiled only when given.
+    compact : connect estimator: record the connecting vertices and connect them in a second
+        launch (:class:`ConnectionRecords`; the same deposits, summed in another order);
+        False: connect inside the path loop (the reference for the tests).
     """
 
     def __init__(self, T, sd: SceneData, *, mode, estimator, bounce_min, bounce_max, delta_t_m,
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
                  tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
-                 wavelength_nm=None, accumulate64=False, temporal=None, cells=True):
+                 wavelength_nm=None, accumulate64=False, temporal=None, cells=True,
+                 compact=True):
         self.T, self.sd = T, sd
         self.temporal = None if temporal is None else temporal.upload(T)
         self.extruded = bool(extruded)
@@ -307,6 +315,11 @@ class Kernel:
         # Vicinity: the wall length inside each SPAD's capture disc, 2r except within r of a
         # wall end (REFERENCE §4: divide by the wall length inside the disc).
         self.g.spad_inv_disc = _opaque_floats(T, 1.0 / disc_lengths(sd, capture_radius_m))
+        # connect: the path loop records its connecting vertices and a second launch
+        # connects them (ConnectionRecords; not with extruded or temporal terms, which draw
+        # random numbers per connection); False after a batch overflowed the buffer
+        self.compact = bool(compact) and estimator == "connect"
+        self.last_records = None
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
             from .setup_cache import cached_occluder_lists
@@ -369,11 +382,116 @@ class Kernel:
         # render without profiles (same seed).
         trng = None if self.temporal is None else lane_rng(
             T, n_lanes, initstate ^ TEMPORAL_STATE_XOR, initseq ^ TEMPORAL_SEQ_XOR)
+        K.records = None
+        if self.compact and trng is None and not self.extruded:
+            K.records = ConnectionRecords.empty(T, self.record_capacity(n_paths),
+                                                self.features.get("has_dispersion", False))
         nverts = _trace_paths(K, rng, trng)
+        if K.records is not None:
+            # The connecting vertices are known: connect them in a second launch, one lane
+            # per vertex (inside the path loop, a SIMD packet ran the 128-SPAD loop for its
+            # one connecting lane in five: the Bunny's lanes connect at 20 % of vertices).
+            nv = dr.sum(nverts)
+            dr.eval(K.H, nv, K.records.count, K.flux, K.back)
+            n_rec = int(K.records.count[0])
+            self.last_records = n_rec
+            if n_rec > K.records.capacity:
+                # More than the buffer holds (its vertices are lost): trace this batch again
+                # with the connections inside the path loop, as every batch from now on.
+                self.compact = False
+                return self._trace(per_spot, initstate, initseq)
+            if n_rec:
+                x, d, seg, hit_u, n_cur, tau, beta, l, lam = K.records.get(K, n_rec)
+                v = gather_vertex(K, d, seg, hit_u, n_cur, lam)
+                _connect_all(K, v, x, tau, beta, l, dr.full(K.Bool, True, n_rec))
+            return K.H, nv, (K.flux, K.back)
         return K.H, dr.sum(nverts), (K.flux, K.back)
+
+    def record_capacity(self, n_paths: int) -> int:
+        """Connecting vertices the buffer of a batch of ``n_paths`` paths holds
+        (:func:`record_capacity`)."""
+        return record_capacity(n_paths, self.bounce_max,
+                               self.features.get("has_dispersion", False))
 
 
 dr = _drjit()
+
+#: Largest buffer of connecting vertices of one batch (bytes; see Kernel.record_capacity).
+RECORD_BUDGET_BYTES = 96 << 20
+
+
+class ConnectionRecords:
+    """The connecting vertices of one batch, recorded by the path loop for a second launch
+    (:meth:`Kernel._trace`): position, incoming direction, segment and parameter on it,
+    medium index, OPL, throughput, laser spot (and wavelength, dispersive scenes) — what the
+    connection needs, bit for bit what the loop had. Slots come from an atomic counter;
+    vertices past ``capacity`` are counted but not stored."""
+
+    FIELDS = 10   # x (2), d (2), seg, hit_u, n_cur, tau, beta, l: 4 bytes each
+
+    def __init__(self, T, capacity, dispersion):
+        self.capacity = int(capacity)
+        self.cap = dr.opaque(T.UInt32, self.capacity)
+        self.count = dr.zeros(T.UInt32, 1)
+        n = self.capacity
+        self.x = dr.empty(T.Array2f, n)
+        self.d = dr.empty(T.Array2f, n)
+        self.seg = dr.empty(T.UInt32, n)
+        self.hit_u = dr.empty(T.Float, n)
+        self.n_cur = dr.empty(T.Float, n)
+        self.tau = dr.empty(T.Float, n)
+        self.beta = dr.empty(T.Float, n)
+        self.l = dr.empty(T.UInt32, n)
+        self.lam = dr.empty(T.Float, n) if dispersion else None
+
+    @classmethod
+    def empty(cls, T, capacity, dispersion=False):
+        return cls(T, capacity, bool(dispersion))
+
+    @classmethod
+    def bytes_per_record(cls, dispersion=False) -> int:
+        return 4 * (cls.FIELDS + (1 if dispersion else 0))
+
+    def put(self, K, x, d, seg, hit_u, n_cur, tau, beta, l, lam, active):
+        """Record the vertices of the ``active`` lanes (inside the path loop)."""
+        slot = dr.scatter_inc(self.count, K.UInt32(0), active)
+        ok = active & (slot < self.cap)
+        dr.scatter(self.x, x, slot, ok)
+        dr.scatter(self.d, d, slot, ok)
+        dr.scatter(self.seg, seg, slot, ok)
+        dr.scatter(self.hit_u, hit_u, slot, ok)
+        dr.scatter(self.n_cur, n_cur, slot, ok)
+        dr.scatter(self.tau, tau, slot, ok)
+        dr.scatter(self.beta, beta, slot, ok)
+        dr.scatter(self.l, l, slot, ok)
+        if self.lam is not None:
+            dr.scatter(self.lam, lam, slot, ok)
+
+    def get(self, K, n):
+        """The first ``n`` records, one lane each."""
+        i = dr.arange(K.UInt32, n)
+        lam = None if self.lam is None else dr.gather(K.Float, self.lam, i)
+        return (dr.gather(K.Array2f, self.x, i), dr.gather(K.Array2f, self.d, i),
+                dr.gather(K.UInt32, self.seg, i), dr.gather(K.Float, self.hit_u, i),
+                dr.gather(K.Float, self.n_cur, i), dr.gather(K.Float, self.tau, i),
+                dr.gather(K.Float, self.beta, i), dr.gather(K.UInt32, self.l, i), lam)
+
+
+def record_capacity(n_paths: int, bounce_max: int, dispersion: bool = False) -> int:
+    """Connecting vertices the buffer of a batch of ``n_paths`` paths holds: every vertex
+    that can connect (at most ``bounce_max − 2`` per path), but no more than
+    :data:`RECORD_BUDGET_BYTES` of records (a batch with more is traced again with the
+    connections in the path loop)."""
+    worst = int(n_paths) * max(1, int(bounce_max) - 2)
+    per = ConnectionRecords.bytes_per_record(dispersion)
+    return max(1, min(worst, RECORD_BUDGET_BYTES // per))
+
+
+def record_buffer_bytes(n_paths: int, bounce_max: int, dispersion: bool = False) -> int:
+    """Bytes of the connecting-vertex buffer of a batch (the render's memory check)."""
+    return record_capacity(n_paths, bounce_max, dispersion) * \
+        ConnectionRecords.bytes_per_record(dispersion)
+
 
 #: The temporal-delay PCG32 streams of a batch use the batch seeds XOR-ed with these.
 TEMPORAL_STATE_XOR = 0x5851F42D4C957F2D
@@ -638,7 +756,9 @@ def _trace_paths(K, rng, trng=None):
         if dr.hint(K.connect, mode='scalar'):
             do_con = (active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
                       & (k + 1 != c.skip_bounce))
-            if dr.hint(K.extruded, mode='scalar'):
+            if dr.hint(K.records is not None, mode='scalar'):
+                K.records.put(K, x, d, seg, hit_u, n_cur, tau, beta, l, lam, do_con)
+            elif dr.hint(K.extruded, mode='scalar'):
                 _connect_all(K, v, x, tau, beta, l, do_con, rng=rng, trng=trng)
             else:
                 _connect_all(K, v, x, tau, beta, l, do_con, trng=trng)

@@ -2,8 +2,9 @@
 not recompile kernels").
 
 Independent expectation: Dr.Jit's kernel history. After :func:`stable_kernel_ir`, renders of the
-Bunny moved by 0 and 1 cm (as a drag does) in one process must trace the tracer kernel with one
-and the same hash, and every launch after the first must be a cache hit. Without it the hash
+Bunny moved by 0 and 1 cm (as a drag does) in one process must trace the tracer kernels (the path
+loop and the connection launch) each with one and the same hash, and every launch after the
+first must be a cache hit. Without it the hash
 varies from render to render (packet gathers decided by run-time state; measured 1088–1146
 operations for the same scene)."""
 import dataclasses as dc
@@ -27,19 +28,27 @@ def test_geometry_edits_reuse_the_tracer_kernel():
     sc = api.load_scene("Bunny")
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
-        mains = []
+        mains, connects = [], []
         for k in range(5):
             dr.kernel_history()   # clears the history
             for _ in api.render_progressive(_shifted(sc, 0.01 * (k % 2)), batch_size=2000,
                                             samples=2000, cells=False):
                 pass
             jit = [e for e in dr.kernel_history() if e.get("type") == dr.KernelType.JIT]
-            mains.append(max(jit, key=lambda e: e.get("operation_count", 0)))
+            # the path loop: one lane per path (2000); after it, the launch that connects the
+            # recorded vertices (tracer.ConnectionRecords). The occluder lists' build, when
+            # the geometry changed, runs before them.
+            i = max((j for j, e in enumerate(jit) if e.get("size") == 2000),
+                    key=lambda j: jit[j].get("operation_count", 0))
+            mains.append(jit[i])
+            connects.append(jit[-1])
+            assert i < len(jit) - 1, "no connection launch after the path loop"
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
         off = not dr.flag(dr.JitFlag.PacketOps)
         dr.set_flag(dr.JitFlag.PacketOps, packet_ops)   # process-wide: leave it as found
     assert off
-    hashes = {m["hash"] for m in mains}
-    assert len(hashes) == 1, [(m["operation_count"], m["hash"]) for m in mains]
-    assert all(m["cache_hit"] for m in mains[1:]), [m["cache_hit"] for m in mains]
+    for launches in (mains, connects):
+        hashes = {m["hash"] for m in launches}
+        assert len(hashes) == 1, [(m["operation_count"], m["hash"]) for m in launches]
+        assert all(m["cache_hit"] for m in launches[1:]), [m["cache_hit"] for m in launches]
