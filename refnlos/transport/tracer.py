@@ -51,7 +51,7 @@ from . import direction_cells as _cells
 from . import microfacet as _mf
 from ..materials import registry as _materials
 from .extrusion import sample_sec_phi
-from ..runtime.backend import drjit as _drjit
+from ..runtime.backend import aligned_array, drjit as _drjit
 from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
@@ -86,11 +86,15 @@ def _array_module(T):
 
 
 #: Occluder candidates stored per (segment, SPAD) pair; pairs with more use the BVH.
-OCCLUDER_LIST = 8
+OCCLUDER_LIST = 32
 #: Largest (segments × SPADs × segments) work of the candidate-list build (else BVH only).
 OCCLUDER_BUILD_MAX = 1 << 28
 #: The triangle is grown by this much (metres): covers the spawn offset and the segment tolerance.
 OCCLUDER_PAD_M = 1e-5
+#: A candidate with both end points at most this far in front of a segment's line (metres)
+#: counts as behind it (build_occluder_lists): float32 rounding of a shared end point, an
+#: order below the shadow rays' SPAWN_OFFSET_M.
+OCCLUDER_BEHIND_M = 1e-7
 
 
 def build_occluder_lists(T, g, n_seg, n_spads):
@@ -126,6 +130,14 @@ def build_occluder_lists(T, g, n_seg, n_spads):
         return u[0] * v[1] - u[1] * v[0]
 
     sg = dr.sign(cross(B - A, xs - A))
+    # Behind segment i (seen from x_s): a segment whose end points are both on the far side
+    # of i's line cannot block a shadow ray from i, which starts SPAWN_OFFSET_M in front of
+    # the line and moves away from it toward x_s; this drops i's polygon neighbours at convex
+    # corners, most of the lists. (OCCLUDER_BEHIND_M allows for float32 end points.)
+    inv_li = 1.0 / dr.maximum(dr.norm(B - A), 1e-30)
+    h0 = sg * cross(B - A, P0 - A) * inv_li
+    h1 = sg * cross(B - A, P0 + D - A) * inv_li
+    behind = (h0 <= OCCLUDER_BEHIND_M) & (h1 <= OCCLUDER_BEHIND_M) & (sg != 0)
     t_lo = dr.zeros(Float, dr.width(lane))
     t_hi = dr.full(Float, 1.0, dr.width(lane))
     for P, Q in ((A, B), (B, xs), (xs, A)):
@@ -137,7 +149,8 @@ def build_occluder_lists(T, g, n_seg, n_spads):
         t_lo = dr.select((f0 <= 0) & (f1 > 0), dr.maximum(t_lo, tc), t_lo)
         t_hi = dr.select((f0 > 0) & (f1 <= 0), dr.minimum(t_hi, tc), t_hi)
         t_hi = dr.select((f0 <= 0) & (f1 <= 0), -1.0, t_hi)
-    inside = ((t_hi >= t_lo) | (sg == 0)) & (j != i) & (j != g.wall_id) & (i != g.wall_id)
+    inside = ((t_hi >= t_lo) | (sg == 0)) & (j != i) & (j != g.wall_id) & (i != g.wall_id) \
+        & ~behind
     count = dr.zeros(UInt32, n_pairs)
     slot = dr.scatter_inc(count, pair, inside)
     lst = dr.zeros(UInt32, n_pairs * K)
@@ -468,8 +481,14 @@ class ConnectionRecords:
             dr.scatter(self.lam, lam, slot, ok)
 
     def get(self, K, n):
-        """The first ``n`` records, one lane each."""
-        i = dr.arange(K.UInt32, n)
+        """The first ``n`` records, one lane each, ordered by segment: the lanes of a SIMD
+        packet then connect from one segment, so their occluder lists (gathers, loop
+        lengths) are the same (fig6 Bunny render: 1.36 → 1.1 s on 2 cores)."""
+        seg = np.asarray(self.seg.numpy()[:n])
+        if len(seg) and int(seg.max()) < (1 << 16):
+            seg = seg.astype(np.uint16)      # NumPy's stable sort is a radix sort: ~5× faster
+        # (aligned: a NumPy-made lane input otherwise changes the IR with its address)
+        i = K.UInt32(aligned_array(np.argsort(seg, kind="stable"), np.uint32))
         lam = None if self.lam is None else dr.gather(K.Float, self.lam, i)
         return (dr.gather(K.Array2f, self.x, i), dr.gather(K.Array2f, self.d, i),
                 dr.gather(K.UInt32, self.seg, i), dr.gather(K.Float, self.hit_u, i),
