@@ -1,7 +1,8 @@
 """refnlos.runtime.disk_cache: the set-up results a fresh process finds on disk.
 
-Expectations: a fresh process that finds the direction cells and the quadrature on disk gives
-the H of a process that built them (bit for bit where the build is deterministic: the cells;
+Expectations: a fresh process that finds the direction cells, the occluder lists and the
+quadrature on disk gives the H of a process that built them (the cells and the lists it reads
+are those the first process built, bit for bit;
 the quadrature H to float64 rounding of its atomic sums, checked against a fresh build at
 1e-12 of its maximum); an edited engine (another fingerprint) misses; a corrupt file is a
 miss that is rebuilt; ``off`` writes nothing; the size limit evicts the least recently used.
@@ -27,12 +28,15 @@ import json, sys
 import numpy as np
 import refnlos
 from refnlos.runtime import disk_cache
-from refnlos.transport import direction_cells as dc
+from refnlos.transport import direction_cells as dc, setup_cache
 sc = refnlos.load_scene(sys.argv[1])
 cap = refnlos.render(sc, samples=2048, seed=3, threads=1, reproducible=True)
 np.save(sys.argv[2], cap.H)
 cells = next(iter(dc._cache.values()))
-np.save(sys.argv[3], cells.entry)
+count, lst = next(iter(setup_cache._occluders.values()))
+np.save(sys.argv[3], np.concatenate([cells.entry.ravel().astype(np.int64),
+                                     count.numpy().astype(np.int64),
+                                     lst.numpy().astype(np.int64)]))
 print(json.dumps(disk_cache.stats))
 """
 
@@ -49,19 +53,19 @@ def _child(folder, tmp, tag):
 def test_fresh_process_reads_what_an_earlier_one_built(tmp_path):
     folder = tmp_path / "cache"
     s1, H1, E1 = _child(folder, tmp_path, 1)
-    assert s1 == {"hits": 0, "misses": 2, "writes": 2}      # cells and quadrature built
+    assert s1 == {"hits": 0, "misses": 3, "writes": 3}      # cells, occluders, quadrature
     files = sorted(f.name.split("-")[0] for f in folder.glob("*.npz"))
-    assert files == ["direction_cells", "quadrature"]
+    assert files == ["direction_cells", "occluders", "quadrature"]
     s2, H2, E2 = _child(folder, tmp_path, 2)
-    assert s2 == {"hits": 2, "misses": 0, "writes": 0}
-    assert np.array_equal(E1, E2)                           # the cells, bit for bit
+    assert s2 == {"hits": 3, "misses": 0, "writes": 0}
+    assert np.array_equal(E1, E2)               # the cells and occluder lists, bit for bit
     # H: the same paths (reproducible, one thread); the quadrature part is the stored one
     assert np.max(np.abs(H1 - H2)) <= 1e-6 * np.abs(H1).max()
     # a corrupt file is dropped and rebuilt
     q = next(folder.glob("quadrature-*.npz"))
     q.write_bytes(b"not a zip file")
     s3, H3, _ = _child(folder, tmp_path, 3)
-    assert s3 == {"hits": 1, "misses": 1, "writes": 1}
+    assert s3 == {"hits": 2, "misses": 1, "writes": 1}
     assert np.max(np.abs(H3 - H1)) <= 1e-6 * np.abs(H1).max()
 
 

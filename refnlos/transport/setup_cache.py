@@ -5,7 +5,7 @@ reuses what its set-up computed then, instead of recomputing it:
 
 - the connect estimator's shadow-ray occluder lists
   (:func:`refnlos.transport.tracer.build_occluder_lists`; ~0.8 s for the Bunny with 128 SPADs
-  on 2 cores: one kernel of segments × SPADs × segments lanes);
+  on 2 cores: one kernel of segments × SPADs × segments lanes; also kept on disk);
 - the BVH over the hidden segments (:func:`refnlos.transport.bvh.build`: a Python build,
   ~20 ms for the Bunny's 779 segments, the largest fixed cost of a warm render);
 - the scene's physically-suspicious notes (:func:`refnlos.scene.validate.suspicious_scene_notes`,
@@ -14,7 +14,8 @@ reuses what its set-up computed then, instead of recomputing it:
   ~0.25 s for the Bunny with 128 SPADs), keyed by the whole prepared scene data and the
   capture's bins: it has no random input. Kept only up to :data:`MAX_QUADRATURE_BYTES`.
 
-The quadrature H is also kept on disk for later processes (:mod:`refnlos.runtime.disk_cache`).
+The occluder lists and the quadrature H are also kept on disk for later processes
+(:mod:`refnlos.runtime.disk_cache`).
 
 Each cache is keyed by a SHA-1 of the exact input bytes (float32 segment records and SPAD
 positions as uploaded, the wall index, the build constants and the backend), so a hit returns
@@ -112,7 +113,25 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
                       np.asarray(g.seg_pe.numpy()), np.asarray(g.spads.numpy()),
                       int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else g.wall_id,
                       tuple(constants))
-    return _lookup(_occluders, "occluders", key, lambda: build(T, g, n_seg, n_spads))
+
+    def make():
+        from ..runtime import disk_cache
+        from ..runtime.backend import aligned_array
+
+        z = disk_cache.load("occluders", key)      # an earlier process's build
+        if z is not None and z["count"].shape == (int(n_seg) * int(n_spads),) and \
+                z["list"].ndim == 1 and z["list"].size % max(1, z["count"].size) == 0:
+            count = T.UInt32(aligned_array(z["count"], np.uint32))
+            lst = T.UInt32(aligned_array(z["list"], np.uint32))
+            T.dr.make_opaque(count, lst)
+            return count, lst
+        lists = build(T, g, n_seg, n_spads)
+        if lists is not None:
+            disk_cache.store("occluders", key, dict(count=np.asarray(lists[0].numpy()),
+                                                    list=np.asarray(lists[1].numpy())))
+        return lists
+
+    return _lookup(_occluders, "occluders", key, make)
 
 
 def cached_bvh(p0, p1, method):
