@@ -157,9 +157,11 @@ PREP_MEMO_SIZE = 4
 def _memo_inputs(scene: Scene, soup: SegmentSoup):
     """What :func:`prepare` reads from a scene besides ``mode`` and ``bvh``: the segment soup
     and the scene's (frozen) wall, bounds, SPADs, laser, sensor and laser points, or None when
-    one of them is mutable (a list or an array of laser points), which is not memoised."""
+    one of them is mutable (a list or an array of laser or SPAD points), which is not
+    memoised."""
     lp = scene.capture.laser_points
-    if lp is not None and type(lp) is not tuple:
+    pts = getattr(scene.spads, "points", None)
+    if (lp is not None and type(lp) is not tuple) or (pts is not None and type(pts) is not tuple):
         return None
     return (soup, scene.wall, scene.bounds, scene.spads, scene.laser, scene.sensor, lp)
 
