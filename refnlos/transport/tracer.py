@@ -52,7 +52,7 @@ from . import microfacet as _mf
 from ..materials import registry as _materials
 from .extrusion import sample_sec_phi
 from ..runtime.backend import aligned_array, drjit as _drjit
-from .intersect import NO_HIT, _seg_test, intersect, intersect_cells
+from .intersect import NO_HIT, _seg_test, _segment_hit, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
 from .kernel_types import KernelConstants, KernelContext, SceneArrays
@@ -543,14 +543,23 @@ def lane_rng(T, n_lanes: int, initstate: int, initseq: int):
     return rng
 
 
-def _wall_eval(K, i, o):
-    """f_wall(i → o) on the wall's front (i: toward the light, o: outgoing direction)."""
+def _wall_vertex(K):
+    """The wall's material parameters as a :class:`~refnlos.materials.Vertex` (albedo, and
+    the microfacet table of a rough wall)."""
     g, c = K.g, K.c
     v = _materials.Vertex(alb=dr.gather(K.Float, g.mat_albedo, c.wall_mat))
     if dr.hint(K.wall_type.rough, mode='scalar'):
         v.tab = dr.gather(K.UInt32, g.mat_mf, c.wall_mat)
         v.sig = dr.gather(K.Float, g.mf_sigma, v.tab)
-    return K.wall_type.eval(K, v, i, o, c.wall_n)
+    return v
+
+
+def _wall_eval(K, i, o, v=None):
+    """f_wall(i → o) on the wall's front (i: toward the light, o: outgoing direction); ``v``:
+    the :func:`_wall_vertex` when the caller has it (gathered once outside a loop)."""
+    if v is None:
+        v = _wall_vertex(K)
+    return K.wall_type.eval(K, v, i, o, K.c.wall_n)
 
 
 def _deposit(K, value, t_rec, row, s, active):
@@ -654,7 +663,8 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
     use_list = dr.full(K.Bool, False, dr.width(y))
     if dr.hint(g.occ is not None, mode='scalar'):
         pair0 = seg * g.n_spads
-    while dr.hint(s < s_end, label="refnlos connections", exclude=[K, g, c, v]):
+    wv = _wall_vertex(K)                      # loop-invariant: gathered once
+    while dr.hint(s < s_end, label="refnlos connections", exclude=[K, g, c, v, wv]):
         xs = dr.gather(K.Array2f, g.spads, s)
         to_s = xs - y
         r = dr.norm(to_s)
@@ -666,7 +676,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         for mt in K.non_delta:                # Python loop: the compiled non-delta types
             fy = dr.select(v.kind == mt.kind, mt.eval(K, v, -d, w, nf), fy)
         ds = dr.gather(K.Float, g.spad_sensor_dist, s)
-        fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds)
+        fw = _wall_eval(K, -w, (c.sensor_origin - xs) / ds, wv)
         val = beta * fy * cos_y * cos_s / r * fw
         ok &= val > 0
         t_ray = shadow_length(r)
@@ -701,13 +711,15 @@ def _blocked_by_list(K, o, d, t_max, exclude, pair, cnt, active):
     blocked = dr.full(K.Bool, False, dr.width(pair))
     i = K.UInt32(0) + 0 * pair
     t0 = K.Float(t_max)
-    none = dr.full(K.UInt32, NO_HIT, dr.width(pair))
-    u0 = dr.zeros(K.Float, dr.width(pair))
     while dr.hint(active & (i < cnt) & ~blocked, label="refnlos occluder list",
                   exclude=[K, g]):
         jseg = dr.gather(K.UInt32, g.occ[1], pair * OCCLUDER_LIST + i)
-        _, idx, _ = _seg_test(g, o, d, jseg, t0, none, u0, exclude, True)
-        blocked |= idx != NO_HIT
+        # any hit before t_max (the hit test of _seg_test, without its distance and
+        # parameter: the decision is the same)
+        q = dr.gather(g.Array4f, g.seg_pe, jseg)
+        aux = dr.gather(g.Array2f, g.seg_aux, jseg)
+        hit, _, _, _ = _segment_hit(o, d, q, aux[0], aux[1], jseg, exclude, t0, 1.0, True)
+        blocked |= hit
         i += 1
     return blocked
 
