@@ -33,10 +33,10 @@ sc = refnlos.load_scene(sys.argv[1])
 cap = refnlos.render(sc, samples=2048, seed=3, threads=1, reproducible=True)
 np.save(sys.argv[2], cap.H)
 cells = next(iter(dc._cache.values()))
-count, lst = next(iter(setup_cache._occluders.values()))
+head, iv = next(iter(setup_cache._occluders.values()))
 np.save(sys.argv[3], np.concatenate([cells.entry.ravel().astype(np.int64),
-                                     count.numpy().astype(np.int64),
-                                     lst.numpy().astype(np.int64)]))
+                                     head.numpy().astype(np.int64),
+                                     iv.numpy().view(np.int32).astype(np.int64)]))
 print(json.dumps(disk_cache.stats))
 """
 

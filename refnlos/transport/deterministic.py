@@ -43,19 +43,20 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     kinds = sd.kinds[mat]
     non_delta = [t.kind for t in _materials.types() if not t.is_delta]
     ok = np.isin(kinds, non_delta) & (order != sd.wall_id)
-    ys, segs, dls, tans = [], [], [], []
+    ys, us, segs, dls, tans = [], [], [], [], []
     for i in np.nonzero(ok)[0]:
         L = float(np.hypot(*e[i]))
         n = max(1, int(math.ceil(L / h)))
         u = (np.arange(n) + 0.5) / n
         ys.append(p0[i] + u[:, None] * e[i])
+        us.append(u)
         segs.append(np.full(n, i))
         dls.append(np.full(n, L / n))
         tans.append(np.tile(e[i] / L, (n, 1)))
     n_rows, n_spads, n_bins = kernel.n_rows, kernel.n_spads, kernel.n_bins
     if not ys:
         return np.zeros((n_rows, n_spads, n_bins))
-    Y, S, DL, TG = (np.concatenate(a) for a in (ys, segs, dls, tans))
+    Y, U, S, DL, TG = (np.concatenate(a) for a in (ys, us, segs, dls, tans))
     n_nodes, n_spots = len(Y), kernel.n_spots
     # Lanes: node-major × laser spot.
     node = np.repeat(np.arange(n_nodes), n_spots)
@@ -68,6 +69,7 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     K.H = dr.zeros(Float, n_rows * n_spads * n_bins)
     y = Array2f(F32(Y[node, 0]), F32(Y[node, 1]))
     seg = UInt32(aligned_array(S[node], np.uint32))
+    hit_u = F32(U[node])                      # (the shadow intervals' parameter)
     dl = F32(DL[node])
     tangent = Array2f(F32(TG[node, 0]), F32(TG[node, 1]))
     l = UInt32(aligned_array(spot, np.uint32))
@@ -85,10 +87,11 @@ def third_bounce_quadrature(kernel, cell_m=None) -> np.ndarray:
     # Closed opaque shapes are lit from outside only (their shadow rays are back-face culled).
     culled = dr.gather(g.Array2f, g.seg_aux, seg)[1] != 0
     active &= ~culled | (dr.dot(d, ng) < 0)
-    _, hit, _ = intersect(g, shadow_origin(y, nf), -d, shadow_length(r_ly), seg, active, True)
+    _, hit, _ = intersect(g, shadow_origin(y, nf), -d, shadow_length(r_ly), seg, active, True,
+                         to_wall=True)
     active &= hit == NO_HIT
     beta = intensity * cos_yl / r_ly * dl
-    v = _tr.gather_vertex(K, d, seg, None, Float(1.0))
+    v = _tr.gather_vertex(K, d, seg, hit_u, Float(1.0))
     tau = c.fal * dr.norm(to_dev) + r_ly
     _tr._connect_all(K, v, y, tau, beta, l, active, tangent, dl)
     dr.eval(K.H)

@@ -65,20 +65,23 @@ def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
 
 
 @dr.syntax
-def intersect_brute_force(g, o, d, t_max, exclude, active):
-    """Closest hit by testing every segment."""
+def intersect_brute_force(g, o, d, t_max, exclude, active, to_wall=False):
+    """Closest hit by testing every segment (``to_wall``: but the relay wall)."""
     t_best = g.Float(t_max)
     idx = dr.full(g.UInt32, NO_HIT, dr.width(t_best))
     u_best = dr.zeros(g.Float, dr.width(t_best))
     i = g.UInt32(0)
     while dr.hint(active & (i < g.n_seg), label="refnlos brute-force hit", exclude=[g]):
-        t_best, idx, u_best = _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active)
+        test = active
+        if dr.hint(to_wall, mode='scalar'):
+            test = active & (i != g.wall_id)
+        t_best, idx, u_best = _seg_test(g, o, d, i, t_best, idx, u_best, exclude, test)
         i += 1
     return t_best, idx, u_best
 
 
 @dr.syntax
-def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
+def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False, to_wall=False):
     """Closest hit (or any hit) by stackless traversal of the threaded BVH.
 
     One flat loop (a small state machine, no nested loop): an iteration tests one segment of
@@ -103,7 +106,7 @@ def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False):
     b_num = g.Float(t_max)
     idx = dr.full(g.UInt32, NO_HIT, dr.width(b_num))
     u_num = dr.zeros(g.Float, dr.width(b_num))
-    if dr.hint(g.bvh.separate_wall, mode='scalar'):
+    if dr.hint(g.bvh.separate_wall and not to_wall, mode='scalar'):
         b_num, idx, u_num = _seg_test(g, o, d, g.wall_id, b_num, idx, u_num, exclude, active)
     b_den = g.Float(1.0) + 0 * b_num
     node = dr.select(active, base, end)
@@ -189,10 +192,14 @@ def intersect_cells(g, o, d, t_max, seg, u_seg, active):
     return b_num * inv_den, idx, u_num * inv_den
 
 
-def intersect(g, o, d, t_max, exclude, active, any_hit=False):
+def intersect(g, o, d, t_max, exclude, active, any_hit=False, to_wall=False):
     """``(t, index, u)`` of the closest segment hit closer than ``t_max`` (index ``NO_HIT`` if
     none), skipping segment ``exclude``. ``g`` is the uploaded geometry. ``any_hit``: stop at
-    the first hit found (shadow rays; t and u are then not the closest)."""
+    the first hit found (shadow rays; t and u are then not the closest). ``to_wall``: the ray
+    ends at a point of the relay wall (shadow rays to a SPAD or laser spot), which is not
+    tested: the wall cannot block a ray to its own point, and a grazing ray's float32 hit
+    test did find it a few micrometres short of that point (the wall is separate from the
+    tree, see :mod:`.bvh`, or skipped in the brute-force loop)."""
     if g.bvh is None:
-        return intersect_brute_force(g, o, d, t_max, exclude, active)
-    return intersect_bvh(g, o, d, t_max, exclude, active, any_hit)
+        return intersect_brute_force(g, o, d, t_max, exclude, active, to_wall)
+    return intersect_bvh(g, o, d, t_max, exclude, active, any_hit, to_wall)

@@ -4,7 +4,7 @@ A warm render of a scene that was rendered before (same segments, same SPADs, sa
 reuses what its set-up computed then, instead of recomputing it:
 
 - the connect estimator's shadow-ray occluder lists
-  (:func:`refnlos.transport.tracer.build_occluder_lists`; ~0.8 s for the Bunny with 128 SPADs
+  (:func:`refnlos.transport.tracer.build_occluder_intervals`; ~0.8 s for the Bunny with 128 SPADs
   on 2 cores: one kernel of segments × SPADs × segments lanes; also kept on disk);
 - the BVH over the hidden segments (:func:`refnlos.transport.bvh.build`: a Python build,
   ~20 ms for the Bunny's 779 segments, the largest fixed cost of a warm render);
@@ -104,32 +104,32 @@ def _lookup(cache, name, key, build):
 
 
 def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
-    """``build(T, g, n_seg, n_spads)`` (:func:`refnlos.transport.tracer.build_occluder_lists`)
-    memoised on its inputs: the uploaded float32 segment records ``g.seg_pe`` and SPADs
-    ``g.spads``, the wall index, the list ``constants`` (list length, padding, build limit)
-    and the backend. The lists are evaluated, opaque Dr.Jit arrays, shared by the renders that
-    hit (nothing writes to them)."""
+    """``build(T, g, n_seg, n_spads)`` (:func:`refnlos.transport.tracer.build_occluder_intervals`)
+    memoised on its inputs: the uploaded float32 segment records ``g.seg_pe`` and ``g.seg_aux``
+    (culling), the SPADs ``g.spads``, the wall index, the ``constants`` (version, interval
+    cap, tolerances, build limit) and the backend. The (head, intervals) arrays are evaluated,
+    opaque Dr.Jit arrays, shared by the renders that hit (nothing writes to them)."""
     key = content_key("occluders", T.name, int(n_seg), int(n_spads),
-                      np.asarray(g.seg_pe.numpy()), np.asarray(g.spads.numpy()),
+                      np.asarray(g.seg_pe.numpy()), np.asarray(g.seg_aux.numpy()),
+                      np.asarray(g.spads.numpy()),
                       int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else g.wall_id,
                       tuple(constants))
 
     def make():
         from ..runtime import disk_cache
-        from ..runtime.backend import aligned_array
+        from .tracer import _intervals_arrays
 
         z = disk_cache.load("occluders", key)      # an earlier process's build
-        if z is not None and z["count"].shape == (int(n_seg) * int(n_spads),) and \
-                z["list"].ndim == 1 and z["list"].size % max(1, z["count"].size) == 0:
-            count = T.UInt32(aligned_array(z["count"], np.uint32))
-            lst = T.UInt32(aligned_array(z["list"], np.uint32))
-            T.dr.make_opaque(count, lst)
-            return count, lst
-        lists = build(T, g, n_seg, n_spads)
-        if lists is not None:
-            disk_cache.store("occluders", key, dict(count=np.asarray(lists[0].numpy()),
-                                                    list=np.asarray(lists[1].numpy())))
-        return lists
+        if z is not None and z["head"].shape == (int(n_seg) * int(n_spads), 2) and \
+                z["intervals"].ndim == 2 and z["intervals"].shape[1] == 2:
+            return _intervals_arrays(T, z["head"], z["intervals"])
+        out = build(T, g, n_seg, n_spads)
+        if out is not None:
+            head = np.asarray(out[0].numpy()).reshape(-1, 2)
+            n = int(head[:, 1].sum())
+            disk_cache.store("occluders", key, dict(
+                head=head, intervals=np.asarray(out[1].numpy())[:2 * n].reshape(-1, 2)))
+        return out
 
     return _lookup(_occluders, "occluders", key, make)
 

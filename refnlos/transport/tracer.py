@@ -17,7 +17,7 @@ Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2
   recorded as bounce j + 1 at τ + n |y − x_s| + |x_s − x_s0|. A wall vertex whose predecessor was
   delta (mirror, dielectric, rough dielectric, the laser itself) is recorded by the vicinity rule,
   so every (path, bounce) is counted exactly once. Shadow rays test only the candidate
-  occluders of their (segment, SPAD) pair (:func:`build_occluder_lists`; exact), the BVH only
+  shadow intervals of their (segment, SPAD) pair (:func:`build_occluder_intervals`; exact), the BVH only
   for pairs with many candidates. The path loop only *records* its connecting vertices
   (:class:`ConnectionRecords`); a second launch connects them, one lane per vertex, so the
   loop over the SPADs runs on full SIMD packets (in the path loop, one lane in five connects on
@@ -52,7 +52,7 @@ from . import microfacet as _mf
 from ..materials import registry as _materials
 from .extrusion import sample_sec_phi
 from ..runtime.backend import aligned_array, drjit as _drjit
-from .intersect import NO_HIT, _seg_test, _segment_hit, intersect, intersect_cells
+from .intersect import NO_HIT, SEGMENT_TOL_M, _seg_test, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
 from .kernel_types import KernelConstants, KernelContext, SceneArrays
@@ -85,34 +85,22 @@ def _array_module(T):
     return dr.cuda if T.name == "cuda" else dr.llvm
 
 
-#: Occluder candidates stored per (segment, SPAD) pair; pairs with more use the BVH.
-OCCLUDER_LIST = 32
-#: Largest (segments × SPADs × segments) work of the candidate-list build (else BVH only).
+#: Shadow intervals stored per (segment, SPAD) pair at most; pairs with more use the BVH.
+OCCLUDER_INTERVALS = 16
+#: Largest (segments × SPADs × segments) work of the interval build (else BVH only).
 OCCLUDER_BUILD_MAX = 1 << 28
-#: The triangle is grown by this much (metres): covers the spawn offset and the segment tolerance.
-OCCLUDER_PAD_M = 1e-5
 #: A candidate with both end points at most this far in front of a segment's line (metres)
-#: counts as behind it (build_occluder_lists): float32 rounding of a shared end point, an
+#: counts as behind it (build_occluder_intervals): float32 rounding of a shared end point, an
 #: order below the shadow rays' SPAWN_OFFSET_M.
 OCCLUDER_BEHIND_M = 1e-7
 
 
-def build_occluder_lists(T, g, n_seg, n_spads):
-    """Shadow-ray candidate lists of the connect estimator (exact visibility, less work).
-
-    Every shadow ray y → x_s from a point y of segment i lies in the triangle (p0_i, p1_i, x_s).
-    A segment that stays out of that triangle (grown by ``OCCLUDER_PAD_M``) cannot block it. For
-    every pair (i, s) this lists the other segments that reach into the triangle; the kernel
-    then tests only those (none: no shadow ray at all) instead of traversing the BVH, and uses
-    the BVH for pairs with more than ``OCCLUDER_LIST`` candidates. The relay wall is excluded
-    (rays stop before it). Returns (count per pair, candidate list) as Dr.Jit arrays, or None.
-    """
+def _shadow_candidates(T, g, n_seg, n_spads, cap):
+    """Every (pair, occluder) shadow interval of :func:`build_occluder_intervals`, compacted:
+    (number found, pair index, t_a, t_b), the arrays holding the first ``cap``."""
     dr = T.dr
     Float, UInt32 = T.Float, T.UInt32
     n_pairs = n_seg * n_spads
-    if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
-        return None
-    K = OCCLUDER_LIST
     lane = dr.arange(UInt32, n_pairs * n_seg)
     pair = lane // n_seg
     j = lane - pair * n_seg
@@ -120,44 +108,136 @@ def build_occluder_lists(T, g, n_seg, n_spads):
     s = pair - i * n_spads
     qi = dr.gather(g.Array4f, g.seg_pe, i)
     qj = dr.gather(g.Array4f, g.seg_pe, j)
+    cull = dr.gather(g.Array2f, g.seg_aux, j)[1]
+    cull_i = dr.gather(g.Array2f, g.seg_aux, i)[1]
     xs = dr.gather(T.Array2f, g.spads, s)
     A = T.Array2f(qi[0], qi[1])
-    B = A + T.Array2f(qi[2], qi[3])
-    P0 = T.Array2f(qj[0], qj[1])
+    e = T.Array2f(qi[2], qi[3])
     D = T.Array2f(qj[2], qj[3])
 
     def cross(u, v):
         return u[0] * v[1] - u[1] * v[0]
 
-    sg = dr.sign(cross(B - A, xs - A))
-    # Behind segment i (seen from x_s): a segment whose end points are both on the far side
-    # of i's line cannot block a shadow ray from i, which starts SPAWN_OFFSET_M in front of
-    # the line and moves away from it toward x_s; this drops i's polygon neighbours at convex
-    # corners, most of the lists. (OCCLUDER_BEHIND_M allows for float32 end points.)
-    inv_li = 1.0 / dr.maximum(dr.norm(B - A), 1e-30)
-    h0 = sg * cross(B - A, P0 - A) * inv_li
-    h1 = sg * cross(B - A, P0 + D - A) * inv_li
-    behind = (h0 <= OCCLUDER_BEHIND_M) & (h1 <= OCCLUDER_BEHIND_M) & (sg != 0)
-    t_lo = dr.zeros(Float, dr.width(lane))
-    t_hi = dr.full(Float, 1.0, dr.width(lane))
-    for P, Q in ((A, B), (B, xs), (xs, A)):
-        dd = Q - P
-        L = dr.maximum(dr.norm(dd), 1e-30)
-        f0 = sg * cross(dd, P0 - P) / L + OCCLUDER_PAD_M
-        f1 = f0 + sg * cross(dd, D) / L
-        tc = f0 / (f0 - f1)
-        t_lo = dr.select((f0 <= 0) & (f1 > 0), dr.maximum(t_lo, tc), t_lo)
-        t_hi = dr.select((f0 > 0) & (f1 <= 0), dr.minimum(t_hi, tc), t_hi)
-        t_hi = dr.select((f0 <= 0) & (f1 <= 0), -1.0, t_hi)
-    inside = ((t_hi >= t_lo) | (sg == 0)) & (j != i) & (j != g.wall_id) & (i != g.wall_id) \
-        & ~behind
-    count = dr.zeros(UInt32, n_pairs)
-    slot = dr.scatter_inc(count, pair, inside)
-    lst = dr.zeros(UInt32, n_pairs * K)
-    dr.scatter(lst, j, pair * K + slot, inside & (slot < K))
-    dr.eval(count, lst)
-    dr.make_opaque(count, lst)
-    return count, lst
+    L = dr.maximum(dr.norm(e), 1e-30)
+    sg = dr.sign(cross(e, xs - A))
+    # h: distance in front of segment i's line, on the SPAD's side (metres)
+    h_s = sg * cross(e, xs - A) / L
+    h0 = sg * cross(e, T.Array2f(qj[0], qj[1]) - A) / L
+    h1 = h0 + sg * cross(e, D) / L
+    # Behind segment i: both end points on the far side of i's line; shadow rays start
+    # SPAWN_OFFSET_M in front of it and move away (drops the neighbours at convex corners).
+    behind = (h0 <= OCCLUDER_BEHIND_M) & (h1 <= OCCLUDER_BEHIND_M)
+    # Occluder j grown by the hit test's end tolerance (intersect.SEGMENT_TOL_M), clipped to
+    # the strip 0 < h < h_s that the shadow rays cross.
+    Dn = D / dr.maximum(dr.norm(D), 1e-30)
+    P0 = T.Array2f(qj[0], qj[1]) - SEGMENT_TOL_M * Dn
+    P1 = T.Array2f(qj[0], qj[1]) + D + SEGMENT_TOL_M * Dn
+    g0 = sg * cross(e, P0 - A) / L
+    g1 = sg * cross(e, P1 - A) / L
+    dg = g1 - g0
+    h_top = h_s * (1.0 - 1e-6)
+    inv = dr.select(dr.abs(dg) > 0, 1.0 / dg, 0.0)
+    lo = dr.zeros(Float, dr.width(lane))
+    hi = dr.full(Float, 1.0, dr.width(lane))
+    for bound, rising in ((0.0, True), (h_top, False)):
+        lc = (bound - g0) * inv                     # where g crosses the bound
+        # keep the part above 0 (rising) / below h_top (not rising)
+        up = dg > 0 if rising else dg < 0
+        lo = dr.select(up, dr.maximum(lo, lc), lo)
+        hi = dr.select(~up & (dg != 0), dr.minimum(hi, lc), hi)
+        outside = (g0 <= bound) if rising else (g0 >= bound)
+        hi = dr.select((dg == 0) & outside, -1.0, hi)
+    # A closed opaque segment connects only from its outside: x_s behind it needs nothing.
+    front = (cull_i == 0) | (cull_i * cross(e, xs - A) < 0)
+    ok = front & (hi > lo) & (h_s > 0) & (j != i) & (j != g.wall_id) & (i != g.wall_id) & ~behind
+
+    def project(lam):
+        # the point of segment i's line that the ray from x_s through P(lam) reaches, as
+        # segment i's parameter t
+        P = P0 + (P1 - P0) * lam
+        hp = g0 + dg * lam
+        Y = xs + (P - xs) * (h_s / dr.maximum(h_s - hp, 1e-30))
+        return dr.dot(Y - A, e) / (L * L), P
+
+    ta, Pa = project(lo)
+    tb, Pb = project(hi)
+    t_lo = dr.maximum(dr.minimum(ta, tb), 0.0)
+    t_hi = dr.minimum(dr.maximum(ta, tb), 1.0)
+    # Back-face culling of closed opaque shapes (intersect._segment_hit): the rays through j
+    # all cross it the same way; a crossing from inside is not a hit.
+    Pm = 0.5 * (Pa + Pb)
+    ok &= (t_hi >= t_lo) & (cull * cross(xs - Pm, D) <= 0)
+    count = dr.zeros(UInt32, 1)
+    out_pair = dr.zeros(UInt32, cap)
+    out_t = dr.zeros(Float, 2 * cap)
+    dr.make_opaque(count, out_pair, out_t)         # (scatter targets: evaluated before)
+    slot = dr.scatter_inc(count, UInt32(0), ok)
+    keep = ok & (slot < cap)
+    dr.scatter(out_pair, pair, slot, keep)
+    dr.scatter(out_t, T.Array2f(t_lo, t_hi), slot, keep)   # (one scatter per target)
+    dr.eval(count, out_pair, out_t)
+    return int(count[0]), out_pair, out_t
+
+
+def merge_intervals(n_pairs, pair, t):
+    """Per pair, the union of its shadow intervals (``pair``: (n,) pair index, ``t``: (n, 2)
+    [t_a, t_b]). Returns (head (n_pairs, 2) uint32: first interval and count, intervals
+    (m, 2) float32), the intervals of a pair sorted and disjoint."""
+    pair = np.asarray(pair, np.int64)
+    t = np.asarray(t, np.float64).reshape(-1, 2)
+    head = np.zeros((n_pairs, 2), np.uint32)
+    if len(pair) == 0:
+        return head, np.zeros((0, 2), np.float32)
+    # t in [0, 1]: the key pair·4 + t sorts by pair, then by t, and keeps pairs apart
+    ka = pair * 4.0 + t[:, 0]
+    kb = pair * 4.0 + t[:, 1]
+    order = np.argsort(ka, kind="stable")
+    ka, kb, pair = ka[order], kb[order], pair[order]
+    reach = np.maximum.accumulate(kb)
+    start = np.ones(len(ka), bool)
+    start[1:] = (ka[1:] > reach[:-1]) | (pair[1:] != pair[:-1])
+    first = np.nonzero(start)[0]
+    last = np.append(first[1:], len(ka)) - 1
+    p = pair[first]
+    iv = np.stack([ka[first] - p * 4.0, reach[last] - p * 4.0], 1)
+    n_iv = np.bincount(p, minlength=n_pairs)
+    head[:, 1] = n_iv
+    head[:, 0] = np.concatenate([[0], np.cumsum(n_iv)[:-1]])
+    return head, iv.astype(np.float32)
+
+
+def build_occluder_intervals(T, g, n_seg, n_spads):
+    """Shadow intervals of the connect estimator (exact visibility, less work).
+
+    A shadow ray from the point y(t) = p0_i + t e_i of segment i toward SPAD x_s is blocked by
+    segment j exactly when y(t) lies in j's shadow on segment i, seen from x_s: the central
+    projection from x_s, onto segment i, of the part of j that lies between i's line and x_s.
+    For every pair (i, s) this stores the union of those shadows (grown by the hit test's end
+    tolerance, with closed opaque shapes' back faces culled, the relay wall left out) as
+    sorted disjoint intervals of t; the kernel then compares the vertex's parameter with
+    them instead of tracing the ray, and uses the BVH for pairs with more than
+    ``OCCLUDER_INTERVALS``. Returns (head: per pair first interval and count, intervals
+    [t_a, t_b]) as flat Dr.Jit arrays, or None."""
+    n_pairs = n_seg * n_spads
+    if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
+        return None
+    cap = 4 * n_pairs + 1024
+    n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, cap)
+    if n > cap:
+        n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, n)
+    head, iv = merge_intervals(n_pairs, pair.numpy()[:n], t.numpy()[:2 * n])
+    return _intervals_arrays(T, head, iv)
+
+
+def _intervals_arrays(T, head, iv):
+    """Opaque Dr.Jit arrays of (head, intervals) (build_occluder_intervals; the disk cache)."""
+    from ..runtime.backend import aligned_array
+
+    h = T.UInt32(aligned_array(np.ascontiguousarray(head, np.uint32).ravel(), np.uint32))
+    v = np.ascontiguousarray(iv, np.float32).ravel()
+    x = T.Float(aligned_array(v if len(v) else np.zeros(2, np.float32), np.float32))
+    T.dr.make_opaque(h, x)
+    return h, x
 
 
 def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
@@ -245,7 +325,7 @@ def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
             g.cell_lb_scale = dr.opaque(Float, dc.lb_scale_m)
             g.cell_n_bins = dr.opaque(UInt32, dc.n_bins)
             g.cell_bin_scale = dr.opaque(Float, dc.n_bins / 4.0)
-    g.occ = None          # connect-estimator occluder lists (Kernel: build_occluder_lists)
+    g.occ = None          # connect-estimator shadow intervals (Kernel: build_occluder_intervals)
     g.spads = F(sd.spads)
     g.spots = F(sd.laser_spots)
     g.n_spads = dr.opaque(UInt32, len(sd.spads))
@@ -337,8 +417,9 @@ class Kernel:
         if estimator == "connect" and occluder_lists:
             from .setup_cache import cached_occluder_lists
             self.g.occ = cached_occluder_lists(
-                T, self.g, sd.n_segments, self.n_spads, build_occluder_lists,
-                (OCCLUDER_LIST, OCCLUDER_PAD_M, OCCLUDER_BUILD_MAX))
+                T, self.g, sd.n_segments, self.n_spads, build_occluder_intervals,
+                ("intervals", OCCLUDER_INTERVALS, OCCLUDER_BEHIND_M, SEGMENT_TOL_M,
+                 OCCLUDER_BUILD_MAX))
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
@@ -681,12 +762,11 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         ok &= val > 0
         t_ray = shadow_length(r)
         if dr.hint(g.occ is not None, mode='scalar'):
-            # Exact visibility from the pair's candidate occluders (build_occluder_lists).
-            pair = pair0 + s
-            cnt = dr.gather(K.UInt32, g.occ[0], pair, ok)
-            use_list = cnt <= OCCLUDER_LIST
-            ok &= ~_blocked_by_list(K, spawn, w, t_ray, seg, pair, cnt, ok & use_list)
-        t_hit, hit, u_hit = intersect(g, spawn, w, t_ray, seg, ok & ~use_list, True)
+            # Exact visibility from the pair's shadow intervals (build_occluder_intervals).
+            head = dr.gather(g.Array2u, g.occ[0], pair0 + s, ok)
+            use_list = head[1] <= OCCLUDER_INTERVALS
+            ok &= ~_in_shadow(K, v.hit_u, head, ok & use_list)
+        t_hit, hit, u_hit = intersect(g, spawn, w, t_ray, seg, ok & ~use_list, True, to_wall=True)
         ok &= hit == NO_HIT
         t_dl = c.fal * ds
         if dr.hint(_temporal(K, "wall") is not None, mode='scalar'):
@@ -705,22 +785,18 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
 
 
 @dr.syntax
-def _blocked_by_list(K, o, d, t_max, exclude, pair, cnt, active):
-    """Any hit among the candidate occluders of ``pair`` (at most OCCLUDER_LIST)."""
+def _in_shadow(K, u, head, active):
+    """Whether parameter ``u`` lies in one of the pair's shadow intervals (``head``: first
+    interval, count; at most OCCLUDER_INTERVALS, sorted)."""
     g = K.g
-    blocked = dr.full(K.Bool, False, dr.width(pair))
-    i = K.UInt32(0) + 0 * pair
-    t0 = K.Float(t_max)
-    while dr.hint(active & (i < cnt) & ~blocked, label="refnlos occluder list",
+    blocked = dr.full(K.Bool, False, dr.width(u))
+    k = K.UInt32(head[0])
+    end = K.UInt32(head[0] + head[1])
+    while dr.hint(active & (k < end) & ~blocked, label="refnlos shadow intervals",
                   exclude=[K, g]):
-        jseg = dr.gather(K.UInt32, g.occ[1], pair * OCCLUDER_LIST + i)
-        # any hit before t_max (the hit test of _seg_test, without its distance and
-        # parameter: the decision is the same)
-        q = dr.gather(g.Array4f, g.seg_pe, jseg)
-        aux = dr.gather(g.Array2f, g.seg_aux, jseg)
-        hit, _, _, _ = _segment_hit(o, d, q, aux[0], aux[1], jseg, exclude, t0, 1.0, True)
-        blocked |= hit
-        i += 1
+        iv = dr.gather(K.Array2f, g.occ[1], k)
+        blocked |= (iv[0] <= u) & (u <= iv[1])
+        k = dr.select(iv[0] > u, end, k + 1)      # sorted: none further can hold u
     return blocked
 
 
