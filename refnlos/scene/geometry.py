@@ -18,6 +18,8 @@ from typing import List, Sequence, Tuple
 
 import numpy as np
 
+from ..runtime.memo import IdentityMemo
+
 from .model import (Box, Circle, Lens, Material, Polygon, Polyline, Prism, Scene, Segment,
                     Shape)
 
@@ -323,9 +325,9 @@ def flatten_shapes(shapes: Sequence[Shape], circle_segments: int = 256,
                        tuple(materials), np.concatenate(CL))
 
 
-#: flatten_scene's memo: id(objects tuple) -> (that tuple, keywords, soup); a few entries.
-_FLAT_MEMO: "dict" = {}
+#: flatten_scene's memo: the objects tuple (and keywords) -> soup; a few entries.
 FLAT_MEMO_SIZE = 4
+_FLAT_MEMO = IdentityMemo(FLAT_MEMO_SIZE)
 
 
 def flatten_scene(scene: Scene, **kw) -> SegmentSoup:
@@ -338,14 +340,11 @@ def flatten_scene(scene: Scene, **kw) -> SegmentSoup:
     objects = scene.objects
     if type(objects) is not tuple:
         return flatten_shapes(objects, **kw)
-    hit = _FLAT_MEMO.get(id(objects))
-    if hit is not None and hit[0] is objects and hit[1] == kw:
-        return hit[2]
+    hit = _FLAT_MEMO.get(objects, extra=kw)
+    if hit is not None:
+        return hit
     soup = flatten_shapes(objects, **kw)
     for a in (soup.p0, soup.p1, soup.n0, soup.n1, soup.material_index, soup.shape_index,
               soup.closed):
         a.setflags(write=False)
-    if len(_FLAT_MEMO) >= FLAT_MEMO_SIZE:
-        _FLAT_MEMO.pop(next(iter(_FLAT_MEMO)), None)
-    _FLAT_MEMO[id(objects)] = (objects, dict(kw), soup)
-    return soup
+    return _FLAT_MEMO.put((objects,), soup, extra=dict(kw))

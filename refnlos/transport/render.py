@@ -29,7 +29,7 @@ from ..scene.model import Scene
 from ..runtime import backend as _backend
 from ..runtime.resources import check_memory
 from .scene_data import TransportError, general_features, prepare
-from .setup_cache import register_memo
+from ..runtime.memo import IdentityMemo
 from .temporal import build_temporal
 from .tracer import Kernel, record_buffer_bytes
 
@@ -188,8 +188,8 @@ def check_precision(scene: Scene, soup=None) -> None:
             "smaller or the bins wider", PrecisionWarning, stacklevel=4)
 
 
-#: Notes of frozen (memoised) scene data: id → (scene data, soup, wall, notes).
-_NOTES: "dict" = register_memo({})
+#: Notes of frozen (memoised) scene data, soup and wall → notes.
+_NOTES = IdentityMemo(4)
 
 
 def _warn_suspicious(scene: Scene, sd, soup=None) -> None:
@@ -200,19 +200,15 @@ def _warn_suspicious(scene: Scene, sd, soup=None) -> None:
 
     if soup is None:
         soup = flatten_scene(scene)
-    hit = _NOTES.get(id(sd))
-    if hit is not None and hit[0] is sd and hit[1] is soup and hit[2] is scene.wall:
-        notes = hit[3]   # the memoised scene data of prepare(): same segments, same points
-    else:
+    notes = _NOTES.get(sd, soup, scene.wall)  # memoised scene data: same segments, points
+    if notes is None:
         w = scene.wall
         points = (np.zeros((0, 2)) if w is None else np.array([w.p0, w.p1], float), sd.spads,
                   sd.laser_spots, sd.laser_origin, sd.sensor_origin)
         notes = cached_notes(soup, points, lambda: suspicious_scene_notes(
             scene, soup, sd.spads, sd.laser_spots, sd.laser_origin, sd.sensor_origin))
         if not sd.spads.flags.writeable and not sd.laser_spots.flags.writeable:
-            if len(_NOTES) >= 4:
-                _NOTES.pop(next(iter(_NOTES)), None)
-            _NOTES[id(sd)] = (sd, soup, scene.wall, notes)
+            _NOTES.put((sd, soup, scene.wall), notes)
     for note in notes:
         warnings.warn(f"scene {scene.name!r}: {note}", SceneWarning, stacklevel=4)
 
@@ -239,16 +235,17 @@ def _version() -> str:
 
 def check_gpu_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
                             kernel_float64: bool = False,
-                            available: Optional[int] = None) -> int:
+                            available: Optional[int] = None, extra=()) -> int:
     """Check that the GPU part of a CUDA render fits in the GPU's free memory (before any work):
-    the H of one kernel launch and the per-lane kernel state (the accumulator and the result stay
-    on the host, :func:`check_render_memory`). Same rule as every memory check
+    the H of one kernel launch, the per-lane kernel state and ``extra`` (name, bytes) items
+    such as the connecting-vertex buffer (the accumulator and the result stay on the host,
+    :func:`check_render_memory`). Same rule as every memory check
     (:func:`refnlos.runtime.resources.check_memory` with ``device="cuda"``); no check when the
     free GPU memory is unknown. Raises :class:`TransportError`; returns the GPU bytes."""
     n = int(n_rows) * int(n_spads) * int(n_bins)
     kb = 8 if kernel_float64 else 4
     items = [(f"kernel H (float{8 * kb})", kb * n),
-             (f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes))]
+             (f"lane state ({n_lanes} lanes)", LANE_STATE_BYTES * int(n_lanes))] + list(extra)
     return check_memory(
         items, what=f"capture on the GPU ({mode} H {n_rows} x {n_spads} x {n_bins})",
         available=available, error=TransportError, device="cuda",
@@ -370,9 +367,8 @@ def rel_error_estimate(batch_sums, paths, H_det_steady=None) -> float:
     return float(np.sqrt(np.mean((se[ok] / total[ok]) ** 2)))
 
 
-#: float32 copies of read-only float64 arrays (the cached bounce-3 quadrature H): id → (the
-#: array, its float32 copy). Held, so the id is not reused while kept.
-_F32: "dict" = register_memo({})
+#: float32 copies of read-only float64 arrays (the cached bounce-3 quadrature H).
+_F32 = IdentityMemo(2)
 
 
 def _float32_copy(a: np.ndarray) -> np.ndarray:
@@ -380,12 +376,10 @@ def _float32_copy(a: np.ndarray) -> np.ndarray:
     change) is done once and then copied (a copy takes ~0.45× the conversion's time)."""
     if a.flags.writeable:
         return a.astype(np.float32)
-    hit = _F32.get(id(a))
-    if hit is None or hit[0] is not a:
-        if len(_F32) >= 2:
-            _F32.pop(next(iter(_F32)), None)
-        hit = _F32[id(a)] = (a, a.astype(np.float32))
-    return hit[1].copy()
+    hit = _F32.get(a)
+    if hit is None:
+        hit = _F32.put((a,), a.astype(np.float32))
+    return hit.copy()
 
 
 class _Run:
@@ -472,20 +466,20 @@ class _Run:
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
             raise TransportError(f"batch_size: {batch_size} must be >= 1 paths per spot")
-        extra = list(extra_memory)
+        records = []
         if self.used != "vicinity" and not self.extruded and self.temporal is None:
             # the connecting vertices of a batch, recorded for the connection launch
-            extra.append(("connection vertex buffer", record_buffer_bytes(
+            records.append(("connection vertex buffer", record_buffer_bytes(
                 self.batch_size * n_spots, cap.bounce_max,
                 self.sd.features.get("has_dispersion", False))))
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.used == "deterministic",
                             kernel_float64=bool(reproducible), available=available_memory,
-                            extra=extra)
+                            extra=list(extra_memory) + records)
         self.n_spots = n_spots
         if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
             check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
-                                    kernel_float64=bool(reproducible))
+                                    kernel_float64=bool(reproducible), extra=records)
         if self.temporal is not None and self.estimator == "deterministic":
             raise TransportError(
                 "estimator: 'deterministic' (bounce-3 quadrature) cannot sample the temporal "

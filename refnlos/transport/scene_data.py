@@ -22,7 +22,8 @@ from ..materials import registry as _materials
 from ..scene.model import Diffuse, Scene, material_kind
 from . import bvh as _bvh
 from . import microfacet as _mf
-from .setup_cache import cached_bvh, register_memo
+from ..runtime.memo import IdentityMemo
+from .setup_cache import cached_bvh
 
 
 def material_features(kinds_used, wall_kind=None, dispersion=False) -> dict:
@@ -148,10 +149,10 @@ def laser_spots(scene: Scene, mode: str) -> np.ndarray:
     return np.asarray(pts, float).reshape(-1, 2)
 
 
-#: Prepared scene data of the last few renders (see :func:`prepare`): id of the segment soup →
-#: (the inputs it was built from, the SceneData).
-_PREP_MEMO: "dict" = register_memo({})
+#: Prepared scene data of the last few renders (see :func:`prepare`): the inputs it was built
+#: from (segment soup first) and (mode, need_nlos, bvh) → the SceneData.
 PREP_MEMO_SIZE = 4
+_PREP_MEMO = IdentityMemo(PREP_MEMO_SIZE)
 
 
 def _memo_inputs(scene: Scene, soup: SegmentSoup):
@@ -192,19 +193,16 @@ def prepare(scene: Scene, mode: str, *, need_nlos: bool = True,
     inputs = _memo_inputs(scene, soup) if light_points is None and (
         bvh is None or isinstance(bvh, (bool, str))) else None
     if inputs is not None:
-        hit = _PREP_MEMO.get(id(soup))
-        if hit is not None and hit[1] == (mode, need_nlos, bvh) and \
-                all(a is b for a, b in zip(hit[0], inputs)):
-            return hit[2]
+        hit = _PREP_MEMO.get(*inputs, extra=(mode, need_nlos, bvh))
+        if hit is not None:
+            return hit
     sd = _prepare(scene, mode, need_nlos, bvh, light_points, soup)
     if inputs is not None:
         for f in dataclasses.fields(sd):
             v = getattr(sd, f.name)
             if isinstance(v, np.ndarray):
                 v.setflags(write=False)
-        if len(_PREP_MEMO) >= PREP_MEMO_SIZE:
-            _PREP_MEMO.pop(next(iter(_PREP_MEMO)), None)
-        _PREP_MEMO[id(soup)] = (inputs, (mode, need_nlos, bvh), sd)
+        _PREP_MEMO.put(inputs, sd, extra=(mode, need_nlos, bvh))
     return sd
 
 

@@ -33,6 +33,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from ..runtime.memo import IdentityMemo, clear_all
+
 #: Distinct inputs kept per cache.
 CACHE_SIZE = 2
 
@@ -49,23 +51,10 @@ stats = {"occluders": [0, 0], "quadrature": [0, 0], "bvh": [0, 0], "notes": [0, 
 _LOCK = threading.Lock()
 
 
-#: Identity memos of other modules (prepared scene data, its notes, ...), emptied by
-#: :func:`clear` with these caches (:func:`register_memo`).
-_MEMOS: list = []
-
-
-def register_memo(memo: dict) -> dict:
-    """Have :func:`clear` empty ``memo`` too; returns it."""
-    _MEMOS.append(memo)
-    return memo
-
-
 def clear() -> None:
     """Empty every cache and memo (and reset :data:`stats`)."""
+    clear_all()                       # the identity memos (runtime.memo), _SD_KEYS included
     with _LOCK:
-        for m in _MEMOS:
-            m.clear()
-        _SD_KEYS.clear()
         _occluders.clear()
         _quadrature.clear()
         _bvhs.clear()
@@ -117,21 +106,29 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
 
     def make():
         from ..runtime import disk_cache
-        from .tracer import _intervals_arrays
 
         z = disk_cache.load("occluders", key)      # an earlier process's build
         if z is not None and z["head"].shape == (int(n_seg) * int(n_spads), 2) and \
                 z["intervals"].ndim == 2 and z["intervals"].shape[1] == 2:
-            return _intervals_arrays(T, z["head"], z["intervals"])
+            return _opaque_intervals(T, z["head"], z["intervals"])
         out = build(T, g, n_seg, n_spads)
-        if out is not None:
-            head = np.asarray(out[0].numpy()).reshape(-1, 2)
-            n = int(head[:, 1].sum())
-            disk_cache.store("occluders", key, dict(
-                head=head, intervals=np.asarray(out[1].numpy())[:2 * n].reshape(-1, 2)))
-        return out
+        if out is None:
+            return None
+        disk_cache.store("occluders", key, dict(head=out[0], intervals=out[1]))
+        return _opaque_intervals(T, *out)
 
     return _lookup(_occluders, "occluders", key, make)
+
+
+def _opaque_intervals(T, head, iv):
+    """(head, intervals) of the shadow-interval build as flat, opaque Dr.Jit arrays."""
+    from ..runtime.backend import aligned_array
+
+    h = T.UInt32(aligned_array(np.ascontiguousarray(head, np.uint32).ravel(), np.uint32))
+    v = np.ascontiguousarray(iv, np.float32).ravel()
+    x = T.Float(aligned_array(v if len(v) else np.zeros(2, np.float32), np.float32))
+    T.dr.make_opaque(h, x)
+    return h, x
 
 
 def cached_bvh(p0, p1, method):
@@ -192,10 +189,9 @@ def deep_key(*parts) -> str:
     return h.hexdigest()
 
 
-#: deep_key of frozen scene data (every array read-only, as :func:`prepare` memoises them):
-#: id → (the object, its key); the object is held, so its id is not reused while kept.
-_SD_KEYS: "dict" = {}
+#: deep_key of frozen scene data (every array read-only, as :func:`prepare` memoises them).
 SD_KEYS_SIZE = 4
+_SD_KEYS = IdentityMemo(SD_KEYS_SIZE)
 
 
 def _frozen(obj) -> bool:
@@ -208,15 +204,12 @@ def scene_data_key(sd) -> str:
     """``deep_key(sd)``, memoised on the identity of ``sd`` when it is frozen (the memoised
     result of :func:`refnlos.transport.scene_data.prepare`): the ~0.4 ms hash of the
     Bunny's arrays is taken once per prepared scene, not at every render."""
-    hit = _SD_KEYS.get(id(sd))
-    if hit is not None and hit[0] is sd:
-        return hit[1]
+    hit = _SD_KEYS.get(sd)
+    if hit is not None:
+        return hit
     key = deep_key(sd)
     if dataclasses.is_dataclass(sd) and _frozen(sd):
-        with _LOCK:
-            if len(_SD_KEYS) >= SD_KEYS_SIZE:
-                _SD_KEYS.pop(next(iter(_SD_KEYS)), None)
-            _SD_KEYS[id(sd)] = (sd, key)
+        _SD_KEYS.put((sd,), key)
     return key
 
 

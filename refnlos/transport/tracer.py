@@ -89,6 +89,9 @@ def _array_module(T):
 OCCLUDER_INTERVALS = 16
 #: Largest (segments × SPADs × segments) work of the interval build (else BVH only).
 OCCLUDER_BUILD_MAX = 1 << 28
+#: Most (pair, occluder) shadow intervals the build gathers (12 bytes each on the device,
+#: ~40 during the host merge); a scene with more uses the BVH only.
+OCCLUDER_ENTRIES_MAX = 1 << 23
 #: A candidate with both end points at most this far in front of a segment's line (metres)
 #: counts as behind it (build_occluder_intervals): float32 rounding of a shared end point, an
 #: order below the shadow rays' SPAWN_OFFSET_M.
@@ -216,28 +219,18 @@ def build_occluder_intervals(T, g, n_seg, n_spads):
     tolerance, with closed opaque shapes' back faces culled, the relay wall left out) as
     sorted disjoint intervals of t; the kernel then compares the vertex's parameter with
     them instead of tracing the ray, and uses the BVH for pairs with more than
-    ``OCCLUDER_INTERVALS``. Returns (head: per pair first interval and count, intervals
-    [t_a, t_b]) as flat Dr.Jit arrays, or None."""
+    ``OCCLUDER_INTERVALS``. Returns NumPy (head (n_pairs, 2): per pair first interval and
+    count, intervals (m, 2): [t_a, t_b]), or None (too large a scene: the BVH only)."""
     n_pairs = n_seg * n_spads
     if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
         return None
     cap = 4 * n_pairs + 1024
     n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, cap)
+    if n > OCCLUDER_ENTRIES_MAX:
+        return None
     if n > cap:
         n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, n)
-    head, iv = merge_intervals(n_pairs, pair.numpy()[:n], t.numpy()[:2 * n])
-    return _intervals_arrays(T, head, iv)
-
-
-def _intervals_arrays(T, head, iv):
-    """Opaque Dr.Jit arrays of (head, intervals) (build_occluder_intervals; the disk cache)."""
-    from ..runtime.backend import aligned_array
-
-    h = T.UInt32(aligned_array(np.ascontiguousarray(head, np.uint32).ravel(), np.uint32))
-    v = np.ascontiguousarray(iv, np.float32).ravel()
-    x = T.Float(aligned_array(v if len(v) else np.zeros(2, np.float32), np.float32))
-    T.dr.make_opaque(h, x)
-    return h, x
+    return merge_intervals(n_pairs, pair.numpy()[:n], t.numpy()[:2 * n])
 
 
 def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
@@ -419,7 +412,7 @@ class Kernel:
             self.g.occ = cached_occluder_lists(
                 T, self.g, sd.n_segments, self.n_spads, build_occluder_intervals,
                 ("intervals", OCCLUDER_INTERVALS, OCCLUDER_BEHIND_M, SEGMENT_TOL_M,
-                 OCCLUDER_BUILD_MAX))
+                 OCCLUDER_BUILD_MAX, OCCLUDER_ENTRIES_MAX))
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
@@ -478,8 +471,9 @@ class Kernel:
             T, n_lanes, initstate ^ TEMPORAL_STATE_XOR, initseq ^ TEMPORAL_SEQ_XOR)
         K.records = None
         if self.compact and trng is None and not self.extruded:
-            K.records = ConnectionRecords.empty(T, self.record_capacity(n_paths),
-                                                self.features.get("has_dispersion", False))
+            dispersion = bool(self.features.get("has_dispersion", False))
+            K.records = ConnectionRecords(
+                T, record_capacity(n_paths, self.bounce_max, dispersion), dispersion)
         nverts = _trace_paths(K, rng, trng)
         if K.records is not None:
             # The connecting vertices are known: connect them in a second launch, one lane
@@ -501,16 +495,10 @@ class Kernel:
             return K.H, nv, (K.flux, K.back)
         return K.H, dr.sum(nverts), (K.flux, K.back)
 
-    def record_capacity(self, n_paths: int) -> int:
-        """Connecting vertices the buffer of a batch of ``n_paths`` paths holds
-        (:func:`record_capacity`)."""
-        return record_capacity(n_paths, self.bounce_max,
-                               self.features.get("has_dispersion", False))
-
 
 dr = _drjit()
 
-#: Largest buffer of connecting vertices of one batch (bytes; see Kernel.record_capacity).
+#: Largest buffer of connecting vertices of one batch (bytes; see record_capacity).
 RECORD_BUDGET_BYTES = 96 << 20
 
 
@@ -539,10 +527,6 @@ class ConnectionRecords:
         self.lam = dr.empty(T.Float, n) if dispersion else None
 
     @classmethod
-    def empty(cls, T, capacity, dispersion=False):
-        return cls(T, capacity, bool(dispersion))
-
-    @classmethod
     def bytes_per_record(cls, dispersion=False) -> int:
         return 4 * (cls.FIELDS + (1 if dispersion else 0))
 
@@ -565,7 +549,7 @@ class ConnectionRecords:
         """The first ``n`` records, one lane each, ordered by segment: the lanes of a SIMD
         packet then connect from one segment, so their occluder lists (gathers, loop
         lengths) are the same (fig6 Bunny render: 1.36 → 1.1 s on 2 cores)."""
-        seg = np.asarray(self.seg.numpy()[:n])
+        seg = np.asarray(self.seg.numpy()[:n])   # (LLVM: a view, no copy of the buffer)
         if len(seg) and int(seg.max()) < (1 << 16):
             seg = seg.astype(np.uint16)      # NumPy's stable sort is a radix sort: ~5× faster
         # (aligned: a NumPy-made lane input otherwise changes the IR with its address)

@@ -93,3 +93,75 @@ def test_convex_shape_lists_nothing_for_the_spads_it_faces():
         faced += int(front.sum())
     assert faced > 0.3 * count.size
     _same(sc, 20_000)
+
+
+def test_merge_intervals_unions_per_pair():
+    from refnlos.transport.tracer import merge_intervals
+
+    pair = np.array([2, 0, 2, 2, 0, 3])
+    t = np.array([[0.5, 0.7], [0.1, 0.2], [0.6, 0.9], [0.0, 0.1], [0.2, 0.3], [0.4, 0.4]])
+    head, iv = merge_intervals(4, pair, t)
+    assert head.tolist() == [[0, 1], [1, 0], [1, 2], [3, 1]]
+    np.testing.assert_allclose(iv, [[0.1, 0.3], [0.0, 0.1], [0.5, 0.9], [0.4, 0.4]])
+
+
+def _brute_blocked(pe, cull, wall, i, y, nrm, xs):
+    """The kernel's any-hit shadow test in float64 NumPy (intersect._segment_hit with the
+    spawn offset and shadow length of :mod:`refnlos.transport.rays`), every segment but i
+    and the wall."""
+    o = y + 1e-6 * nrm
+    r = np.linalg.norm(xs - y)
+    d = (xs - o) / np.linalg.norm(xs - o)
+    P, E = pe[:, :2], pe[:, 2:]
+    den = d[0] * E[:, 1] - d[1] * E[:, 0]
+    w = P - o
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * E[:, 1] - w[:, 1] * E[:, 0]) / den
+        u = (w[:, 0] * d[1] - w[:, 1] * d[0]) / den
+    tol = 1e-6 / np.linalg.norm(E, axis=1)
+    hit = (den != 0) & (t > 0) & (t < r - 3e-6) & (u >= -tol) & (u <= 1 + tol) & (cull * den <= 0)
+    hit[[i, wall]] = False
+    return bool(hit.any())
+
+
+@pytest.mark.parametrize("shape", ["glass circle", "box"])
+def test_intervals_decide_as_the_ray_test(shape):
+    """Random (segment, SPAD, point) triples: the shadow intervals against an independent
+    float64 ray test of every segment. They may differ only for points within ~1 µm of a
+    shadow edge (the tolerances): expected share ~1e-5, bound 2e-3 of 4 000 samples
+    (measured: 0 for both scenes; the intervals of the glass circle, 162 segments, were
+    a BVH traversal before)."""
+    from refnlos.scene.model import Box, Circle, Dielectric
+
+    obj = (Circle((0.55, 0.0), 0.15, Dielectric(1.5)) if shape == "glass circle"
+           else Box(0.45, 0.6, -0.1, 0.15, Diffuse(0.6)))
+    sc = Scene(name="shadow", objects=(Segment((0.0, 0.2), (0.0, -0.2)), obj),
+               spads=SpadArray(count=32), capture=CaptureSettings(bounce_min=3, bounce_max=4))
+    run = _Run(sc, 1, 0, "connect", None, None, None, None)
+    g = run.kernel.g
+    pe = g.seg_pe.numpy().reshape(-1, 4).astype(np.float64)
+    cull = g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64)
+    spads = g.spads.numpy().reshape(-1, 2).astype(np.float64)
+    head = g.occ[0].numpy().reshape(-1, 2)
+    iv = g.occ[1].numpy().reshape(-1, 2)
+    wall, S = int(g.wall_id[0]), len(spads)
+    rng = np.random.default_rng(5)
+    n = bad = blocked = 0
+    while n < 4000:
+        i, s, u = int(rng.integers(len(pe))), int(rng.integers(S)), float(rng.random())
+        A, e, xs = pe[i, :2], pe[i, 2:], spads[s]
+        side = e[0] * (xs - A)[1] - e[1] * (xs - A)[0]
+        if i == wall or side == 0 or (cull[i] != 0 and cull[i] * side >= 0):
+            continue              # the wall, or x_s behind a closed opaque segment
+        nrm = np.array([e[1], -e[0]]) / np.linalg.norm(e)
+        nrm *= np.sign(np.dot(xs - A, nrm))
+        st, c = head[i * S + s]
+        assert c <= 16
+        x = iv[st:st + c]
+        mine = bool(np.any((x[:, 0] <= u) & (u <= x[:, 1])))
+        ref = _brute_blocked(pe, cull, wall, i, A + u * e, nrm, xs)
+        bad += mine != ref
+        blocked += ref
+        n += 1
+    assert 0.05 < blocked / n < 0.95          # the test sees both outcomes
+    assert bad <= 2e-3 * n, bad
