@@ -100,12 +100,18 @@ def test_reconstruct_outputs(capsys, files, ext):
 def test_reconstruct_several_outputs_and_phasor(capsys, files):
     d, scene, cap_path = files
     a, b = d / "p.npy", d / "p.png"
+    # The time-gated camera sees the segment at a gate of about |x_l − x_v| (~1 m here; at
+    # gate 0 its image is float round-off only). Expected: the API's image of the capture.
     rc, stdout, err = cli(capsys, "reconstruct", cap_path, "-o", a, "-o", b, *GRID,
                           "--filter", "phasor", "--wavelength-m", "0.06", "--camera",
-                          "time-gated")
+                          "time-gated", "--gate-time-m", "1.0")
     assert rc == 0, err
     img = np.load(a)
-    assert img.shape == (16, 24) and np.all(np.isfinite(img)) and img.max() > 0
+    ref = api.reconstruct(read_capture(cap_path), camera="time-gated", gate_time_m=1.0,
+                          filter="phasor", wavelength_m=0.06, sigma_m=0.06, resolution=(24, 16),
+                          extent=(-0.6, 0.6, -0.5, 0.5)).image
+    assert img.shape == (16, 24) and np.all(np.isfinite(img)) and img.max() > 1e-4
+    np.testing.assert_allclose(img, ref, rtol=1e-5, atol=1e-6 * ref.max())
 
 
 def test_run_writes_everything(capsys, files, tmp_path):

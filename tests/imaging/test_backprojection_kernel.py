@@ -181,13 +181,15 @@ def test_row_blocks_give_the_same_image_bit_for_bit(monkeypatch):
 def test_magnitude_and_phase_from_the_backend():
     """|field| and arg(field) computed by Dr.Jit equal NumPy's on the downloaded field to float32
     rounding: |z| to 2 ulp (rtol 2.4e-7), the phase to 4e-6 rad where |z| > 1e-3 max (atan2 of
-    float32 operands: a few ulp of π)."""
+    float32 operands: a few ulp of π). Dr.Jit flushes denormals: a component below
+    sqrt(2^-126) ≈ 1.1e-19 drops out of re² + im², an absolute error of at most itself
+    (atol 2e-19; the image maximum is ~2)."""
     cap = point_capture(PTS, mode="confocal", n_spads=16, n_bins=1500, sigma_m=0.01)
     # the filtered H reconstruct() computes (float32 transforms), so that rec equals it exactly
     rows = capture_rows(cap, phasor_filter(cap.H, cap.delta_t_m, 0.03, 0.03, single=True))
     x_m, y_m = voxel_grid((29, 13), (0.2, 1.1, -0.6, 0.6))
     field, mag, phase = backproject(rows, x_m, y_m, delta_t_m=cap.delta_t_m, return_phase=True)
-    np.testing.assert_allclose(mag, np.abs(field), rtol=2.4e-7, atol=0)
+    np.testing.assert_allclose(mag, np.abs(field), rtol=2.4e-7, atol=2e-19)
     ok = np.abs(field) > 1e-3 * np.abs(field).max()
     assert ok.mean() > 0.5
     d = np.angle(np.exp(1j * (phase - np.angle(field))))
