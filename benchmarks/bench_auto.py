@@ -189,7 +189,8 @@ def test_fig6_end_to_end(record):
     """The paper's fig6 non-confocal Bunny as configured (its samples, bounces 3–11, its
     910×512 phasor reconstruction) with the default estimator: warm in one process, and as a
     fresh ``refnlos run`` process (Dr.Jit's kernel cache warm; refnlos's set-up cache on disk
-    cold once, then warm), also with ``--rel-error 0.01``."""
+    cold once, then warm; refnlos's bytecode compiled, as an installed package has it), also
+    with ``--rel-error 0.01``."""
     sc = _fig6()
     refnlos.reconstruct(refnlos.render(sc))           # warm-up
     walls, renders, engines, recons = [], [], [], []
@@ -236,6 +237,15 @@ def test_fig6_end_to_end(record):
             return time.perf_counter() - t0
 
         cli_cold = run("cold")
+        # Bytecode: an installed refnlos has its .pyc files (pip compiles them); this
+        # machine's environment sets PYTHONDONTWRITEBYTECODE, so a checkout's processes
+        # compile every module again (~0.2 s). One run as the environment is, then the
+        # package compiled in place (its __pycache__ folders, git-ignored), as pip does.
+        # (Not PYTHONPYCACHEPREFIX: that moves every package's cache, NumPy's included,
+        # and the processes then compiled all of them: 3.2 -> 6.6 s.)
+        cli_src = run("src")
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "refnlos")],
+                       check=True, env=env, capture_output=True, timeout=600)
         for rep in range(1 if SMOKE else 3):
             cli.append(run(rep))
             cli_tgt.append(run(f"t{rep}", "--rel-error", "0.01"))
@@ -245,7 +255,8 @@ def test_fig6_end_to_end(record):
                   wall_s=median(walls), wall_spread=spread(walls), render_s=median(renders),
                   engine_s=median(engines), reconstruct_s=median(recons),
                   cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli,
-                  cli_setup_cache_cold_s=cli_cold, cli_rel_error_s=median(cli_tgt),
+                  cli_setup_cache_cold_s=cli_cold, cli_no_bytecode_s=cli_src,
+                  cli_rel_error_s=median(cli_tgt),
                   cli_rel_error_spread=spread(cli_tgt), cli_rel_error_runs=cli_tgt,
                   rel_error_target=0.01, rel_error_wall_s=median(tgt_walls),
                   rel_error_walls=tgt_walls, rel_error_paths=tgt_paths,

@@ -391,8 +391,13 @@ def auto_section(K) -> list:
                   f"{with_spread(fmt_s(r['wall_s']), r.get('walls'), f=fmt_s)} (render "
                   f"{fmt_s(r['render_s'])} of which engine {fmt_s(r['engine_s'])}, reconstruction "
                   f"{fmt_s(r['reconstruct_s'])}); as a fresh `refnlos run` process (Dr.Jit's "
-                  f"kernel cache and refnlos's set-up cache on disk warm) "
+                  f"kernel cache and refnlos's set-up cache on disk warm, refnlos's bytecode "
+                  f"compiled as `pip install` leaves it) "
                   f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}" + (
+                      f" ({fmt_s(r['cli_no_bytecode_s'])} without the bytecode: this "
+                      "machine's environment sets PYTHONDONTWRITEBYTECODE, so a checkout "
+                      "compiles every module in every process)"
+                      if r.get("cli_no_bytecode_s") else "") + (
                       f", {fmt_s(r['cli_setup_cache_cold_s'])} for the first process, which "
                       "finds the set-up cache empty (builds the direction cells and the "
                       "quadrature)" if r.get("cli_setup_cache_cold_s") else "") + (
