@@ -46,7 +46,7 @@ TIME_CAP_S = size(3.0, 0.05)
 N0 = size(1_000, 300)
 N_MAX = size(1_000 * 4 ** 8, 1_200)
 STOP_ERROR = 0.003
-REF_PATHS = dict(bunny=size(2_000_000, 4_000), lenses=size(8_000_000, 4_000))
+REF_PATHS = dict(bunny=size(2_000_000, 4_000), lenses=size(32_000_000, 4_000))
 FIG6 = ROOT / "scenes" / "flatland" / "article_scenes" / "fig6" / "Non-confocal setup.json"
 
 

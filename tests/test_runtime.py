@@ -222,3 +222,49 @@ def test_recent_memory_reading_is_reused_only_for_small_plans(monkeypatch):
     assert calls[-1] == "cuda"                      # per device
     with pytest.raises(R.InsufficientMemoryError):
         R.check_memory([("a", 15 << 30)])           # a fresh reading refuses what cannot fit
+
+
+def _count_to(n):
+    from refnlos.runtime.backend import drjit
+
+    dr = drjit()
+    i = dr.llvm.UInt32(0)
+    total = dr.llvm.UInt32(0)
+    while i < n:
+        total += i
+        i += 1
+    return total
+
+
+def test_syntax_cache_reuses_the_rewritten_code(tmp_path, monkeypatch):
+    """runtime.backend.syntax stores drjit.syntax's rewritten code object on disk: a second
+    decoration reads it (no rewrite) and the function computes what drjit.syntax's does
+    (Σ_{i<n} i = n(n−1)/2 as a symbolic Dr.Jit loop); an edited function gets its own file;
+    with the cache off it still works."""
+    import drjit
+
+    from refnlos.runtime import backend
+
+    monkeypatch.setenv("REFNLOS_SETUP_CACHE_DIR", str(tmp_path))
+    calls = []
+    real = drjit.syntax
+    monkeypatch.setattr(drjit, "syntax", lambda f: calls.append(f) or real(f))
+    f1 = backend.syntax(_count_to)
+    f2 = backend.syntax(_count_to)
+    assert len(calls) == 1                                  # the second one read the file
+    files = list((tmp_path / "syntax").glob("_count_to-*.marshal"))
+    assert len(files) == 1
+    n = backend.drjit().llvm.UInt32([0, 1, 10, 1000])
+    expect = [0, 0, 45, 499500]
+    assert list(f1(n)) == expect and list(f2(n)) == expect
+    import importlib.util
+
+    src = tmp_path / "edited_kernel.py"
+    src.write_text("def _count_to(n):\n    return n + 1\n", encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("edited_kernel", src)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    backend.syntax(mod._count_to)
+    assert len(calls) == 2 and len(list((tmp_path / "syntax").glob("*.marshal"))) == 2
+    monkeypatch.setenv("REFNLOS_SETUP_CACHE_DIR", "off")
+    assert list(backend.syntax(_count_to)(n)) == expect and len(calls) == 3

@@ -336,7 +336,9 @@ def _make_kernel(T, steady: bool):
         return _gated
     key = (T.name, steady)
     if key not in _KERNELS:
-        _KERNELS[key] = T.dr.syntax(_steady)
+        from ..runtime.backend import syntax
+
+        _KERNELS[key] = syntax(_steady)
     return _KERNELS[key]
 
 

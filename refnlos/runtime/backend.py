@@ -249,3 +249,48 @@ def aligned_array(a, dtype, alignment: int = 64) -> np.ndarray:
     out = buf[off:off + a.size]
     out[...] = a
     return out
+
+
+def syntax(f):
+    """``drjit.syntax(f)`` (the AST rewrite of Python control flow into Dr.Jit loops and
+    conditionals), with the rewritten code object kept on disk beside the set-up cache
+    (:func:`refnlos.runtime.disk_cache.cache_dir`, subfolder ``syntax``).
+
+    The rewrite re-reads, parses, transforms and compiles the function's source at every
+    import (~0.1 s for the tracer's eight kernels, each process). The file is keyed by a
+    SHA-1 of the function's own code object (its source, file and line numbers), the Dr.Jit
+    version and the Python version, so any edit or upgrade misses; a missing or unreadable
+    file, or a cache that is off, only costs the rewrite. The function is rebuilt as
+    ``drjit.syntax`` builds it (the module's globals and the defaults)."""
+    import hashlib
+    import marshal
+    import types as _types
+
+    dr = drjit()
+    folder = None
+    try:
+        from .disk_cache import cache_dir
+
+        d = cache_dir()
+        if d is not None:
+            h = hashlib.sha1(marshal.dumps(f.__code__))
+            h.update(f"{dr.__version__} {sys.version}".encode())
+            folder = d / "syntax"
+            path = folder / f"{f.__name__}-{h.hexdigest()}.marshal"
+            code = marshal.loads(path.read_bytes())
+            if isinstance(code, _types.CodeType) and code.co_name == f.__name__:
+                g = _types.FunctionType(code, f.__globals__)
+                g.__defaults__ = f.__defaults__
+                return g
+    except (OSError, ValueError, EOFError, TypeError):
+        pass
+    g = dr.syntax(f)
+    if folder is not None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = folder / f".{path.name}.{os.getpid()}.tmp"
+            tmp.write_bytes(marshal.dumps(g.__code__))
+            os.replace(tmp, path)
+        except OSError:
+            pass
+    return g

@@ -2,8 +2,8 @@
 
 A fresh process (a ``refnlos`` command, a Dask worker) pays for set-up that an earlier process
 already computed for the same geometry: the direction cells of the connect estimator
-(:mod:`refnlos.transport.direction_cells`, ~0.5 s for the Bunny on 2 cores), its shadow-ray
-occluder lists (:func:`refnlos.transport.tracer.build_occluder_lists`), the bounce-3
+(:mod:`refnlos.transport.direction_cells`, ~0.5 s for the Bunny on 2 cores), its shadow
+intervals (:func:`refnlos.transport.tracer.build_occluder_intervals`), the bounce-3
 quadrature H (:mod:`refnlos.transport.deterministic`, ~0.85 s for the Bunny with 128 SPADs)
 and the colour tables of the images (:func:`refnlos.io.images.colorize`).
 Those results are stored here as ``.npz`` files, keyed by

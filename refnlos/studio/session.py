@@ -78,7 +78,7 @@ TARGET_BATCH_S = 0.035
 #: A render whose batches take less than this fraction of the wanted time relaunches with
 #: larger batches (the first render of a session, or a much cheaper scene than the last).
 RELAUNCH_BELOW = 0.3
-#: How long a connect render runs without the occluder lists before it builds them (s): an
+#: How long a connect render runs without the shadow intervals before it builds them (s): an
 #: edit within this time never waits for the ~0.8 s build (Bunny).
 QUICK_PHASE_S = 1.5
 #: Wanted duration of a quick-phase batch (s): short, so that an edit preempts it soon.
@@ -157,7 +157,7 @@ class _Render:
     path-weighted mean of the two, both normalised per path, as
     :func:`refnlos.imaging.progressive` combines independent batches):
 
-    - ``connect`` or ``auto`` estimator: a *quick* run first, without the shadow-ray occluder lists
+    - ``connect`` or ``auto`` estimator: a *quick* run first, without the shadow intervals
       (``occluder_lists=False``: the same exact visibility through the BVH). Building the lists
       costs ~0.8 s per geometry for the Bunny (780 segments × 64 SPADs × 780 segments) and
       would delay the first image of every edit; the quick run's batches are slower, but a

@@ -21,6 +21,7 @@ import numpy as np
 from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, PointEmitter,
                            Scene)
 from ..runtime import backend as _backend
+from ..runtime.backend import syntax as _syntax
 from .intersect import NO_HIT, intersect
 from .kernel_types import FluenceContext, PixelGrid
 from .rays import BOX_EXIT_SLACK_M, SPAWN_OFFSET_M, box_exit, spawn_on_segment
@@ -241,7 +242,7 @@ def _deposit_track(K, a, d, length, tau, n_cur, beta, active, u):
 dr = _backend.drjit()
 
 
-@dr.syntax
+@_syntax
 def _fluence_paths(K, rng):
     """Trace one batch of emitter paths, depositing track lengths into K.img."""
     g = K.g

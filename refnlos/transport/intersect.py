@@ -19,7 +19,7 @@ NO_HIT = 0xFFFFFFFF
 
 
 from . import bvh as _bvh
-from ..runtime.backend import drjit as _drjit
+from ..runtime.backend import drjit as _drjit, syntax as _syntax
 
 _COUNT_MASK = (1 << _bvh.COUNT_BITS) - 1
 
@@ -64,7 +64,7 @@ def _seg_test(g, o, d, i, t_best, idx, u_best, exclude, active):
             dr.select(hit, un * inv, u_best))
 
 
-@dr.syntax
+@_syntax
 def intersect_brute_force(g, o, d, t_max, exclude, active, to_wall=False):
     """Closest hit by testing every segment (``to_wall``: but the relay wall)."""
     t_best = g.Float(t_max)
@@ -80,7 +80,7 @@ def intersect_brute_force(g, o, d, t_max, exclude, active, to_wall=False):
     return t_best, idx, u_best
 
 
-@dr.syntax
+@_syntax
 def intersect_bvh(g, o, d, t_max, exclude, active, any_hit=False, to_wall=False):
     """Closest hit (or any hit) by stackless traversal of the threaded BVH.
 
@@ -154,7 +154,7 @@ def pseudo_angle(d):
     return dr.select(y >= 0, dr.select(x >= 0, y, 1.0 - x), dr.select(x < 0, 2.0 - y, 3.0 + x))
 
 
-@dr.syntax
+@_syntax
 def intersect_cells(g, o, d, t_max, seg, u_seg, active):
     """Closest hit of a ray that leaves segment ``seg`` at parameter ``u_seg``, from the
     candidate list of its direction cell (:mod:`refnlos.transport.direction_cells`).

@@ -539,7 +539,7 @@ class _Run:
         """The compiled :class:`~refnlos.transport.tracer.Kernel` of this render (built on
         first use)."""
         if self._kernel is None:
-            with stable_kernel_ir():   # its set-up kernels too (occluder lists, cells)
+            with stable_kernel_ir():   # its set-up kernels too (shadow intervals, cells)
                 self._kernel = Kernel(self.T, self.sd, **self._kernel_kw)
         return self._kernel
 

@@ -16,9 +16,10 @@ Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2
   β_in(y) · f_y(−d, y→x_s) · G2 · V · f_wall(x_s: from y → x_s0), G2 = cos θ_y cos θ_s / |y − x_s|,
   recorded as bounce j + 1 at τ + n |y − x_s| + |x_s − x_s0|. A wall vertex whose predecessor was
   delta (mirror, dielectric, rough dielectric, the laser itself) is recorded by the vicinity rule,
-  so every (path, bounce) is counted exactly once. Shadow rays test only the candidate
-  shadow intervals of their (segment, SPAD) pair (:func:`build_occluder_intervals`; exact), the BVH only
-  for pairs with many candidates. The path loop only *records* its connecting vertices
+  so every (path, bounce) is counted exactly once. A shadow ray is decided by the shadow
+  intervals of its (segment, SPAD) pair (:func:`build_occluder_intervals`: the vertex's
+  parameter against the union of the occluders' shadows on its segment; exact), the BVH only
+  for pairs with many intervals; neither tests the relay wall. The path loop only *records* its connecting vertices
   (:class:`ConnectionRecords`); a second launch connects them, one lane per vertex, so the
   loop over the SPADs runs on full SIMD packets (in the path loop, one lane in five connects on
   the Bunny, and each packet ran the SPAD loop for the few that did). Extruded and temporal
@@ -51,7 +52,7 @@ from . import direction_cells as _cells
 from . import microfacet as _mf
 from ..materials import registry as _materials
 from .extrusion import sample_sec_phi
-from ..runtime.backend import aligned_array, drjit as _drjit
+from ..runtime.backend import aligned_array, drjit as _drjit, syntax as _syntax
 from .intersect import NO_HIT, SEGMENT_TOL_M, _seg_test, intersect, intersect_cells
 from .scene_data import WAVELENGTH_MAX_NM, WAVELENGTH_MIN_NM, SceneData, general_features
 
@@ -667,7 +668,7 @@ def _temporal(K, what=None):
     return tp if ok else None
 
 
-@dr.syntax
+@_syntax
 def _vicinity(K, x, d, tau, beta, l, active, trng=None):
     """Vicinity deposit of the wall vertex x (flux beta arriving along d); a sensor profile
     adds one delay per deposit (from ``trng``)."""
@@ -702,7 +703,7 @@ def _vicinity(K, x, d, tau, beta, l, active, trng=None):
         s += 1
 
 
-@dr.syntax
+@_syntax
 def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None, trng=None):
     """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l).
 
@@ -768,7 +769,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         s += 1
 
 
-@dr.syntax
+@_syntax
 def _in_shadow(K, u, head, active):
     """Whether parameter ``u`` lies in one of the pair's shadow intervals (``head``: first
     interval, count; at most OCCLUDER_INTERVALS, sorted)."""
@@ -784,7 +785,7 @@ def _in_shadow(K, u, head, active):
     return blocked
 
 
-@dr.syntax
+@_syntax
 def _trace_paths(K, rng, trng=None):
     """The path loop of one batch; returns the per-lane vertex count.
 
