@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-# scipy.ndimage is imported where it is used (~0.7 s at import otherwise).
+# scipy.fft / scipy.ndimage are imported where they are used (~0.7 s at import otherwise).
 
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))  # 2.35482
 
@@ -70,33 +70,18 @@ def phasor_kernel(delta_t_m: float, wavelength_m: float = 0.03, sigma_m: float =
     return np.exp(-t * t / (2.0 * sigma_m * sigma_m)) * np.exp(2j * np.pi * t / wavelength_m)
 
 
-def next_fast_len(n: int) -> int:
-    """The smallest 5-smooth integer (2^a 3^b 5^c) ≥ ``n``: a fast FFT length."""
-    n = max(1, int(n))
-    best = 1 << (n - 1).bit_length()
-    p5 = 1
-    while p5 < best:
-        p35 = p5
-        while p35 < best:
-            q = p35
-            while q < n:
-                q *= 2
-            best = min(best, q)
-            p35 *= 3
-        p5 *= 5
-    return best
-
-
 def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
                   single: bool = False) -> np.ndarray:
     """Linear convolution of every row of ``H`` (last axis = time) with an odd-length kernel,
     "same" alignment: out[..., n] = Σ_k H[..., n − k] · kernel[k + m]. Zero outside the window.
 
     ``method``: ``"direct"`` (loop over the 2m + 1 taps, vectorised over rows and bins) or
-    ``"fft"`` (NumPy's FFT, zero-padded to a 5-smooth length ≥ N + 2m, in float64).
-    ``single``: with ``"fft"``, a complex64 / float32 result (what the float32
-    backprojection kernel consumes); ignored by ``"direct"``.
+    ``"fft"`` (scipy.fft, zero-padded to a fast length ≥ N + 2m).
+    ``single``: with ``"fft"``, transforms in float32 and a complex64 / float32 result (what
+    the float32 backprojection kernel consumes; relative error ~3·10⁻⁷ of max|out| for
+    Flatland's 64 × 3333 H, ~5× faster on 2 cores); ignored by ``"direct"``.
     """
+    import scipy.fft
     H = np.asarray(H)
     kernel = np.asarray(kernel)
     if kernel.ndim != 1 or len(kernel) % 2 != 1:
@@ -105,6 +90,7 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
     m = len(kernel) // 2
     out_dtype = np.result_type(H.dtype, kernel.dtype, np.float64)
     single = bool(single) and method == "fft"
+    real_t = np.float32 if single else np.float64
     if single:
         out_dtype = np.complex64 if np.issubdtype(out_dtype, np.complexfloating) else np.float32
     if method == "direct":
@@ -120,27 +106,30 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
                     out[..., :n + k] += kval * src[..., -k:]
         return out
     if method == "fft":
-        # NumPy's FFT (pocketfft): ~4× slower per transform than scipy.fft's threaded one
-        # (17 vs 4 ms for Flatland's 128 × 3333 H on 2 cores), but importing scipy.fft costs
-        # 0.2–0.3 s, most of a one-off `refnlos run` reconstruction's own time.
-        L = next_fast_len(n + 2 * m)
+        L = scipy.fft.next_fast_len(n + 2 * m, real=False)
         complex_out = np.iscomplexobj(kernel) or np.iscomplexobj(H)
         if complex_out and not np.iscomplexobj(H):
             # Real data, complex kernel: one real FFT of H, two real inverse FFTs (half the
-            # work of complex transforms of H).
-            Fh = np.fft.rfft(H, L, axis=-1)
-            re = np.fft.irfft(Fh * np.fft.rfft(kernel.real, L), L, axis=-1)
-            im = np.fft.irfft(Fh * np.fft.rfft(kernel.imag, L), L, axis=-1)
+            # work of complex transforms of H), threaded over rows, at a fast length for real
+            # transforms (3456 instead of 3402 for 3333 + 60 bins: 1.3× faster).
+            L = scipy.fft.next_fast_len(n + 2 * m, real=True)
+            Fh = scipy.fft.rfft(H.astype(real_t, copy=False), L, axis=-1, workers=-1)
+            kr = np.ascontiguousarray(kernel.real, dtype=real_t)
+            ki = np.ascontiguousarray(kernel.imag, dtype=real_t)
+            re = scipy.fft.irfft(Fh * scipy.fft.rfft(kr, L), L, axis=-1, workers=-1)
+            im = scipy.fft.irfft(Fh * scipy.fft.rfft(ki, L), L, axis=-1, workers=-1)
             out = np.empty(H.shape, dtype=out_dtype)
             out.real = re[..., m:m + n]
             out.imag = im[..., m:m + n]
             return out
         if complex_out:
-            Fh = np.fft.fft(H, L, axis=-1)
-            full = np.fft.ifft(Fh * np.fft.fft(kernel, L), axis=-1)
+            ct = np.complex64 if single else np.complex128
+            Fh = scipy.fft.fft(H.astype(ct, copy=False), L, axis=-1)
+            Fk = scipy.fft.fft(kernel.astype(ct), L)
+            full = scipy.fft.ifft(Fh * Fk, axis=-1)
         else:
-            full = np.fft.irfft(np.fft.rfft(H, L, axis=-1) * np.fft.rfft(kernel, L), L,
-                                axis=-1)
+            full = scipy.fft.irfft(scipy.fft.rfft(H.astype(real_t), L, axis=-1)
+                                   * scipy.fft.rfft(kernel.astype(real_t), L), L, axis=-1)
         return full[..., m:m + n].astype(out_dtype, copy=False)
     raise ValueError(f"method: {method!r} is not one of 'direct', 'fft'")
 
