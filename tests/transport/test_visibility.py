@@ -129,7 +129,7 @@ def test_intervals_decide_as_the_ray_test(shape):
     """Random (segment, SPAD, point) triples: the shadow intervals against an independent
     float64 ray test of every segment. They may differ only for points within ~1 µm of a
     shadow edge (the tolerances): expected share ~1e-5, bound 2e-3 of 4 000 samples
-    (measured: 0 for both scenes; the intervals of the glass circle, 162 segments, were
+    (measured: 0 for both scenes; the intervals of the glass circle, 256 segments, were
     a BVH traversal before)."""
     from refnlos.scene.model import Box, Circle, Dielectric
 
