@@ -1,8 +1,9 @@
 """refnlos.runtime.disk_cache: the set-up results a fresh process finds on disk.
 
 Expectations: a fresh process that finds the direction cells, the occluder lists and the
-quadrature on disk gives the H of a process that built them (the cells and the lists it reads
-are those the first process built, bit for bit;
+quadrature on disk gives the H of a process that built them (the cells, the shadow intervals
+it reads and the visible-SPAD table derived from them are those the first process built, bit
+for bit;
 the quadrature H to float64 rounding of its atomic sums, checked against a fresh build at
 1e-12 of its maximum); an edited engine (another fingerprint) misses; a corrupt file is a
 miss that is rebuilt; ``off`` writes nothing; the size limit evicts the least recently used.
@@ -33,10 +34,12 @@ sc = refnlos.load_scene(sys.argv[1])
 cap = refnlos.render(sc, samples=2048, seed=3, threads=1, reproducible=True)
 np.save(sys.argv[2], cap.H)
 cells = next(iter(dc._cache.values()))
-head, iv = next(iter(setup_cache._occluders.values()))
+head, iv, ranges, entries = next(iter(setup_cache._occluders.values()))
 np.save(sys.argv[3], np.concatenate([cells.entry.ravel().astype(np.int64),
                                      head.numpy().astype(np.int64),
-                                     iv.numpy().view(np.int32).astype(np.int64)]))
+                                     iv.numpy().view(np.int32).astype(np.int64),
+                                     ranges.numpy().astype(np.int64),
+                                     entries.numpy().astype(np.int64)]))
 print(json.dumps(disk_cache.stats))
 """
 

@@ -31,6 +31,7 @@ class SceneArrays:
     Array2f: Any = None
     Array2u: Any = None
     Array4f: Any = None
+    Array4u: Any = None
     # segments, in kernel order (BVH order when there is a BVH); the wall among them
     seg_pe: Any = None          # (N, 4) p0, e = p1 − p0
     seg_inv_len: Any = None     # (N,) 1 / |e|
@@ -65,7 +66,9 @@ class SceneArrays:
     cell_lb_scale: Any = None
     cell_n_bins: Any = None
     cell_bin_scale: Any = None
-    occ: Any = None             # connect: (count per (segment, SPAD) pair, candidate lists)
+    occ: Any = None             # connect: shadow intervals (per pair first and count,
+    #                             intervals) and the visible-SPAD table (per (segment, side)
+    #                             first and count, entries: tracer.visible_spads)
     # devices
     spads: Any = None           # (S, 2)
     spots: Any = None           # (L, 2)

@@ -92,12 +92,16 @@ def _lookup(cache, name, key, build):
     return value
 
 
-def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
+def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=(), derive=None):
     """``build(T, g, n_seg, n_spads)`` (:func:`refnlos.transport.tracer.build_occluder_intervals`)
     memoised on its inputs: the uploaded float32 segment records ``g.seg_pe`` and ``g.seg_aux``
     (culling), the SPADs ``g.spads``, the wall index, the ``constants`` (version, interval
     cap, tolerances, build limit) and the backend. The (head, intervals) arrays are evaluated,
-    opaque Dr.Jit arrays, shared by the renders that hit (nothing writes to them)."""
+    opaque Dr.Jit arrays, shared by the renders that hit (nothing writes to them).
+
+    ``derive(head, intervals)``: NumPy uint32 arrays computed from the build's NumPy result
+    and those same inputs (:func:`refnlos.transport.tracer.visible_spads`), appended to the
+    tuple as opaque UInt32 arrays (kept in memory only: cheap to derive from the disk copy)."""
     key = content_key("occluders", T.name, int(n_seg), int(n_spads),
                       np.asarray(g.seg_pe.numpy()), np.asarray(g.seg_aux.numpy()),
                       np.asarray(g.spads.numpy()),
@@ -110,25 +114,35 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=()):
         z = disk_cache.load("occluders", key)      # an earlier process's build
         if z is not None and z["head"].shape == (int(n_seg) * int(n_spads), 2) and \
                 z["intervals"].ndim == 2 and z["intervals"].shape[1] == 2:
-            return _opaque_intervals(T, z["head"], z["intervals"])
-        out = build(T, g, n_seg, n_spads)
-        if out is None:
-            return None
-        disk_cache.store("occluders", key, dict(head=out[0], intervals=out[1]))
-        return _opaque_intervals(T, *out)
+            out = (z["head"], z["intervals"])
+        else:
+            out = build(T, g, n_seg, n_spads)
+            if out is None:
+                return None
+            disk_cache.store("occluders", key, dict(head=out[0], intervals=out[1]))
+        extra = () if derive is None else tuple(derive(*out))
+        return _opaque_intervals(T, *out) + tuple(_opaque_u32(T, a) for a in extra)
 
-    return _lookup(_occluders, "occluders", key, make)
+    return _lookup(_occluders, "occluders", key + ("+derive" if derive is not None else ""), make)
+
+
+def _opaque_u32(T, a):
+    from ..runtime.backend import aligned_array
+
+    v = np.ascontiguousarray(a, np.uint32).ravel()
+    x = T.UInt32(aligned_array(v if len(v) else np.zeros(4, np.uint32), np.uint32))
+    T.dr.make_opaque(x)
+    return x
 
 
 def _opaque_intervals(T, head, iv):
     """(head, intervals) of the shadow-interval build as flat, opaque Dr.Jit arrays."""
     from ..runtime.backend import aligned_array
 
-    h = T.UInt32(aligned_array(np.ascontiguousarray(head, np.uint32).ravel(), np.uint32))
     v = np.ascontiguousarray(iv, np.float32).ravel()
     x = T.Float(aligned_array(v if len(v) else np.zeros(2, np.float32), np.float32))
-    T.dr.make_opaque(h, x)
-    return h, x
+    T.dr.make_opaque(x)
+    return _opaque_u32(T, head), x
 
 
 def cached_bvh(p0, p1, method):

@@ -210,6 +210,78 @@ def merge_intervals(n_pairs, pair, t):
     return head, iv.astype(np.float32)
 
 
+#: A SPAD within this distance of a segment's line (metres) is listed for both of its sides
+#: (visible_spads): far above the float32 rounding of a vertex's position on the segment.
+SIDE_MARGIN_M = 1e-4
+#: Bits of a visible-SPAD entry's interval count (visible_spads); the largest value means
+#: "more than OCCLUDER_INTERVALS: the BVH decides".
+_VIS_COUNT_BITS = 5
+
+
+def visible_spads(head, iv, seg_pe, spads, wall_id):
+    """The connection loop's table: per (segment, side) the SPADs a vertex there can connect
+    to, each with its pair's shadow intervals at hand.
+
+    A pair (i, s) is left out of segment i's lists when its one shadow interval is [0, 1]
+    (every point of i is in shadow), and out of the list of a side of i when x_s lies behind
+    i's line seen from that side (cos θ_y ≤ 0 for every vertex there; SPADs within
+    SIDE_MARGIN_M of the line stay in both). The kernel then loops over a vertex's list instead
+    of over every SPAD; what it leaves out would have deposited nothing.
+
+    Parameters
+    ----------
+    head : (P, 2) uint32 array, P = n_seg · n_spads — per pair first interval and count
+        (:func:`merge_intervals`).
+    iv : (m, 2) float32 array — the intervals [t_a, t_b].
+    seg_pe : (n_seg, 4) array — the uploaded segments (p0, e), float32 values.
+    spads : (n_spads, 2) array — the uploaded SPAD positions.
+    wall_id : int — the relay wall's segment index (always listed: never a hidden vertex).
+
+    Returns
+    -------
+    ranges : (2 n_seg, 2) uint32 array — for list 2i + side (side 0: the side cross(e_i, n) > 0
+        of the vertex's facing normal n, side 1: the other), first entry and count.
+    entries : (k, 4) uint32 array — per entry the SPAD index, the bits of the first interval's
+        t_a and t_b (float32; an empty interval when the pair has none or uses the BVH), and
+        (index of its second interval) << 5 | min(count, 31); 31: the BVH decides.
+    """
+    head = np.asarray(head, np.uint32).reshape(-1, 2)
+    iv = np.asarray(iv, np.float32).reshape(-1, 2)
+    pe = np.asarray(seg_pe, np.float64).reshape(-1, 4)
+    xs = np.asarray(spads, np.float64).reshape(-1, 2)
+    n_seg, n_spads = len(pe), len(xs)
+    first, count = head[:, 0].astype(np.int64), head[:, 1].astype(np.int64)
+    k0 = np.minimum(first, max(len(iv) - 1, 0))
+    if len(iv):
+        ta, tb = iv[k0, 0], iv[k0, 1]
+    else:
+        ta = tb = np.zeros(len(head), np.float32)
+    full = (count == 1) & (ta <= 0) & (tb >= 1)
+    single = (count >= 1) & (count <= OCCLUDER_INTERVALS)
+    ta = np.where(single, ta, np.float32(2.0)).astype(np.float32)
+    tb = np.where(single, tb, np.float32(-1.0)).astype(np.float32)
+    top = (1 << _VIS_COUNT_BITS) - 1
+    word = ((first + 1) << _VIS_COUNT_BITS) | np.minimum(count, top)
+    word = np.where(count > OCCLUDER_INTERVALS, top, word)
+    # side of x_s: cross(e_i, x_s − p0_i) / |e_i| (metres)
+    L = np.maximum(np.hypot(pe[:, 2], pe[:, 3]), 1e-30)
+    h = (pe[:, None, 2] * (xs[None, :, 1] - pe[:, None, 1]) -
+         pe[:, None, 3] * (xs[None, :, 0] - pe[:, None, 0])) / L[:, None]
+    keep = ~full.reshape(n_seg, n_spads)
+    if 0 <= wall_id < n_seg:
+        keep[wall_id] = True
+        h[wall_id] = 0.0
+    lists = np.stack([keep & (h > -SIDE_MARGIN_M), keep & (h < SIDE_MARGIN_M)], 1)
+    lists = lists.reshape(2 * n_seg, n_spads)          # list 2i + side
+    row, s = np.nonzero(lists)                          # row-major: grouped by list, s sorted
+    pair = (row // 2) * n_spads + s
+    cnt = lists.sum(1)
+    ranges = np.stack([np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt], 1).astype(np.uint32)
+    entries = np.stack([s.astype(np.uint32), ta[pair].view(np.uint32), tb[pair].view(np.uint32),
+                        word[pair].astype(np.uint32)], 1)
+    return ranges, np.ascontiguousarray(entries, np.uint32)
+
+
 def build_occluder_intervals(T, g, n_seg, n_spads):
     """Shadow intervals of the connect estimator (exact visibility, less work).
 
@@ -264,7 +336,7 @@ def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
         dr.make_opaque(x)
         return x
 
-    g = SceneArrays(Array4f=mod.Array4f, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh,
+    g = SceneArrays(Array4f=mod.Array4f, Array4u=mod.Array4u, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh,
                     Float=T.Float, UInt32=T.UInt32, Bool=T.Bool)
     g.seg_pe = F(np.concatenate([p0, e], 1))
     g.seg_inv_len = F(1.0 / L)
@@ -410,10 +482,17 @@ class Kernel:
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
             from .setup_cache import cached_occluder_lists
+            g = self.g
+            wall = int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else int(g.wall_id)
+
+            def derive(head, iv):
+                return visible_spads(head, iv, g.seg_pe.numpy(), g.spads.numpy(), wall)
+
+            # (head, intervals, per (segment, side) visible-SPAD ranges, their entries)
             self.g.occ = cached_occluder_lists(
                 T, self.g, sd.n_segments, self.n_spads, build_occluder_intervals,
                 ("intervals", OCCLUDER_INTERVALS, OCCLUDER_BEHIND_M, SEGMENT_TOL_M,
-                 OCCLUDER_BUILD_MAX, OCCLUDER_ENTRIES_MAX))
+                 OCCLUDER_BUILD_MAX, OCCLUDER_ENTRIES_MAX), derive=derive)
 
     # ------------------------------------------------------------------------------------
     def run(self, paths_per_spot: int, initstate: int, initseq: int):
@@ -724,13 +803,35 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         s = K.UInt32(0) + 0 * l
         s_end = K.UInt32(g.n_spads) + 0 * l
     s = dr.select(active, s, s_end)
+    # Table mode: loop over the vertex's visible SPADs only (visible_spads: fully shadowed
+    # pairs and SPADs behind the segment left out). Not with random numbers drawn per
+    # connection (their streams follow the SPAD index) nor confocal (one SPAD).
+    table = (g.occ is not None and len(g.occ) > 2 and K.mode != "confocal" and rng is None
+             and trng is None)
+    k, k_end = s, s_end                       # the loop runs over SPADs, or table entries
+    if dr.hint(table, mode='scalar'):
+        e = dr.gather(g.Array4f, g.seg_pe, seg)
+        side = dr.select(e[2] * nf[1] - e[3] * nf[0] > 0, 0, 1)
+        ran = dr.gather(g.Array2u, g.occ[2], 2 * seg + side, active)
+        k = K.UInt32(ran[0])
+        k_end = k + dr.select(active, ran[1], 0)
     row = _row(K, l)
     spawn = shadow_origin(y, nf)
     use_list = dr.full(K.Bool, False, dr.width(y))
     if dr.hint(g.occ is not None, mode='scalar'):
         pair0 = seg * g.n_spads
+        # The intervals cover t in [0, 1]: a hit within the end tolerance just past an end
+        # of its segment is decided as at that end (fig6 Bunny: 200 of 655 957 vertices, up
+        # to 2.5 % of a sliver segment's length outside; a float64 ray test finds all 2154
+        # of their connections in fully shadowed pairs blocked)
+        u_iv = dr.clip(v.hit_u, 0.0, 1.0)
     wv = _wall_vertex(K)                      # loop-invariant: gathered once
-    while dr.hint(s < s_end, label="refnlos connections", exclude=[K, g, c, v, wv]):
+    while dr.hint(k < k_end, label="refnlos connections", exclude=[K, g, c, v, wv]):
+        if dr.hint(table, mode='scalar'):
+            ent = dr.gather(g.Array4u, g.occ[3], k)
+            s = ent[0]
+        else:
+            s = k
         xs = dr.gather(K.Array2f, g.spads, s)
         to_s = xs - y
         r = dr.norm(to_s)
@@ -746,13 +847,21 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         val = beta * fy * cos_y * cos_s / r * fw
         ok &= val > 0
         t_ray = shadow_length(r)
-        if dr.hint(g.occ is not None, mode='scalar'):
+        if dr.hint(table, mode='scalar'):
+            # The pair's first shadow interval is in the entry; the others (rare) in g.occ[1]
+            ta = dr.reinterpret_array(K.Float, ent[1])
+            tb = dr.reinterpret_array(K.Float, ent[2])
+            ok &= ~((ta <= u_iv) & (u_iv <= tb))
+            n_iv = ent[3] & ((1 << _VIS_COUNT_BITS) - 1)
+            use_list = n_iv <= OCCLUDER_INTERVALS
+            more = g.Array2u(ent[3] >> _VIS_COUNT_BITS, n_iv - 1)
+            ok &= ~_in_shadow(K, u_iv, more, ok & use_list & (n_iv > 1))
+        elif dr.hint(g.occ is not None, mode='scalar'):
             # Exact visibility from the pair's shadow intervals (build_occluder_intervals).
             head = dr.gather(g.Array2u, g.occ[0], pair0 + s, ok)
             use_list = head[1] <= OCCLUDER_INTERVALS
-            ok &= ~_in_shadow(K, v.hit_u, head, ok & use_list)
-        t_hit, hit, u_hit = intersect(g, spawn, w, t_ray, seg, ok & ~use_list, True, to_wall=True)
-        ok &= hit == NO_HIT
+            ok &= ~_in_shadow(K, u_iv, head, ok & use_list)
+        ok &= ~_ray_blocked(K, spawn, w, t_ray, seg, ok & ~use_list)
         t_dl = c.fal * ds
         if dr.hint(_temporal(K, "wall") is not None, mode='scalar'):
             t_dl = t_dl + K.tp.wall_scatter_delay(trng)
@@ -766,7 +875,23 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         else:
             half = 0.5 * dl * dr.abs(dr.dot(tangent, d - w))
             _deposit_spread(K, val, tau + r + c.fal * ds, half, row, s, ok)
-        s += 1
+        k += 1
+
+
+@_syntax
+def _ray_blocked(K, o, w, t_ray, seg, active):
+    """Whether the shadow ray o + t w, 0 < t < t_ray, from segment ``seg`` hits a segment but
+    the relay wall (any hit, BVH or brute force). Wrapped in a loop that runs at most once:
+    a SIMD packet none of whose lanes needs a ray test (with shadow intervals, nearly all)
+    skips the traversal's set-up too."""
+    g = K.g
+    blocked = dr.full(K.Bool, False, dr.width(t_ray))
+    todo = K.Bool(active)
+    while dr.hint(todo, label="refnlos shadow ray", exclude=[K, g]):
+        t_hit, hit, u_hit = intersect(g, o, w, t_ray, seg, todo, True, to_wall=True)
+        blocked |= todo & (hit != NO_HIT)
+        todo = dr.full(K.Bool, False, dr.width(t_ray))
+    return blocked
 
 
 @_syntax

@@ -165,3 +165,102 @@ def test_intervals_decide_as_the_ray_test(shape):
         n += 1
     assert 0.05 < blocked / n < 0.95          # the test sees both outcomes
     assert bad <= 2e-3 * n, bad
+
+
+@pytest.mark.parametrize("shape", ["box", "bunny"])
+def test_visible_spad_table_keeps_every_connection_that_can_deposit(shape):
+    """The connection loop's table (tracer.visible_spads) lists, per (segment, side), the
+    SPADs a vertex there can connect to.
+
+    - Exactly: a SPAD is left out of a side's list only if it lies behind the segment's line
+      seen from that side (by more than SIDE_MARGIN_M) or the pair's one shadow interval is
+      [0, 1]; a listed entry carries the pair's first interval and count.
+    - Against an independent float64 ray test, random (segment, SPAD, point) triples with
+      x_s in front of the point: a free shadow ray has x_s listed, but for rays within ~1 µm
+      of a shadow edge, where the intervals and the ray test's tolerances differ: the Bunny
+      CSV's sliver segments (~100 µm) make that share ~1e-3 of its free rays (measured: 4 of
+      2 138; the box: 0 of 3 000); bound 5e-3.
+    - It leaves out what it is for: on the closed box, the SPADs behind each face; on the
+      Bunny, its self-shadowed pairs too."""
+    from refnlos.scene.model import Box
+    from refnlos.transport.tracer import SIDE_MARGIN_M, _VIS_COUNT_BITS
+
+    if shape == "bunny" and PTS is None:
+        pytest.skip("Bunny CSV not available")
+    obj = (Box(0.45, 0.6, -0.1, 0.15, Diffuse(0.6)) if shape == "box"
+           else Polygon(tuple(map(tuple, PTS)), Diffuse(0.5)))
+    sc = Scene(name="table", objects=(obj,), spads=SpadArray(count=32),
+               capture=CaptureSettings(bounce_min=3, bounce_max=4))
+    run = _Run(sc, 1, 0, "connect", None, None, None, None)
+    g = run.kernel.g
+    pe = g.seg_pe.numpy().reshape(-1, 4).astype(np.float64)
+    cull = g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64)
+    spads = g.spads.numpy().reshape(-1, 2).astype(np.float64)
+    head = g.occ[0].numpy().reshape(-1, 2)
+    iv = g.occ[1].numpy().reshape(-1, 2)
+    ranges = g.occ[2].numpy().reshape(-1, 2)
+    entries = g.occ[3].numpy().reshape(-1, 4)
+    wall, S = int(g.wall_id[0]), len(spads)
+    assert ranges.shape == (2 * len(pe), 2)
+    mask = (1 << _VIS_COUNT_BITS) - 1
+    for i in range(len(pe)):
+        A, e = pe[i, :2], pe[i, 2:]
+        h = (e[0] * (spads[:, 1] - A[1]) - e[1] * (spads[:, 0] - A[0])) / np.linalg.norm(e)
+        st, c = head[i * S:(i + 1) * S].T
+        full = (c == 1) & (iv[np.minimum(st, len(iv) - 1), 0] <= 0) & \
+            (iv[np.minimum(st, len(iv) - 1), 1] >= 1)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            want = np.ones(S, bool) if i == wall else ~full & (sign * h > -SIDE_MARGIN_M)
+            first, count = ranges[2 * i + side]
+            row = entries[first:first + count]
+            assert row[:, 0].tolist() == np.nonzero(want)[0].tolist(), (i, side)
+            for s, ta, tb, w in zip(row[:, 0], *row[:, 1:3].view(np.float32).T, row[:, 3]):
+                st_s, c_s = head[i * S + s]
+                assert w & mask == min(c_s, mask)
+                if 1 <= c_s <= 16:
+                    assert (ta, tb) == tuple(iv[st_s]) and w >> _VIS_COUNT_BITS == st_s + 1
+    rng = np.random.default_rng(9)
+    n = free = missed = 0
+    while n < 3000:
+        i, s, u = int(rng.integers(len(pe))), int(rng.integers(S)), float(rng.random())
+        if i == wall:
+            continue
+        A, e, xs = pe[i, :2], pe[i, 2:], spads[s]
+        y = A + u * e
+        nf = np.array([e[1], -e[0]]) / np.linalg.norm(e)
+        nf *= np.sign(np.dot(xs - y, nf))          # the side that sees x_s
+        if cull[i] != 0 and cull[i] * (e[0] * (xs - A)[1] - e[1] * (xs - A)[0]) >= 0:
+            continue                               # the inside of a closed opaque shape
+        n += 1
+        if _brute_blocked(pe, cull, wall, i, y, nf, xs):
+            continue
+        free += 1
+        first, count = ranges[2 * i + (0 if e[0] * nf[1] - e[1] * nf[0] > 0 else 1)]
+        missed += s not in entries[first:first + count, 0]
+    assert free > 0.1 * n
+    assert missed <= 5e-3 * free, (missed, free)
+    listed = ranges[:, 1].sum()
+    # box: each face sees the SPADs on one side only; Bunny: also its self-shadowed pairs
+    # (measured: 0.60 and 0.45 of the 2 · segments · SPADs of a full loop)
+    assert listed <= (0.65 if shape == "box" else 0.5) * 2 * len(pe) * S, listed
+
+
+@pytest.mark.skipif(not FIG6.is_file(), reason="Flatland's fig6 scene not in the checkout")
+def test_visible_spad_table_gives_the_deposits_of_the_full_spad_loop(monkeypatch):
+    """fig6 Bunny, connect, same paths, float64 sums on one thread: the connection loop over
+    the table's entries deposits exactly what the loop over all 128 SPADs does (the entries
+    it skips are fully shadowed or behind the segment: their deposits are masked off)."""
+    import refnlos
+    from refnlos.transport import setup_cache, tracer
+
+    sc = refnlos.load_scene(FIG6)
+    sc = dataclasses.replace(sc, capture=dataclasses.replace(sc.capture, bounce_max=6))
+    kw = dict(samples=20_000, seed=5, estimator="connect", threads=1, reproducible=True)
+    setup_cache.clear()
+    a = render(sc, **kw)
+    setup_cache.clear()
+    monkeypatch.setattr(tracer, "visible_spads", lambda *args: ())   # no table: every SPAD
+    b = render(sc, **kw)
+    setup_cache.clear()
+    assert b.H.sum() > 0
+    np.testing.assert_array_equal(a.H, b.H)
