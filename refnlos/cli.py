@@ -552,7 +552,7 @@ def _scene_png_child(scene, path: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
     from .plot.scene import save_scene_png
 
-    save_scene_png(scene, path)
+    save_scene_png(scene, path, cache=True)
 
 
 def _draw_scene_png(scene, path: Path):
@@ -562,9 +562,16 @@ def _draw_scene_png(scene, path: Path):
     ``refnlos run`` of the fig6 Bunny to 1 %. Where a fork is not safe, the picture is drawn
     here, before the render, and None is returned: no ``fork`` (Windows) or macOS (its system
     libraries do not survive it), or another thread or Dr.Jit (its thread pool) already
-    running in this process (as when ``main()`` is called from a program or a test)."""
+    running in this process (as when ``main()`` is called from a program or a test).
+    A scene drawn before with the same code comes from the set-up cache: no process, no
+    matplotlib (:func:`refnlos.plot.scene.cached_scene_png`)."""
     import threading
 
+    from .plot.scene import cached_scene_png
+
+    if cached_scene_png(scene, path):
+        print(f"wrote {path}")
+        return None
     if sys.platform.startswith("linux") and "drjit" not in sys.modules and \
             threading.active_count() == 1:
         import multiprocessing as mp
@@ -577,7 +584,7 @@ def _draw_scene_png(scene, path: Path):
         return proc
     from .plot.scene import save_scene_png
 
-    save_scene_png(scene, path)
+    save_scene_png(scene, path, cache=True)
     print(f"wrote {path}")
     return None
 
@@ -591,7 +598,7 @@ def _drawn(proc, scene, path: Path) -> None:
     if proc.exitcode != 0:
         from .plot.scene import save_scene_png
 
-        save_scene_png(scene, path)
+        save_scene_png(scene, path, cache=True)
     print(f"wrote {path}")
 
 

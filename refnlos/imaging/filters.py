@@ -76,12 +76,14 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
     "same" alignment: out[..., n] = Σ_k H[..., n − k] · kernel[k + m]. Zero outside the window.
 
     ``method``: ``"direct"`` (loop over the 2m + 1 taps, vectorised over rows and bins) or
-    ``"fft"`` (scipy.fft, zero-padded to a fast length ≥ N + 2m).
+    ``"fft"`` (SciPy's pocketfft, :mod:`refnlos.imaging.fft`, zero-padded to a fast length
+    ≥ N + 2m).
     ``single``: with ``"fft"``, transforms in float32 and a complex64 / float32 result (what
     the float32 backprojection kernel consumes; relative error ~3·10⁻⁷ of max|out| for
     Flatland's 64 × 3333 H, ~5× faster on 2 cores); ignored by ``"direct"``.
     """
-    import scipy.fft
+    from . import fft as _fft    # scipy's pocketfft without `import scipy.fft` (~0.2 s)
+
     H = np.asarray(H)
     kernel = np.asarray(kernel)
     if kernel.ndim != 1 or len(kernel) % 2 != 1:
@@ -106,22 +108,24 @@ def convolve_time(H: np.ndarray, kernel: np.ndarray, method: str = "fft",
                     out[..., :n + k] += kval * src[..., -k:]
         return out
     if method == "fft":
-        L = scipy.fft.next_fast_len(n + 2 * m, real=False)
         complex_out = np.iscomplexobj(kernel) or np.iscomplexobj(H)
         if complex_out and not np.iscomplexobj(H):
             # Real data, complex kernel: one real FFT of H, two real inverse FFTs (half the
             # work of complex transforms of H), threaded over rows, at a fast length for real
             # transforms (3456 instead of 3402 for 3333 + 60 bins: 1.3× faster).
-            L = scipy.fft.next_fast_len(n + 2 * m, real=True)
-            Fh = scipy.fft.rfft(H.astype(real_t, copy=False), L, axis=-1, workers=-1)
+            L = _fft.next_fast_len(n + 2 * m, real=True)
+            Fh = _fft.rfft(H.astype(real_t, copy=False), L, axis=-1, workers=-1)
             kr = np.ascontiguousarray(kernel.real, dtype=real_t)
             ki = np.ascontiguousarray(kernel.imag, dtype=real_t)
-            re = scipy.fft.irfft(Fh * scipy.fft.rfft(kr, L), L, axis=-1, workers=-1)
-            im = scipy.fft.irfft(Fh * scipy.fft.rfft(ki, L), L, axis=-1, workers=-1)
+            re = _fft.irfft(Fh * _fft.rfft(kr, L), L, axis=-1, workers=-1)
+            im = _fft.irfft(Fh * _fft.rfft(ki, L), L, axis=-1, workers=-1)
             out = np.empty(H.shape, dtype=out_dtype)
             out.real = re[..., m:m + n]
             out.imag = im[..., m:m + n]
             return out
+        import scipy.fft
+
+        L = scipy.fft.next_fast_len(n + 2 * m, real=False)
         if complex_out:
             ct = np.complex64 if single else np.complex128
             Fh = scipy.fft.fft(H.astype(ct, copy=False), L, axis=-1)

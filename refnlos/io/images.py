@@ -370,7 +370,9 @@ def save_image(path: PathLike, recon_or_array: Any, *, tone: str = "linear", cma
         arrays["params"] = np.array(_meta.dumps(d.params))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, **arrays)
+                # stored, not deflated: float32 image values barely compress (fig6's 910 × 512
+                # image: 3.50 of 3.74 MB) and deflating took 0.19 s of a 2.7 s `refnlos run`
+                np.savez(f, **arrays)
     else:  # .h5 / .hdf5
         import h5py
 

@@ -5,9 +5,12 @@ Headless (Agg ``Figure`` objects, no pyplot); see :mod:`refnlos.plot._figure`.
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
 import os
-from typing import Union
+from pathlib import Path
+from typing import Optional, Union
 
 import numpy as np
 
@@ -179,12 +182,73 @@ def plot_scene(scene: Scene, ax=None, *, show_spads: bool = True, show_devices: 
     return ax
 
 
-def save_scene_png(scene: Scene, path: PathLike, *, dpi: int = 150, **kwargs) -> None:
+def save_scene_png(scene: Scene, path: PathLike, *, dpi: int = 150, cache: bool = False,
+                   **kwargs) -> None:
     """Draw ``scene`` (keyword arguments as :func:`plot_scene`) and save it atomically to
-    ``path`` (``.png``, or ``.pdf`` / ``.svg``)."""
+    ``path`` (``.png``, or ``.pdf`` / ``.svg``).
+
+    ``cache``: also keep the PNG in the on-disk set-up cache (:mod:`refnlos.runtime.disk_cache`),
+    where :func:`cached_scene_png` finds it for the same scene and settings."""
     fig, ax = new_axes(None, figsize=(8.2, 4.2))
     plot_scene(scene, ax, **kwargs)
     save_figure(fig, path, dpi=dpi)
+    if cache and str(path).lower().endswith(".png"):
+        from ..runtime import disk_cache
+
+        key = _picture_key(scene, dpi, kwargs)
+        if key is not None:
+            with open(path, "rb") as f:
+                disk_cache.store("scene-png", key, dict(png=np.frombuffer(f.read(), np.uint8)))
 
 
-__all__ = ["plot_scene", "save_scene_png", "MATERIAL_COLORS"]
+def cached_scene_png(scene: Scene, path: PathLike, *, dpi: int = 150, **kwargs) -> bool:
+    """Write ``path`` from the set-up cache if :func:`save_scene_png` with ``cache=True`` drew
+    this scene with these settings before (same scene, drawing code and matplotlib version);
+    returns whether it did. A fresh ``refnlos run`` of a scene drawn before then skips
+    matplotlib (~1 s of CPU beside the render on 2 cores)."""
+    from ..runtime import disk_cache
+    from ..io._atomic import atomic_path
+
+    key = _picture_key(scene, dpi, kwargs)
+    z = disk_cache.load("scene-png", key) if key is not None else None
+    if z is None or z["png"].dtype != np.uint8 or z["png"].ndim != 1 or \
+            bytes(z["png"][:8]) != b"\x89PNG\r\n\x1a\n":
+        return False
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(z["png"].tobytes())
+    return True
+
+
+#: The package folders whose code the scene picture depends on.
+_PICTURE_SOURCES = ("plot", "scene", "materials")
+
+
+@functools.lru_cache(maxsize=1)
+def _picture_code() -> str:
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha1()
+    for sub in _PICTURE_SOURCES:
+        for p in sorted((root / sub).rglob("*.py")):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _picture_key(scene: Scene, dpi, kwargs) -> Optional[str]:
+    """Key of a scene picture: the scene (its full repr), the settings, the drawing code and
+    matplotlib's version; None without matplotlib's metadata (no caching)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        mpl = version("matplotlib")
+    except PackageNotFoundError:
+        return None
+    h = hashlib.sha1()
+    for part in (repr(scene), repr(dpi), repr(sorted(kwargs.items())), mpl, _picture_code()):
+        h.update(part.encode())
+        h.update(b"|")
+    return h.hexdigest()
+
+
+__all__ = ["plot_scene", "save_scene_png", "cached_scene_png", "MATERIAL_COLORS"]

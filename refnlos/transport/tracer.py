@@ -19,11 +19,13 @@ Estimators (REFERENCE §2, §4), writing L_o = f E on the wall and E ≈ Φ / (2
   so every (path, bounce) is counted exactly once. A shadow ray is decided by the shadow
   intervals of its (segment, SPAD) pair (:func:`build_occluder_intervals`: the vertex's
   parameter against the union of the occluders' shadows on its segment; exact), the BVH only
-  for pairs with many intervals; neither tests the relay wall. The path loop only *records* its connecting vertices
-  (:class:`ConnectionRecords`); a second launch connects them, one lane per vertex, so the
-  loop over the SPADs runs on full SIMD packets (in the path loop, one lane in five connects on
-  the Bunny, and each packet ran the SPAD loop for the few that did). Extruded and temporal
-  renders, which draw random numbers per connection, connect inside the path loop.
+  for pairs with many intervals; neither tests the relay wall. A vertex loops only over the
+  SPADs of its segment's side that are not fully shadowed (:func:`visible_spads`). The path
+  loop only *records* its connecting vertices (:class:`ConnectionRecords`); a second launch
+  connects them, one lane per vertex, so the loop over the SPADs runs on full SIMD packets
+  (in the path loop, one lane in five connects on the Bunny, and each packet ran the SPAD
+  loop for the few that did). Extruded and temporal renders, which draw random numbers per
+  connection, connect inside the path loop, over every SPAD.
 
 Confocal: lane → spot l = SPAD l, deposits only into SPAD l. Exhaustive: lane → spot l, deposits
 into H[l, s, t]. Paths stop past ``bounce_max`` (or one earlier in connect mode once nothing more
@@ -336,8 +338,8 @@ def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
         dr.make_opaque(x)
         return x
 
-    g = SceneArrays(Array4f=mod.Array4f, Array4u=mod.Array4u, Array2f=T.Array2f, Array2u=T.Array2u, bvh=sd.bvh,
-                    Float=T.Float, UInt32=T.UInt32, Bool=T.Bool)
+    g = SceneArrays(Array4f=mod.Array4f, Array4u=mod.Array4u, Array2f=T.Array2f,
+                    Array2u=T.Array2u, bvh=sd.bvh, Float=T.Float, UInt32=T.UInt32, Bool=T.Bool)
     g.seg_pe = F(np.concatenate([p0, e], 1))
     g.seg_inv_len = F(1.0 / L)
     # Back-face culling for closed opaque shapes: den = d × e = d · right_normal · |e|; a hit
@@ -587,23 +589,22 @@ class ConnectionRecords:
     (:meth:`Kernel._trace`): position, incoming direction, segment and parameter on it,
     medium index, OPL, throughput, laser spot (and wavelength, dispersive scenes) — what the
     connection needs, bit for bit what the loop had. Slots come from an atomic counter;
-    vertices past ``capacity`` are counted but not stored."""
+    vertices past ``capacity`` are counted but not stored.
 
-    FIELDS = 10   # x (2), d (2), seg, hit_u, n_cur, tau, beta, l: 4 bytes each
+    Stored as three packets per record (x, d | hit_u, τ, β, n | segment, spot): one packet
+    scatter each (a SIMD store and shuffles) instead of a scatter per field (on this
+    machine's AVX-512, fig6 Bunny: ten masked scatters cost ~0.1 s of a 0.5 s path loop)."""
+
+    FIELDS = 10   # x (2), d (2), hit_u, tau, beta, n_cur, seg, l: 4 bytes each
 
     def __init__(self, T, capacity, dispersion):
         self.capacity = int(capacity)
         self.cap = dr.opaque(T.UInt32, self.capacity)
         self.count = dr.zeros(T.UInt32, 1)
         n = self.capacity
-        self.x = dr.empty(T.Array2f, n)
-        self.d = dr.empty(T.Array2f, n)
-        self.seg = dr.empty(T.UInt32, n)
-        self.hit_u = dr.empty(T.Float, n)
-        self.n_cur = dr.empty(T.Float, n)
-        self.tau = dr.empty(T.Float, n)
-        self.beta = dr.empty(T.Float, n)
-        self.l = dr.empty(T.UInt32, n)
+        self.xd = dr.empty(T.Float, 4 * n)       # x, d
+        self.ftbn = dr.empty(T.Float, 4 * n)     # hit_u, tau, beta, n_cur
+        self.sl = dr.empty(T.UInt32, 2 * n)      # seg, l
         self.lam = dr.empty(T.Float, n) if dispersion else None
 
     @classmethod
@@ -612,33 +613,30 @@ class ConnectionRecords:
 
     def put(self, K, x, d, seg, hit_u, n_cur, tau, beta, l, lam, active):
         """Record the vertices of the ``active`` lanes (inside the path loop)."""
+        A4 = K.g.Array4f
         slot = dr.scatter_inc(self.count, K.UInt32(0), active)
         ok = active & (slot < self.cap)
-        dr.scatter(self.x, x, slot, ok)
-        dr.scatter(self.d, d, slot, ok)
-        dr.scatter(self.seg, seg, slot, ok)
-        dr.scatter(self.hit_u, hit_u, slot, ok)
-        dr.scatter(self.n_cur, n_cur, slot, ok)
-        dr.scatter(self.tau, tau, slot, ok)
-        dr.scatter(self.beta, beta, slot, ok)
-        dr.scatter(self.l, l, slot, ok)
+        dr.scatter(self.xd, A4(x[0], x[1], d[0], d[1]), slot, ok)
+        dr.scatter(self.ftbn, A4(hit_u, tau, beta, n_cur), slot, ok)
+        dr.scatter(self.sl, K.g.Array2u(seg, l), slot, ok)
         if self.lam is not None:
             dr.scatter(self.lam, lam, slot, ok)
 
     def get(self, K, n):
         """The first ``n`` records, one lane each, ordered by segment: the lanes of a SIMD
-        packet then connect from one segment, so their occluder lists (gathers, loop
+        packet then connect from one segment, so their visible-SPAD lists (gathers, loop
         lengths) are the same (fig6 Bunny render: 1.36 → 1.1 s on 2 cores)."""
-        seg = np.asarray(self.seg.numpy()[:n])   # (LLVM: a view, no copy of the buffer)
+        seg = np.asarray(self.sl.numpy()[0:2 * n:2])   # (LLVM: a view, no copy of the buffer)
         if len(seg) and int(seg.max()) < (1 << 16):
             seg = seg.astype(np.uint16)      # NumPy's stable sort is a radix sort: ~5× faster
         # (aligned: a NumPy-made lane input otherwise changes the IR with its address)
         i = K.UInt32(aligned_array(np.argsort(seg, kind="stable"), np.uint32))
         lam = None if self.lam is None else dr.gather(K.Float, self.lam, i)
-        return (dr.gather(K.Array2f, self.x, i), dr.gather(K.Array2f, self.d, i),
-                dr.gather(K.UInt32, self.seg, i), dr.gather(K.Float, self.hit_u, i),
-                dr.gather(K.Float, self.n_cur, i), dr.gather(K.Float, self.tau, i),
-                dr.gather(K.Float, self.beta, i), dr.gather(K.UInt32, self.l, i), lam)
+        xd = dr.gather(K.g.Array4f, self.xd, i)
+        ftbn = dr.gather(K.g.Array4f, self.ftbn, i)
+        sl = dr.gather(K.g.Array2u, self.sl, i)
+        return (K.Array2f(xd[0], xd[1]), K.Array2f(xd[2], xd[3]), sl[0], ftbn[0], ftbn[3],
+                ftbn[1], ftbn[2], sl[1], lam)
 
 
 def record_capacity(n_paths: int, bounce_max: int, dispersion: bool = False) -> int:
@@ -817,7 +815,7 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
         k_end = k + dr.select(active, ran[1], 0)
     row = _row(K, l)
     spawn = shadow_origin(y, nf)
-    use_list = dr.full(K.Bool, False, dr.width(y))
+    by_intervals = dr.full(K.Bool, False, dr.width(y))
     if dr.hint(g.occ is not None, mode='scalar'):
         pair0 = seg * g.n_spads
         # The intervals cover t in [0, 1]: a hit within the end tolerance just past an end
@@ -853,15 +851,15 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
             tb = dr.reinterpret_array(K.Float, ent[2])
             ok &= ~((ta <= u_iv) & (u_iv <= tb))
             n_iv = ent[3] & ((1 << _VIS_COUNT_BITS) - 1)
-            use_list = n_iv <= OCCLUDER_INTERVALS
+            by_intervals = n_iv <= OCCLUDER_INTERVALS
             more = g.Array2u(ent[3] >> _VIS_COUNT_BITS, n_iv - 1)
-            ok &= ~_in_shadow(K, u_iv, more, ok & use_list & (n_iv > 1))
+            ok &= ~_in_shadow(K, u_iv, more, ok & by_intervals & (n_iv > 1))
         elif dr.hint(g.occ is not None, mode='scalar'):
             # Exact visibility from the pair's shadow intervals (build_occluder_intervals).
             head = dr.gather(g.Array2u, g.occ[0], pair0 + s, ok)
-            use_list = head[1] <= OCCLUDER_INTERVALS
-            ok &= ~_in_shadow(K, u_iv, head, ok & use_list)
-        ok &= ~_ray_blocked(K, spawn, w, t_ray, seg, ok & ~use_list)
+            by_intervals = head[1] <= OCCLUDER_INTERVALS
+            ok &= ~_in_shadow(K, u_iv, head, ok & by_intervals)
+        ok &= ~_ray_blocked(K, spawn, w, t_ray, seg, ok & ~by_intervals)
         t_dl = c.fal * ds
         if dr.hint(_temporal(K, "wall") is not None, mode='scalar'):
             t_dl = t_dl + K.tp.wall_scatter_delay(trng)
