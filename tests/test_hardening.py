@@ -490,7 +490,7 @@ def test_disk_full_on_reconstruct_is_one_line(capsys, files, tmp_path, monkeypat
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(np, "savez_compressed", full)
+    monkeypatch.setattr(np, "savez", full)          # (image.npz: stored)
     rc, _, err = cli(capsys, "reconstruct", cap, "-o", tmp_path / "img.npz", *GRID)
     one_line(rc, err, "No space left on device", "free some space", status=1)
     assert sorted(os.listdir(tmp_path)) == []        # no temporary or partial file
