@@ -105,6 +105,17 @@ def test_merge_intervals_unions_per_pair():
     np.testing.assert_allclose(iv, [[0.1, 0.3], [0.0, 0.1], [0.5, 0.9], [0.4, 0.4]])
 
 
+def _connect_arrays(sc):
+    """The connect kernel's uploaded arrays of ``sc``: (g, segments (p0, e) float64, cull signs,
+    SPADs, interval heads, intervals, wall index, SPAD count)."""
+    g = _Run(sc, 1, 0, "connect", None, None, None, None).kernel.g
+    spads = g.spads.numpy().reshape(-1, 2).astype(np.float64)
+    return (g, g.seg_pe.numpy().reshape(-1, 4).astype(np.float64),
+            g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64), spads,
+            g.occ[0].numpy().reshape(-1, 2), g.occ[1].numpy().reshape(-1, 2),
+            int(g.wall_id[0]), len(spads))
+
+
 def _brute_blocked(pe, cull, wall, i, y, nrm, xs):
     """The kernel's any-hit shadow test in float64 NumPy (intersect._segment_hit with the
     spawn offset and shadow length of :mod:`refnlos.transport.rays`), every segment but i
@@ -137,14 +148,7 @@ def test_intervals_decide_as_the_ray_test(shape):
            else Box(0.45, 0.6, -0.1, 0.15, Diffuse(0.6)))
     sc = Scene(name="shadow", objects=(Segment((0.0, 0.2), (0.0, -0.2)), obj),
                spads=SpadArray(count=32), capture=CaptureSettings(bounce_min=3, bounce_max=4))
-    run = _Run(sc, 1, 0, "connect", None, None, None, None)
-    g = run.kernel.g
-    pe = g.seg_pe.numpy().reshape(-1, 4).astype(np.float64)
-    cull = g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64)
-    spads = g.spads.numpy().reshape(-1, 2).astype(np.float64)
-    head = g.occ[0].numpy().reshape(-1, 2)
-    iv = g.occ[1].numpy().reshape(-1, 2)
-    wall, S = int(g.wall_id[0]), len(spads)
+    g, pe, cull, spads, head, iv, wall, S = _connect_arrays(sc)
     rng = np.random.default_rng(5)
     n = bad = blocked = 0
     while n < 4000:
@@ -191,16 +195,9 @@ def test_visible_spad_table_keeps_every_connection_that_can_deposit(shape):
            else Polygon(tuple(map(tuple, PTS)), Diffuse(0.5)))
     sc = Scene(name="table", objects=(obj,), spads=SpadArray(count=32),
                capture=CaptureSettings(bounce_min=3, bounce_max=4))
-    run = _Run(sc, 1, 0, "connect", None, None, None, None)
-    g = run.kernel.g
-    pe = g.seg_pe.numpy().reshape(-1, 4).astype(np.float64)
-    cull = g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64)
-    spads = g.spads.numpy().reshape(-1, 2).astype(np.float64)
-    head = g.occ[0].numpy().reshape(-1, 2)
-    iv = g.occ[1].numpy().reshape(-1, 2)
+    g, pe, cull, spads, head, iv, wall, S = _connect_arrays(sc)
     ranges = g.occ[2].numpy().reshape(-1, 2)
     entries = g.occ[3].numpy().reshape(-1, 4)
-    wall, S = int(g.wall_id[0]), len(spads)
     assert ranges.shape == (2 * len(pe), 2)
     mask = (1 << _VIS_COUNT_BITS) - 1
     for i in range(len(pe)):
