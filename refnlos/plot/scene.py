@@ -9,7 +9,6 @@ import functools
 import hashlib
 import math
 import os
-from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
@@ -226,13 +225,9 @@ _PICTURE_SOURCES = ("plot", "scene", "materials")
 
 @functools.lru_cache(maxsize=1)
 def _picture_code() -> str:
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha1()
-    for sub in _PICTURE_SOURCES:
-        for p in sorted((root / sub).rglob("*.py")):
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
+    from ..runtime.disk_cache import source_fingerprint
+
+    return source_fingerprint(_PICTURE_SOURCES)
 
 
 def _picture_key(scene: Scene, dpi, kwargs) -> Optional[str]:

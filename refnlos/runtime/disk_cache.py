@@ -58,18 +58,27 @@ def cache_dir() -> Optional[Path]:
     return base / "refnlos" / "setup"
 
 
-@functools.lru_cache(maxsize=1)
-def engine_fingerprint() -> str:
-    """SHA-1 of the refnlos version and of every ``.py`` file under :data:`ENGINE_SOURCES`
-    (relative path and bytes, in sorted order); computed once per process."""
-    from .. import __version__
-
+def source_fingerprint(folders) -> str:
+    """SHA-1 of every ``.py`` file under the package ``folders`` (names relative to the
+    package; relative path and bytes, in sorted order): the key part that changes whenever
+    the code computing a cached result does."""
     root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha1(f"refnlos {__version__}".encode())
-    for sub in ENGINE_SOURCES:
+    h = hashlib.sha1()
+    for sub in folders:
         for p in sorted((root / sub).rglob("*.py")):
             h.update(str(p.relative_to(root)).encode())
             h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def engine_fingerprint() -> str:
+    """SHA-1 of the refnlos version and of the source under :data:`ENGINE_SOURCES`
+    (:func:`source_fingerprint`); computed once per process."""
+    from .. import __version__
+
+    h = hashlib.sha1(f"refnlos {__version__}".encode())
+    h.update(source_fingerprint(ENGINE_SOURCES).encode())
     return h.hexdigest()
 
 

@@ -77,6 +77,11 @@ class SceneArrays:
     min_sensor_dist: float = 0.0  # Python float
     spad_inv_disc: Any = None   # (S,) 1 / wall length inside the capture disc (vicinity)
 
+    def wall_index(self) -> int:
+        """``wall_id`` as a Python int (it is uploaded as an opaque one-element array)."""
+        w = self.wall_id
+        return int(w[0]) if hasattr(w, "__getitem__") else int(w)
+
 
 @dataclass
 class KernelConstants:

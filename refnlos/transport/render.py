@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import sys
 import threading
 import time
 import warnings
@@ -763,7 +764,10 @@ def _accumulate(run, progress, callback):
 def _bar(progress, run):
     if not progress:
         return None
-    from tqdm.auto import tqdm
+    if "ipykernel" in sys.modules:     # a notebook: tqdm's widget bar
+        from tqdm.auto import tqdm
+    else:                              # a terminal: the same bar without tqdm.auto's asyncio
+        from tqdm.std import tqdm      # import (~40 ms of a fresh `refnlos run`)
     return tqdm(total=run.n_batches, unit="batch",
                 desc=f"render {run.scene.name} ({run.estimator}, {run.mode})")
 

@@ -92,7 +92,7 @@ def _lookup(cache, name, key, build):
     return value
 
 
-def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=(), derive=None):
+def cached_shadow_tables(T, g, n_seg: int, n_spads: int, build, constants=(), derive=None):
     """``build(T, g, n_seg, n_spads)`` (:func:`refnlos.transport.tracer.build_occluder_intervals`)
     memoised on its inputs: the uploaded float32 segment records ``g.seg_pe`` and ``g.seg_aux``
     (culling), the SPADs ``g.spads``, the wall index, the ``constants`` (version, interval
@@ -105,7 +105,7 @@ def cached_occluder_lists(T, g, n_seg: int, n_spads: int, build, constants=(), d
     key = content_key("occluders", T.name, int(n_seg), int(n_spads),
                       np.asarray(g.seg_pe.numpy()), np.asarray(g.seg_aux.numpy()),
                       np.asarray(g.spads.numpy()),
-                      int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else g.wall_id,
+                      g.wall_index(),
                       tuple(constants))
 
     def make():

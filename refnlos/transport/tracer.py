@@ -483,15 +483,15 @@ class Kernel:
         self.last_records = None
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
-            from .setup_cache import cached_occluder_lists
+            from .setup_cache import cached_shadow_tables
             g = self.g
-            wall = int(g.wall_id[0]) if hasattr(g.wall_id, "__getitem__") else int(g.wall_id)
 
             def derive(head, iv):
-                return visible_spads(head, iv, g.seg_pe.numpy(), g.spads.numpy(), wall)
+                return visible_spads(head, iv, g.seg_pe.numpy(), g.spads.numpy(),
+                                     g.wall_index())
 
             # (head, intervals, per (segment, side) visible-SPAD ranges, their entries)
-            self.g.occ = cached_occluder_lists(
+            self.g.occ = cached_shadow_tables(
                 T, self.g, sd.n_segments, self.n_spads, build_occluder_intervals,
                 ("intervals", OCCLUDER_INTERVALS, OCCLUDER_BEHIND_M, SEGMENT_TOL_M,
                  OCCLUDER_BUILD_MAX, OCCLUDER_ENTRIES_MAX), derive=derive)
@@ -592,8 +592,9 @@ class ConnectionRecords:
     vertices past ``capacity`` are counted but not stored.
 
     Stored as three packets per record (x, d | hit_u, τ, β, n | segment, spot): one packet
-    scatter each (a SIMD store and shuffles) instead of a scatter per field (on this
-    machine's AVX-512, fig6 Bunny: ten masked scatters cost ~0.1 s of a 0.5 s path loop)."""
+    scatter each instead of a scatter per field, so fewer operations (fig6 Bunny on 2 AVX2
+    cores: the path loop took the same time within the noise, 444–494 ms against 444–530 ms
+    with ten field scatters)."""
 
     FIELDS = 10   # x (2), d (2), hit_u, tau, beta, n_cur, seg, l: 4 bytes each
 

@@ -79,3 +79,25 @@ def test_general_kernel_equals_specialised():
 def test_progress_bar_runs(capsys):
     cap = render(SC, samples=20_000, batch_size=10_000, seed=1, progress=True)
     assert cap.samples == 20_000
+    assert "2/2" in capsys.readouterr().err        # tqdm's bar counted both batches
+
+
+def test_progress_bar_in_a_terminal_skips_tqdm_auto():
+    """Outside a notebook the bar is tqdm.std's: a fresh process does not import tqdm.auto
+    and the asyncio it pulls in (~40 ms of every `refnlos run`)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from refnlos.scene.model import Scene, Segment, SpadArray\n"
+            "from refnlos.transport import render\n"
+            "sc = Scene(name='line', objects=(Segment((0.0, 0.2), (0.0, -0.2)),), "
+            "spads=SpadArray(count=4))\n"
+            "c = render(sc, samples=2_000, batch_size=1_000, seed=1, progress=True)\n"
+            "print(c.samples, 'tqdm.std' in sys.modules, 'tqdm.auto' in sys.modules, "
+            "'asyncio' in sys.modules)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.split() == ["2000", "True", "False", "False"], p.stdout
+    assert "2/2" in p.stderr
