@@ -286,13 +286,23 @@ def draw_segments(rgb: np.ndarray, segments: np.ndarray, x_m: np.ndarray, y_m: n
     ny, nx = out.shape[:2]
     dx = (x_m[-1] - x_m[0]) / (nx - 1) if nx > 1 else 1.0
     dy = (y_m[-1] - y_m[0]) / (ny - 1) if ny > 1 else 1.0
-    for (a, b) in np.asarray(segments, dtype=np.float64):
-        n = int(np.ceil(2 * max(abs(b[0] - a[0]) / abs(dx), abs(b[1] - a[1]) / abs(dy)))) + 2
-        t = np.linspace(0.0, 1.0, n)
-        px = np.rint((a[0] + t * (b[0] - a[0]) - x_m[0]) / dx).astype(np.int64)
-        py = np.rint((a[1] + t * (b[1] - a[1]) - y_m[0]) / dy).astype(np.int64)
-        ok = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
-        out[py[ok], px[ok]] = color
+    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
+    if len(seg) == 0:
+        return out
+    a, b = seg[:, 0], seg[:, 1]
+    # n points per segment, at t = i / (n − 1) (np.linspace's values), all segments at once
+    # (one NumPy pass instead of one per segment: the Bunny's 780 took 60 ms)
+    n = np.ceil(2 * np.maximum(np.abs(b[:, 0] - a[:, 0]) / abs(dx),
+                               np.abs(b[:, 1] - a[:, 1]) / abs(dy))).astype(np.int64) + 2
+    which = np.repeat(np.arange(len(seg)), n)
+    i = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    t = i * np.repeat(1.0 / (n - 1), n)
+    t[np.cumsum(n) - 1] = 1.0
+    a, b = a[which], b[which]
+    px = np.rint((a[:, 0] + t * (b[:, 0] - a[:, 0]) - x_m[0]) / dx).astype(np.int64)
+    py = np.rint((a[:, 1] + t * (b[:, 1] - a[:, 1]) - y_m[0]) / dy).astype(np.int64)
+    ok = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
+    out[py[ok], px[ok]] = color
     return out
 
 

@@ -112,6 +112,41 @@ def test_png_overlay_draws_the_scene(tmp_path):
         save_image(tmp_path / "x.png", rec.image, overlay=seg)
 
 
+def _draw_one_by_one(rgb, segments, x_m, y_m, color):
+    """Reference rasteriser: each segment on its own, n points at np.linspace(0, 1, n)."""
+    out = rgb.copy()
+    ny, nx = out.shape[:2]
+    dx = (x_m[-1] - x_m[0]) / (nx - 1) if nx > 1 else 1.0
+    dy = (y_m[-1] - y_m[0]) / (ny - 1) if ny > 1 else 1.0
+    for a, b in np.asarray(segments, dtype=np.float64):
+        n = int(np.ceil(2 * max(abs(b[0] - a[0]) / abs(dx), abs(b[1] - a[1]) / abs(dy)))) + 2
+        t = np.linspace(0.0, 1.0, n)
+        px = np.rint((a[0] + t * (b[0] - a[0]) - x_m[0]) / dx).astype(np.int64)
+        py = np.rint((a[1] + t * (b[1] - a[1]) - y_m[0]) / dy).astype(np.int64)
+        ok = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
+        out[py[ok], px[ok]] = color
+    return out
+
+
+def test_draw_segments_is_the_per_segment_rasteriser():
+    """All segments in one NumPy pass: the same pixels as drawing them one by one (random
+    segments partly outside the picture, reversed x axes, points, one-pixel pictures)."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        ny, nx = (int(v) for v in rng.integers(1, 200, 2))
+        x_m = np.linspace(*np.sort(rng.uniform(-2, 2, 2)), nx)
+        y_m = np.linspace(*np.sort(rng.uniform(-1, 3, 2)), ny)
+        if trial % 3 == 1:
+            x_m = x_m[::-1]
+        segs = rng.uniform(-3, 3, (int(rng.integers(0, 40)), 2, 2))
+        if trial % 5 == 2 and len(segs):
+            segs[0, 1] = segs[0, 0]                 # a point
+        rgb = rng.integers(0, 255, (ny, nx, 3)).astype(np.uint8)
+        got = images.draw_segments(rgb, segs, x_m, y_m, (0, 255, 255))
+        np.testing.assert_array_equal(got, _draw_one_by_one(rgb, segs, x_m, y_m, (0, 255, 255)))
+        assert got is not rgb
+
+
 def test_phase_png(tmp_path):
     phase = np.array([[-np.pi, 0.0, np.pi, np.pi / 2]])
     save_phase_png(tmp_path / "ph.png", phase)
