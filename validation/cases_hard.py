@@ -580,7 +580,10 @@ def hard_mirror_corridor(full: bool) -> List[CaseResult]:
     W, a, rho, dt = 2.0, 0.005, 0.5, 1e-3
     sc = corridor_scene(W, a, rho, dt)
     n = _n(full, 100_000, 4_000_000)
-    n_b = 8
+    # 32 batches: the standard errors come from the batches' spread, and 8 gave a poor estimate
+    # of it (the onset bin's relative error: 0.0104 … 0.0190 across seeds 39–41, 0.0192 …
+    # 0.0202 with 32), so |z| reached 5.6 at seed 39 where the bin was 0.94 × its expectation
+    n_b = 32
     est, cap = batches(sc, n, n_b, estimator="vicinity", seed=39)
     edges = 2 * W + dt * np.arange(sc.capture.n_bins + 1)
     tc = 0.5 * (edges[1:] + edges[:-1])
