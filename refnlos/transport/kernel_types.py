@@ -143,6 +143,8 @@ class KernelContext:
     first: Any = None
     count: Any = None
     per_spot: Any = None
+    seeds: Any = None           # (state, sequence) batch seeds of the paths' streams
+    tseeds: Any = None          # ... of the temporal-delay streams (tracer.path_rng)
     # connect estimator, compacted: the path loop records its connecting vertices here and a
     # second launch connects them (tracer.ConnectionRecords); None: connect inside the loop
     records: Any = None

@@ -32,7 +32,7 @@ from ..runtime.resources import check_memory
 from .scene_data import TransportError, general_features, prepare
 from ..runtime.memo import IdentityMemo
 from .temporal import build_temporal
-from .tracer import Kernel, record_buffer_bytes
+from .tracer import Kernel, default_lanes, record_buffer_bytes
 
 #: True once a kernel launch was abandoned by an interruption (its worker thread still runs
 #: in Dr.Jit): the command line then ends the process with ``os._exit`` after writing its
@@ -459,7 +459,7 @@ class _Run:
         self.used, self.per_bounce = resolve_estimator(
             self.estimator, cap.bounce_min, cap.bounce_max, extruded=self.extruded,
             temporal=self.temporal is not None)
-        n_lanes = int(lanes) if lanes else (1 << 20 if self.backend == "cuda" else 1 << 17)
+        n_lanes = int(lanes) if lanes else default_lanes(self.backend)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
             if self.rel_error is not None:  # batches small enough to stop early

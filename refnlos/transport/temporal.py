@@ -25,9 +25,9 @@ Times are OPL metres (c = 1) like everything else. The profiles are small frozen
 ``sample(u)`` maps a uniform Float u ∈ [0, 1) to a delay with Dr.Jit (inverse CDF), ``cdf`` /
 ``pdf`` / :meth:`TimeProfile.kernel_on_bins` are NumPy, for tests and post-processing.
 
-Delays use their own per-lane random stream (``lane_rng`` with the batch seeds XOR-ed by
-constants): the spatial paths of a render with profiles are the same as without them (same seed,
-batch size and lanes), as long as the time-window culling stops the same paths (a path is only
+Delays use their own random stream per path (``tracer.path_rng`` with the batch seeds XOR-ed
+by constants): the spatial paths of a render with profiles are the same as without them (same
+seed and batch size), as long as the time-window culling stops the same paths (a path is only
 culled when no delay, however small, could bring it back into the window).
 """
 from __future__ import annotations

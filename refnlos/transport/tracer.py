@@ -41,7 +41,7 @@ specular chain shares one elevation. Connection segments draw their own sec φ. 
 Temporal terms (``temporal``, :mod:`.temporal`): an emitter delay is added to τ when a path
 starts, a scattering delay at every vertex whose material has a profile (before its deposits,
 so the deposit and the continuation share it), and a sensor delay (plus the wall's scattering
-delay at x_s) per deposit; they draw from a second per-lane PCG32 stream, so the spatial paths
+delay at x_s) per deposit; they draw from a second PCG32 stream per path, so the spatial paths
 do not change. The culling bound is lowered by ``TemporalSpec.cull_slack_m`` for delays that
 can be negative.
 """
@@ -436,7 +436,7 @@ class Kernel:
         self.wavelength_um = (None if wavelength_nm is None else
                               dr_opaque_float(T, float(wavelength_nm) * 1e-3))
         self.tally = bool(tally)
-        self.lanes = int(lanes) if lanes else (1 << 20 if T.name == "cuda" else 1 << 17)
+        self.lanes = int(lanes) if lanes else default_lanes(T.name)
         self.bounce_max = int(bounce_max)
         self.mode, self.estimator = mode, estimator
         self.g = upload(T, sd, cells)
@@ -546,11 +546,17 @@ class Kernel:
         K.first = lane * q_o + dr.minimum(lane, r_o)
         K.count = q_o + dr.select(lane < r_o, 1, 0)
         K.per_spot = dr.opaque(UInt32, per_spot)
-        rng = lane_rng(T, n_lanes, initstate, initseq)
-        # Temporal delays draw from their own streams: the spatial paths stay those of the
-        # render without profiles (same seed).
-        trng = None if self.temporal is None else lane_rng(
-            T, n_lanes, initstate ^ TEMPORAL_STATE_XOR, initseq ^ TEMPORAL_SEQ_XOR)
+        # One random stream per path (path_rng): a lane starts with its first path's and is
+        # reseeded at every regeneration. Temporal delays draw from their own streams: the
+        # spatial paths stay those of the render without profiles (same seed).
+        U64 = T.UInt64
+        K.seeds = (dr.opaque(U64, initstate), dr.opaque(U64, initseq))
+        rng = path_rng(T, K.first, *K.seeds)
+        trng = None
+        if self.temporal is not None:
+            K.tseeds = (dr.opaque(U64, initstate ^ TEMPORAL_STATE_XOR),
+                        dr.opaque(U64, initseq ^ TEMPORAL_SEQ_XOR))
+            trng = path_rng(T, K.first, *K.tseeds)
         K.records = None
         if self.compact and trng is None and not self.extruded:
             dispersion = bool(self.features.get("has_dispersion", False))
@@ -579,6 +585,25 @@ class Kernel:
 
 
 dr = _drjit()
+
+#: SIMD lanes of the path loop on the CPU (LLVM). Each lane traces its share of the batch's
+#: paths one after the other, and a SIMD packet runs until its slowest lane is done: with few
+#: paths per lane, the packet idles on the lanes whose paths were short (fig6 Bunny, 2^17
+#: lanes, ~7.6 paths per lane: 71 % of the packets' iterations were used). 2^13 lanes give each
+#: lane ~16× more paths, so the sums of path lengths even out. Measured on 2 AVX2 cores,
+#: interleaved, 5 rounds, render wall time 2^14 / 2^17 lanes: Line vicinity 0.71, lens
+#: connect 0.81, Bunny vicinity 0.83, fig6 0.87, three 0.91, Bunny 128-SPAD bounce 3 0.96;
+#: 2^13 / 2^14: 0.94, 0.93, fig6 1.04 (noise). A fixed number, not one per thread: the
+#: random streams follow the lanes, so a seed gives the same paths whatever the threads.
+LLVM_LANES = 1 << 13
+#: SIMD lanes on the GPU (CUDA): enough threads in flight to hide memory latency.
+CUDA_LANES = 1 << 20
+
+
+def default_lanes(backend: str) -> int:
+    """Lanes of a render's path loop on ``backend`` (``"cuda"`` or ``"llvm"``)."""
+    return CUDA_LANES if backend == "cuda" else LLVM_LANES
+
 
 #: Largest buffer of connecting vertices of one batch (bytes; see record_capacity).
 RECORD_BUDGET_BYTES = 96 << 20
@@ -679,12 +704,32 @@ def lane_rng(T, n_lanes: int, initstate: int, initseq: int):
     Mitsuba's independent sampler, each lane's state and increment are hashed from
     (lane, batch seed) instead.
     """
-    lane = dr.arange(T.UInt64, n_lanes)
-    s = _splitmix64(T, lane ^ dr.opaque(T.UInt64, initstate))
-    q = _splitmix64(T, (lane * T.UInt64(0xD1B54A32D192ED03)) ^ dr.opaque(T.UInt64, initseq))
+    return path_rng(T, dr.arange(T.UInt32, n_lanes), dr.opaque(T.UInt64, initstate),
+                    dr.opaque(T.UInt64, initseq))
+
+
+def path_rng(T, P, seed_state, seed_seq):
+    """PCG32 generators, one per entry of ``P`` (UInt32 path numbers in the batch), whose
+    state and increment are hashed from (P, the batch seeds ``seed_state`` / ``seed_seq``,
+    opaque UInt64): :func:`lane_rng` with lane := path. The path loop reseeds a lane with its
+    next path's stream when it regenerates, so a path's random numbers depend only on the
+    seed, the batch and its number, never on the lanes (their count is a speed setting:
+    :data:`LLVM_LANES`, :data:`CUDA_LANES`) nor on the paths traced before it in its lane."""
+    p = T.UInt64(P)
+    s = _splitmix64(T, p ^ seed_state)
+    q = _splitmix64(T, (p * T.UInt64(0xD1B54A32D192ED03)) ^ seed_seq)
     rng = T.PCG32(1)
     rng.seed(s, q)
     return rng
+
+
+def _reseed(K, rng, regen, P, seeds):
+    """Give the ``regen`` lanes the stream of their new path number ``P`` (:func:`path_rng`)."""
+    if rng is None:
+        return
+    fresh = path_rng(K.T, P, *seeds)
+    rng.state = dr.select(regen, fresh.state, rng.state)
+    rng.inc = dr.select(regen, fresh.inc, rng.inc)
 
 
 def _wall_vertex(K):
@@ -1025,6 +1070,9 @@ def _trace_paths(K, rng, trng=None):
         # ---------------- regenerate: the lane starts its next path
         regen = ~found & (path + 1 < K.count)
         path = dr.select(regen, path + 1, path)
+        _reseed(K, rng, regen, K.first + path, K.seeds)
+        if dr.hint(trng is not None, mode='scalar'):
+            _reseed(K, trng, regen, K.first + path, K.tseeds)
         l2, x2, d2, tau2, seg2, u2_ = _start_path(K, K.first + path)
         if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
             tau2 = tau2 + K.tp.emitter_delay(trng)

@@ -74,3 +74,24 @@ def test_reproducible_is_bitwise_identical_across_runs_and_threads():
     # Same paths as the float32-atomic default (only the summation differs).
     d = render(SC, threads=2, **{**kw, "reproducible": False})
     np.testing.assert_allclose(d.H, a.H, rtol=1e-5, atol=1e-6 * a.H.max())
+
+
+@pytest.mark.parametrize("estimator", ["vicinity", "connect", "connect+profiles"])
+def test_paths_do_not_depend_on_the_lanes(estimator):
+    """Each path has its own random stream (tracer.path_rng; a lane is reseeded when it starts
+    its next path; the temporal delays' streams too), so the lane count is a speed setting
+    only: one path per lane, ~7 and 30 paths per lane trace the same paths (the same vertex
+    count) and, with float64 sums, give the same H bit for bit."""
+    import refnlos
+    from refnlos.transport.temporal import ExponentialDelay, GaussianProfile
+
+    sc = refnlos.load_scene("Bunny")
+    kw = dict(samples=30_000, estimator=estimator.split("+")[0], seed=11, reproducible=True)
+    if estimator.endswith("+profiles"):
+        kw.update(emitter_profile=GaussianProfile(0.05), sensor_profile=ExponentialDelay(0.02))
+    caps = [render(sc, lanes=n, **kw) for n in (30_000, 4096, 1000)]
+    assert [c.metadata["lanes"] for c in caps] == [30_000, 4096, 1000]
+    assert len({c.metadata["vertices"] for c in caps}) == 1
+    assert caps[0].metadata["vertices"] > 60_000          # paths were traced
+    for c in caps[1:]:
+        assert np.array_equal(c.H, caps[0].H)
