@@ -20,7 +20,8 @@ References, independent of the estimator under test where one exists:
   ``connect`` render likewise.
 
 Each curve grows the sample count ×4 from N0 until the error is below STOP_ERROR or one render
-takes longer than TIME_CAP_S; ``deterministic`` (bounce 3 only: its error does not depend on the
+takes longer than TIME_CAP_S; every point is SHORT_ROUNDS rounds (seeds) while one render takes
+less than SHORT_S, else benchmarks._common.reps_for's; ``deterministic`` (bounce 3 only: its error does not depend on the
 samples) and scenes where it does not apply are marked. Time to 1 % / 5 % is interpolated
 log-log on each curve (benchmarks._common.interp_time_to).
 """
@@ -43,6 +44,10 @@ from _common import (ROOT, SMOKE, interp_time_to, median, reps_for, rel_l2, scen
                      spread, with_capture, with_spads)
 
 TIME_CAP_S = size(3.0, 0.05)
+#: Rounds per point while one render is short (< SHORT_S): "auto vs the best single estimator"
+#: is the median of per-round ratios of interpolated times, and at 5 rounds its spread on the
+#: glass scene, where auto and connect do the same work, was 1.04×–1.30× (scheduler noise).
+SHORT_ROUNDS, SHORT_S = 11, 0.5
 N0 = size(1_000, 300)
 N_MAX = size(1_000 * 4 ** 8, 1_200)
 STOP_ERROR = 0.003
@@ -130,7 +135,9 @@ def test_auto_accuracy_vs_time(record, key):
         last = max((curves[e]["points"][-1]["time_s"] for e in live if curves[e]["points"]),
                    default=None)
         runs = {e: dict(errs=[], rel=[], terrs=[], times=[], engine=[]) for e in live}
-        for rep in range(reps_for(last)):
+        rounds = SHORT_ROUNDS if (not SMOKE and (last is None or last < SHORT_S)) \
+            else reps_for(last)
+        for rep in range(rounds):
             # interleaved, the order rotated every repeat (the first of a round is not always
             # the same estimator)
             k = rep % len(live)
