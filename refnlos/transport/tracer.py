@@ -593,8 +593,8 @@ dr = _drjit()
 #: lane ~16× more paths, so the sums of path lengths even out. Measured on 2 AVX2 cores,
 #: interleaved, 5 rounds, render wall time 2^14 / 2^17 lanes: Line vicinity 0.71, lens
 #: connect 0.81, Bunny vicinity 0.83, fig6 0.87, three 0.91, Bunny 128-SPAD bounce 3 0.96;
-#: 2^13 / 2^14: 0.94, 0.93, fig6 1.04 (noise). A fixed number, not one per thread: the
-#: random streams follow the lanes, so a seed gives the same paths whatever the threads.
+#: 2^13 / 2^14: 0.94, 0.93, fig6 1.04 (noise). The paths do not depend on it (one random
+#: stream per path: path_rng).
 LLVM_LANES = 1 << 13
 #: SIMD lanes on the GPU (CUDA): enough threads in flight to hide memory latency.
 CUDA_LANES = 1 << 20
@@ -695,26 +695,22 @@ def _splitmix64(T, x):
     return z ^ (z >> 31)
 
 
-def lane_rng(T, n_lanes: int, initstate: int, initseq: int):
-    """One PCG32 generator per lane with *hashed* per-lane state and stream.
+def path_rng(T, P, seed_state, seed_seq):
+    """PCG32 generators, one per entry of ``P`` (UInt32 path numbers in the batch), with
+    *hashed* state and stream: both are splitmix64 hashes of (P, the batch seeds
+    ``seed_state`` / ``seed_seq``, opaque UInt64).
 
-    Dr.Jit's ``PCG32(n, initstate, initseq)`` gives lane i the state and increment
+    Dr.Jit's ``PCG32(n, initstate, initseq)`` gives entry i the state and increment
     ``initstate + i`` and ``initseq + i``; PCG streams that close together are correlated
     (measured: the per-seed spread of a 10^6-path render was 1.8x the i.i.d. value). As in
-    Mitsuba's independent sampler, each lane's state and increment are hashed from
-    (lane, batch seed) instead.
-    """
-    return path_rng(T, dr.arange(T.UInt32, n_lanes), dr.opaque(T.UInt64, initstate),
-                    dr.opaque(T.UInt64, initseq))
+    Mitsuba's independent sampler, they are hashed instead.
 
-
-def path_rng(T, P, seed_state, seed_seq):
-    """PCG32 generators, one per entry of ``P`` (UInt32 path numbers in the batch), whose
-    state and increment are hashed from (P, the batch seeds ``seed_state`` / ``seed_seq``,
-    opaque UInt64): :func:`lane_rng` with lane := path. The path loop reseeds a lane with its
-    next path's stream when it regenerates, so a path's random numbers depend only on the
-    seed, the batch and its number, never on the lanes (their count is a speed setting:
-    :data:`LLVM_LANES`, :data:`CUDA_LANES`) nor on the paths traced before it in its lane."""
+    The path loop starts each lane with its first path's stream and reseeds it when the lane
+    starts its next path, so a path's random numbers depend only on the seed, the batch and
+    the path's number: never on the lanes (their count is a speed setting, :data:`LLVM_LANES`,
+    :data:`CUDA_LANES`) nor on the paths traced before it in its lane. (Earlier, the paths of
+    a lane shared one stream, with 2^17 lanes on the CPU: a batch of at most 2^17 paths had one
+    path per lane, and its paths keep the streams they had.)"""
     p = T.UInt64(P)
     s = _splitmix64(T, p ^ seed_state)
     q = _splitmix64(T, (p * T.UInt64(0xD1B54A32D192ED03)) ^ seed_seq)
