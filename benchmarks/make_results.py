@@ -261,7 +261,14 @@ def _paired_ratios(curve_a, curve_b, level):
     from _common import interp_time_to
 
     out = []
-    pa, pb = curve_a["points"], curve_b["points"]
+
+    def upto(points):
+        # the points the interpolation reads: up to the first one at or below the level (the
+        # later, longer points have fewer rounds and would cut the rounds of the short ones)
+        i = next((j for j, p in enumerate(points) if p["steady_rms"] <= level / 100), None)
+        return points if i is None else points[:i + 1]
+
+    pa, pb = upto(curve_a["points"]), upto(curve_b["points"])
     if not pa or not pb:
         return out
     n = min(min(len(p["times"]) for p in pa), min(len(p["times"]) for p in pb))
