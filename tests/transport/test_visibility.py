@@ -113,7 +113,7 @@ def _connect_arrays(sc):
     return (g, g.seg_pe.numpy().reshape(-1, 4).astype(np.float64),
             g.seg_aux.numpy().reshape(-1, 2)[:, 1].astype(np.float64), spads,
             g.occ[0].numpy().reshape(-1, 2), g.occ[1].numpy().reshape(-1, 2),
-            int(g.wall_id[0]), len(spads))
+            g.wall_index(), len(spads))
 
 
 def _brute_blocked(pe, cull, wall, i, y, nrm, xs):
