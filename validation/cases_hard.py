@@ -469,20 +469,24 @@ def hard_ior1(full: bool) -> List[CaseResult]:
 
 def hard_high_ior(full: bool) -> List[CaseResult]:
     """Very high IOR: the slab is nearly a mirror. Same seed → the same paths, except the few
-    that refract: H(n)/H(mirror) ≈ R(0°) = ((n − 1)/(n + 1))², and the flux never grows."""
+    that refract: at bounce 3 (one slab reflection per path) H(n)/H(mirror) ≈ R(0°) =
+    ((n − 1)/(n + 1))²; over bounces 3–6 the flux never grows from one vertex to the next.
+
+    The ratio is taken at bounce 3 alone: in a wider window the paths that reflect off the slab
+    twice (weight R(0°)² in the slab, 1 at the mirror) pull the ratio below R(0°)."""
     n = _n(full, 1_000_000, 8_000_000)
 
-    def box(mat):
+    def box(mat, bounce_max):
         # a thin slab facing the wall: incidence angles stay below ~20 degrees, where the
         # unpolarised Fresnel factor equals R(0°) to < 1e-3 for these indices
         return _scene((Box(-0.01, 0.0, -0.3, 0.3, material=mat),), "high-ior",
-                      spads=SpadArray(count=4), bounce_max=6, capture_radius_m=0.01)
+                      spads=SpadArray(count=4), bounce_max=bounce_max, capture_radius_m=0.01)
 
-    e_m, _ = batches(box(Mirror(1.0)), n, estimator="vicinity", seed=33, tally=True)
+    e_m, _ = batches(box(Mirror(1.0), 3), n, estimator="vicinity", seed=33, tally=True)
     Hm = e_m.sum(-1)                                    # (batches, SPADs)
     res = []
     for ior in (100.0, 1000.0):
-        e_d, cap = batches(box(Dielectric(ior=ior)), n, estimator="vicinity", seed=33,
+        e_d, cap = batches(box(Dielectric(ior=ior), 3), n, estimator="vicinity", seed=33,
                            tally=True)
         Hd = e_d.sum(-1)
         ratio = Hd.sum(0) / Hm.sum(0)
@@ -491,17 +495,20 @@ def hard_high_ior(full: bool) -> List[CaseResult]:
         per_batch = Hd / np.where(Hm > 0, Hm, np.nan)
         err = np.nanstd(per_batch, 0, ddof=1) / math.sqrt(len(Hm))
         R0 = ((ior - 1) / (ior + 1)) ** 2
-        flux = np.array(cap.metadata["flux_per_bounce"][1:])
         z = np.abs(ratio - R0) / (err + 1e-6)
         res.append(CaseResult(f"hard/high_ior/{ior:g}", "mirror slab × R(0°)",
-                              "max |H/H_mirror − R(0°)| / standard error", float(z.max()),
-                              K_SIGMA, k=K_SIGMA,
+                              "max |H/H_mirror − R(0°)| / standard error at bounce 3",
+                              float(z.max()), K_SIGMA, k=K_SIGMA,
                               notes=f"R(0°) = {R0:.5f}, ratios {np.round(ratio, 5).tolist()} "
                                     f"± {np.round(err, 5).tolist()}"))
+        _, wide = batches(box(Dielectric(ior=ior), 6), n // 4, estimator="vicinity", seed=34,
+                          tally=True)
+        flux = np.array(wide.metadata["flux_per_bounce"][1:])
         res.append(CaseResult(f"hard/high_ior/{ior:g}/flux", "conservation (weights ≤ 1)",
-                              "max increase of the flux from one vertex to the next",
+                              "max increase of the flux from one vertex to the next "
+                              "(bounces 3–6)",
                               float(max(0.0, np.max(np.diff(flux)))), 1e-6))
-        res.append(finite_result(f"hard/high_ior/{ior:g}/finite", cap.H))
+        res.append(finite_result(f"hard/high_ior/{ior:g}/finite", cap.H, wide.H))
     return res
 
 
