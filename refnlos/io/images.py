@@ -215,14 +215,10 @@ def _colormap_lut(cmap: str) -> np.ndarray:
     lut = _LUTS.get(cmap)
     if lut is not None:
         return lut
-    from importlib.metadata import PackageNotFoundError, version
-
     from ..runtime import disk_cache
 
-    try:
-        key = f"{cmap}|matplotlib {version('matplotlib')}"
-    except PackageNotFoundError:
-        key = None
+    stamp = disk_cache.package_stamp("matplotlib")
+    key = f"{cmap}|{stamp}" if stamp is not None else None
     z = disk_cache.load("colormap", key) if key is not None else None
     if z is not None and z["lut"].dtype == np.uint8 and z["lut"].ndim == 2 and \
             z["lut"].shape[1] == 3 and len(z["lut"]):

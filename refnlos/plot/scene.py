@@ -232,12 +232,12 @@ def _picture_code() -> str:
 
 def _picture_key(scene: Scene, dpi, kwargs) -> Optional[str]:
     """Key of a scene picture: the scene (its full repr), the settings, the drawing code and
-    matplotlib's version; None without matplotlib's metadata (no caching)."""
-    from importlib.metadata import PackageNotFoundError, version
+    matplotlib's version (:func:`refnlos.runtime.disk_cache.package_stamp`); None without
+    matplotlib (no caching)."""
+    from ..runtime.disk_cache import package_stamp
 
-    try:
-        mpl = version("matplotlib")
-    except PackageNotFoundError:
+    mpl = package_stamp("matplotlib")
+    if mpl is None:
         return None
     h = hashlib.sha1()
     for part in (repr(scene), repr(dpi), repr(sorted(kwargs.items())), mpl, _picture_code()):

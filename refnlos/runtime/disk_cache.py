@@ -71,6 +71,38 @@ def source_fingerprint(folders) -> str:
     return h.hexdigest()
 
 
+def package_stamp(name: str) -> Optional[str]:
+    """``"<name> <version>"`` of an installed package, read from the version file next to its
+    ``__init__.py`` (setuptools-scm's ``_version.py``: matplotlib) or its ``__version__`` when
+    it is imported already, without importing it or :mod:`importlib.metadata` (together
+    ~50 ms of a fresh ``refnlos run``); without a version file, its location and the
+    modification time of its ``__init__.py``. None when it is not installed."""
+    import importlib.util
+    import sys
+
+    mod = sys.modules.get(name)
+    if mod is not None and isinstance(getattr(mod, "__version__", None), str):
+        return f"{name} {mod.__version__}"
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+        return None
+    root = os.path.dirname(spec.origin)
+    try:
+        with open(os.path.join(root, "_version.py"), encoding="utf-8") as f:
+            for line in f.read(8192).splitlines():
+                if line.startswith(("version =", "__version__ =")):
+                    return f"{name} " + line.split("=", 1)[1].strip().strip("'\"")
+    except OSError:
+        pass
+    try:
+        return f"{name} at {root}, {os.stat(spec.origin).st_mtime_ns}"
+    except OSError:
+        return None
+
+
 @functools.lru_cache(maxsize=1)
 def engine_fingerprint() -> str:
     """SHA-1 of the refnlos version and of the source under :data:`ENGINE_SOURCES`

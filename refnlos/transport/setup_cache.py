@@ -154,7 +154,44 @@ def cached_bvh(p0, p1, method):
     p0 = np.asarray(p0, float)
     p1 = np.asarray(p1, float)
     key = content_key("bvh", str(method), _bvh.LEAF_SIZE, p0, p1)
-    return _lookup(_bvhs, "bvh", key, lambda: _bvh.build(p0, p1, method=method))
+
+    def make():
+        from ..runtime import disk_cache
+
+        z = disk_cache.load("bvh", key)            # an earlier process's build (Bunny: ~20 ms)
+        if z is not None:
+            tree = _bvh_from_arrays(z, len(p0))
+            if tree is not None:
+                return tree
+        tree = _bvh.build(p0, p1, method=method)
+        disk_cache.store("bvh", key, dict(box=tree.box, start=tree.start, count=tree.count,
+                                          escape=tree.escape, order=tree.order,
+                                          n_nodes=np.int64(tree.n_nodes)))
+        return tree
+
+    return _lookup(_bvhs, "bvh", key, make)
+
+
+def _bvh_from_arrays(z, n_segments: int):
+    """The :class:`refnlos.transport.bvh.ThreadedBVH` of a disk-cache entry, or None when its
+    arrays do not have the shapes and types of a tree over ``n_segments`` segments."""
+    from . import bvh as _bvh
+
+    try:
+        n = int(z["n_nodes"])
+        m = _bvh.ThreadedBVH(box=np.asarray(z["box"], np.float64),
+                             start=np.asarray(z["start"]), count=np.asarray(z["count"]),
+                             escape=np.asarray(z["escape"]), order=np.asarray(z["order"]),
+                             n_nodes=n)
+    except (KeyError, TypeError, ValueError):
+        return None
+    rows = m.n_layouts * n
+    if m.box.shape != (rows, 4) or m.order.shape != (n_segments,) or any(
+            a.shape != (rows,) or a.dtype != np.uint32 for a in (m.start, m.count, m.escape)) \
+            or m.order.dtype.kind not in "iu" or (n_segments and not (
+                0 <= m.order.min() and m.order.max() < n_segments)):
+        return None
+    return m
 
 
 def cached_notes(soup, points, build):
