@@ -118,7 +118,8 @@ def _add_render_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", **_option(Backend), default=None,
                    help="Dr.Jit backend (default: $REFNLOS_BACKEND or llvm)")
     p.add_argument("--threads", type=_positive_int, default=None,
-                   help="CPU worker threads of the LLVM backend (default: all cores)")
+                   help="CPU worker threads of the LLVM backend for the whole command: "
+                        "render and imaging (default: all cores)")
     p.add_argument("--batch-size", type=_positive_int, default=None,
                    help="paths per kernel launch (default: automatic)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -951,6 +952,22 @@ def _run_command(args) -> int:
     saved = warnings.showwarning
     _one_line_warnings(args.command)
     try:
+        threads = getattr(args, "threads", None)
+        if threads is not None:
+            # --threads holds for the whole command (render, set-up and imaging alike; a
+            # render's threads= alone covers that render's launches only)
+            import os
+
+            from .transport.render import MAX_THREADS
+
+            if not 1 <= threads <= MAX_THREADS:
+                raise CLIError(f"--threads: {threads} must be an integer in [1, {MAX_THREADS}] "
+                               f"(CPU worker threads; this machine has {os.cpu_count()} "
+                               "cores)")
+            from .runtime.backend import threads_for
+
+            with threads_for(threads):
+                return COMMANDS[args.command](args)
         return COMMANDS[args.command](args)
     except BrokenPipeError:
         # `refnlos info x.h5 | head`: the reader went away; say nothing more.

@@ -612,3 +612,28 @@ def test_threaded_launches_give_the_same_bits(tmp_path):
                        reproducible=True)
     b = render(_scene(200_000), batch_size=50_000, reproducible=True)
     assert np.array_equal(a.H, b.H)
+
+
+def test_threads_option_covers_the_command_and_is_restored(capsys, files, tmp_path,
+                                                           monkeypatch):
+    """``--threads 1``: the render's launches and the imaging run on one worker thread; after
+    the command Dr.Jit's pool is back to its size (an in-process caller is not left on one)."""
+    import drjit as dr
+
+    import refnlos.api as api
+
+    d, scene, _ = files
+    seen = {}
+    rec = api.reconstruct
+
+    def spy(*a, **k):
+        seen["reconstruct"] = int(dr.thread_count())
+        return rec(*a, **k)
+
+    monkeypatch.setattr(api, "reconstruct", spy)
+    before = int(dr.thread_count())
+    rc, _, err = cli(capsys, "run", scene, "-o", tmp_path / "o", "--no-progress",
+                     "--samples", "2000", "--threads", "1")
+    assert rc == 0, err
+    assert seen == {"reconstruct": 1}
+    assert int(dr.thread_count()) == before

@@ -16,6 +16,7 @@ with ``--backend cuda``. :func:`gpu_memory` reports the free and total memory of
 """
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import re
@@ -177,9 +178,29 @@ def types(backend: Optional[str] = None) -> SimpleNamespace:
 
 
 def set_threads(n: Optional[int]) -> None:
-    """Set the number of CPU worker threads of the LLVM backend (None: leave Dr.Jit's default)."""
+    """Set the number of CPU worker threads of the LLVM backend (None: leave Dr.Jit's default).
+    Process-wide and lasting; a render's ``threads=`` uses :func:`threads_for` instead."""
     if n is not None:
         drjit().set_thread_count(int(n))
+
+
+@contextlib.contextmanager
+def threads_for(n: Optional[int]):
+    """Run the ``with`` block on ``n`` CPU worker threads of the LLVM backend and restore the
+    previous count after it (None: leave it as it is). A render with ``threads=1`` then leaves
+    the next render on Dr.Jit's default pool (~25 µs per change)."""
+    if n is None:
+        yield
+        return
+    dr = drjit()
+    old = int(dr.thread_count())
+    if old != int(n):
+        dr.set_thread_count(int(n))
+    try:
+        yield
+    finally:
+        if int(dr.thread_count()) != old:
+            dr.set_thread_count(old)
 
 
 # -- GPU memory -------------------------------------------------------------------------------

@@ -117,7 +117,6 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     n_gates = 1 if gates is None else len(gates)
 
     T = _backend.types(backend)
-    _backend.set_threads(threads)
     dr = T.dr
     # Emitter points (area lights: both ends and the middle) decide which closed shapes
     # contain light and must not be back-face culled.
@@ -160,7 +159,8 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
         K.img = dr.zeros(T.Float, n_gates * Hh * W)
         rng = T.PCG32(n, dr.opaque(T.UInt64, s), dr.opaque(T.UInt64, q))
         _fluence_paths(K, rng)
-        dr.eval(K.img)
+        with _backend.threads_for(threads):   # this picture's launches only
+            dr.eval(K.img)
         total += K.img.numpy().astype(np.float64)
         done += n
         batch += 1

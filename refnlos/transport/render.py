@@ -429,8 +429,7 @@ class _Run:
                                  f"(CPU worker threads; this machine has {os.cpu_count()} cores)")
         self.backend = _backend.resolve_backend(backend)
         self.T = _backend.types(self.backend)
-        _backend.set_threads(threads)
-        self.threads = threads
+        self.threads = threads   # for this render's launches only (_backend.threads_for)
         # Far from the origin, float32 positions in the kernel lose the time resolution:
         # trace the scene shifted to its relay wall (float64 shift, exact for path lengths)
         # and shift the capture's points back. Scenes near the origin are not touched.
@@ -528,8 +527,9 @@ class _Run:
                       cap.capture_radius_m, specialise)
 
             def build():
-                with stable_kernel_ir():
-                    return third_bounce_quadrature(self.kernel)
+                kernel = self.kernel
+                with stable_kernel_ir(), _backend.threads_for(self.threads):
+                    return third_bounce_quadrature(kernel)
 
             self.H_det = cached_quadrature(
                 self.T.name, self.mode, self.n_rows, len(self.sd.spads), self.n_bins,
@@ -540,7 +540,8 @@ class _Run:
         """The compiled :class:`~refnlos.transport.tracer.Kernel` of this render (built on
         first use)."""
         if self._kernel is None:
-            with stable_kernel_ir():   # its set-up kernels too (shadow intervals, cells)
+            # its set-up kernels too (shadow intervals, cells)
+            with stable_kernel_ir(), _backend.threads_for(self.threads):
                 self._kernel = Kernel(self.T, self.sd, **self._kernel_kw)
         return self._kernel
 
@@ -576,8 +577,9 @@ class _Run:
     def _launch(self, n, s, q):
         """``self.kernel.run(n, s, q)`` with a stable kernel IR (:func:`stable_kernel_ir`), so
         a warm render finds its kernel in Dr.Jit's cache instead of recompiling it."""
-        with stable_kernel_ir():
-            return self.kernel.run(n, s, q)
+        kernel = self.kernel
+        with stable_kernel_ir(), _backend.threads_for(self.threads):
+            return kernel.run(n, s, q)
 
     def _run_in_thread(self, n, s, q):
         """One kernel launch in a worker thread while the main thread waits in short steps,

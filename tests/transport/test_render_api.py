@@ -101,3 +101,28 @@ def test_progress_bar_in_a_terminal_skips_tqdm_auto():
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.split() == ["2000", "True", "False", "False"], p.stdout
     assert "2/2" in p.stderr
+
+
+def test_threads_apply_to_that_render_only(monkeypatch):
+    """render(threads=1) launches its kernels on one worker thread and leaves Dr.Jit's pool as
+    it found it (before, the next render without ``threads`` stayed on one thread: fig6 ran
+    2× slower after a threads=1 render in the same process)."""
+    import drjit as dr
+
+    from refnlos.transport import tracer
+
+    seen = []
+    run = tracer.Kernel.run
+
+    def spy(self, *a, **k):
+        seen.append(int(dr.thread_count()))
+        return run(self, *a, **k)
+
+    monkeypatch.setattr(tracer.Kernel, "run", spy)
+    default = int(dr.thread_count())
+    one = 1 if default != 1 else 2
+    render(SC, samples=2_000, seed=1, threads=one, batch_size=1_000)
+    assert seen == [one, one]
+    assert int(dr.thread_count()) == default
+    render(SC, samples=1_000, seed=1)
+    assert seen[-1] == default
