@@ -158,12 +158,19 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def reps_for(last_time_s) -> int:
-    """Repeats for the next point of a curve: 5 while one call is short (< 0.5 s, where the
-    scheduler noise of a shared machine matters most), else REPEATS."""
+#: Repeats of a point whose call takes less than SHORT_S (or of unknown duration): where the
+#: scheduler noise of a shared machine matters most, a median of 5 still moved by ~2× between
+#: runs of the same code (RESULTS.md's Line steady-state point at 250 paths: 616 µs, while a
+#: quiet warm process takes ~0.23 ms).
+SHORT_REPEATS, SHORT_S = 11, 0.5
+
+
+def reps_for(time_s) -> int:
+    """Repeats for a point whose call takes about ``time_s`` (None: unknown): SHORT_REPEATS
+    while it is short (< SHORT_S), else REPEATS."""
     if SMOKE:
         return 1
-    return max(REPEATS, 5) if (last_time_s is None or last_time_s < 0.5) else REPEATS
+    return max(REPEATS, SHORT_REPEATS) if (time_s is None or time_s < SHORT_S) else REPEATS
 
 
 def timed(fn, repeats=None, warmup=0):

@@ -40,14 +40,18 @@ import pytest
 
 import refnlos
 
-from _common import (ROOT, SMOKE, interp_time_to, median, reps_for, rel_l2, scene, shrink, size,
-                     spread, with_capture, with_spads)
+from _common import (ROOT, SHORT_REPEATS, SHORT_S, SMOKE, interp_time_to, median, reps_for,
+                     rel_l2, scene, shrink, size, spread, with_capture, with_spads)
 
 TIME_CAP_S = size(3.0, 0.05)
 #: Rounds per point while one render is short (< SHORT_S): "auto vs the best single estimator"
 #: is the median of per-round ratios of interpolated times, and at 5 rounds its spread on the
 #: glass scene, where auto and connect do the same work, was 1.04×–1.30× (scheduler noise).
-SHORT_ROUNDS, SHORT_S = 11, 0.5
+#: (benchmarks._common's SHORT_REPEATS and SHORT_S: every suite uses the same rule)
+SHORT_ROUNDS, SHORT_S = SHORT_REPEATS, SHORT_S
+#: fig6 end to end: warm rounds (~1 s each) and fresh-process rounds (~2 s each, with and
+#: without --rel-error); medians of 3 moved by ~20 % between two runs of the same code.
+FIG6_ROUNDS, FIG6_CLI_ROUNDS = size(7, 1), size(5, 1)
 N0 = size(1_000, 300)
 N_MAX = size(1_000 * 4 ** 8, 1_200)
 STOP_ERROR = 0.003
@@ -201,7 +205,7 @@ def test_fig6_end_to_end(record):
     sc = _fig6()
     refnlos.reconstruct(refnlos.render(sc))           # warm-up
     walls, renders, engines, recons = [], [], [], []
-    for rep in range(max(3, reps_for(None) if not SMOKE else 1)):
+    for rep in range(FIG6_ROUNDS):
         t0 = time.perf_counter()
         cap = refnlos.render(sc, seed=100 + rep)
         t1 = time.perf_counter()
@@ -253,7 +257,7 @@ def test_fig6_end_to_end(record):
         cli_src = run("src")
         subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "refnlos")],
                        check=True, env=env, capture_output=True, timeout=600)
-        for rep in range(1 if SMOKE else 3):
+        for rep in range(FIG6_CLI_ROUNDS):
             cli.append(run(rep))
             cli_tgt.append(run(f"t{rep}", "--rel-error", "0.01"))
     record.update(kind="fig6_e2e", scene=sc.name, estimator=cap.metadata.get("estimator"),

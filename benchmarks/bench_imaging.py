@@ -168,7 +168,7 @@ def test_exhaustive_vs_single_per_row(record):
     fs = lambda: refnlos.reconstruct(single, **kw)     # noqa: E731
     fe = lambda: refnlos.reconstruct(ex, **kw)         # noqa: E731
     fs(), fe()
-    rounds = size(max(REPEATS, 3), 1)
+    rounds = size(max(REPEATS, 7), 1)    # single: ~80 ms a call, so its median is noisy
     t_s, t_e = _interleaved([fs, fe], rounds)
     nvox = res[0] * res[1]
     ps = [t / (n_single * nvox) * 1e9 for t in t_s]

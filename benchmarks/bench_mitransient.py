@@ -24,8 +24,8 @@ finite-height factor of the unoccluded analytic steady state at ±10 m (≈ 0.99
 
 Times are wall-clock per call, each point after one untimed warm-up call at that point's own
 size (refnlos paths, mitransient spp: no recompile inside the timed calls, the same for both
-tools); each point is the median over REPEATS seeds (5 while a call takes < 0.5 s), min–max
-recorded. "time to 1 % / 5 %" interpolates the curves (log-log).
+tools); each point is the median over REPEATS seeds (SHORT_REPEATS = 11 while its warm-up
+call took < 0.5 s), min–max recorded. "time to 1 % / 5 %" interpolates the curves (log-log).
 
 mitransient's settings, the fairest we know: ``transient_path`` (the only mitransient
 integrator that is unbiased here, ``transient_nlos_path`` over-counts area emitters, REFERENCE
@@ -75,9 +75,12 @@ def _curve(fn, n0, nmax, key):
     pts = []
     n = n0
     while n <= nmax:
-        fn(n, 1)                  # warm-up at this point's own size (untimed)
+        t_warm = time.perf_counter()
+        fn(n, 1)                  # warm-up at this point's own size (not in the median)
+        t_warm = time.perf_counter() - t_warm
         errs, times = {}, []
-        for rep in range(reps_for(pts[-1]["time_s"] if pts else None)):
+        # repeats from the warm-up's duration at this size (an upper bound: it may compile)
+        for rep in range(reps_for(t_warm)):
             t0 = time.perf_counter()
             e = fn(n, 2000 + rep)
             times.append(time.perf_counter() - t0)
