@@ -721,8 +721,6 @@ def path_rng(T, P, seed_state, seed_seq):
 
 def _reseed(K, rng, regen, P, seeds):
     """Give the ``regen`` lanes the stream of their new path number ``P`` (:func:`path_rng`)."""
-    if rng is None:
-        return
     fresh = path_rng(K.T, P, *seeds)
     rng.state = dr.select(regen, fresh.state, rng.state)
     rng.inc = dr.select(regen, fresh.inc, rng.inc)
