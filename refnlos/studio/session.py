@@ -28,16 +28,16 @@ __all__ = ["Session", "ENGINE_LOCK", "encode_frame", "decode_frame", "render_key
 
 
 def stable_kernel_ir() -> None:
-    """Turn off Dr.Jit's packet gathers in the studio process, so that a geometry edit reuses
-    the compiled tracer kernel.
+    """Turn off Dr.Jit's packet gathers in the studio process for the kernels outside a render
+    (the fluence pictures), so that a geometry edit reuses their compiled kernels.
 
-    Whether Dr.Jit fuses a run of gathers into one packet load depends on run-time state, not
-    on the scene: the Bunny's tracer kernel had 1088–1146 operations (distinct hashes) in
-    successive renders of the same scene in one process, so edits recompiled it in 2–15 of ~95
-    launches. Without packet ops every render of a scene traces the same kernel (1153 operations
-    each time, ``tests/studio/test_session_kernels.py``); the gathered values, and so H, are
-    bit-identical. Bunny render time off/on: 0.89–1.15, median 1.01 (4 interleaved rounds on a
-    loaded machine). The flag is process-wide; the CLI and the API keep Dr.Jit's default.
+    History: whether Dr.Jit fuses a run of gathers into one packet load depended on the
+    alignment of NumPy-made inputs: the Bunny's tracer kernel had 1088–1146 operations
+    (distinct hashes) in successive renders of the same scene, so edits recompiled it in 2–15
+    of ~95 launches. The render kernels now upload every input aligned and trace with their own
+    setting (:data:`refnlos.transport.render.PACKET_GATHERS`, whatever this switch says), and
+    keep one hash per kernel across edits (``tests/studio/test_session_kernels.py``). The flag
+    is process-wide; the CLI and the API keep Dr.Jit's default.
     """
     from ..runtime.backend import drjit
 

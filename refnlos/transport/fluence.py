@@ -21,7 +21,7 @@ import numpy as np
 from ..scene.model import (AreaEmitter, BeamEmitter, ConeEmitter, LaserEmitter, PointEmitter,
                            Scene)
 from ..runtime import backend as _backend
-from ..runtime.backend import syntax as _syntax
+from ..runtime.backend import aligned_array, syntax as _syntax
 from .intersect import NO_HIT, intersect
 from .kernel_types import FluenceContext, PixelGrid
 from .rays import BOX_EXIT_SLACK_M, SPAWN_OFFSET_M, box_exit, spawn_on_segment
@@ -137,16 +137,16 @@ def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,
     K.wavelength_um = None if wavelength_nm is None else Fo(float(wavelength_nm) * 1e-3)
     power = em[:, 7]
     cdf = np.cumsum(power) / power.sum()
-    K.em = T.Float(em.astype(np.float32).ravel())
+    K.em = T.Float(aligned_array(em, np.float32))
     dr.make_opaque(K.em)
-    K.em_cdf = T.Float(cdf.astype(np.float32))
+    K.em_cdf = T.Float(aligned_array(cdf, np.float32))
     dr.make_opaque(K.em_cdf)
     K.n_em_py = len(em)
     K.power = Fo(power.sum())
     K.gates = None
     K.n_gates_py = 1
     if gates is not None:
-        K.gates = T.Float(gates.astype(np.float32))
+        K.gates = T.Float(aligned_array(gates, np.float32))
         dr.make_opaque(K.gates)
     K.n_gates_py = n_gates
 

@@ -259,34 +259,42 @@ _IR_DEPTH = 0
 _IR_SAVED = None
 
 
+#: Dr.Jit's packet gathers in the render kernels (one 16-byte load per lane for a 4-float
+#: record instead of four scalar gathers). They need aligned sources: every array the
+#: kernels gather from is uploaded 64-byte aligned (runtime.backend.aligned_array), so the IR
+#: does not depend on where NumPy's allocator put an input, and warm renders find their
+#: kernels in the cache (tests/transport/test_auto_estimator.py). Before the uploads were
+#: aligned, packet fusion varied from render to render and recompiled the Bunny's kernels;
+#: they were off. On 2 AVX2 cores, one process, interleaved rounds, H bit-identical: fig6
+#: Bunny kernel times off → on path loop 297 → 188 ms, connection launch 487 → 449 ms; render
+#: wall time on / off: fig6 (auto) 0.84, Bunny vicinity 0.81, Line vicinity 0.82, three
+#: segments connect 0.84 (6 rounds each).
+PACKET_GATHERS = True
+
+
 @contextlib.contextmanager
 def stable_kernel_ir():
-    """Dr.Jit's packet gathers off while the block traces and launches kernels, then the
-    previous setting back (nested and concurrent blocks: restored when the last one ends).
-
-    Whether Dr.Jit fuses a run of gathers into one packet load depends on run-time state, not
-    on the scene, so successive renders of one scene traced kernels of different IR (the
-    Bunny's connect kernel: 1059–1114 operations, a distinct hash each time) and each warm
-    render recompiled its kernel (0.2–0.5 s on 2 cores). Without packet ops the IR is the same
-    every time and the compiled kernel is found in the cache. The gathered values, and so H,
-    are bit-identical (see :mod:`refnlos.studio.session`, which turns them off for good).
-    """
+    """Dr.Jit's packet gathers set to :data:`PACKET_GATHERS` while the block traces and
+    launches kernels, then the previous setting back (nested and concurrent blocks: restored
+    when the last one ends), so that every render kernel is traced with the same gather mode
+    whatever the process set (the studio turns packet ops off for its other kernels). The
+    gathered values, and so H, are bit-identical either way."""
     global _IR_DEPTH, _IR_SAVED
     dr = _backend.drjit()
     flag = dr.JitFlag.PacketOps
     with _IR_LOCK:
         if _IR_DEPTH == 0:
             _IR_SAVED = bool(dr.flag(flag))
-            if _IR_SAVED:
-                dr.set_flag(flag, False)
+            if _IR_SAVED != PACKET_GATHERS:
+                dr.set_flag(flag, PACKET_GATHERS)
         _IR_DEPTH += 1
     try:
         yield
     finally:
         with _IR_LOCK:
             _IR_DEPTH -= 1
-            if _IR_DEPTH == 0 and _IR_SAVED:
-                dr.set_flag(flag, True)
+            if _IR_DEPTH == 0 and _IR_SAVED != PACKET_GATHERS:
+                dr.set_flag(flag, _IR_SAVED)
 
 
 #: Paths per laser spot in one batch of a render with a ``rel_error`` target (when no

@@ -39,6 +39,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from ..runtime.backend import aligned_array
 from .scene_data import TransportError
 
 __all__ = ["DeltaProfile", "GaussianProfile", "ExponentialDelay", "TabulatedProfile",
@@ -422,8 +423,8 @@ class TabulatedProfile(TimeProfile):
 
     def params(self, T):
         dr = T.dr
-        c = T.Float(self._cum.astype(np.float32))
-        e = T.Float(np.asarray(self.times_m, np.float32))
+        c = T.Float(aligned_array(self._cum, np.float32))
+        e = T.Float(aligned_array(self.times_m, np.float32))
         dr.make_opaque(c, e)
         return (c, e)
 
@@ -431,8 +432,8 @@ class TabulatedProfile(TimeProfile):
         dr = _dr()
         Float = type(u)
         if params is None:
-            params = (Float(self._cum.astype(np.float32)),
-                      Float(np.asarray(self.times_m, np.float32)))
+            params = (Float(aligned_array(self._cum, np.float32)),
+                      Float(aligned_array(self.times_m, np.float32)))
         c, e = params
         n = len(self.weights)
         uc = u + _U_HALF_STEP
@@ -540,7 +541,7 @@ class TemporalSpec:
             table = np.full(max(self.n_materials, 1), NO_PROFILE, np.uint32)
             for m, p in self.scattering.items():
                 table[m] = distinct.index(p)
-            t = T.UInt32(table)
+            t = T.UInt32(aligned_array(table, np.uint32))
             T.dr.make_opaque(t)
             b["mat_profile"] = t
             if self.wall_delay:

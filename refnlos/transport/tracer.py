@@ -78,7 +78,7 @@ def disc_lengths(sd: SceneData, radius_m: float) -> np.ndarray:
 
 
 def _opaque_floats(T, a):
-    x = T.Float(np.ascontiguousarray(a, dtype=np.float32).ravel())
+    x = T.Float(aligned_array(a, np.float32))
     T.dr.make_opaque(x)
     return x
 
@@ -328,13 +328,13 @@ def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:
     ng = np.stack([e[:, 1], -e[:, 0]], 1) / L[:, None]
     ng *= np.where(np.sum(ng * (n0 + n1), 1) < 0, -1.0, 1.0)[:, None]
 
-    def F(a):
-        x = Float(np.ascontiguousarray(a, dtype=np.float32).ravel())
+    def F(a):   # aligned: Dr.Jit's packet gathers need it, and the IR does not vary with it
+        x = Float(aligned_array(a, np.float32))
         dr.make_opaque(x)
         return x
 
     def U(a):
-        x = UInt32(np.ascontiguousarray(a, dtype=np.uint32).ravel())
+        x = UInt32(aligned_array(a, np.uint32))
         dr.make_opaque(x)
         return x
 

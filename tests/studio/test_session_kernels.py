@@ -1,12 +1,13 @@
 """Geometry edits in the studio reuse the compiled tracer kernel (issue #16: "geometry edits must
 not recompile kernels").
 
-Independent expectation: Dr.Jit's kernel history. After :func:`stable_kernel_ir`, renders of the
-Bunny moved by 0 and 1 cm (as a drag does) in one process must trace the tracer kernels (the path
-loop and the connection launch) each with one and the same hash, and every launch after the
-first must be a cache hit. Without it the hash
-varies from render to render (packet gathers decided by run-time state; measured 1088–1146
-operations for the same scene)."""
+Independent expectation: Dr.Jit's kernel history. In the studio process (:func:`stable_kernel_ir`
+turned packet ops off for the other kernels), renders of the Bunny moved by 0 and 1 cm (as a
+drag does) must trace the tracer kernels (the path loop and the connection launch) each with
+one and the same hash, and every launch after the first must be a cache hit. (Before the
+render kernels' inputs were uploaded aligned, packet gathers were decided by where NumPy put
+an input: 1088–1146 operations for the same scene.) The render kernels trace with their packet
+gathers on (transport.render.PACKET_GATHERS): checked in the kernel IR."""
 import dataclasses as dc
 
 from refnlos import api
@@ -49,6 +50,7 @@ def test_geometry_edits_reuse_the_tracer_kernel():
         dr.set_flag(dr.JitFlag.PacketOps, packet_ops)   # process-wide: leave it as found
     assert off
     for launches in (mains, connects):
+        assert all("@gather_" in m["ir"].getvalue() for m in launches)   # packet gathers
         hashes = {m["hash"] for m in launches}
         assert len(hashes) == 1, [(m["operation_count"], m["hash"]) for m in launches]
         assert all(m["cache_hit"] for m in launches[1:]), [m["cache_hit"] for m in launches]

@@ -158,16 +158,61 @@ def test_vectorised_flattening_equals_per_shape_edges():
 
 
 def test_stable_kernel_ir_restores_the_flag():
+    """Inside the block (nested too) packet gathers are PACKET_GATHERS whatever the process
+    set; after it, the process's own setting again."""
     from refnlos.runtime.backend import drjit
+    from refnlos.transport.render import PACKET_GATHERS
 
     dr = drjit()
     before = dr.flag(dr.JitFlag.PacketOps)
-    with stable_kernel_ir():
-        assert not dr.flag(dr.JitFlag.PacketOps)
-        with stable_kernel_ir():
-            assert not dr.flag(dr.JitFlag.PacketOps)
-        assert not dr.flag(dr.JitFlag.PacketOps)
-    assert dr.flag(dr.JitFlag.PacketOps) == before
+    try:
+        for outside in (True, False):
+            dr.set_flag(dr.JitFlag.PacketOps, outside)
+            with stable_kernel_ir():
+                assert dr.flag(dr.JitFlag.PacketOps) == PACKET_GATHERS
+                with stable_kernel_ir():
+                    assert dr.flag(dr.JitFlag.PacketOps) == PACKET_GATHERS
+                assert dr.flag(dr.JitFlag.PacketOps) == PACKET_GATHERS
+            assert dr.flag(dr.JitFlag.PacketOps) == outside
+    finally:
+        dr.set_flag(dr.JitFlag.PacketOps, before)
+
+
+def test_packet_gathers_keep_H_bit_for_bit_and_the_kernels_cached(monkeypatch):
+    """Packet gathers change how the kernels load (one 16-byte load per 4-float record), not
+    what: the same H bit for bit with them off and on (reproducible accumulation, one thread).
+    With every input uploaded aligned, renders of moved geometry find the compiled kernels
+    (expectation 0 compilations after the first render of each, Dr.Jit's kernel history) and
+    the tracer kernels contain packet loads."""
+    import importlib
+
+    from refnlos.runtime.backend import drjit
+    from refnlos.transport.render import _shift
+
+    R = importlib.import_module("refnlos.transport.render")   # the module, not the function
+    s = _bunny()
+    kw = dict(samples=1000, seed=9, reproducible=True, threads=1, batch_size=500)
+    monkeypatch.setattr(R, "PACKET_GATHERS", False)
+    off = render(s, **kw).H
+    monkeypatch.setattr(R, "PACKET_GATHERS", True)
+    on = render(s, **kw).H
+    assert np.array_equal(off, on) and on.sum() > 0
+    dr = drjit()
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        compiled, packets = [], []
+        for d in (0.0, 0.0, 0.003, 0.006):
+            s2 = dataclasses.replace(s, objects=tuple(_shift(o, d, 0.0) for o in s.objects))
+            dr.kernel_history()
+            render(s2, samples=2000, seed=3)
+            h = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+            compiled.append(sum(1 for k in h if not k.get("cache_hit")))
+            packets.append(sum(1 for k in h if "@gather_" in k["ir"].getvalue()))
+        assert compiled[1:] == [0, 0, 0], compiled
+        assert min(packets) >= 2, packets            # the path loop and the connection launch
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
 
 
 def test_auto_is_the_deterministic_engine_bit_for_bit():
