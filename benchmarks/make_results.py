@@ -282,19 +282,11 @@ def _paired_ratios(curve_a, curve_b, level):
     return out
 
 
-def _auto_headline(K):
-    rows = []
+def _auto_worst(K):
+    """(median per-round ratio, scene key, level %, best single estimator, per-round ratios,
+    ratio of the medians) of the scene and level where auto is slowest against the fastest
+    single estimator; None without auto curves."""
     S = _auto_by_scene(K)
-    b = S.get("bunny", {})
-    if "auto" in b and "connect" in b:
-        ta, tc = b["auto"].get("time_to_1pct_s"), b["connect"].get("time_to_1pct_s")
-        r = ta / tc if (ta and tc) else None
-        rows.append(["default (auto) vs plain connect, Bunny bounce 3 (128 SPADs) to 1 % "
-                     "steady rms", f"≤ {TARGETS['auto_vs_connect']}×",
-                     f"{r:.3g}× ({fmt_s(ta)} vs {fmt_s(tc)})" if r else
-                     f"auto {fmt_s(ta) if ta else 'not reached'}, connect "
-                     f"{fmt_s(tc) if tc else 'not reached'}",
-                     _ok(1 / r, 1 / TARGETS["auto_vs_connect"]) if r else "—"])
     worst = None
     for key, _ in AUTO_SCENES:
         c = S.get(key, {})
@@ -310,6 +302,23 @@ def _auto_headline(K):
                 q = float(statistics.median(pr)) if pr else ta / best[1]
                 if worst is None or q > worst[0]:
                     worst = (q, key, lvl, best[0], pr, ta / best[1])
+    return worst
+
+
+def _auto_headline(K):
+    rows = []
+    S = _auto_by_scene(K)
+    b = S.get("bunny", {})
+    if "auto" in b and "connect" in b:
+        ta, tc = b["auto"].get("time_to_1pct_s"), b["connect"].get("time_to_1pct_s")
+        r = ta / tc if (ta and tc) else None
+        rows.append(["default (auto) vs plain connect, Bunny bounce 3 (128 SPADs) to 1 % "
+                     "steady rms", f"≤ {TARGETS['auto_vs_connect']}×",
+                     f"{r:.3g}× ({fmt_s(ta)} vs {fmt_s(tc)})" if r else
+                     f"auto {fmt_s(ta) if ta else 'not reached'}, connect "
+                     f"{fmt_s(tc) if tc else 'not reached'}",
+                     _ok(1 / r, 1 / TARGETS["auto_vs_connect"]) if r else "—"])
+    worst = _auto_worst(K)
     if worst:
         q, key, lvl, best, pr, qm = worst
         rows.append(["default (auto) vs the best single estimator, time to 5 % / 1 % (worst "
@@ -1241,6 +1250,32 @@ def analysis(K) -> str:
                 "gone (wall ≈ engine). The accuracy target (`rel_error`) row shows what the "
                 "same answer to 1 % costs; the fresh process adds start-up (imports, "
                 "kernel tracing, the set-up cache read from disk).")
+    worst = _auto_worst(K)
+    if worst and worst[0] > TARGETS["auto_vs_best"]:
+        q, key, lvl, best, pr, qm = worst
+        c = _auto_by_scene(K).get(key, {})
+        resolved = (c.get("auto") or {}).get("per_bounce") or {}
+        how = ", ".join(f"bounce {b}: {e}" for b, e in sorted(resolved.items())) or "—"
+        out.append(
+            f"- **auto vs the best single estimator {q:.3g}× > {TARGETS['auto_vs_best']}×** "
+            f"({key}, time to {lvl} %): auto resolves to {how}; the fastest single estimator "
+            f"there is `{best}`. " + (
+                "auto never resolves to `vicinity` (issue #17's scope: vicinity only when "
+                "asked, for Flatland emulation), and on this scene vicinity reaches the loose "
+                "target sooner than connect; closing it would mean auto choosing vicinity at "
+                "loose targets, which that scope rules out. " if best == "vicinity" else
+                "The difference is the cost of auto's own choice on this scene. ")
+            + (f"The per-round ratios spread over {min(pr):.3g}×–{max(pr):.3g}×." if pr
+               else ""))
+    for r in K.get("fig6_e2e", []):
+        if r.get("cli_s") and r["cli_s"] > TARGETS["fig6_cli_s"]:
+            out.append(
+                f"- **fig6 end to end as a fresh process {fmt_s(r['cli_s'])} > "
+                f"{TARGETS['fig6_cli_s']:g} s**: the warm end to end takes {fmt_s(r['wall_s'])}; "
+                "the rest is the process's start-up (the Python interpreter, the imports of "
+                "NumPy, Dr.Jit, h5py and PIL, tracing the kernels that Dr.Jit then finds in "
+                "its cache, reading the set-up cache from disk) and writing the four output "
+                "files.")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
