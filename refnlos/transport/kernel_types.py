@@ -148,6 +148,8 @@ class KernelContext:
     # connect estimator, compacted: the path loop records its connecting vertices here and a
     # second launch connects them (tracer.ConnectionRecords); None: connect inside the loop
     records: Any = None
+    # connection thinning (refnlos.transport.thinning): opaque (p, 1 / p), None: p = 1
+    connect_p: Any = None
 
 
 @dataclass

@@ -400,7 +400,7 @@ class _Run:
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
                  sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
                  interruptible=False, rel_error=None, internal_force_trace=False,
-                 compact=True):
+                 compact=True, connection_probability=None):
         if not isinstance(scene, Scene):
             raise TypeError(f"render: scene must be a refnlos Scene, got {type(scene).__name__}")
         cap = scene.capture
@@ -518,8 +518,37 @@ class _Run:
         delta = any(self.sd.features.get(t.flag) for t in _materials.types() if t.is_delta)
         self.trace = not (det and cap.bounce_min == cap.bounce_max == 3 and not tally
                           and not delta and not internal_force_trace)
+        if connection_probability is not None and not (
+                isinstance(connection_probability, (int, float, np.floating, np.integer))
+                and not isinstance(connection_probability, bool)
+                and 0.0 < float(connection_probability) <= 1.0):
+            raise TransportError(
+                f"connection_probability: {connection_probability!r} must be a number in "
+                "(0, 1] (the share of connecting vertices that connect, each weighted 1 / p)")
+        if connection_probability is not None and self.used == "vicinity":
+            raise TransportError("connection_probability: the vicinity estimator has no "
+                                 "connections; use estimator='connect' or 'auto'")
         if self.trace:
             self.kernel  # built now: its errors come before any work
+        # Connection thinning (refnlos.transport.thinning): auto connects a share p of the
+        # connecting vertices where a pilot finds that cheaper for the same accuracy (scenes
+        # with a delta material: their vicinity part can carry the variance).
+        self.connection_probability, self.thinning_pilot = 1.0, None
+        if connection_probability is not None:
+            self.connection_probability = float(connection_probability)
+        elif self.estimator == "auto" and self.trace and self._thinning_applies():
+            from . import thinning
+            from .setup_cache import scene_data_key
+
+            key = (self.T.name, scene_data_key(self.sd), sorted(
+                (k, repr(v)) for k, v in self._kernel_kw.items()
+                if k not in ("lanes", "cells", "occluder_lists")))   # (same paths, same H)
+            with stable_kernel_ir(), _backend.threads_for(self.threads):
+                p, st = thinning.pilot_probability(self.kernel, len(self.sd.spads),
+                                                   batch_seed, key)
+            self.connection_probability, self.thinning_pilot = p, dict(st)
+        if self.trace and self.connection_probability < 1.0:
+            self.kernel.set_connection_probability(self.connection_probability)
         self.flux = None
         self.backhits = 0
         self.interruptible = bool(interruptible)
@@ -542,6 +571,15 @@ class _Run:
             self.H_det = cached_quadrature(
                 self.T.name, self.mode, self.n_rows, len(self.sd.spads), self.n_bins,
                 len(self.sd.laser_spots), self.features, params, self.sd, build)
+
+    def _thinning_applies(self) -> bool:
+        """auto's pilot can lower the connection probability: connections in a second launch
+        (not extruded, no temporal terms) and a delta material in the scene (otherwise the
+        vicinity part is empty and p = 1 is best, :mod:`refnlos.transport.thinning`)."""
+        return (self.used in ("connect", "deterministic") and not self.extruded
+                and self.temporal is None and bool(self._kernel_kw.get("compact"))
+                and any(self.sd.features.get(t.flag) for t in _materials.types()
+                        if t.is_delta))
 
     @property
     def kernel(self) -> Kernel:
@@ -685,7 +723,11 @@ class _Run:
                                    if k.startswith("has_") and v),
             kernel_left_out=sorted(k for k, v in self.features.items()
                                    if k.startswith("has_") and not v),
+            # share of the connecting vertices connected (weight 1 / p), thinning module
+            connection_probability=float(self.connection_probability),
         )
+        if self.thinning_pilot is not None:
+            meta["connection_pilot"] = dict(self.thinning_pilot)
         if self.rel_error is not None:
             meta.update(rel_error_target=self.rel_error,
                         rel_error_estimate=float(self.rel_estimate),
@@ -812,6 +854,11 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         (``connect`` alone where the quadrature does not apply: extruded, temporal profiles,
         bounce 3 not recorded); ``metadata["estimator_used"]`` and
         ``metadata["estimator_per_bounce"]`` record the choice (:func:`resolve_estimator`).
+        On a scene with a delta material (mirror, glass) ``auto`` also connects only a share
+        p of the connecting vertices, each weighted 1 / p (unbiased), where a pilot of fixed
+        seeds finds that cheaper for the same steady accuracy (the vicinity-rule part of H
+        then carries the variance; :mod:`refnlos.transport.thinning`);
+        ``metadata["connection_probability"]`` records p (1: every vertex connects).
         ``connect``: unbiased deterministic connection of every hidden vertex to every SPAD;
         ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r));
         ``deterministic``: bounce 3 by quadrature over the hidden segments

@@ -10,6 +10,10 @@ reuses what its set-up computed then, instead of recomputing it:
   ~20 ms for the Bunny's 779 segments, the largest fixed cost of a warm render);
 - the scene's physically-suspicious notes (:func:`refnlos.scene.validate.suspicious_scene_notes`,
   segments × device legs);
+- ``auto``'s connection probability (:mod:`refnlos.transport.thinning`: a pilot of
+  8 × 16 384 paths with fixed seeds, keyed by the prepared scene data and the kernel's
+  arguments; also kept on disk). A stale entry could only change the variance, not the
+  expectation: every p gives an unbiased H;
 - the deterministic estimator's bounce-3 quadrature H (:mod:`refnlos.transport.deterministic`;
   ~0.25 s for the Bunny with 128 SPADs), keyed by the whole prepared scene data and the
   capture's bins: it has no random input. Kept only up to :data:`MAX_QUADRATURE_BYTES`.
@@ -42,10 +46,12 @@ _occluders: "OrderedDict[str, object]" = OrderedDict()
 _quadrature: "OrderedDict[str, object]" = OrderedDict()
 _bvhs: "OrderedDict[str, object]" = OrderedDict()
 _notes: "OrderedDict[str, object]" = OrderedDict()
+_thinning: "OrderedDict[str, object]" = OrderedDict()
 #: Largest quadrature H (bytes, float64) that is kept.
 MAX_QUADRATURE_BYTES = 64 << 20
 #: Hits and misses per cache (diagnostics; tests read them).
-stats = {"occluders": [0, 0], "quadrature": [0, 0], "bvh": [0, 0], "notes": [0, 0]}
+stats = {"occluders": [0, 0], "quadrature": [0, 0], "bvh": [0, 0], "notes": [0, 0],
+         "thinning": [0, 0]}
 #: Renders in several threads of one process (studio tabs, a threaded Dask worker) share the
 #: caches: lookups and insertions hold this lock (a build runs outside it).
 _LOCK = threading.Lock()
@@ -59,6 +65,7 @@ def clear() -> None:
         _quadrature.clear()
         _bvhs.clear()
         _notes.clear()
+        _thinning.clear()
         for v in stats.values():
             v[0] = v[1] = 0
 
@@ -292,3 +299,31 @@ def cached_quadrature(backend, mode, n_rows, n_spads, n_bins, n_spots, features,
         return H
 
     return _lookup(_quadrature, "quadrature", key, make)
+
+
+def cached_thinning(key_parts, build):
+    """``build()`` → (connection probability, pilot statistics dict) memoised on
+    ``key_parts`` (:func:`refnlos.transport.thinning.pilot_probability`: the pilot's
+    constants, the prepared scene data key, the kernel's arguments), in memory and on
+    disk."""
+    key = content_key("thinning", *key_parts)
+    names = ("V", "M", "c0", "c1", "paths_per_spot")
+
+    def make():
+        from ..runtime import disk_cache
+
+        z = disk_cache.load("thinning", key)
+        if z is not None:
+            try:
+                p = float(z["p"])
+                st = {k: float(z[k]) for k in names if k in z}
+                if 0.0 < p <= 1.0:
+                    return p, st
+            except (KeyError, TypeError, ValueError):
+                pass
+        p, st = build()
+        disk_cache.store("thinning", key, dict(p=np.float64(p), **{
+            k: np.float64(st[k]) for k in names if k in st}))
+        return p, st
+
+    return _lookup(_thinning, "thinning", key, make)

@@ -480,6 +480,10 @@ class Kernel:
         # connects them (ConnectionRecords; not with extruded or temporal terms, which draw
         # random numbers per connection); False after a batch overflowed the buffer
         self.compact = bool(compact) and estimator == "connect"
+        # Connection thinning (refnlos.transport.thinning): None, or opaque (p, 1 / p)
+        self.connect_p = None
+        self.split = False     # keep the path loop's part of H (self.last_H_path)
+        self.last_H_path = None
         self.last_records = None
         self.g.occ = None
         if estimator == "connect" and occluder_lists:
@@ -527,12 +531,23 @@ class Kernel:
             setattr(K, k, v)
         return K
 
+    def set_connection_probability(self, p: float) -> None:
+        """Connect each connecting vertex with probability ``p`` (weight 1 / p) from the next
+        launch on (:mod:`refnlos.transport.thinning`); ``p >= 1``: every vertex connects (the
+        kernel without thinning, bit for bit)."""
+        T = self.T
+        p = float(p)
+        self.connect_p = None if p >= 1.0 else (T.dr.opaque(T.Float, p),
+                                                 T.dr.opaque(T.Float, 1.0 / p))
+
     def _trace(self, per_spot, initstate, initseq):
         T = self.T
         Float, UInt32 = T.Float, T.UInt32
         n_paths = per_spot * self.n_spots
         n_lanes = min(n_paths, self.lanes)
         K = self.context()
+        K.connect_p = self.connect_p
+        self.last_H_path = None
         K.flux = dr.zeros(Float, self.bounce_max + 2)
         K.back = dr.zeros(UInt32, 1)
         K.H = dr.zeros(T.Float64 if self.accumulate64 else Float,
@@ -576,6 +591,8 @@ class Kernel:
                 # with the connections inside the path loop, as every batch from now on.
                 self.compact = False
                 return self._trace(per_spot, initstate, initseq)
+            if self.split:   # the pilot of refnlos.transport.thinning: H before connecting
+                self.last_H_path = np.array(K.H.numpy(), copy=True)
             if n_rec:
                 x, d, seg, hit_u, n_cur, tau, beta, l, lam = K.records.get(K, n_rec)
                 v = gather_vertex(K, d, seg, hit_u, n_cur, lam)
@@ -1011,12 +1028,18 @@ def _trace_paths(K, rng, trng=None):
         if dr.hint(K.connect, mode='scalar'):
             do_con = (active & ~is_wall & non_delta & (k + 1 >= c.bmin) & (k + 1 <= c.bmax)
                       & (k + 1 != c.skip_bounce))
+            beta_con = beta              # flux of the connection (thinned: / p)
+            if dr.hint(K.connect_p is not None, mode='scalar'):
+                # Thinning (refnlos.transport.thinning): a vertex connects with probability
+                # p, weighted 1 / p (unbiased); compiled only for p < 1.
+                do_con &= rng.next_float32() < K.connect_p[0]
+                beta_con = beta * K.connect_p[1]
             if dr.hint(K.records is not None, mode='scalar'):
-                K.records.put(K, x, d, seg, hit_u, n_cur, tau, beta, l, lam, do_con)
+                K.records.put(K, x, d, seg, hit_u, n_cur, tau, beta_con, l, lam, do_con)
             elif dr.hint(K.extruded, mode='scalar'):
-                _connect_all(K, v, x, tau, beta, l, do_con, rng=rng, trng=trng)
+                _connect_all(K, v, x, tau, beta_con, l, do_con, rng=rng, trng=trng)
             else:
-                _connect_all(K, v, x, tau, beta, l, do_con, trng=trng)
+                _connect_all(K, v, x, tau, beta_con, l, do_con, trng=trng)
 
         # ---------------- sample the continuation
         wo, w, delta, n_next = sample_bsdf(K, v, rng)
