@@ -186,8 +186,12 @@ class _Render:
         stable_kernel_ir()
         # cells=False: the direction cells cost ~0.4 s to build for the Bunny at every
         # geometry edit; the BVH finds the same closest hits (render's docstring).
-        self.gen = api.render_progressive(scene, batch_size=self.bs, cells=False,
-                                          **({"occluder_lists": False} if self.quick else {}))
+        # The quick run connects every vertex (connection_probability=1: auto's thinning
+        # pilot, ~80 ms for the glass scene of the benchmarks, would delay the first image);
+        # the main run lets auto choose (refnlos.transport.thinning).
+        self.gen = api.render_progressive(
+            scene, batch_size=self.bs, cells=False,
+            **({"occluder_lists": False, "connection_probability": 1.0} if self.quick else {}))
 
     def _clamp(self, bs) -> int:
         return int(min(max(int(bs), 200), self.n_max, self.total))
