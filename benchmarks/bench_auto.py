@@ -125,7 +125,8 @@ def test_auto_accuracy_vs_time(record, key):
     sc = SCENES[key]()
     ests = [e for e in ESTIMATORS if not (e == "deterministic" and sc.capture.bounce_max != 3)]
     ref, ref_err = _reference(key, sc)
-    curves = {e: dict(points=[], resolved=None, per_bounce=None) for e in ests}
+    curves = {e: dict(points=[], resolved=None, per_bounce=None, connection_probability=None)
+              for e in ests}
     n = N0
     while n <= N_MAX:
         live = [e for e in ests if not curves[e].get("done")]
@@ -136,6 +137,8 @@ def test_auto_accuracy_vs_time(record, key):
             curves[e]["resolved"] = first.metadata.get("estimator_used",
                                                        first.metadata.get("estimator"))
             curves[e]["per_bounce"] = first.metadata.get("estimator_per_bounce")
+            # auto's connection thinning (refnlos.transport.thinning): 1 = every vertex
+            curves[e]["connection_probability"] = first.metadata.get("connection_probability")
         last = max((curves[e]["points"][-1]["time_s"] for e in live if curves[e]["points"]),
                    default=None)
         runs = {e: dict(errs=[], rel=[], terrs=[], times=[], engine=[]) for e in live}
@@ -172,6 +175,7 @@ def test_auto_accuracy_vs_time(record, key):
         e_ = [p["steady_rms"] for p in c["points"]]
         t_ = [p["time_s"] for p in c["points"]]
         out[e] = dict(resolved=c["resolved"], per_bounce=c["per_bounce"], points=c["points"],
+                      connection_probability=c["connection_probability"],
                       time_to_1pct_s=interp_time_to(e_, t_, 0.01),
                       time_to_5pct_s=interp_time_to(e_, t_, 0.05))
     record.update(kind="auto_accuracy", scene=key, scene_name=sc.name, n_spads=sc.spads.count,

@@ -282,6 +282,12 @@ def _paired_ratios(curve_a, curve_b, level):
     return out
 
 
+def _share(p: float) -> str:
+    """auto's connection probability as a fraction (1/32) or a decimal (0.0884)."""
+    inv = 1.0 / p
+    return f"1/{round(inv)}" if abs(inv - round(inv)) < 1e-9 else f"{p:.3g}"
+
+
 def _auto_worst(K):
     """(median per-round ratio, scene key, level %, best single estimator, per-round ratios,
     ratio of the medians) of the scene and level where auto is slowest against the fastest
@@ -388,6 +394,9 @@ def auto_section(K) -> list:
                                         if v != "connect") + "; rest connect)"
             elif pb:
                 res += f" (bounce{'s' if len(pb) > 1 else ''} {', '.join(sorted(pb, key=int))})"
+            cp = r.get("connection_probability")
+            if cp is not None and cp < 1:
+                res += f"; connecting {_share(cp)} of the vertices"
             t5, t1 = r.get("time_to_5pct_s"), r.get("time_to_1pct_s")
             rows.append([title if est == "auto" else "", est, res,
                          f"{pts[0]['samples']:,} … {pts[-1]['samples']:,}",
@@ -1306,14 +1315,19 @@ def analysis(K) -> str:
         c = _auto_by_scene(K).get(key, {})
         resolved = (c.get("auto") or {}).get("per_bounce") or {}
         how = ", ".join(f"bounce {b}: {e}" for b, e in sorted(resolved.items())) or "—"
+        cp = (c.get("auto") or {}).get("connection_probability")
+        if cp is not None and cp < 1:
+            how += f", connecting {_share(cp)} of the vertices"
         out.append(
             f"- **auto vs the best single estimator {q:.3g}× > {TARGETS['auto_vs_best']}×** "
             f"({key}, time to {lvl} %): auto resolves to {how}; the fastest single estimator "
             f"there is `{best}`. " + (
                 "auto never resolves to `vicinity` (issue #17's scope: vicinity only when "
-                "asked, for Flatland emulation), and on this scene vicinity reaches the loose "
-                "target sooner than connect; closing it would mean auto choosing vicinity at "
-                "loose targets, which that scope rules out. " if best == "vicinity" else
+                "asked, for Flatland emulation). Through glass the vicinity-rule deposits "
+                "carry the variance, so auto connects only the share of the vertices its "
+                "pilot finds cheapest (refnlos.transport.thinning); what is left is the "
+                "pilot's estimate of that share and the connections it keeps. "
+                if best == "vicinity" else
                 "The difference is the cost of auto's own choice on this scene. ")
             + (f"The per-round ratios spread over {min(pr):.3g}×–{max(pr):.3g}×." if pr
                else ""))
