@@ -956,15 +956,10 @@ def _run_command(args) -> int:
         if threads is not None:
             # --threads holds for the whole command (render, set-up and imaging alike; a
             # render's threads= alone covers that render's launches only)
-            import os
-
-            from .transport.render import MAX_THREADS
-
-            if not 1 <= threads <= MAX_THREADS:
-                raise CLIError(f"--threads: {threads} must be an integer in [1, {MAX_THREADS}] "
-                               f"(CPU worker threads; this machine has {os.cpu_count()} "
-                               "cores)")
             from .runtime.backend import threads_for
+            from .transport.render import check_threads
+
+            check_threads(threads, "--threads", CLIError)
 
             with threads_for(threads):
                 return COMMANDS[args.command](args)

@@ -82,6 +82,18 @@ WRITE_BLOCK_BYTES = 64 << 20
 MAX_THREADS = 1024
 
 
+def check_threads(threads, field: str = "threads", error=None):
+    """``threads`` (None or an integer in [1, :data:`MAX_THREADS`]), else ``error`` (default
+    :class:`TransportError`) naming ``field``: the one check of ``render(threads=)`` and the
+    command line's ``--threads``."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(
+            threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS):
+        raise (error or TransportError)(
+            f"{field}: {threads!r} must be an integer in [1, {MAX_THREADS}] (CPU worker "
+            f"threads; this machine has {os.cpu_count()} cores)")
+    return threads
+
+
 def check_render_memory(mode: str, n_rows: int, n_spads: int, n_bins: int, n_lanes: int, *,
                         deterministic: bool = False, kernel_float64: bool = False,
                         available: Optional[int] = None, extra=()) -> int:
@@ -431,10 +443,7 @@ class _Run:
         if not cap.capture_radius_m > 0:
             raise TransportError(
                 f"capture.capture_radius_m: {cap.capture_radius_m} must be > 0")
-        if threads is not None and (isinstance(threads, bool) or not isinstance(
-                threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS):
-            raise TransportError(f"threads: {threads!r} must be an integer in [1, {MAX_THREADS}] "
-                                 f"(CPU worker threads; this machine has {os.cpu_count()} cores)")
+        check_threads(threads)
         self.backend = _backend.resolve_backend(backend)
         self.T = _backend.types(self.backend)
         self.threads = threads   # for this render's launches only (_backend.threads_for)
@@ -543,7 +552,7 @@ class _Run:
             key = (self.T.name, scene_data_key(self.sd), sorted(
                 (k, repr(v)) for k, v in self._kernel_kw.items()
                 if k not in ("lanes", "cells", "occluder_lists")))   # (same paths, same H)
-            with stable_kernel_ir(), _backend.threads_for(self.threads):
+            with self._kernel_scope():
                 p, st = thinning.pilot_probability(self.kernel, len(self.sd.spads),
                                                    batch_seed, key)
             self.connection_probability, self.thinning_pilot = p, dict(st)
@@ -565,12 +574,21 @@ class _Run:
 
             def build():
                 kernel = self.kernel
-                with stable_kernel_ir(), _backend.threads_for(self.threads):
+                with self._kernel_scope():
                     return third_bounce_quadrature(kernel)
 
             self.H_det = cached_quadrature(
                 self.T.name, self.mode, self.n_rows, len(self.sd.spads), self.n_bins,
                 len(self.sd.laser_spots), self.features, params, self.sd, build)
+
+    def _kernel_scope(self):
+        """The block of a kernel build or launch of this render: a stable kernel IR
+        (:func:`stable_kernel_ir`) on this render's threads (``threads_for``), both restored
+        after it."""
+        stack = contextlib.ExitStack()
+        stack.enter_context(stable_kernel_ir())
+        stack.enter_context(_backend.threads_for(self.threads))
+        return stack
 
     def _thinning_applies(self) -> bool:
         """auto's pilot can lower the connection probability: connections in a second launch
@@ -587,7 +605,7 @@ class _Run:
         first use)."""
         if self._kernel is None:
             # its set-up kernels too (shadow intervals, cells)
-            with stable_kernel_ir(), _backend.threads_for(self.threads):
+            with self._kernel_scope():
                 self._kernel = Kernel(self.T, self.sd, **self._kernel_kw)
         return self._kernel
 
@@ -624,7 +642,7 @@ class _Run:
         """``self.kernel.run(n, s, q)`` with a stable kernel IR (:func:`stable_kernel_ir`), so
         a warm render finds its kernel in Dr.Jit's cache instead of recompiling it."""
         kernel = self.kernel
-        with stable_kernel_ir(), _backend.threads_for(self.threads):
+        with self._kernel_scope():
             return kernel.run(n, s, q)
 
     def _run_in_thread(self, n, s, q):
