@@ -1292,6 +1292,14 @@ def analysis(K) -> str:
                 f"{fmt_s(ta)} against connect's {fmt_s(tc)} to 1 %; the quadrature's cost does "
                 "not depend on the paths, so this is its fixed cost on this run's machine.")
     for r in K.get("fig6_e2e", []):
+        if r.get("cli_s") and r["cli_s"] > TARGETS["fig6_cli_s"]:
+            out.append(
+                f"- **fig6 end to end as a fresh process {fmt_s(r['cli_s'])} > "
+                f"{TARGETS['fig6_cli_s']:g} s**: the warm end to end takes {fmt_s(r['wall_s'])}; "
+                "the rest is the process's start-up (the Python interpreter, the imports of "
+                "NumPy, Dr.Jit, h5py and PIL, tracing the kernels that Dr.Jit then finds in "
+                "its cache, reading the set-up cache from disk) and writing the four output "
+                "files.")
         if r.get("cli_rel_error_s") and r["cli_rel_error_s"] > TARGETS["fig6_cli_s"]:
             out.append(
                 f"- **fig6 with `--rel-error 0.01` as a fresh process "
@@ -1331,15 +1339,6 @@ def analysis(K) -> str:
                 "The difference is the cost of auto's own choice on this scene. ")
             + (f"The per-round ratios spread over {min(pr):.3g}×–{max(pr):.3g}×." if pr
                else ""))
-    for r in K.get("fig6_e2e", []):
-        if r.get("cli_s") and r["cli_s"] > TARGETS["fig6_cli_s"]:
-            out.append(
-                f"- **fig6 end to end as a fresh process {fmt_s(r['cli_s'])} > "
-                f"{TARGETS['fig6_cli_s']:g} s**: the warm end to end takes {fmt_s(r['wall_s'])}; "
-                "the rest is the process's start-up (the Python interpreter, the imports of "
-                "NumPy, Dr.Jit, h5py and PIL, tracing the kernels that Dr.Jit then finds in "
-                "its cache, reading the set-up cache from disk) and writing the four output "
-                "files.")
     if not out:
         out.append("All targets with a stated threshold were met in this run.")
     return "\n".join(out) + "\n"
