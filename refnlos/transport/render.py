@@ -594,10 +594,18 @@ class _Run:
         """auto's pilot can lower the connection probability: connections in a second launch
         (not extruded, no temporal terms) and a delta material in the scene (otherwise the
         vicinity part is empty and p = 1 is best, :mod:`refnlos.transport.thinning`)."""
-        return (self.used in ("connect", "deterministic") and not self.extruded
+        sd = self.sd
+        if not (self.used in ("connect", "deterministic") and not self.extruded
                 and self.temporal is None and bool(self._kernel_kw.get("compact"))
-                and any(self.sd.features.get(t.flag) for t in _materials.types()
-                        if t.is_delta))
+                and any(sd.features.get(t.flag) for t in _materials.types() if t.is_delta)):
+            return False
+        # a non-delta hidden segment (something to connect from; the mirrors of Flatland's
+        # fig10 / fig11 alone have none)
+        hidden = np.ones(len(sd.mat), bool)
+        if sd.wall_id >= 0:
+            hidden[sd.wall_id] = False
+        kinds = set(np.unique(np.asarray(sd.kinds)[np.asarray(sd.mat)[hidden]]).tolist())
+        return any(not _materials.by_kind(int(k)).is_delta for k in kinds)
 
     @property
     def kernel(self) -> Kernel:

@@ -97,6 +97,14 @@ def test_probability_one_is_the_kernel_without_thinning_and_auto_skips_scenes_wi
     c = render(load_scene("Bunny"), samples=2000, seed=1)
     assert c.metadata["estimator"] == "auto" and c.metadata["connection_probability"] == 1.0
     assert "connection_pilot" not in c.metadata
+    # a mirror alone (Flatland's fig10 / fig11): no non-delta hidden vertex to connect from
+    from refnlos.scene.model import Mirror
+    base = load_scene("Line")
+    mirror = dataclasses.replace(base, objects=tuple(
+        dataclasses.replace(o, material=Mirror()) for o in base.objects))
+    m = render(mirror, samples=2000, seed=1).metadata
+    assert "has_mirror" in m["kernel_features"]
+    assert m["connection_probability"] == 1.0 and "connection_pilot" not in m
     assert setup_cache.stats["thinning"] == before
 
 
