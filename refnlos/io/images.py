@@ -317,14 +317,38 @@ def render_rgb(image: Any, *, tone: str = "linear", cmap: str = "hot",
     return _y_up(rgb, d.y_m)
 
 
-def _write_png(path: PathLike, rgb: np.ndarray) -> None:
-    from PIL import Image
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """An 8-bit RGB PNG of ``rgb`` (uint8, shape (height, width, 3)), encoded with NumPy and
+    zlib: every row with the *Sub* filter (each byte minus the byte 3 to its left), zlib level
+    6, one IDAT chunk. (PIL's import alone took ~47 ms of a fresh ``refnlos run``; PIL still
+    reads images, :func:`load_image`.)"""
+    import struct
+    import zlib
 
-    buf = _io.BytesIO()
-    Image.fromarray(rgb, mode="RGB").save(buf, format="PNG")
+    rgb = np.ascontiguousarray(rgb, np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"png_bytes: rgb must have shape (height, width, 3), got {rgb.shape}")
+    h, w, _ = rgb.shape
+    raw = rgb.reshape(h, 3 * w)
+    rows = np.empty((h, 3 * w + 1), np.uint8)
+    rows[:, 0] = 1                                    # filter type 1: Sub
+    rows[:, 1:4] = raw[:, :3]
+    np.subtract(raw[:, 3:], raw[:, :-3], out=rows[:, 4:])   # modulo 256
+
+    def chunk(tag: bytes, payload: bytes) -> bytes:
+        return (struct.pack(">I", len(payload)) + tag + payload
+                + struct.pack(">I", zlib.crc32(tag + payload) & 0xFFFFFFFF))
+
+    return (b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+def _write_png(path: PathLike, rgb: np.ndarray) -> None:
+    data = png_bytes(rgb)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            f.write(buf.getvalue())
+            f.write(data)
 
 
 # --------------------------------------------------------------------------------------------

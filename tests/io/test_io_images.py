@@ -271,3 +271,24 @@ def test_colormap_table_comes_from_the_disk_cache(tmp_path):
     out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env=env, timeout=120).stdout.split() for _ in range(2)]
     assert out[0][1] == "True" and out[1] == [out[0][0], "False"], out
+
+
+@pytest.mark.parametrize("shape", [(512, 910, 3), (1, 1, 3), (3, 2, 3), (7, 1, 3)])
+def test_png_encoder_round_trips_through_an_independent_decoder(shape):
+    """refnlos's NumPy + zlib PNG writer against PIL's decoder: the same pixels, bit for bit,
+    for noise (every byte value, the Sub filter wrapping modulo 256) and a smooth picture."""
+    import io as _io
+
+    from PIL import Image
+
+    from refnlos.io.images import png_bytes
+
+    rng = np.random.default_rng(sum(shape))
+    noise = rng.integers(0, 256, shape, dtype=np.uint8)
+    y, x = np.mgrid[:shape[0], :shape[1]]
+    smooth = np.stack([x % 256, (3 * y) % 256, (x + y) % 256], -1).astype(np.uint8)
+    for img in (noise, smooth):
+        back = np.asarray(Image.open(_io.BytesIO(png_bytes(img))).convert("RGB"))
+        assert back.shape == img.shape and np.array_equal(back, img)
+    with pytest.raises(ValueError, match="height, width, 3"):
+        png_bytes(noise[..., :2])
