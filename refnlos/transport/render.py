@@ -839,15 +839,55 @@ def _accumulate(run, progress, callback):
             bar.close()
 
 
+class _TextBar:
+    """A one-line progress bar on stderr for terminals and logs: ``desc: n/total batches
+    [elapsed, ETA]``, redrawn at most every :data:`MIN_REDRAW_S` and at the end. tqdm's
+    package import alone took ~48 ms of a fresh ``refnlos run`` (its ``__init__`` reads its
+    version through importlib.metadata); notebooks keep tqdm's widget."""
+
+    MIN_REDRAW_S = 0.1
+
+    def __init__(self, total: int, desc: str, stream=None):
+        self.total, self.desc, self.n = int(total), desc, 0
+        self.stream = stream if stream is not None else sys.stderr
+        self.t0 = time.perf_counter()
+        self.shown = -1.0
+        self._draw()
+
+    def _draw(self) -> None:
+        el = time.perf_counter() - self.t0
+        eta = (f", {el / self.n * (self.total - self.n):.1f} s left"
+               if 0 < self.n < self.total else "")
+        try:
+            self.stream.write(f"\r{self.desc}: {self.n}/{self.total} batches "
+                              f"[{el:.1f} s{eta}]")
+            self.stream.flush()
+        except (OSError, ValueError):     # a closed or broken stream: no bar, no error
+            pass
+        self.shown = el
+
+    def update(self, k: int = 1) -> None:
+        self.n += int(k)
+        if self.n >= self.total or time.perf_counter() - self.t0 - self.shown >= \
+                self.MIN_REDRAW_S:
+            self._draw()
+
+    def close(self) -> None:
+        try:
+            self.stream.write("\n")
+            self.stream.flush()
+        except (OSError, ValueError):
+            pass
+
+
 def _bar(progress, run):
     if not progress:
         return None
+    desc = f"render {run.scene.name} ({run.estimator}, {run.mode})"
     if "ipykernel" in sys.modules:     # a notebook: tqdm's widget bar
         from tqdm.auto import tqdm
-    else:                              # a terminal: the same bar without tqdm.auto's asyncio
-        from tqdm.std import tqdm      # import (~40 ms of a fresh `refnlos run`)
-    return tqdm(total=run.n_batches, unit="batch",
-                desc=f"render {run.scene.name} ({run.estimator}, {run.mode})")
+        return tqdm(total=run.n_batches, unit="batch", desc=desc)
+    return _TextBar(run.n_batches, desc)
 
 
 def _info(run, b, paths, vertices, elapsed):
@@ -896,7 +936,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     threads : int, optional
         CPU worker threads of the LLVM backend.
     progress : bool
-        Show a tqdm progress bar over the batches.
+        Show a progress bar over the batches (a line on stderr; tqdm's widget in a
+        notebook).
     callback : callable, optional
         Called after every batch with a namespace (batch, n_batches, samples, vertices,
         elapsed_s, total_samples). Raising ``KeyboardInterrupt`` in it stops the render like

@@ -79,12 +79,27 @@ def test_general_kernel_equals_specialised():
 def test_progress_bar_runs(capsys):
     cap = render(SC, samples=20_000, batch_size=10_000, seed=1, progress=True)
     assert cap.samples == 20_000
-    assert "2/2" in capsys.readouterr().err        # tqdm's bar counted both batches
+    err = capsys.readouterr().err
+    assert "2/2 batches" in err and err.endswith("\n")   # the bar counted both batches
 
 
-def test_progress_bar_in_a_terminal_skips_tqdm_auto():
-    """Outside a notebook the bar is tqdm.std's: a fresh process does not import tqdm.auto
-    and the asyncio it pulls in (~40 ms of every `refnlos run`)."""
+def test_text_bar_redraws_at_most_every_tenth_of_a_second_and_always_at_the_end():
+    import io
+
+    from refnlos.transport.render import _TextBar
+
+    out = io.StringIO()
+    bar = _TextBar(1000, "render x", stream=out)
+    for _ in range(1000):          # ~1 ms for all: far below one redraw interval
+        bar.update()
+    bar.close()
+    text = out.getvalue()
+    assert text.count("\r") <= 3 and "1000/1000 batches" in text and text.endswith("\n")
+
+
+def test_progress_bar_in_a_terminal_imports_no_tqdm():
+    """Outside a notebook the bar is refnlos's own line: a fresh process imports neither tqdm
+    (~48 ms) nor tqdm.auto and the asyncio it pulls in (~40 ms of every `refnlos run`)."""
     import subprocess
     import sys
 
@@ -99,8 +114,8 @@ def test_progress_bar_in_a_terminal_skips_tqdm_auto():
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.split() == ["2000", "True", "False", "False"], p.stdout
-    assert "2/2" in p.stderr
+    assert p.stdout.split() == ["2000", "False", "False", "False"], p.stdout
+    assert "2/2 batches" in p.stderr
 
 
 def test_threads_apply_to_that_render_only(monkeypatch):
