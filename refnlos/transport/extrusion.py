@@ -49,3 +49,35 @@ def sample_sec_phi(rng):
     u1 = rng.next_float32()
     u2 = rng.next_float32()
     return sec_phi(u1, u2)
+
+
+def excess_cdf_integral(e, r):
+    """Φ(e) = ∫₀ᵉ P(r (sec φ − 1) ≤ x) dx, the integral of the CDF of a segment's excess delay
+    e = τ − r (float64 arrays, e ≥ 0).
+
+    With q = r / τ the CDF is P(τ' ≤ τ) = (2/π)(arccos q + q √(1 − q²)) (the mass of
+    |φ| < arccos q under (2/π) cos² φ), and its integral from r is
+    (2/π)(τ arccos q − q √(τ² − r²)); for large τ it tends to τ − 4r/π (the mean)."""
+    import numpy as np
+
+    e = np.maximum(np.asarray(e, dtype=np.float64), 0.0)
+    tau = r + e
+    q = r / tau
+    return (2.0 / math.pi) * (tau * np.arccos(np.minimum(q, 1.0))
+                              - q * np.sqrt(e * (2.0 * r + e)))
+
+
+def excess_hat_masses(r, step_m, n):
+    """The excess delay e = r (sec φ − 1) of a segment of in-plane length ``r`` as point masses
+    at e = k · step_m, k = 0 … n − 1 (float64, shape (n,)): mass k is ∫ p(e) hat(e / step − k) de
+    with the unit hat function, so the masses keep the total and the mean (linear
+    interpolation of the density onto the grid); they are second differences of
+    :func:`excess_cdf_integral`."""
+    import numpy as np
+
+    k = np.arange(n + 1, dtype=np.float64)
+    phi = excess_cdf_integral(k * step_m, float(r))      # Φ(k step), k = 0 … n
+    m = np.empty(n)
+    m[0] = phi[1] / step_m
+    m[1:] = (phi[2:] - 2.0 * phi[1:-1] + phi[:-2]) / step_m
+    return np.maximum(m, 0.0)

@@ -341,16 +341,17 @@ def resolve_estimator(estimator: str, bounce_min: int, bounce_max: int, *,
     quadrature of :mod:`refnlos.transport.deterministic` for the third bounce (the order it
     covers; exact up to its cell size, no variance) and the unbiased connection to every SPAD
     for the other orders; the engine then runs ``deterministic``. Where the quadrature does not
-    apply (bounce 3 outside [bounce_min, bounce_max], ``extruded``, temporal profiles) ``auto``
-    is ``connect``. ``vicinity`` is used only when asked for (Flatland emulation). Bounce-3
-    paths through a delta vertex (mirror, glass) are deposited by the vicinity rule under
-    ``connect`` and ``deterministic`` alike (REFERENCE §4); the map names the estimator of the
-    diffuse paths.
+    apply (bounce 3 outside [bounce_min, bounce_max], temporal profiles) ``auto`` is
+    ``connect``. With ``extruded`` the quadrature adds the line-source delays of its two legs
+    (:func:`refnlos.transport.deterministic.extruded_delays`). ``vicinity`` is used only when
+    asked for (Flatland emulation). Bounce-3 paths through a delta vertex (mirror, glass) are
+    deposited by the vicinity rule under ``connect`` and ``deterministic`` alike
+    (REFERENCE §4); the map names the estimator of the diffuse paths.
     """
     est = estimator
     if estimator == "auto":
-        est = "deterministic" if (bounce_min <= 3 <= bounce_max and not extruded
-                                  and not temporal) else "connect"
+        est = "deterministic" if (bounce_min <= 3 <= bounce_max and not temporal) \
+            else "connect"
     per = {}
     for k in range(int(bounce_min), int(bounce_max) + 1):
         if est == "deterministic":
@@ -465,10 +466,6 @@ class _Run:
                                  "first batch to trace)")
         self.extruded = bool(extruded)
         self.reproducible = bool(reproducible)
-        if self.extruded and self.estimator == "deterministic":
-            raise TransportError(
-                "estimator: 'deterministic' has no extruded (3D line-source) mode; use "
-                "estimator='connect' with extruded=True")
         self.temporal = build_temporal(
             scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
             scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
@@ -489,10 +486,16 @@ class _Run:
             records.append(("connection vertex buffer", record_buffer_bytes(
                 self.batch_size * n_spots, cap.bounce_max,
                 self.sd.features.get("has_dispersion", False))))
+        host = []                     # host-only work (not on a GPU)
+        if self.used == "deterministic" and self.extruded and \
+                cap.bounce_min <= 3 <= cap.bounce_max:
+            from .deterministic import extruded_host_bytes
+            host.append(("extruded quadrature (host)", extruded_host_bytes(
+                len(self.sd.spads), cap.n_bins, cap.delta_t_m, self.mode == "exhaustive")))
         check_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
                             deterministic=self.used == "deterministic",
                             kernel_float64=bool(reproducible), available=available_memory,
-                            extra=list(extra_memory) + records)
+                            extra=list(extra_memory) + records + host)
         self.n_spots = n_spots
         if self.backend == "cuda":  # the GPU's share, against the GPU's free memory
             check_gpu_render_memory(self.mode, n_rows, len(self.sd.spads), cap.n_bins, n_lanes,
@@ -570,12 +573,13 @@ class _Run:
             from .setup_cache import cached_quadrature
 
             params = (cap.delta_t_m, cap.t_start_m, cap.n_bins, cap.first_and_last,
-                      cap.capture_radius_m, specialise)
+                      cap.capture_radius_m, specialise) + (("extruded",) if self.extruded
+                                                           else ())
 
             def build():
                 kernel = self.kernel
                 with self._kernel_scope():
-                    return third_bounce_quadrature(kernel)
+                    return third_bounce_quadrature(kernel, extruded=self.extruded)
 
             self.H_det = cached_quadrature(
                 self.T.name, self.mode, self.n_rows, len(self.sd.spads), self.n_bins,
@@ -917,9 +921,10 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     estimator : {"auto", "connect", "vicinity", "deterministic"}, optional
         ``auto`` (the default of scenes that name no estimator): per bounce order the cheapest
         one, the bounce-3 quadrature of ``deterministic`` and ``connect`` for the other orders
-        (``connect`` alone where the quadrature does not apply: extruded, temporal profiles,
-        bounce 3 not recorded); ``metadata["estimator_used"]`` and
-        ``metadata["estimator_per_bounce"]`` record the choice (:func:`resolve_estimator`).
+        (``connect`` alone where the quadrature does not apply: temporal profiles, bounce 3
+        not recorded; with ``extruded`` the quadrature adds the line-source delays);
+        ``metadata["estimator_used"]`` and ``metadata["estimator_per_bounce"]`` record the
+        choice (:func:`resolve_estimator`).
         On a scene with a delta material (mirror, glass) ``auto`` also connects only a share
         p of the connecting vertices, each weighted 1 / p (unbiased), where a pilot of fixed
         seeds finds that cheaper for the same steady accuracy (the vicinity-rule part of H
@@ -928,7 +933,8 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         ``connect``: unbiased deterministic connection of every hidden vertex to every SPAD;
         ``vicinity``: Flatland's capture disc of radius ``capture_radius_m`` (biased by O(r));
         ``deterministic``: bounce 3 by quadrature over the hidden segments
-        (:mod:`refnlos.transport.deterministic`) plus ``connect`` for bounces >= 4.
+        (:mod:`refnlos.transport.deterministic`; extruded too) plus ``connect`` for
+        bounces >= 4.
     mode : {"single", "confocal", "exhaustive"}, optional
     backend : {"llvm", "cuda"}, optional
     batch_size : int, optional
@@ -959,7 +965,10 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         laser spot, the sensor focuses on x_s at z = 0). Weights are unchanged, so the steady
         state equals the flatland one. Exact for Lambertian surfaces and mirrors; for
         dielectrics and rough materials it is the flatland BSDF with a 3D delay (an
-        approximation of the true 3D scene). Not available with ``estimator="deterministic"``.
+        approximation of the true 3D scene). With ``deterministic`` (and ``auto``) bounce 3
+        is the quadrature with each of its two legs' delay laws added exactly
+        (:func:`refnlos.transport.deterministic.extruded_delays`; no variance, ~0.1 % L2 on
+        3 mm bins); the other orders are traced.
     reproducible : bool
         Accumulate H in float64 inside each kernel launch (default: float32 atomic adds). The
         float32 result is then bitwise identical between runs with the same seed, batch_size

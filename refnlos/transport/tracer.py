@@ -838,7 +838,8 @@ def _vicinity(K, x, d, tau, beta, l, active, trng=None):
 
 
 @_syntax
-def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None, trng=None):
+def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None, trng=None,
+                 sink=None):
     """Connection deposits of the hidden vertex y to every SPAD (confocal: SPAD l).
 
     ``v``: the vertex (:class:`refnlos.materials.Vertex`: incoming direction, facing normal,
@@ -848,7 +849,11 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
     Extruded mode (``rng`` given): each connection segment gets its own 3D length
     r · sec φ (:mod:`.extrusion`). Temporal terms (``trng``, :mod:`.temporal`): each
     connection draws the wall's scattering delay at x_s (if the wall material has one) and a
-    sensor delay."""
+    sensor delay.
+
+    ``sink`` (the extruded quadrature, :mod:`.deterministic`): instead of depositing,
+    ``sink(value, t_flat, r, s, ok)`` receives each connection's value, its in-plane OPL
+    t_flat, the length r of the connection segment and the SPAD."""
     g, c = K.g, K.c
     d, nf, n_cur, seg = v.d, v.nf, v.n_cur, v.seg
     if dr.hint(K.mode == "confocal", mode='scalar'):
@@ -922,7 +927,9 @@ def _connect_all(K, v, y, tau, beta, l, active, tangent=None, dl=None, rng=None,
             t_dl = t_dl + K.tp.wall_scatter_delay(trng)
         if dr.hint(_temporal(K, "sensor") is not None, mode='scalar'):
             t_dl = t_dl + K.tp.sensor_delay(trng)
-        if dr.hint(rng is not None, mode='scalar'):
+        if dr.hint(sink is not None, mode='scalar'):
+            sink(val, tau + r + t_dl, r, s, ok)
+        elif dr.hint(rng is not None, mode='scalar'):
             sec = sample_sec_phi(rng)
             _deposit(K, val, tau + n_cur * r * sec + t_dl, row, s, ok)
         elif dr.hint(tangent is None, mode='scalar'):

@@ -43,11 +43,13 @@ def test_builtin_scene_defaults_to_auto_and_records_per_bounce():
     # Where the quadrature does not apply, auto is connect; vicinity only when asked.
     assert resolve_estimator("auto", 4, 9) == ("connect", {str(k): "connect"
                                                            for k in range(4, 10)})
-    assert resolve_estimator("auto", 3, 5, extruded=True)[0] == "connect"
+    # extruded: the quadrature with the line-source delays (tests/transport/test_extruded.py)
+    assert resolve_estimator("auto", 3, 5, extruded=True)[0] == "deterministic"
+    assert resolve_estimator("auto", 4, 5, extruded=True)[0] == "connect"
     assert resolve_estimator("auto", 3, 5, temporal=True)[0] == "connect"
     assert resolve_estimator("vicinity", 3, 4)[1] == {"3": "vicinity", "4": "vicinity"}
     ext = render(s, samples=500, seed=1, extruded=True)
-    assert ext.metadata["estimator_used"] == "connect"
+    assert ext.metadata["estimator_used"] == "deterministic"
 
 
 def test_auto_equals_quadrature_third_bounce_plus_connect_higher_orders():

@@ -1,6 +1,7 @@
 """Extruded mode (z-invariant 3D, line source; REFERENCE §7): the delay kernel p_r, unchanged
 steady state, one elevation per specular chain, and the transient of one segment against an
 independent NumPy integration of the same path integral."""
+import dataclasses
 import math
 
 import numpy as np
@@ -61,8 +62,8 @@ def _scene(n_bins=20000, dt=0.01, **cap):
 def test_steady_state_unchanged():
     # 200 m window: the p_r tail beyond it is ~ (4/3π)(r/200)^3, negligible.
     sc = _scene(bounce_max=4)
-    a, _ = batch_estimates(sc, 400_000, 16, seed=31)
-    b, cap = batch_estimates(sc, 400_000, 16, seed=32, extruded=True)
+    a, _ = batch_estimates(sc, 400_000, 16, seed=31, estimator="connect")
+    b, cap = batch_estimates(sc, 400_000, 16, seed=32, extruded=True, estimator="connect")
     assert cap.metadata["extruded"] is True
     ma, ea = mean_and_stderr(a.sum(-1))
     mb, eb = mean_and_stderr(b.sum(-1))
@@ -124,7 +125,7 @@ def test_line_transient_matches_numpy_integration():
     H_ref, steady = _expected_line_extruded(sc)
     # The NumPy integrand is the analytic third bounce (guard of the reference itself).
     np.testing.assert_allclose(steady, third_bounce_steady(sc), rtol=1e-3)
-    est, cap = batch_estimates(sc, 3_200_000, 8, seed=33, extruded=True)
+    est, cap = batch_estimates(sc, 3_200_000, 8, seed=33, extruded=True, estimator="connect")
     H = est.mean(0)
     l2 = np.linalg.norm(H - H_ref) / np.linalg.norm(H_ref)
     # MC error of the kernel (from the batches) and of the NumPy reference (n_phi draws).
@@ -133,7 +134,7 @@ def test_line_transient_matches_numpy_integration():
     # quadrature reference is within 0.2 % of a 4x / 4x finer one.
     assert l2 < 1.5 * se + 0.004, (l2, se)
     # Without extrusion the shape is far off (the test can fail).
-    flat = render(sc, samples=200_000, seed=34).H
+    flat = render(sc, samples=200_000, seed=34, estimator="connect").H
     assert np.linalg.norm(flat - H_ref) / np.linalg.norm(H_ref) > 0.3
 
 
@@ -161,3 +162,117 @@ def test_mirror_chain_shares_one_elevation():
     # Binned KS statistic against the one-φ law: below the 1 % critical value of n_eff paths.
     assert ks_one < 1.63 / math.sqrt(n_eff), (ks_one, n_eff)
     assert ks_two > 0.1, ks_two
+
+
+# -- the extruded bounce-3 quadrature (estimator "deterministic" / "auto" with extruded=True) --
+def _two_leg_law(edges, t0, r1, r2, n_phi=4000):
+    """CDF at ``edges`` of t0 + r1 sec φ1 + r2 sec φ2 (independent elevations): φ1 at n_phi
+    quantile midpoints, φ2 through the analytic CDF (as :func:`_expected_line_extruded`)."""
+    grid = np.linspace(0, np.pi / 2, 400001)
+    Fg = (2 * grid + np.sin(2 * grid)) / np.pi
+    sec1 = 1.0 / np.cos(np.interp((np.arange(n_phi) + 0.5) / n_phi, Fg, grid))
+    return cdf_sec((edges[None, :] - t0 - r1 * sec1[:, None]) / r2).mean(0)
+
+
+def test_extruded_delays_of_single_contributions_match_the_two_leg_law():
+    from refnlos.transport.deterministic import EXTRUDED_LOG_STEP, extruded_delays
+
+    dt, n_bins, t_start = 0.003, 1200, 0.5
+    edges = t_start + dt * np.arange(n_bins + 1)
+    # lengths between the classes (ln r / log step not integer), one contribution per row
+    cases = [(1.7, 0.43, 0.61), (2.02, 1.0, 1.0), (1.0, 0.05, 1.9), (2.3, 1.31, 0.27)]
+    value = np.array([1.0, 2.5, 0.5, 1.0])
+    t0, r1, r2 = (np.array(c) for c in zip(*cases))
+    # t_flat: the in-plane OPL t0 + r1 + r2
+    H = extruded_delays(value, t0 + r1 + r2, r1, r2, np.arange(4), 4, n_bins, dt, t_start)
+    for k, (a, b, c) in enumerate(cases):
+        want = value[k] * np.diff(_two_leg_law(edges, a, b, c))
+        l2 = np.linalg.norm(H[k] - want) / np.linalg.norm(want)
+        # interpolation between classes: O(log_step²) (~1 % of the density at most, in the far
+        # tail); the node reference is within ~0.1 % of a finer one
+        assert l2 < 0.02 * (EXTRUDED_LOG_STEP / 0.2) ** 2 + 0.003, (k, l2)
+        # mass: all that arrives inside the window, none before t0
+        assert abs(H[k].sum() - want.sum()) < 1e-3 * value[k], (k, H[k].sum(), want.sum())
+        early = edges[1:] <= a + b + c - dt
+        assert np.abs(H[k][early]).max() < 1e-6 * H[k].max()    # (float32 FFT rounding)
+
+
+def test_extruded_quadrature_matches_numpy_integration():
+    sc = _scene(n_bins=400, dt=0.02)
+    H_ref, steady = _expected_line_extruded(sc)
+    cap = render(sc, samples=1000, seed=1, estimator="deterministic", extruded=True)
+    assert cap.metadata["estimator_per_bounce"] == {"3": "deterministic"}
+    assert cap.metadata["paths_traced"] == 0           # bounce 3 alone: nothing left to trace
+    H = cap.H.astype(np.float64)
+    l2 = np.linalg.norm(H - H_ref) / np.linalg.norm(H_ref)
+    # the NumPy reference is within 0.2 % of a 4x / 4x finer one (see the Monte Carlo test);
+    # the quadrature's own error (sub-steps, length classes) is ~0.1 %
+    assert l2 < 0.005, l2
+    np.testing.assert_allclose(H.sum(-1), H_ref.sum(-1), rtol=2e-3)
+    # auto is the same quadrature; the flatland quadrature is far off (the test can fail)
+    auto = render(sc, samples=1000, seed=2, extruded=True)
+    assert auto.metadata["estimator_used"] == "deterministic"
+    np.testing.assert_array_equal(auto.H, cap.H)
+    flat = render(sc, samples=1000, seed=1, estimator="deterministic").H
+    assert np.linalg.norm(flat - H_ref) / np.linalg.norm(H_ref) > 0.3
+
+
+def _occluding_scene(mode="single", n_spads=6):
+    """Two boxes (Flatland's scene: self-occlusion and mutual shadows), coarse bins."""
+    import refnlos
+
+    sc = refnlos.load_scene("Two boxes")
+    sc = sc.with_capture(bounce_min=3, bounce_max=3, n_bins=300, delta_t_m=0.02, mode=mode)
+    return dataclasses.replace(sc, spads=dataclasses.replace(sc.spads, count=n_spads))
+
+
+def test_extruded_quadrature_matches_connect_with_occlusion():
+    sc = _occluding_scene()
+    Q = render(sc, samples=1, estimator="deterministic", extruded=True).H.astype(np.float64)
+    est, _ = batch_estimates(sc, 1_600_000, 16, seed=41, extruded=True, estimator="connect")
+    # compare on 20 coarse windows of 15 bins per SPAD: z of the Monte Carlo mean (16 batches)
+    coarse = lambda H: H.reshape(*H.shape[:-1], 20, 15).sum(-1)  # noqa: E731
+    m, se = mean_and_stderr(coarse(est))
+    q = coarse(Q)
+    big = m > 0.02 * m.max()             # windows with signal (relative error well defined)
+    z = (q - m)[big] / se[big]
+    assert np.all(np.abs(z) < 5), np.abs(z).max()
+    assert abs(np.mean(z)) < 4 / math.sqrt(big.sum()) + 0.3, np.mean(z)   # no common offset
+    # and the whole transient: the difference is the Monte Carlo noise
+    l2 = np.linalg.norm(Q - est.mean(0)) / np.linalg.norm(Q)
+    noise = np.linalg.norm(est.std(0, ddof=1)) / math.sqrt(len(est)) / np.linalg.norm(Q)
+    assert l2 < 1.3 * noise + 0.004, (l2, noise)
+
+
+def test_extruded_quadrature_modes_and_chunks_agree(monkeypatch):
+    from refnlos.transport import deterministic, setup_cache
+
+    sc = _occluding_scene(n_spads=4)
+    ex = render(sc, samples=1, estimator="deterministic", extruded=True, mode="exhaustive").H
+    conf = render(sc, samples=1, estimator="deterministic", extruded=True, mode="confocal").H
+    # confocal (one SPAD per lane) is the diagonal of exhaustive (every SPAD per lane)
+    diag = np.stack([ex[i, i] for i in range(4)])
+    np.testing.assert_allclose(conf, diag, rtol=1e-5, atol=1e-6 * diag.max())
+    # spots in chunks of a few pairs give the same H
+    monkeypatch.setattr(deterministic, "EXTRUDED_CHUNK_PAIRS", 3000)
+    setup_cache.clear()
+    ex2 = render(sc, samples=1, estimator="deterministic", extruded=True, mode="exhaustive").H
+    np.testing.assert_allclose(ex2, ex, rtol=1e-5, atol=1e-6 * ex.max())
+
+
+def test_extruded_auto_with_higher_orders_matches_connect():
+    # bounces 3–4: auto = extruded quadrature (3) + extruded connect paths (4, its bounce-3
+    # connections skipped) against extruded connect for both orders
+    sc = _occluding_scene().with_capture(bounce_max=4)
+    a, cap = batch_estimates(sc, 800_000, 16, seed=43, extruded=True)
+    assert cap.metadata["estimator_per_bounce"] == {"3": "deterministic", "4": "connect"}
+    b, _ = batch_estimates(sc, 800_000, 16, seed=44, extruded=True, estimator="connect")
+    coarse = lambda H: H.reshape(*H.shape[:-1], 20, 15).sum(-1)  # noqa: E731
+    ma, ea = mean_and_stderr(coarse(a))
+    mb, eb = mean_and_stderr(coarse(b))
+    big = mb > 0.02 * mb.max()
+    z = (ma - mb)[big] / np.hypot(ea, eb)[big]
+    assert np.all(np.abs(z) < 5), np.abs(z).max()
+    assert abs(np.mean(z)) < 4 / math.sqrt(big.sum()) + 0.3, np.mean(z)
+    # the quadrature removes the bounce-3 noise: auto's batches scatter less
+    assert np.median(ea[big] / eb[big]) < 0.8
