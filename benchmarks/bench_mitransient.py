@@ -14,8 +14,11 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
   Carlo against Monte Carlo) are the flatland render, whose time integral is the z-invariant 3D steady state exactly (the
   extruded transient has a heavy delay tail, ∝ τ⁻⁴, part of which leaves the 10 m window).
 - **Transient** H[s, t] (only with the extruded mode): reference = one long refnlos extruded
-  render; its own error, from two independent halves, is recorded as ``ref_error`` and removed
-  in quadrature from the measured errors (``transient_error``; raw values are kept).
+  ``connect`` render; its own error, from two independent halves, is recorded as ``ref_error``
+  and removed in quadrature from the measured errors (``transient_error``; raw values are
+  kept). refnlos's curves: its default (``auto`` = the extruded bounce-3 quadrature), warm as
+  the steady one and again with every setup cache emptied before each call ("new scene"), and
+  plain ``connect``.
 
 The Bunny (:func:`test_refnlos_vs_mitransient_bunny`: 779 segments, 128 SPADs, bounce 3)
 compares the same way: the steady state against a long refnlos ``connect`` render (the
@@ -38,6 +41,8 @@ a surface point at height |z| > h_min = √(t_max² − (2 d)²) (d = the hidden
 from the wall) arrives after t_max, so HALF_HEIGHT_M = 10 m ≥ h_min (9.7 m for the Line) is
 the smallest round height that is unbiased for the transient.
 """
+import contextlib
+import os
 import time
 
 import numpy as np
@@ -54,6 +59,56 @@ R_N0, R_NMAX = size(250, 200), size(250 * 4**9, 800)
 M_SPP0, M_SPPMAX = size(256, 16), size(1 << 20, 32)
 REF_PATHS = size(20_000_000, 2_000)
 STOP = size(0.003, 10.0)
+
+
+#: (summary quantity, refnlos curve): the default estimator (auto) and plain connect, steady
+#: (the flatland render) and transient (extruded); "new scene": every setup cache emptied
+#: before each call (the quadrature rebuilt: a user's first render of a scene).
+QUANTITIES = (("steady", "refnlos_steady"), ("steady (connect)", "refnlos_steady_connect"),
+              ("transient", "refnlos_transient"),
+              ("transient (auto, new scene)", "refnlos_transient_new_scene"),
+              ("transient (connect)", "refnlos_transient_connect"))
+
+
+@contextlib.contextmanager
+def _new_scene(on=True):
+    """Every setup cache (memory and disk) empty for the block: the quadrature, occluder
+    lists, BVH and prepared scene are rebuilt, as for a scene never rendered before."""
+    if not on:
+        yield
+        return
+    from refnlos.runtime import disk_cache
+    from refnlos.transport import setup_cache
+
+    old = os.environ.get(disk_cache.ENV_DIR)
+    os.environ[disk_cache.ENV_DIR] = "off"
+    setup_cache.clear()
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(disk_cache.ENV_DIR, None)
+        else:
+            os.environ[disk_cache.ENV_DIR] = old
+
+
+def _transient_curves(refnlos_transient_with):
+    """The three refnlos transient curves: auto (warm: its quadrature cached after the warm-up
+    call, as the steady auto curve), auto with every setup cache emptied before each call, and
+    connect."""
+    return {"refnlos_transient": _curve(refnlos_transient_with("auto"), R_N0, R_NMAX,
+                                        "transient_error"),
+            "refnlos_transient_new_scene": _curve(refnlos_transient_with("auto", True), R_N0,
+                                                  R_NMAX, "transient_error"),
+            "refnlos_transient_connect": _curve(refnlos_transient_with("connect"), 4 * R_N0,
+                                                R_NMAX, "transient_error")}
+
+
+def _quadrature_sizes():
+    """Sizes and host time of the last extruded quadrature (the last "new scene" call)."""
+    from refnlos.transport import deterministic
+
+    return dict(deterministic.last_extruded)
 
 
 def _scene():
@@ -128,11 +183,14 @@ def test_refnlos_vs_mitransient(record):
             return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
         return fn
 
-    def refnlos_transient(n, seed):
-        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed,
-                           extruded=True).H
-        e = rel_l2(H, ref_H)
-        return {"transient_error_raw": e, "transient_error": corrected(e)}
+    def refnlos_transient_with(estimator, new_scene=False):
+        def fn(n, seed):
+            with _new_scene(new_scene):
+                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
+                                   extruded=True).H
+            e = rel_l2(H, ref_H)
+            return {"transient_error_raw": e, "transient_error": corrected(e)}
+        return fn
 
     def mitsuba_fn_at(h, transient):
         ref_fh = em.third_bounce_steady_finite_height(sc, h)
@@ -152,8 +210,7 @@ def test_refnlos_vs_mitransient(record):
               "refnlos_steady_connect": _curve(refnlos_steady_with("connect"), R_N0, R_NMAX,
                                                "steady_error")}
     if extruded:
-        curves["refnlos_transient"] = _curve(refnlos_transient, 4 * R_N0, R_NMAX,
-                                             "transient_error")
+        curves.update(_transient_curves(refnlos_transient_with))
     # the transient (and its steady state) at the smallest height unbiased for the window
     curves["mitransient"] = _curve(mitsuba_fn_at(HALF_HEIGHT_M, True), M_SPP0, M_SPPMAX,
                                    "steady_error")
@@ -176,14 +233,13 @@ def test_refnlos_vs_mitransient(record):
     best_h = min(steady_by_height, key=best_key)
 
     summary, last_measured = {}, {}
-    for quantity, rkey in (("steady", "refnlos_steady"),
-                           ("steady (connect)", "refnlos_steady_connect"),
-                           ("transient", "refnlos_transient")):
+    for quantity, rkey in QUANTITIES:
         rc = curves.get(rkey)
         if rc is None:
             continue
-        ek = "transient_error" if quantity == "transient" else "steady_error"
-        m_curve = curves["mitransient"] if quantity == "transient" else steady_by_height[best_h]
+        transient = quantity.startswith("transient")
+        ek = "transient_error" if transient else "steady_error"
+        m_curve = curves["mitransient"] if transient else steady_by_height[best_h]
         mc = [p for p in m_curve if p.get(ek) is not None]
         # the ratio at mitransient's largest measured point, no extrapolation: its error there
         # and the time refnlos's measured curve needs for that error
@@ -194,18 +250,19 @@ def test_refnlos_vs_mitransient(record):
             error=last[ek] if last else None, mitransient_s=last["time_s"] if last else None,
             mitransient_spp=last["samples"] if last else None, refnlos_s=tr_last,
             ratio=(last["time_s"] / tr_last) if (last and tr_last) else None,
-            half_height_m=HALF_HEIGHT_M if quantity == "transient" else best_h)
+            half_height_m=HALF_HEIGHT_M if transient else best_h)
         for target in (0.05, 0.01):
             tr = interp_time_to([p[ek] for p in rc], [p["time_s"] for p in rc], target)
             tm = interp_time_to([p[ek] for p in mc], [p["time_s"] for p in mc], target)
             summary[f"{quantity}@{target:g}"] = dict(
                 refnlos_s=tr, mitransient_s=tm,
-                half_height_m=HALF_HEIGHT_M if quantity == "transient" else best_h,
+                half_height_m=HALF_HEIGHT_M if transient else best_h,
                 ratio=(tm / tr) if (tr and tm) else None,
                 mitransient_extrapolated_s=_extrapolate([p[ek] for p in mc],
                                                         [p["time_s"] for p in mc], target),
                 refnlos_extrapolated_s=_extrapolate([p[ek] for p in rc],
                                                     [p["time_s"] for p in rc], target))
+    record.update(extruded_quadrature=_quadrature_sizes())
     record.update(kind="mitransient", scene=sc.name, extruded=extruded, runs=REPEATS,
                   runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
                   steady_half_heights_m=list(STEADY_HALF_HEIGHTS_M), best_steady_half_height_m=best_h,
@@ -314,11 +371,14 @@ def test_refnlos_vs_mitransient_bunny(record):
         err = ref_err if err is None else err
         return float(np.sqrt(max(e * e - err * err, 0.0)))
 
-    def refnlos_transient(n, seed):
-        H = refnlos.render(sc, samples=n, estimator="connect", threads=2, seed=seed,
-                           extruded=True).H
-        e = rel_l2(H, ref_t)
-        return {"transient_error_raw": e, "transient_error": corrected(e, ref_err_t)}
+    def refnlos_transient_with(estimator, new_scene=False):
+        def fn(n, seed):
+            with _new_scene(new_scene):
+                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
+                                   extruded=True).H
+            e = rel_l2(H, ref_t)
+            return {"transient_error_raw": e, "transient_error": corrected(e, ref_err_t)}
+        return fn
 
     def refnlos_with(estimator):
         def fn(n, seed):
@@ -338,8 +398,7 @@ def test_refnlos_vs_mitransient_bunny(record):
     curves = {"refnlos_steady": _curve(refnlos_with("auto"), R_N0, R_NMAX, "steady_error"),
               "refnlos_steady_connect": _curve(refnlos_with("connect"), R_N0, R_NMAX,
                                                "steady_error"),
-              "refnlos_transient": _curve(refnlos_transient, 4 * R_N0, R_NMAX,
-                                          "transient_error"),
+              **_transient_curves(refnlos_transient_with),
               "mitransient": _curve(mitsuba, M_SPP0, M_SPPMAX, "steady_error")}
 
     def t_to(c, ek, target):
@@ -347,11 +406,9 @@ def test_refnlos_vs_mitransient_bunny(record):
 
     summary, last_measured = {}, {}
     mc = curves["mitransient"]
-    for quantity, rkey in (("steady", "refnlos_steady"),
-                           ("steady (connect)", "refnlos_steady_connect"),
-                           ("transient", "refnlos_transient")):
+    for quantity, rkey in QUANTITIES:
         rc = curves[rkey]
-        ek = "transient_error" if quantity == "transient" else "steady_error"
+        ek = "transient_error" if quantity.startswith("transient") else "steady_error"
         last = mc[-1]
         tr_last = t_to(rc, ek, last[ek])
         last_measured[quantity] = dict(
@@ -367,6 +424,7 @@ def test_refnlos_vs_mitransient_bunny(record):
                                                         [p["time_s"] for p in mc], target),
                 refnlos_extrapolated_s=_extrapolate([p[ek] for p in rc],
                                                     [p["time_s"] for p in rc], target))
+    record.update(extruded_quadrature=_quadrature_sizes())
     record.update(kind="mitransient_bunny", scene=sc.name, runs=REPEATS,
                   runs_short=reps_for(None), half_height_m=HALF_HEIGHT_M,
                   kappa_min=float(kappa.min()), kappa_max=float(kappa.max()),

@@ -531,10 +531,12 @@ def plot_mitransient(m, path):
     fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 4.2),
                              squeeze=False)
     for ax, q in zip(axes[0], quantities):
-        series = [("refnlos" + (" (extruded=True)" if q == "transient" else
-                                " default (auto: quadrature)"), c[f"refnlos_{q}"], "o-")]
-        if q == "steady" and "refnlos_steady_connect" in c:
-            series.append(("refnlos connect", c["refnlos_steady_connect"], "^-"))
+        series = [("refnlos default (auto: quadrature)", c[f"refnlos_{q}"], "o-")]
+        if f"refnlos_{q}_new_scene" in c:
+            series.append(("refnlos auto, new scene (setup caches emptied)",
+                           c[f"refnlos_{q}_new_scene"], "D-"))
+        if f"refnlos_{q}_connect" in c:
+            series.append(("refnlos connect", c[f"refnlos_{q}_connect"], "^-"))
         series.append(("mitransient", c["mitransient"], "s-"))
         for who, pts, style in series:
             pts = [p for p in pts if p.get(f"{q}_error") is not None]
@@ -661,11 +663,12 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         for key, s in rec["summary"].items():
             q, tgt = key.split("@")
             rr, ex = _mt_ratio(s)
+            info = _mt_informational(q)
             head.append([f"refnlos vs mitransient, {rec.get('scene', 'Line')}, {q} H to "
                          f"{float(tgt):.0%}",
-                         f"≥ {TARGETS['mitransient']:.0f}×",
+                         "(informational)" if info else f"≥ {TARGETS['mitransient']:.0f}×",
                          ratio(rr) + (" (extrapolated)" if ex else ""),
-                         _ok(rr, TARGETS["mitransient"])])
+                         "" if info else _ok(rr, TARGETS["mitransient"])])
     for r in rates:
         tgt = TARGETS["recon_small"] if r["voxels"] <= 256 * 144 else TARGETS["recon_large"]
         head.append([f"reconstructions/s, confocal + phasor, {r['resolution'][0]}×"
@@ -858,10 +861,17 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "Monte Carlo, rows *steady (connect)*).")
         if mt["extruded"]:
             md.append("- **Transient** H[s, t]: refnlos `render(..., extruded=True)` (per-segment "
-                      "line-source delays). Reference = a long refnlos extruded render "
+                      "line-source delays) with its default estimator (`auto`: the bounce-3 "
+                      "quadrature, each leg's delay law added by FFT convolution; rows "
+                      "*transient*), the same with every setup cache emptied before each call "
+                      "(rows *transient (auto, new scene)*: the quadrature rebuilt, as for a "
+                      "scene never rendered before) and plain `connect` (rows *transient "
+                      "(connect)*). Reference = a long refnlos extruded `connect` render "
                       f"({mt['ref_paths']:,} paths); its own error, {mt['ref_error']:.2g} (from "
                       "two independent halves), is removed in quadrature from every measured "
-                      "error (raw values in the records).\n")
+                      "error (raw values in the records; the quadrature's raw error is the "
+                      "reference's own, so its corrected error is below what the reference "
+                      "resolves).\n")
         else:
             md.append("- **Transient**: not compared — the engine had no extruded mode when this "
                       "ran (fallback: steady state only).\n")
@@ -873,6 +883,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "and marked.\n")
         md.append("![mitransient](mitransient.png)\n")
         md.append(_mt_summary_table(mt["summary"]))
+        md.append(_new_scene_note(mt))
         lm = mt.get("last_measured") or {}
         if lm:
             md.append("\nWithout extrapolation — the ratio at mitransient's largest measured "
@@ -911,7 +922,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "mitransient's reference is that × κ, the finite-height factor of the "
                   f"unoccluded analytic steady state ({mb['kappa_min']:.5f} … "
                   f"{mb['kappa_max']:.5f}). Transient: refnlos `render(..., extruded=True)` "
-                  "(connect) against a long extruded render of as many paths (its own error "
+                  "(auto: the extruded quadrature, warm and as a new scene; and connect) "
+                  "against a long extruded connect render of as many paths (its own error "
                   f"{mb.get('ref_error_transient', float('nan')):.2g}, removed likewise); "
                   f"±{mb['half_height_m']:g} m holds every path of the "
                   f"{mb.get('t_max_m', 0):g} m window (needs ≥ "
@@ -919,6 +931,7 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "the Line.\n")
         md.append("![mitransient, Bunny](mitransient_bunny.png)\n")
         md.append(_mt_summary_table(mb["summary"]))
+        md.append(_new_scene_note(mb))
         lm = mb.get("last_measured") or {}
         md.append("\nAt mitransient's largest measured point:\n")
         md.append(table(["H", "mitransient spp/SPAD", "its error", "mitransient time",
@@ -1161,6 +1174,31 @@ def _mt_summary_table(summary) -> str:
                  rows)
 
 
+def _new_scene_note(rec) -> str:
+    """What the transient's first render of a scene costs, from the "new scene" curve."""
+    pts = (rec.get("curves") or {}).get("refnlos_transient_new_scene")
+    q = rec.get("extruded_quadrature") or {}
+    if not pts:
+        return ""
+    t = pts[0]["time_s"]
+    txt = (f"\n*transient (auto, new scene)* is informational (no target: the target counts the "
+           f"warm render, as the steady rows do): every setup cache emptied before each call, "
+           f"the first render of a scene takes {fmt_s(t)}")
+    if q.get("seconds"):
+        txt += (f", of which the extruded delays' FFT convolutions took {fmt_s(q['seconds'])} "
+                f"({q.get('pairs', 0):,} node–SPAD connections, {q.get('class_pairs', 0):,} "
+                f"(length class pair, SPAD) rows, FFT length {q.get('fft_length', 0):,}); the "
+                "rest is the scene's preparation (flattening, BVH, the occluder tables of the "
+                "shadow tests) and the node kernel")
+    return txt + ".\n"
+
+
+def _mt_informational(quantity) -> bool:
+    """Rows without the ≥ 100× target: the first render of a new scene (every setup cache
+    empty; the target counts the warm render, as the steady rows do)."""
+    return "new scene" in quantity
+
+
 def _mt_ratio(s):
     """(mitransient / refnlos time ratio, whether any side was extrapolated)."""
     r = s["refnlos_s"] or s.get("refnlos_extrapolated_s")
@@ -1201,6 +1239,8 @@ def analysis(K) -> str:
             continue
         for key, s in mt["summary"].items():
             rr, ex = _mt_ratio(s)
+            if _mt_informational(key.split("@")[0]):
+                continue
             if rr is not None and rr < TARGETS["mitransient"]:
                 q, tgt = key.split("@")
                 r_t = s["refnlos_s"] or s.get("refnlos_extrapolated_s")
@@ -1216,13 +1256,14 @@ def analysis(K) -> str:
                         "overheads, not tracing; it grows towards the per-path ratio for "
                         "tighter targets."
                         if (r_t or 1) < 0.05 else
-                        "The extruded transient spreads each path's energy over many bins (the "
-                        "random per-segment delays), so refnlos needs more paths for the "
-                        "same transient error than in flatland; refnlos's own cost per path "
-                        "(connect: one shadow ray per vertex and SPAD) is what remains. A "
-                        "bounce-3 quadrature of the extruded transient (like `deterministic` "
-                        "in flatland: convolve the two delay densities per hidden point) would "
-                        "remove the noise entirely."))
+                        "Plain connect, Monte Carlo against Monte Carlo: the extruded "
+                        "transient spreads each path's energy over many bins (the random "
+                        "per-segment delays), so it needs more paths for the same transient "
+                        "error than in flatland. refnlos's default (auto) computes this "
+                        "bounce by quadrature (rows without '(connect)')."
+                        if "connect" in q else
+                        "The quadrature's time is its set-up: scene preparation, the node "
+                        "kernel and the FFT convolutions of the extruded delays."))
     for key, name in (("line", "Line"), ("bunny", "Bunny")):
         v = _vertex_rate(K, key)
         if v is not None and v < TARGETS[f"vertices_{key}"]:
@@ -1297,7 +1338,7 @@ def analysis(K) -> str:
                 f"- **fig6 end to end as a fresh process {fmt_s(r['cli_s'])} > "
                 f"{TARGETS['fig6_cli_s']:g} s**: the warm end to end takes {fmt_s(r['wall_s'])}; "
                 "the rest is the process's start-up (the Python interpreter, the imports of "
-                "NumPy, Dr.Jit, h5py and PIL, tracing the kernels that Dr.Jit then finds in "
+                "NumPy, Dr.Jit and h5py, tracing the kernels that Dr.Jit then finds in "
                 "its cache, reading the set-up cache from disk) and writing the four output "
                 "files.")
         if r.get("cli_rel_error_s") and r["cli_rel_error_s"] > TARGETS["fig6_cli_s"]:
@@ -1320,7 +1361,7 @@ def analysis(K) -> str:
     worst = _auto_worst(K)
     if worst and worst[0] > TARGETS["auto_vs_best"]:
         q, key, lvl, best, pr, qm = worst
-        c = _auto_by_scene(K).get(key, {})
+        c = S.get(key, {})
         resolved = (c.get("auto") or {}).get("per_bounce") or {}
         how = ", ".join(f"bounce {b}: {e}" for b, e in sorted(resolved.items())) or "—"
         cp = (c.get("auto") or {}).get("connection_probability")

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+import refnlos
 from refnlos.scene import load_scene
 from refnlos.scene.model import CaptureSettings, LaserDevice, Mirror, Scene, Segment, SpadArray
 
@@ -261,4 +262,22 @@ def transient(full: bool, out: Path):
                    f"{l2:.3e}, noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} "
                    f"(mitransient alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}, refnlos alone "
                    f"{np.sqrt(np.sum(se_rn ** 2)) / norm:.3e}).")))
+        # refnlos's default for this bounce: the extruded quadrature (no variance) against
+        # the same mitransient renders
+        t0 = time.perf_counter()
+        H_q = refnlos.render(sc, samples=1, estimator="deterministic", extruded=True).H
+        l2_q = float(np.linalg.norm(H_q - H_mi) / norm)
+        noise_q = float(np.sqrt(np.sum(se_mi ** 2)) / norm)
+        fig = plots.compare_H(out, f"mitsuba/transient/{nm}/quadrature", H_mi, H_q,
+                              delta_t_m=0.01, ref_label="mitransient",
+                              est_label="refnlos extruded quadrature")
+        res.append(CaseResult(
+            f"mitsuba/transient/{nm}/quadrature", "mitransient (extruded, ×π/2)",
+            "rel. L2 of binned H beyond mitransient's seed noise (Δt = 1 cm)",
+            excess_l2(l2_q, noise_q), L2_TARGET_TRANSIENT,
+            seconds=time.perf_counter() - t0, figures=[fig],
+            notes=(f"refnlos estimator='deterministic' (auto's choice) with extruded=True: the "
+                   f"bounce-3 quadrature with each leg's delay law added exactly. √(L2² − "
+                   f"L2_noise²): measured L2 {l2_q:.3e}, mitransient's seed noise "
+                   f"{noise_q:.3e}.")))
     return res

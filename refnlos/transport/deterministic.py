@@ -24,6 +24,7 @@ exactly (their CDF integrals in closed form) by FFT convolution on a fine delay 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -288,6 +289,8 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     from .extrusion import excess_hat_masses
 
     _rfft, _irfft = _fft_functions(workers)
+    t_begin = time.perf_counter()
+    last_extruded.clear()
 
     M = int(substeps or _substeps(delta_t_m))
     lstep = float(log_step or EXTRUDED_LOG_STEP)
@@ -316,19 +319,20 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     i = jf - j0
     g_lo = int(min(g1.min(), g2.min()))
     n_g = int(max(g1.max(), g2.max())) + 2 - g_lo
-    # each contribution → its four class pairs (bilinear weights) at grid node i (1 − b) and
-    # i + 1 (b)
-    keys = np.concatenate([(channel * n_g + (g1 + d1 - g_lo)) * n_g + (g2 + d2 - g_lo)
+    # each contribution → its four class pairs (bilinear weights), at grid nodes i (1 − b) and
+    # i + 1 (b); keys class pair-major, then channel
+    n_cp = n_g * n_g
+    keys = np.concatenate([((g1 + d1 - g_lo) * n_g + (g2 + d2 - g_lo)) * n_channels + channel
                            for d1 in (0, 1) for d2 in (0, 1)])
     w = np.concatenate([value * w1 * w2 for w1 in (1.0 - a1, a1) for w2 in (1.0 - a2, a2)])
-    node, frac = np.tile(i, 4), np.tile(b, 4)
-    ok = w > 0
-    keys, w, node, frac = keys[ok], w[ok], node[ok], frac[ok]
+    keep = np.nonzero(w > 0)[0]
+    node = np.tile(i, 4)[keep]
+    keys, w, frac = keys[keep], w[keep], np.tile(b, 4)[keep]
     combos, inverse = np.unique(keys, return_inverse=True)
     last_extruded.update(pairs=int(len(value)), class_pairs=int(len(combos)), fft_length=n_fft)
-    combo_channel = combos // (n_g * n_g)
+    combo_class, combo_channel = combos // n_channels, combos % n_channels
     # the class pairs' spectra: products of the two classes' excess-delay spectra
-    classes, class_of = np.unique(combos % (n_g * n_g), return_inverse=True)
+    classes = np.unique(combo_class)
     spectra = {}
     for g in np.unique(np.concatenate([classes // n_g, classes % n_g])):
         spectra[int(g)] = _rfft(excess_hat_masses(math.exp((g + g_lo) * lstep), step, L),
@@ -336,20 +340,29 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     # (the two-leg kernel cut to the window's L nodes: D * kernel then fits in n_fft ≥ 2 L)
     pair_spectra = _rfft(_irfft(np.stack([spectra[int(c // n_g)] * spectra[int(c % n_g)]
                                           for c in classes]), n_fft)[:, :L], n_fft)
-    fine = np.zeros((n_channels, L))
+    spectrum_of = dict(zip(classes.tolist(), range(len(classes))))
+    # per block of (class pair, channel) rows: point masses → spectrum × the class pair's
+    # spectrum, added to the channel's spectrum (rows of one class pair: distinct channels)
+    F = np.zeros((n_channels, n_fft // 2 + 1), np.complex64)
+    order = np.argsort(inverse, kind="stable")
+    inverse, node, w, frac = inverse[order], node[order], w[order], frac[order]
     block = max(1, _BLOCK_VALUES // n_fft)
-    for c0 in range(0, len(combos), block):
+    edges = np.searchsorted(inverse, np.arange(0, len(combos) + block, block))
+    for k, c0 in enumerate(range(0, len(combos), block)):
         c1 = min(len(combos), c0 + block)
-        sel = np.nonzero((inverse >= c0) & (inverse < c1))[0]
-        at = (inverse[sel] - c0) * n_fft + node[sel]
-        size = (c1 - c0) * n_fft
-        D = np.bincount(at, w[sel] * (1.0 - frac[sel]), minlength=size)
-        D += np.bincount(at + 1, w[sel] * frac[sel], minlength=size)
+        e0, e1 = edges[k], edges[k + 1]
+        at = (inverse[e0:e1] - c0) * n_fft + node[e0:e1]
+        wk, fk = w[e0:e1], frac[e0:e1]
+        D = np.bincount(np.concatenate([at, at + 1]),
+                        np.concatenate([wk * (1.0 - fk), wk * fk]),
+                        minlength=(c1 - c0) * n_fft).astype(np.float32)
         S = _rfft(D.reshape(c1 - c0, n_fft), n_fft)
-        S *= pair_spectra[class_of[c0:c1]]
-        ch = combo_channel[c0:c1]
-        uniq, first = np.unique(ch, return_index=True)
-        fine[uniq] += _irfft(np.add.reduceat(S, first, axis=0), n_fft)[:, :L]
+        cls = combo_class[c0:c1]
+        runs = np.flatnonzero(np.diff(cls)) + 1
+        for r0, r1 in zip(np.concatenate([[0], runs]), np.concatenate([runs, [c1 - c0]])):
+            S[r0:r1] *= pair_spectra[spectrum_of[int(cls[r0])]]
+            F[combo_channel[c0 + r0:c0 + r1]] += S[r0:r1]
+    fine = _irfft(F, n_fft)[:, :L]
     # grid nodes → bins: node j lies in bin j // M, a node on a bin edge half in each
     full = np.zeros((n_channels, n_fine))
     lo = max(j0, 0)
@@ -360,4 +373,5 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     out = inner.sum(-1)
     out[:, :-1] += 0.5 * edge[:, 1:-1]
     out[:, -1] += 0.5 * edge[:, -1]
+    last_extruded["seconds"] = time.perf_counter() - t_begin
     return out

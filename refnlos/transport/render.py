@@ -527,7 +527,8 @@ class _Run:
         # would be exactly zero: it is not launched (metadata["paths_traced"] = 0), and it is
         # not even built when the quadrature is in the cache.
         # (features: has_<material> is True for every material a segment uses)
-        delta = any(self.sd.features.get(t.flag) for t in _materials.types() if t.is_delta)
+        delta = self._has_delta = any(self.sd.features.get(t.flag)
+                                      for t in _materials.types() if t.is_delta)
         self.trace = not (det and cap.bounce_min == cap.bounce_max == 3 and not tally
                           and not delta and not internal_force_trace)
         if connection_probability is not None and not (
@@ -601,7 +602,7 @@ class _Run:
         sd = self.sd
         if not (self.used in ("connect", "deterministic") and not self.extruded
                 and self.temporal is None and bool(self._kernel_kw.get("compact"))
-                and any(sd.features.get(t.flag) for t in _materials.types() if t.is_delta)):
+                and self._has_delta):
             return False
         # a non-delta hidden segment (something to connect from; the mirrors of Flatland's
         # fig10 / fig11 alone have none)
