@@ -288,9 +288,9 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     """
     from .extrusion import excess_hat_masses
 
-    _rfft, _irfft = _fft_functions(workers)
     t_begin = time.perf_counter()
     last_extruded.clear()
+    _rfft, _irfft = _fft_functions(workers)
 
     M = int(substeps or _substeps(delta_t_m))
     lstep = float(log_step or EXTRUDED_LOG_STEP)
@@ -321,7 +321,6 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
     n_g = int(max(g1.max(), g2.max())) + 2 - g_lo
     # each contribution → its four class pairs (bilinear weights), at grid nodes i (1 − b) and
     # i + 1 (b); keys class pair-major, then channel
-    n_cp = n_g * n_g
     keys = np.concatenate([((g1 + d1 - g_lo) * n_g + (g2 + d2 - g_lo)) * n_channels + channel
                            for d1 in (0, 1) for d2 in (0, 1)])
     w = np.concatenate([value * w1 * w2 for w1 in (1.0 - a1, a1) for w2 in (1.0 - a2, a2)])
@@ -359,9 +358,9 @@ def extruded_delays(value, t_flat_m, r1_m, r2_m, channel, n_channels, n_bins, de
         S = _rfft(D.reshape(c1 - c0, n_fft), n_fft)
         cls = combo_class[c0:c1]
         runs = np.flatnonzero(np.diff(cls)) + 1
-        for r0, r1 in zip(np.concatenate([[0], runs]), np.concatenate([runs, [c1 - c0]])):
-            S[r0:r1] *= pair_spectra[spectrum_of[int(cls[r0])]]
-            F[combo_channel[c0 + r0:c0 + r1]] += S[r0:r1]
+        for q0, q1 in zip(np.concatenate([[0], runs]), np.concatenate([runs, [c1 - c0]])):
+            S[q0:q1] *= pair_spectra[spectrum_of[int(cls[q0])]]
+            F[combo_channel[c0 + q0:c0 + q1]] += S[q0:q1]
     fine = _irfft(F, n_fft)[:, :L]
     # grid nodes → bins: node j lies in bin j // M, a node on a bin edge half in each
     full = np.zeros((n_channels, n_fine))
