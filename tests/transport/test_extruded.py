@@ -229,8 +229,9 @@ def _occluding_scene(mode="single", n_spads=6):
 def test_extruded_quadrature_matches_connect_with_occlusion():
     sc = _occluding_scene()
     Q = render(sc, samples=1, estimator="deterministic", extruded=True).H.astype(np.float64)
-    est, _ = batch_estimates(sc, 1_600_000, 16, seed=41, extruded=True, estimator="connect")
-    # compare on 20 coarse windows of 15 bins per SPAD: z of the Monte Carlo mean (16 batches)
+    est, _ = batch_estimates(sc, 3_200_000, 32, seed=41, extruded=True, estimator="connect")
+    # compare on 20 coarse windows of 15 bins per SPAD: z of the Monte Carlo mean (32 batches;
+    # 96 batches of 250 000 paths give max |z| 2.2 and window differences ≤ 0.24 %)
     coarse = lambda H: H.reshape(*H.shape[:-1], 20, 15).sum(-1)  # noqa: E731
     m, se = mean_and_stderr(coarse(est))
     q = coarse(Q)
@@ -262,8 +263,13 @@ def test_extruded_quadrature_modes_and_chunks_agree(monkeypatch):
 
 def test_extruded_auto_with_higher_orders_matches_connect():
     # bounces 3–4: auto = extruded quadrature (3) + extruded connect paths (4, its bounce-3
-    # connections skipped) against extruded connect for both orders
-    sc = _occluding_scene().with_capture(bounce_max=4)
+    # connections skipped) against extruded connect for both orders. Three segments (ρ = 0.8,
+    # joined at angles): bounce 4 is 1.7 % of bounce 3 here.
+    import refnlos
+
+    sc = refnlos.load_scene("Three segments").with_capture(
+        bounce_min=3, bounce_max=4, n_bins=300, delta_t_m=0.02)
+    sc = dataclasses.replace(sc, spads=dataclasses.replace(sc.spads, count=6))
     a, cap = batch_estimates(sc, 800_000, 16, seed=43, extruded=True)
     assert cap.metadata["estimator_per_bounce"] == {"3": "deterministic", "4": "connect"}
     b, _ = batch_estimates(sc, 800_000, 16, seed=44, extruded=True, estimator="connect")
@@ -274,5 +280,6 @@ def test_extruded_auto_with_higher_orders_matches_connect():
     z = (ma - mb)[big] / np.hypot(ea, eb)[big]
     assert np.all(np.abs(z) < 5), np.abs(z).max()
     assert abs(np.mean(z)) < 4 / math.sqrt(big.sum()) + 0.3, np.mean(z)
-    # the quadrature removes the bounce-3 noise: auto's batches scatter less
-    assert np.median(ea[big] / eb[big]) < 0.8
+    # the quadrature removes the bounce-3 noise: auto's batches scatter less (~0.12×), but
+    # not zero (its bounce-4 paths)
+    assert 0 < np.median(ea[big] / eb[big]) < 0.5
