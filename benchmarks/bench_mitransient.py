@@ -92,16 +92,25 @@ def _new_scene(on=True):
             os.environ[disk_cache.ENV_DIR] = old
 
 
-def _transient_curves(refnlos_transient_with):
-    """The three refnlos transient curves: auto (warm: its quadrature cached after the warm-up
+def _transient_curves(sc, ref, corrected):
+    """The three refnlos transient curves of ``sc`` against ``ref`` (``corrected``: the error
+    with the reference's own removed): auto (warm: its quadrature cached after the warm-up
     call, as the steady auto curve), auto with every setup cache emptied before each call, and
     connect."""
-    return {"refnlos_transient": _curve(refnlos_transient_with("auto"), R_N0, R_NMAX,
-                                        "transient_error"),
-            "refnlos_transient_new_scene": _curve(refnlos_transient_with("auto", True), R_N0,
-                                                  R_NMAX, "transient_error"),
-            "refnlos_transient_connect": _curve(refnlos_transient_with("connect"), 4 * R_N0,
-                                                R_NMAX, "transient_error")}
+    def with_(estimator, new_scene=False):
+        def fn(n, seed):
+            with _new_scene(new_scene):
+                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
+                                   extruded=True).H
+            e = rel_l2(H, ref)
+            return {"transient_error_raw": e, "transient_error": corrected(e)}
+        return fn
+
+    return {"refnlos_transient": _curve(with_("auto"), R_N0, R_NMAX, "transient_error"),
+            "refnlos_transient_new_scene": _curve(with_("auto", True), R_N0, R_NMAX,
+                                                  "transient_error"),
+            "refnlos_transient_connect": _curve(with_("connect"), 4 * R_N0, R_NMAX,
+                                                "transient_error")}
 
 
 def _quadrature_sizes():
@@ -183,15 +192,6 @@ def test_refnlos_vs_mitransient(record):
             return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
         return fn
 
-    def refnlos_transient_with(estimator, new_scene=False):
-        def fn(n, seed):
-            with _new_scene(new_scene):
-                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
-                                   extruded=True).H
-            e = rel_l2(H, ref_H)
-            return {"transient_error_raw": e, "transient_error": corrected(e)}
-        return fn
-
     def mitsuba_fn_at(h, transient):
         ref_fh = em.third_bounce_steady_finite_height(sc, h)
 
@@ -210,7 +210,7 @@ def test_refnlos_vs_mitransient(record):
               "refnlos_steady_connect": _curve(refnlos_steady_with("connect"), R_N0, R_NMAX,
                                                "steady_error")}
     if extruded:
-        curves.update(_transient_curves(refnlos_transient_with))
+        curves.update(_transient_curves(sc, ref_H, corrected))
     # the transient (and its steady state) at the smallest height unbiased for the window
     curves["mitransient"] = _curve(mitsuba_fn_at(HALF_HEIGHT_M, True), M_SPP0, M_SPPMAX,
                                    "steady_error")
@@ -371,15 +371,6 @@ def test_refnlos_vs_mitransient_bunny(record):
         err = ref_err if err is None else err
         return float(np.sqrt(max(e * e - err * err, 0.0)))
 
-    def refnlos_transient_with(estimator, new_scene=False):
-        def fn(n, seed):
-            with _new_scene(new_scene):
-                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
-                                   extruded=True).H
-            e = rel_l2(H, ref_t)
-            return {"transient_error_raw": e, "transient_error": corrected(e, ref_err_t)}
-        return fn
-
     def refnlos_with(estimator):
         def fn(n, seed):
             H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
@@ -398,7 +389,7 @@ def test_refnlos_vs_mitransient_bunny(record):
     curves = {"refnlos_steady": _curve(refnlos_with("auto"), R_N0, R_NMAX, "steady_error"),
               "refnlos_steady_connect": _curve(refnlos_with("connect"), R_N0, R_NMAX,
                                                "steady_error"),
-              **_transient_curves(refnlos_transient_with),
+              **_transient_curves(sc, ref_t, lambda e: corrected(e, ref_err_t)),
               "mitransient": _curve(mitsuba, M_SPP0, M_SPPMAX, "steady_error")}
 
     def t_to(c, ek, target):

@@ -218,6 +218,18 @@ def steady_mirror(full: bool, out: Path):
     ]
 
 
+def _versus_mitransient(out, name, H_mi, H, l2_noise, label, noise_name, t0, notes):
+    """The case ``name``: rel. L2 of ``H`` against mitransient's ``H_mi`` beyond the noise L2
+    ``l2_noise`` (removed in quadrature), with its figure; ``notes(l2)`` describes it."""
+    l2 = float(np.linalg.norm(H - H_mi) / np.linalg.norm(H_mi))
+    fig = plots.compare_H(out, name, H_mi, H, delta_t_m=0.01, ref_label="mitransient",
+                          est_label=label)
+    return CaseResult(name, "mitransient (extruded, ×π/2)",
+                      f"rel. L2 of binned H beyond {noise_name} (Δt = 1 cm)",
+                      excess_l2(l2, l2_noise), L2_TARGET_TRANSIENT,
+                      seconds=time.perf_counter() - t0, figures=[fig], notes=notes(l2))
+
+
 @case("mitsuba/transient")
 def transient(full: bool, out: Path):
     """refnlos extruded=True vs mitransient, bin by bin (1 cm bins)."""
@@ -247,37 +259,26 @@ def transient(full: bool, out: Path):
                             n_seeds=seeds_for(full))
         m_rn, se_rn = seed_stats(runs)
         norm = np.linalg.norm(H_mi)
-        l2 = float(np.linalg.norm(m_rn - H_mi) / norm)
         l2_noise = float(np.sqrt(np.sum(se_rn ** 2 + se_mi ** 2)) / norm)
-        fig = plots.compare_H(out, f"mitsuba/transient/{nm}", H_mi, m_rn, delta_t_m=0.01,
-                              ref_label="mitransient", est_label="refnlos extruded")
-        res.append(CaseResult(
-            f"mitsuba/transient/{nm}", "mitransient (extruded, ×π/2)",
-            "rel. L2 of binned H beyond both renders' seed noise (Δt = 1 cm)",
-            excess_l2(l2, l2_noise), L2_TARGET_TRANSIENT,
-            seconds=time.perf_counter() - t0, figures=[fig],
-            notes=(f"{sc.spads.count} SPADs, bounce 3, 1 cm bins; mitransient {spp} spp × "
-                   f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m), refnlos extruded "
-                   f"connect {seeds_for(full)} seeds × {n:.2g} paths. √(L2² − L2_noise²): measured L2 "
-                   f"{l2:.3e}, noise-predicted L2 (both renders' seed SE) {l2_noise:.3e} "
-                   f"(mitransient alone {np.sqrt(np.sum(se_mi ** 2)) / norm:.3e}, refnlos alone "
-                   f"{np.sqrt(np.sum(se_rn ** 2)) / norm:.3e}).")))
+        mi_alone = np.sqrt(np.sum(se_mi ** 2)) / norm
+        res.append(_versus_mitransient(
+            out, f"mitsuba/transient/{nm}", H_mi, m_rn, l2_noise, "refnlos extruded",
+            "both renders' seed noise", t0,
+            lambda l2: (f"{sc.spads.count} SPADs, bounce 3, 1 cm bins; mitransient {spp} spp × "
+                        f"{n_mi_seeds} seeds (finite height ±{HALF_HEIGHT_M:g} m), refnlos "
+                        f"extruded connect {seeds_for(full)} seeds × {n:.2g} paths. "
+                        f"√(L2² − L2_noise²): measured L2 {l2:.3e}, noise-predicted L2 (both "
+                        f"renders' seed SE) {l2_noise:.3e} (mitransient alone {mi_alone:.3e}, "
+                        f"refnlos alone {np.sqrt(np.sum(se_rn ** 2)) / norm:.3e}).")))
         # refnlos's default for this bounce: the extruded quadrature (no variance) against
         # the same mitransient renders
         t0 = time.perf_counter()
         H_q = refnlos.render(sc, samples=1, estimator="deterministic", extruded=True).H
-        l2_q = float(np.linalg.norm(H_q - H_mi) / norm)
-        noise_q = float(np.sqrt(np.sum(se_mi ** 2)) / norm)
-        fig = plots.compare_H(out, f"mitsuba/transient/{nm}/quadrature", H_mi, H_q,
-                              delta_t_m=0.01, ref_label="mitransient",
-                              est_label="refnlos extruded quadrature")
-        res.append(CaseResult(
-            f"mitsuba/transient/{nm}/quadrature", "mitransient (extruded, ×π/2)",
-            "rel. L2 of binned H beyond mitransient's seed noise (Δt = 1 cm)",
-            excess_l2(l2_q, noise_q), L2_TARGET_TRANSIENT,
-            seconds=time.perf_counter() - t0, figures=[fig],
-            notes=(f"refnlos estimator='deterministic' (auto's choice) with extruded=True: the "
-                   f"bounce-3 quadrature with each leg's delay law added exactly. √(L2² − "
-                   f"L2_noise²): measured L2 {l2_q:.3e}, mitransient's seed noise "
-                   f"{noise_q:.3e}.")))
+        res.append(_versus_mitransient(
+            out, f"mitsuba/transient/{nm}/quadrature", H_mi, H_q, mi_alone,
+            "refnlos extruded quadrature", "mitransient's seed noise", t0,
+            lambda l2: ("refnlos estimator='deterministic' (auto's choice) with extruded=True: "
+                        "the bounce-3 quadrature with each leg's delay law added exactly. "
+                        f"√(L2² − L2_noise²): measured L2 {l2:.3e}, mitransient's seed noise "
+                        f"{mi_alone:.3e}.")))
     return res
