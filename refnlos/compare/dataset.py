@@ -80,12 +80,16 @@ import numpy as np
 
 from . import families as _fam
 from .spec import (CaptureCondition, SceneItem, SensorCondition, StudyError, _captures, _err,
-                   _grid, _num, _sensors, _unknown_keys, digest, scene_for, tomllib)
+                   _grid, _is_file, _num, _sensors, _short, _unknown_keys, digest, scene_for,
+                   tomllib)
 
 FORMAT = "refnlos-dataset"
 FORMAT_VERSION = 1
 META_NAME = "dataset.json"
 SHARD_GLOB = "shard-[0-9]*.h5"
+#: most scenes of one dataset (at ~10 scenes/s on 2 cores, a day of work)
+MAX_DATASET_SCENES = 1_000_000
+
 _DATASET_KEYS = {"family", "scenes", "count", "seed", "shard_size", "render_seed"}
 _NO_NOISE = SensorCondition(None, 0.0, 0.0)
 
@@ -153,7 +157,7 @@ def _scene_files(value, base: Optional[Path]) -> List[Path]:
             q = base / q
         if _glob.has_magic(pat):
             hits = sorted(Path(h) for h in _glob.glob(str(q)))
-            hits = [h for h in hits if h.is_file()]
+            hits = [h for h in hits if _is_file(h)]
             if not hits:
                 rel = f" (relative to {base})" if base is not None and not Path(pat).is_absolute() \
                     else ""
@@ -161,9 +165,9 @@ def _scene_files(value, base: Optional[Path]) -> List[Path]:
                                   "the files")
             files.extend(hits)
         else:
-            if not q.is_file():
-                raise _err(where, f"scene file {str(q)!r} does not exist (relative paths are "
-                                  "resolved against the spec file's folder)")
+            if not _is_file(q):
+                raise _err(where, f"scene file {_short(str(q), 300)} does not exist (relative "
+                                  "paths are resolved against the spec file's folder)")
             files.append(q)
     for f in files:
         if f.suffix.lower() not in (".toml", ".json"):
@@ -271,9 +275,14 @@ def parse_dataset_spec(data: dict, path=None) -> DatasetSpec:
             _unknown_keys(fp, set(_fam.family_params(fam)) - {"seed"}, "[family]")
             try:
                 _fam.build_family(fam, "check", **fp, seed=seed)
-            except (TypeError, ValueError) as e:
+            except (TypeError, ValueError, OverflowError) as e:
                 raise _err("[family]", str(e)) from None
+            except Exception as e:   # a user generator's own failure, named
+                raise _err("[family]", f"family raised {type(e).__name__}: {e}") from None
         count = _num(ds.get("count"), "[dataset] count", integer=True, positive=True)
+    if count > MAX_DATASET_SCENES:
+        raise _err("[dataset] count", f"{count} scenes is more than {MAX_DATASET_SCENES} per "
+                                      "dataset; write several datasets (other seeds) instead")
     shard = _num(ds.get("shard_size", 16), "[dataset] shard_size", integer=True, positive=True)
     caps = _captures(data.get("capture", {}))
     if len(caps) != 1:
@@ -301,6 +310,11 @@ def load_dataset_spec(path) -> DatasetSpec:
         return parse_dataset_spec(tomllib.loads(p.read_text(encoding="utf-8")), str(p))
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"{p}: not valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise StudyError(f"{p}: not UTF-8 text (byte {e.start}); save the spec as UTF-8") \
+            from None
+    except OSError as e:
+        raise StudyError(f"{p}: cannot be read ({e.strerror})") from None
     except StudyError as e:
         raise StudyError(f"{p}: {e}") from None
 
@@ -579,8 +593,10 @@ def write_dataset(spec: DatasetSpec, out_dir, *, scheduler=None, workers=None, c
     from .cache import default_cache_dir
     from .execute import _client, ground_truth_task, render_task
 
+    from .execute import check_output_folder
+
     t0 = time.time()
-    out_dir = Path(out_dir)
+    out_dir = check_output_folder(out_dir, (META_NAME, SHARD_GLOB), "dataset")
     mode = check_folder(spec, out_dir, overwrite=overwrite)   # refusals before any change
     out_dir.mkdir(parents=True, exist_ok=True)
     h = spec_hash(spec)

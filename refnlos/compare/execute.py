@@ -157,6 +157,32 @@ def _json_default(o):
     raise TypeError(repr(o))
 
 
+def check_output_folder(out_dir, markers, what: str) -> Path:
+    """``out_dir`` as a Path, refused (ValueError naming the folder and the fix) when it is
+    empty text, or an existing folder that holds files but none matching ``markers`` (glob
+    patterns of the files a ``what`` folder has): no command writes into the current folder
+    or over unrelated files (``-o ""`` once overwrote a README.md, #35)."""
+    if out_dir is None or not str(out_dir).strip():
+        raise ValueError(f"output: {out_dir!r} is empty; name a new folder for the {what}, "
+                         f"e.g. -o out/my-{what}")
+    p = Path(out_dir)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"output: {p} is a file; name a folder for the {what}")
+    if p.is_dir():
+        try:
+            names = sorted(x.name for x in p.iterdir())
+        except OSError as e:
+            raise ValueError(f"output: {p} cannot be read ({e.strerror})") from None
+        names = [n for n in names if not n.startswith(".")]
+        import fnmatch
+
+        if names and not any(fnmatch.fnmatch(n, m) for n in names for m in markers):
+            shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+            raise ValueError(f"output: {p} holds files that are not a {what}'s ({shown}); "
+                             f"choose a new or empty folder")
+    return p
+
+
 def finished_cells(out_dir) -> Dict[str, dict]:
     """Cell id → stored record of the cells finished (successfully or not) in ``out_dir``."""
     d = Path(out_dir) / CELL_DIR
@@ -272,7 +298,9 @@ def run_study(study: Study, out_dir, *, scheduler: Optional[str] = None,
     Parameters
     ----------
     study : a validated :class:`~refnlos.compare.spec.Study`.
-    out_dir : output folder (created). Without ``resume`` it must not hold cells already.
+    out_dir : output folder (created). Without ``resume`` it must not hold cells already; an
+        existing folder with other files is refused, and a second run on the same folder
+        while one is running is refused at once (:func:`refnlos.io._atomic.output_lock`).
     scheduler : address of a running Dask scheduler (``tcp://HOST:PORT``); default: a
         LocalCluster of ``workers`` processes.
     workers : LocalCluster size (default: CPU count); 0 runs in this process without Dask.
@@ -291,9 +319,23 @@ def run_study(study: Study, out_dir, *, scheduler: Optional[str] = None,
     dict with ``cells`` (total), ``computed`` (this run), ``skipped``, ``errors``,
     ``elapsed_s`` and ``table`` (path of the Parquet table).
     """
+    from ..io._atomic import output_lock
+
+    out_dir = check_output_folder(out_dir, ("study.json", CELL_DIR), "study")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with output_lock(out_dir / "study.json"):
+        return _run_study(study, out_dir, scheduler=scheduler, workers=workers, resume=resume,
+                          cache_dir=cache_dir, progress=progress, report=report,
+                          on_cell=on_cell, command=command, cell_timeout_s=cell_timeout_s)
+
+
+def _run_study(study: Study, out_dir: Path, *, scheduler: Optional[str], workers: Optional[int],
+               resume: bool, cache_dir, progress: bool, report: bool,
+               on_cell: Optional[Callable[[dict], None]], command: Optional[str],
+               cell_timeout_s: Optional[float]) -> dict:
+    """The body of :func:`run_study`, under the folder's lock."""
     from .results import write_table
 
-    out_dir = Path(out_dir)
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
     if workers is not None and (int(workers) != workers or workers < 0):
         raise ValueError(f"workers: {workers!r} must be an integer >= 0 (0: no Dask)")

@@ -60,11 +60,20 @@ def _pair(value, name):
     return a, b
 
 
+#: most segments of one random_segments scene (the Bunny has 779; a study or dataset scene
+#: beyond this would spend its memory and time building geometry, #35)
+MAX_RANDOM_SEGMENTS = 10_000
+
+
 def random_segments(count: int = 3, region=(0.3, 0.9, -0.4, 0.4), length_m=(0.1, 0.3),
                     albedo: float = 0.5, seed: int = 0):
     """``count`` random diffuse segments (module docstring). Returns (shapes, info)."""
-    if int(count) != count or count < 1:
+    if isinstance(count, bool) or not isinstance(count, (int, float)) or \
+            int(count) != count or count < 1:
         raise ValueError(f"count: {count!r} must be an integer >= 1")
+    if count > MAX_RANDOM_SEGMENTS:
+        raise ValueError(f"count: {count!r} segments is more than {MAX_RANDOM_SEGMENTS} per "
+                         "random scene; use fewer segments (or a scene file for a large scene)")
     x0, x1, y0, y1 = (float(v) for v in region)
     if not (x1 > x0 and y1 > y0):
         raise ValueError(f"region: {tuple(region)!r} must be (x0, x1, y0, y1) with x1 > x0, "

@@ -221,14 +221,29 @@ class Study:
 
 
 # ---------------------------------------------------------------------------------------------
+#: most scenes one study expands to (family parameter lists x seeds), checked before any is built
+MAX_SCENES = 10_000
+#: most cells of one study (scenes x captures x sensors x seeds x methods)
+MAX_CELLS = 1_000_000
+#: most histogram cells of one capture (SPADs x bins, x laser spots for exhaustive): 5e7 is
+#: 200 MB of float32 H, held several times over by a render and its reconstructions
+MAX_H_CELLS = 50_000_000
+
+
 def _err(where: str, msg: str) -> StudyError:
-    return StudyError(f"{where}: {msg}")
+    msg = f"{where}: {msg}"
+    if len(msg) > MAX_ERROR_CHARS:      # a huge value is never echoed whole
+        half = MAX_ERROR_CHARS // 2 - 3
+        msg = msg[:half] + " ... " + msg[-half:]
+    return StudyError(msg)
 
 
 def _unknown_keys(d: dict, allowed, where: str):
+    if not isinstance(d, dict):
+        raise _err(where, f"must be a table (got {_short(d)})")
     for k in d:
         if k not in allowed:
-            guess = difflib.get_close_matches(k, sorted(allowed), n=1)
+            guess = difflib.get_close_matches(str(k), sorted(allowed), n=1)
             hint = f" (did you mean {guess[0]!r}?)" if guess else ""
             raise _err(where, f"unknown field {k!r}{hint}; allowed: {sorted(allowed)}")
 
@@ -237,13 +252,41 @@ def _as_list(v):
     return list(v) if isinstance(v, (list, tuple)) else [v]
 
 
+def _short(v, n: int = 60) -> str:
+    """``repr(v)`` cut to ``n`` characters (errors never echo a 5000-digit value whole)."""
+    try:
+        r = repr(v)
+    except ValueError:                  # an int beyond Python's repr digit limit
+        r = f"<{type(v).__name__} of more than 4300 digits>"
+    return r if len(r) <= n else r[:n - 3] + "..."
+
+
+#: longest error message (one line; the middle of a longer one is cut)
+MAX_ERROR_CHARS = 600
+#: longest scene, method or study name (they label table rows, plots and file names)
+MAX_NAME_CHARS = 200
+
+
+def _label(v, where) -> str:
+    """A non-empty name of at most :data:`MAX_NAME_CHARS` characters."""
+    if not isinstance(v, str) or not v.strip():
+        raise _err(where, f"{_short(v)} must be a non-empty string")
+    if len(v) > MAX_NAME_CHARS:
+        raise _err(where, f"{_short(v)} has {len(v)} characters; at most {MAX_NAME_CHARS}")
+    return v
+
+
 def _num(v, where, *, positive=False, nonneg=False, integer=False):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise _err(where, f"{v!r} must be a number")
+        raise _err(where, f"{_short(v)} must be a number")
+    if isinstance(v, int) and abs(v) >= 2 ** 63:
+        raise _err(where, f"{_short(v)} is too large (must be below 2**63)")
     if not math.isfinite(v):
         raise _err(where, f"{v!r} must be finite")
     if integer and int(v) != v:
         raise _err(where, f"{v!r} must be an integer")
+    if integer and abs(v) >= 2 ** 63:
+        raise _err(where, f"{_short(v)} is too large (must be below 2**63)")
     if positive and not v > 0:
         raise _err(where, f"{v!r} must be > 0")
     if nonneg and not v >= 0:
@@ -252,10 +295,15 @@ def _num(v, where, *, positive=False, nonneg=False, integer=False):
 
 
 def _choice(v, allowed, where):
-    if v not in allowed:
-        guess = difflib.get_close_matches(str(v), allowed, n=1)
+    try:
+        known = isinstance(v, str) and v in allowed
+    except TypeError:                   # an unhashable value (a list or table)
+        known = False
+    if not known:
+        guess = (difflib.get_close_matches(v, [str(a) for a in allowed], n=1)
+                 if isinstance(v, str) else [])
         hint = f" (did you mean {guess[0]!r}?)" if guess else ""
-        raise _err(where, f"{v!r} is not one of {list(allowed)}{hint}")
+        raise _err(where, f"{_short(v)} is not one of {list(allowed)}{hint}")
     return v
 
 
@@ -267,10 +315,21 @@ def _option(cls, v, where):
     return c
 
 
+def _is_file(p: Path) -> bool:
+    """``p.is_file()``, False for a name the OS refuses (too long, a NUL byte)."""
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def _resolve_path(p: str, base: Optional[Path]) -> Path:
-    q = Path(os.path.expanduser(p))
-    if not q.is_absolute() and base is not None and not q.exists():
-        q = base / q
+    try:
+        q = Path(os.path.expanduser(p))
+        if not q.is_absolute() and base is not None and not q.exists():
+            q = base / q
+    except (OSError, ValueError):       # a name the OS refuses: reported as missing
+        q = Path(p)
     return q
 
 
@@ -280,13 +339,16 @@ def _load_scene_source(value, where, base):
     src = value
     if str(value).lower().endswith((".toml", ".json")):
         p = _resolve_path(str(value), base)
-        if not p.is_file():
-            raise _err(where, f"scene file {str(p)!r} does not exist")
+        if not _is_file(p):
+            raise _err(where, f"scene file {_short(str(p), 300)} does not exist")
         src = str(p)
     try:
         return load_scene(src)
     except SceneError as e:
         raise _err(where, str(e)) from None
+    except (OSError, ValueError) as e:  # a name the OS refuses (too long, a NUL byte)
+        raise _err(where, f"{_short(value)} is neither a built-in scene nor a readable file "
+                          f"({type(e).__name__}: {_short(str(e))})") from None
 
 
 def _scene_items(tables, base) -> List[SceneItem]:
@@ -309,8 +371,8 @@ def _scene_items(tables, base) -> List[SceneItem]:
                               f"{sources or 'none'})")
         kind = sources[0]
         name = t.get("name")
-        if name is not None and (not isinstance(name, str) or not name.strip()):
-            raise _err(f"{where} name", f"{name!r} must be a non-empty string")
+        if name is not None:
+            _label(name, f"{where} name")
         where = f"[[scenes]] {name or '#' + str(i + 1)}"
         if kind in ("builtin", "file"):
             if not isinstance(t[kind], str):
@@ -321,8 +383,9 @@ def _scene_items(tables, base) -> List[SceneItem]:
             items.append(SceneItem(name or sc.name, kind, scene=sc))
         elif kind == "capture":
             p = _resolve_path(str(t["capture"]), base)
-            if not p.is_file():
-                raise _err(f"{where} capture", f"capture file {str(p)!r} does not exist")
+            if not _is_file(p):
+                raise _err(f"{where} capture",
+                           f"capture file {_short(str(p), 300)} does not exist")
             gts = t.get("ground_truth_scene")
             sc = _load_scene_source(gts, f"{where} ground_truth_scene", base) if gts else None
             items.append(SceneItem(name or p.stem, "capture", scene=sc, capture_file=str(p)))
@@ -333,6 +396,11 @@ def _scene_items(tables, base) -> List[SceneItem]:
             varying = [k for k, v in params.items() if isinstance(v, list) and
                        not (k in ("region", "length_m", "center") and
                             not any(isinstance(x, list) for x in v))]
+            n_combos = math.prod(len(params[k]) for k in varying) * len(seeds)
+            if len(items) + n_combos > MAX_SCENES:
+                raise _err(where, f"expands to {n_combos} scenes (parameter lists x seeds), "
+                                  f"{len(items) + n_combos} in all, more than {MAX_SCENES} per "
+                                  "study; use shorter lists or split the study")
             combos = itertools.product(*[params[k] for k in varying]) if varying else [()]
             for combo in combos:
                 p = dict(params)
@@ -343,8 +411,10 @@ def _scene_items(tables, base) -> List[SceneItem]:
                                                          fam_name == "random_segments" else "")
                     try:
                         sc, info = _fam.build_family(fam_name, sid, **p, seed=seed)
-                    except (TypeError, ValueError) as e:
+                    except (TypeError, ValueError, OverflowError) as e:
                         raise _err(where, str(e)) from None
+                    except Exception as e:   # a user generator's own failure, named
+                        raise _err(where, f"family raised {type(e).__name__}: {e}") from None
                     items.append(SceneItem(sid, "family", scene=sc, family=fam_name,
                                            params={**{k: p[k] for k in varying}, "seed": seed},
                                            info=info))
@@ -387,6 +457,14 @@ def _captures(t) -> List[CaptureCondition]:
     samples = [_num(v, f"{where} samples", integer=True, positive=True)
                for v in g("samples", 20000)]
     wts = [_choice(v, WEIGHTINGS, f"{where} weighting") for v in g("weighting", "refnlos")]
+    for s_, n_ in itertools.product(spads, nb):
+        for m_ in modes:
+            cells = s_ * n_ * (s_ if m_ == "exhaustive" else 1)
+            if cells > MAX_H_CELLS:
+                spots = f" x {s_} laser spots" if m_ == "exhaustive" else ""
+                raise _err(f"{where} n_bins", f"{s_} SPADs x {n_} bins{spots} = {cells:.3g} "
+                                              f"histogram cells, more than {MAX_H_CELLS:.0e} per "
+                                              "capture; use fewer bins or SPADs")
     out = []
     for (s, a, d, n, ts, m, (lo, hi), e, k, w) in itertools.product(
             spads, ap, dt, nb, t0, modes, bounces, est, samples, wts):
@@ -429,7 +507,10 @@ def _methods(tables, modes) -> List[MethodItem]:
             raise _err(where, f"needs method = one of {list(BUILTIN_METHODS)} or "
                               "'package.module:function'")
         target = t["method"]
-        label = t.get("name", target)
+        if not isinstance(target, str):
+            raise _err(f"{where} method", f"{_short(target)} must be a string: one of "
+                                          f"{list(BUILTIN_METHODS)} or 'package.module:function'")
+        label = _label(t.get("name", target), f"{where} name")
         where = f"[[methods]] {label}"
         try:
             fn = resolve_method(target)
@@ -547,7 +628,14 @@ def parse_study(data: dict, path: Optional[str] = None) -> Study:
     mosaic_seed = _num(rp.get("mosaic_seed", seeds[0]), "[report] mosaic_seed", integer=True)
     if mosaic_seed not in seeds:
         raise _err("[report] mosaic_seed", f"{mosaic_seed} is not one of the seeds {seeds}")
-    return Study(name=str(st.get("name", Path(path).stem if path else "study")), path=path,
+    n_r = sum(1 if sc.capture_file else len(captures) for sc in scenes)
+    n_cells = n_r * len(sensors) * len(seeds) * len(methods)
+    if n_cells > MAX_CELLS:
+        raise _err("study", f"{n_cells} cells (scenes x captures x sensors x seeds x methods) is "
+                            f"more than {MAX_CELLS} per study; shorten the lists or split the "
+                            "study")
+    study_name = _label(st.get("name", Path(path).stem if path else "study"), "[study] name")
+    return Study(name=study_name, path=path,
                  scenes=scenes, captures=captures, sensors=sensors, methods=methods,
                  metrics=names, grid=grid, seeds=seeds, render_seed=render_seed,
                  threshold=threshold, detector=detector, tolerance_m=tol,
@@ -563,6 +651,11 @@ def load_study(path) -> Study:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise StudyError(f"{p}: not valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise StudyError(f"{p}: not UTF-8 text (byte {e.start}); save the study as UTF-8") \
+            from None
+    except OSError as e:
+        raise StudyError(f"{p}: cannot be read ({e.strerror})") from None
     try:
         return parse_study(data, str(p))
     except StudyError as e:
