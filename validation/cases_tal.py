@@ -23,6 +23,21 @@ is not applicable), two per algorithm:
 tal 0.20's pf_dev refuses confocal captures ("does not support confocal or custom captures")
 and fails on captures with t_accounts_first_and_last_bounces = True and several SPADs, so it is
 run on the single capture rendered without the first and last legs.
+
+**tal's pf_dev reads H one bin late** (found for #35, measured on the quick capture; an emulation
+of its kernel reproduces pf_dev to 2.5e-6 of the maximum). Bin n of a tal capture covers
+[t_start + nΔt, t_start + (n + 1)Δt) (tal's own bp reads it with floor, as refnlos's ``nearest``
+does: they agree to 1.7e-7). pf_dev instead takes sample n at the bin's *start*, t_start + nΔt
+(half a bin before its centre), and its kernel ``fftshift(K)`` of even length nf (1980 here)
+centres the Gaussian envelope at (nf − 1)/2, another half sample off the carrier's origin: its
+image at gate 0 is refnlos's at gate t_g = +Δt. Each half bin alone moves the max-normalised image
+by 1.8 % of its maximum (the exact phasor sum with samples at bin starts vs centres); both
+together are the 4.1 % that failed this check before (0.0406 > 0.0181 on the quick capture; 0.0388
+> 0.0209 in the full report). So pf_dev is compared with refnlos's phasor backprojection at
+``gate_time_m = TAL_PF_DEV_LAG_BINS·Δt`` and ``linear`` interpolation (pf_dev's RSD phase
+e^{i2πfd} is exact in d, a band-limited reading, not a bin lookup): they then agree to 0.47 %,
+the rest being pf_dev's truncated frequency window (mean ± 3 of its σ_idx: 0.23 % against the
+untruncated sum). The unaligned difference stays in the case's notes.
 """
 from __future__ import annotations
 
@@ -68,6 +83,10 @@ def _as_image(out, shape):
 
 
 MAXNORM_FLOOR = 1e-5
+
+#: tal 0.20 pf_dev's time lag in bins: half a bin from sampling bins at their start, half a bin
+#: from the fftshift of its even-length phasor kernel (module docs)
+TAL_PF_DEV_LAG_BINS = 1.0
 
 
 def _maxnorm_diff(a, b) -> float:
@@ -136,14 +155,20 @@ def tal_reconstruct(full: bool, out: Path):
             data0 = tal.io.read_capture(str(path))
         rec_pf0 = reconstruct(cap0, filter="phasor", wavelength_m=WAVELENGTH_M,
                               sigma_m=SIGMA_M, **kw)
+        # pf_dev's own time convention (one bin late, module docs), read band-limited (linear)
+        lag_m = TAL_PF_DEV_LAG_BINS * float(cap0.delta_t_m)
+        rec_pf0_tal = reconstruct(cap0, filter="phasor", wavelength_m=WAVELENGTH_M,
+                                  sigma_m=SIGMA_M, **dict(kw, interpolation="linear"),
+                                  gate_time_m=lag_m)
         pf_kw = dict(common)
         pf_kw.update(nt=int(data0.H.shape[0]),
                      compensate_invsq=bool(float(data0.t_start) != 0.0))
-        pairs["pf_dev"] = (rec_pf0.image,
+        pairs["pf_dev"] = (rec_pf0_tal.image,
                            lambda: pf_dev.solve(data0, wl_mean=WAVELENGTH_M, wl_sigma=SIGMA_M,
                                                 **pf_kw),
                            f"phasor λ = σ = {WAVELENGTH_M} m, capture without first/last legs (tal "
-                           "pf_dev defect, see the module docs); tal RSD vs refnlos phasor BP")
+                           "pf_dev defect, see the module docs); tal RSD vs refnlos phasor BP "
+                           f"read linearly at tal's time convention (t_g = +{lag_m:g} m, one bin)")
         if mode == "confocal":  # tal 0.20: "pf_dev does not support confocal captures"
             del pairs["pf_dev"]
         # the time-lookup discretisation scale of each algorithm: refnlos nearest vs linear
@@ -168,6 +193,10 @@ def tal_reconstruct(full: bool, out: Path):
                 continue
             c = _corr(img, ref)
             dmax = _maxnorm_diff(img, ref)
+            unaligned = ""
+            if algo == "pf_dev":
+                unaligned = (f" Without the one-bin lag (refnlos nearest at t_g = 0) the "
+                             f"difference is {_maxnorm_diff(rec_pf0.image, ref):.2e}.")
             tol_max = max(lookup[algo], MAXNORM_FLOOR)
             fig = plots.images(out, name, [img, ref], [f"refnlos ({what})",
                                                        f"tal.reconstruct.{algo}"],
@@ -188,5 +217,5 @@ def tal_reconstruct(full: bool, out: Path):
                 notes=(f"Tolerance {tol_max:.2e}: max-normalised difference of refnlos's own "
                        f"nearest and linear time interpolation of the same capture "
                        f"({lookup[algo]:.2e}; floor {MAXNORM_FLOOR:g}). Before this check only "
-                       "the scale-free correlation was gated.")))
+                       "the scale-free correlation was gated." + unaligned)))
     return results

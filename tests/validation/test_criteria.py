@@ -82,3 +82,46 @@ def test_maxnorm_difference_ignores_scale_only():
     b = a.copy()
     b[0, 0] = a.max() * 1.5          # a new maximum rescales everything else
     assert T._maxnorm_diff(a, b) > 0.3
+
+
+def test_tal_pf_dev_reads_one_bin_late():
+    """The cause of the former tal/single/pf_dev/maxnorm failure (#35 item 9), pinned: tal 0.20's
+    pf_dev image at gate 0 is refnlos's phasor backprojection at gate +Δt (half a bin from
+    sampling bins at their start, half from its even-length fftshift kernel). Read there, the two
+    agree to 0.47 % of the maximum on this capture (measured); at gate 0 they differ by 4.1 %, and
+    half a bin off either way by ≥ 2 %. Bounds: 1 % (≈2× the aligned value) and 3 % (≈¾ of the
+    unaligned one); the capture is seeded, so the numbers are deterministic up to float32."""
+    pytest.importorskip("tal")
+    import tempfile
+    from pathlib import Path
+
+    import tal
+    import tal.reconstruct.pf_dev as pf_dev
+    from tal.enums import CameraSystem, VolumeFormat
+
+    from refnlos.imaging import reconstruct
+    from refnlos.io.hdf5 import write_capture
+    from refnlos.transport import render
+    T = pytest.importorskip("validation.cases_tal")
+    tal.set_log_level(tal.LogLevel.WARNING)
+    sc = T._scene(64).with_capture(first_and_last=False)
+    with pytest.warns(Warning):
+        cap = render(sc, samples=200_000, seed=7, estimator="connect", mode="single")
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "c.hdf5"
+        write_capture(path, cap)
+        data = tal.io.read_capture(str(path))
+    kw = dict(resolution=(32, 32), extent=T.EXTENT, camera="confocal", filter="phasor",
+              wavelength_m=T.WAVELENGTH_M, sigma_m=T.SIGMA_M, interpolation="linear")
+    rec0 = reconstruct(cap, **kw)
+    ref = T._as_image(pf_dev.solve(
+        data, wl_mean=T.WAVELENGTH_M, wl_sigma=T.SIGMA_M, volume_xyz=T._tal_volume(rec0),
+        volume_format=VolumeFormat.N_3, camera_system=CameraSystem.CONFOCAL_TIME_GATED,
+        progress=False, nt=int(data.H.shape[0]), compensate_invsq=False), rec0.image.shape)
+    dt = float(cap.delta_t_m)
+    diff = {lag: T._maxnorm_diff(reconstruct(cap, gate_time_m=lag * dt, **kw).image, ref)
+            for lag in (0.0, 0.5, 1.0, 1.5)}
+    assert T.TAL_PF_DEV_LAG_BINS == 1.0
+    assert diff[1.0] < 0.01, diff
+    assert diff[0.0] > 0.03, diff
+    assert min(diff[0.5], diff[1.5]) > 2 * diff[1.0], diff

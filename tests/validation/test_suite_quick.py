@@ -26,12 +26,9 @@ GROUP_NEEDS = {
 #: case name -> reason (a failing criterion found by the suite, reported as a finding, not
 #: loosened; strict: the test fails when it starts passing, so remove it then)
 KNOWN_ENGINE_ISSUES: dict = {
-    "tal/single/pf_dev/maxnorm": (
-        "#18: tal's RSD (pf_dev) and refnlos's phasor backprojection differ by 4.1 % of the "
-        "maximum (max-normalised, no fitted scale; correlation 0.998) where the time-lookup "
-        "scale is 1.8 %: two different discretisations of the phasor-field integral (RSD "
-        "carries the 1/r amplitude of each leg and its own frequency sampling), not yet "
-        "explained to within the lookup scale"),
+    # (empty: tal/single/pf_dev/maxnorm, listed here until #35, was tal's pf_dev reading H one
+    # bin late; validation/cases_tal.py's docs give the numbers and tests/validation/
+    # test_criteria.py::test_tal_pf_dev_reads_one_bin_late pins the cause)
 }
 
 
