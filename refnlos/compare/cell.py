@@ -22,8 +22,15 @@ from .sensor import apply_sensor
 
 
 def render_task(scene, cache_dir: str, threads: Optional[int] = None) -> str:
-    """Render (or find in the cache) the capture of ``scene``; returns its file path."""
-    return cached_render(scene, cache_dir, threads=threads)
+    """Render (or find in the cache) the capture of ``scene``; returns its file path. The
+    worker gives the render's freed memory back to the system afterwards (a long-lived worker
+    kept it, #35)."""
+    from ..runtime.resources import return_memory
+
+    try:
+        return cached_render(scene, cache_dir, threads=threads)
+    finally:
+        return_memory()
 
 
 def ground_truth_task(scene, x_m, y_m, mode, info):

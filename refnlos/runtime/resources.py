@@ -223,3 +223,35 @@ def check_memory(items: Sequence[Tuple[str, int]], *, what: str = "render",
             f"{'GPU ' if device == 'cuda' else ''}memory is available (limit {fraction:.0%} of "
             f"it). {fix}".rstrip())
     return total
+
+
+#: glibc, for malloc_trim (None: not looked up yet; False: not available)
+_LIBC = None
+
+
+def return_memory() -> None:
+    """Give freed memory back to the system after a render ended or was refused: Python's
+    cycles collected, Dr.Jit's allocation cache flushed and glibc's free heap trimmed
+    (``malloc_trim``; large NumPy arrays are unmapped when freed anyway)."""
+    import ctypes
+    import gc
+
+    global _LIBC
+    gc.collect()
+    try:
+        from .backend import drjit
+
+        dr = drjit()
+        flush = getattr(dr, "flush_malloc_cache", None)
+        if flush is not None:
+            flush()
+    except Exception:  # noqa: BLE001 - best effort
+        pass
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)

@@ -318,12 +318,38 @@ _SHAPE_KEYS = {
 }
 
 
+#: largest segments file read (64 MiB: ~10^6 segments)
+SEGMENTS_CSV_MAX_BYTES = 64 << 20
+
+
+def _read_regular_file(p: Path, max_bytes: int) -> bytes:
+    """The bytes of ``p``, refused (OSError) unless it is a regular file of at most
+    ``max_bytes``: opened without blocking, so a FIFO or a device never stalls the reader and an
+    endless device is never read (#35)."""
+    import errno
+    import stat
+
+    fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file")
+        if st.st_size > max_bytes:
+            raise OSError(errno.EFBIG, f"larger than {max_bytes >> 20} MiB")
+        with os.fdopen(fd, "rb", closefd=True) as f:
+            fd = -1
+            return f.read(max_bytes + 1)[:max_bytes]
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
 def _read_segments_csv(path_value: str, field: str, base_dir: Optional[Path]):
     p = Path(path_value)
     if not p.is_absolute():
         p = (base_dir or Path.cwd()) / p
     try:
-        text = p.read_text(encoding="utf-8-sig")
+        text = _read_regular_file(p, SEGMENTS_CSV_MAX_BYTES).decode("utf-8-sig")
     except OSError as e:
         raise SceneError(f"cannot read the segments file {str(p)!r} ({e.strerror or e})",
                          field=field, value=path_value) from None
@@ -342,8 +368,9 @@ def _read_segments_csv(path_value: str, field: str, base_dir: Optional[Path]):
         except ValueError:
             vals = []
         if len(vals) != 4 or not all(math.isfinite(c) for c in vals):
-            raise SceneError(f"line {i} of {p.name} must be 4 finite numbers x1,y1,x2,y2",
-                             field=field, value=",".join(row))
+            # the row itself is not echoed: an error must never show a file's contents (#35)
+            raise SceneError(f"line {i} of {p.name} must be 4 finite numbers x1,y1,x2,y2 "
+                             f"(it has {len(row)} fields)", field=field, value=path_value)
         segs.append(((vals[0], vals[1]), (vals[2], vals[3]), i))
     if not segs:
         raise SceneError(f"{str(p)!r} holds no segments", field=field, value=path_value)

@@ -89,10 +89,16 @@ def parse_opl(text: str, *, field: Optional[str] = None, file: Optional[str] = N
     return out
 
 
+#: longest integer text read (Python refuses int() of more than 4300 digits with a ValueError
+#: that is not a SceneError, #35; no valid count has more than 30)
+MAX_INT_DIGITS = 30
+
+
 def parse_light_paths(text: str, *, field: Optional[str] = None,
                       file: Optional[str] = None) -> int:
     """Parse Flatland's sample count ``"1000000 light paths"`` into an int."""
-    if not isinstance(text, str) or not _PATHS.match(text):
+    if not isinstance(text, str) or not _PATHS.match(text) or \
+            len(_PATHS.match(text).group(1)) > MAX_INT_DIGITS:
         raise _fail(text, "a count of light paths", '"1000000 light paths"', field, file)
     return int(_PATHS.match(text).group(1))
 
@@ -103,4 +109,6 @@ def parse_resolution(text: str, *, field: Optional[str] = None,
     if not isinstance(text, str) or not _RESOLUTION.match(text):
         raise _fail(text, "a resolution WIDTHxHEIGHT", '"910x512"', field, file)
     m = _RESOLUTION.match(text)
+    if max(len(m.group(1)), len(m.group(2))) > MAX_INT_DIGITS:
+        raise _fail(text, "a resolution WIDTHxHEIGHT", '"910x512"', field, file)
     return int(m.group(1)), int(m.group(2))

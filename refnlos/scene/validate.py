@@ -27,6 +27,8 @@ __all__ = ["validate_scene", "validate_material", "validate_shape", "validate_em
 
 #: Sanity limits (an accidental 10^9 would exhaust memory long before an error).
 MAX_SPADS = 1 << 16
+#: smallest time bin (OPL metres, 3.3 fs): the float32 kernels take 1/Δt and Δt/8
+MIN_DELTA_T_M = 1e-6
 MAX_BINS = 10_000_000
 MAX_SAMPLES = 10 ** 15
 MAX_BOUNCES = 1000
@@ -345,6 +347,10 @@ def validate_capture(c, path: str = "capture") -> None:
         raise _err(path, c, "must be a capture settings table")
     check_enum(c.mode, f"{path}.mode", CAPTURE_MODES)
     check_positive(c.delta_t_m, f"{path}.delta_t_m", "a positive number of metres", "0.003")
+    if c.delta_t_m < MIN_DELTA_T_M:     # 1e-300 divided by zero in float32 (#35)
+        raise _err(f"{path}.delta_t_m", c.delta_t_m,
+                   f"is below the smallest time bin, {MIN_DELTA_T_M:g} m (3.3 fs); use a larger "
+                   "bin (e.g. 0.003)")
     check_number(c.t_start_m, f"{path}.t_start_m", lo=0.0,
                  what="a non-negative number of metres", example="0.0")
     check_int(c.n_bins, f"{path}.n_bins", lo=1, hi=MAX_BINS,

@@ -44,9 +44,11 @@ def third_bounce_quadrature(kernel, cell_m=None, extruded=False) -> np.ndarray:
     (:func:`extruded_delays`)."""
     c = kernel.c
     dt = 1.0 / float(c.inv_dt[0])
-    nodes = _nodes(kernel.sd, float(cell_m) if cell_m else dt / 8.0)
+    h = float(cell_m) if cell_m else dt / 8.0
     n_rows, n_spads, n_bins, n_spots = kernel.n_rows, kernel.n_spads, kernel.n_bins, \
         kernel.n_spots
+    check_quadrature_memory(_node_count(kernel.sd, h), n_spots)   # before any node is built
+    nodes = _nodes(kernel.sd, h)
     H = np.zeros((n_rows, n_spads, n_bins))
     if nodes is None:
         return H
@@ -55,8 +57,11 @@ def third_bounce_quadrature(kernel, cell_m=None, extruded=False) -> np.ndarray:
                        wavelength_um=None, acc64=False)
     if not extruded:
         K.H = dr.zeros(kernel.T.Float, n_rows * n_spads * n_bins)
-        _node_connections(K, nodes, np.arange(n_spots), spread=True)
-        dr.eval(K.H)
+        # spots in chunks of at most QUADRATURE_LANES_MAX lanes (one launch when they fit)
+        chunk = max(1, QUADRATURE_LANES_MAX // len(nodes[0]))
+        for a in range(0, n_spots, chunk):
+            _node_connections(K, nodes, np.arange(a, min(n_spots, a + chunk)), spread=True)
+            dr.eval(K.H)
         return K.H.numpy().astype(np.float64).reshape(n_rows, n_spads, n_bins)
     # Extruded: every connection (node, spot, SPAD) is a contribution whose two legs get
     # their delays on the host; spots in chunks of at most EXTRUDED_CHUNK_PAIRS pairs.
@@ -79,15 +84,46 @@ def third_bounce_quadrature(kernel, cell_m=None, extruded=False) -> np.ndarray:
     return H
 
 
-def _nodes(sd, h):
-    """The quadrature nodes of the non-delta hidden segments, cells of length ≤ h (in the
-    kernel's segment order: BVH-reordered when there is a BVH): (y (n, 2), parameter on the
-    segment (n,), segment (n,), cell length (n,), unit tangent (n, 2)), or None."""
+def _quadrature_segments(sd):
+    """(order, p0, e, ok): the kernel's segment order and the mask of the segments that get
+    quadrature nodes (non-delta materials, not the relay wall)."""
     order = sd.bvh.order if sd.bvh is not None else np.arange(sd.n_segments)
     p0, e, mat = sd.p0[order], sd.e[order], sd.mat[order]
     kinds = sd.kinds[mat]
     non_delta = [t.kind for t in _materials.types() if not t.is_delta]
     ok = np.isin(kinds, non_delta) & (order != sd.wall_id)
+    return order, p0, e, ok
+
+
+def _node_count(sd, h) -> int:
+    """How many nodes :func:`_nodes` builds (without building them)."""
+    _, _, e, ok = _quadrature_segments(sd)
+    L = np.hypot(e[ok, 0], e[ok, 1])
+    return int(np.maximum(1, np.ceil(L / h)).sum()) if L.size else 0
+
+
+def check_quadrature_memory(n_nodes: int, n_spots: int, available=None) -> int:
+    """Plan the bounce-3 quadrature's memory before its nodes are built (#35: its nodes were
+    not in the render's plan): the host node arrays and the lanes of one launch
+    (:data:`QUADRATURE_LANES_MAX` at most). Raises TransportError naming the sizes and the
+    fix; returns the total."""
+    from ..runtime.resources import check_memory
+    from .scene_data import TransportError
+
+    lanes = min(int(n_nodes) * int(n_spots), QUADRATURE_LANES_MAX)
+    items = [(f"bounce-3 quadrature nodes ({n_nodes}, host)", NODE_HOST_BYTES * int(n_nodes)),
+             (f"bounce-3 quadrature lanes ({lanes} per launch)", QUADRATURE_LANE_BYTES * lanes)]
+    return check_memory(items, what="bounce-3 quadrature", available=available,
+                        error=TransportError,
+                        fix="Use a larger capture.delta_t_m (nodes are Δt/8 apart), fewer "
+                            "segments, or estimator = \"connect\".")
+
+
+def _nodes(sd, h):
+    """The quadrature nodes of the non-delta hidden segments, cells of length ≤ h (in the
+    kernel's segment order: BVH-reordered when there is a BVH): (y (n, 2), parameter on the
+    segment (n,), segment (n,), cell length (n,), unit tangent (n, 2)), or None."""
+    order, p0, e, ok = _quadrature_segments(sd)
     ys, us, segs, dls, tans = [], [], [], [], []
     for i in np.nonzero(ok)[0]:
         L = float(np.hypot(*e[i]))
@@ -226,6 +262,14 @@ def _fft_functions(workers):
         return sfft.irfft(a, n, axis=-1, workers=workers)
     return rfft, irfft
 
+
+#: Most lanes (node × spot) of one quadrature launch: larger sets of spots are split (the
+#: scenes of the tests and reports fit one launch).
+QUADRATURE_LANES_MAX = 1 << 23
+#: Planned bytes per quadrature lane (the studio measured 112–124 B on LLVM) and per node on
+#: the host (seven float64 columns, and their gathered float32 copies).
+QUADRATURE_LANE_BYTES = 160
+NODE_HOST_BYTES = 96
 
 #: Most connections (node, spot, SPAD) of one extruded chunk (host memory ~200 B each).
 EXTRUDED_CHUNK_PAIRS = 1 << 20

@@ -224,3 +224,53 @@ def test_json_syntax_error_line():
     with pytest.raises(SceneError) as e:
         loads_flatland_json('{\n"scene": {\n"name": "Line",\n}\n}', source="j.json")
     assert e.value.line == 4 and str(e.value).startswith("j.json:4: JSON syntax error")
+
+
+# == #35: values that reached the engine or a file they should not ============================
+def test_tiny_time_bin_is_a_field_error():
+    """delta_t_m = 1e-300 divided by zero in the float32 quadrature (1/Δt overflows to inf):
+    now refused below 1e-6 m (3.3 fs) naming the field; the bound itself loads."""
+    with pytest.raises(SceneError, match=r"capture.delta_t_m = 1e-300: is below the smallest "
+                                         r"time bin, 1e-06 m"):
+        loads_toml(BASE.replace("0.003", "1e-300"))
+    assert loads_toml(BASE.replace("0.003", "1e-6")).capture.delta_t_m == 1e-6
+
+
+def test_segments_file_is_read_only_when_regular_and_never_echoed(tmp_path):
+    """segments_csv reads regular files only, without blocking (a FIFO stalled the reader, a
+    device was read without end), and a bad row is never echoed (a secret row came back in the
+    error, #35)."""
+    import os
+    import time
+
+    def scene(path):
+        return f'[[objects]]\ntype = "segments_csv"\npath = "{path}"\n'
+
+    secret = tmp_path / "secret.csv"
+    secret.write_text("x1,y1,x2,y2\nTOP-SECRET-ROW,1,2\n")
+    with pytest.raises(SceneError) as e:
+        loads_toml(scene(secret))
+    assert "TOP-SECRET" not in str(e.value) and "line 2 of secret.csv" in str(e.value)
+    fifo = tmp_path / "f.csv"
+    os.mkfifo(fifo)
+    for path in (fifo, "/dev/zero"):
+        t0 = time.perf_counter()
+        with pytest.raises(SceneError, match="not a regular file"):
+            loads_toml(scene(path))
+        assert time.perf_counter() - t0 < 2.0
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate((64 << 20) + 1)              # sparse: 64 MiB + 1 byte
+    with pytest.raises(SceneError, match="larger than 64 MiB"):
+        loads_toml(scene(big))
+
+
+def test_flatland_counts_of_thousands_of_digits_are_scene_errors():
+    """int() of more than 4300 digits raised a plain ValueError out of the Flatland loader."""
+    from refnlos.scene.units import parse_light_paths, parse_resolution
+
+    with pytest.raises(SceneError, match="count of light paths"):
+        parse_light_paths("9" * 5001 + " light paths", field="sample_count")
+    with pytest.raises(SceneError, match="resolution"):
+        parse_resolution("9" * 5001 + "x512", field="resolution")
+    assert parse_light_paths("1000000 light paths") == 1_000_000

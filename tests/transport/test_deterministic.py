@@ -50,3 +50,37 @@ def test_bunny_self_occlusion_matches_connect():
     con, _ = batch_estimates(sc, 400_000, 16, estimator="connect", seed=3)
     m, e = mean_and_stderr(con.sum(-1))
     assert np.all(np.abs(det - m) < 4 * e + 2e-3 * det), (det / m)
+
+
+def test_quadrature_memory_is_planned_and_split_into_launches(monkeypatch):
+    """#35 item 4: the quadrature's nodes and lanes are planned before any is built (a plan
+    beyond the available memory is refused, naming the nodes and the fix), and a launch holds at
+    most QUADRATURE_LANES_MAX lanes: split, H equals the one-launch H to
+    float32 accumulation (the deposits' order changes; 2e-6 of the maximum). Here 8 launches of
+    one spot each, where the default makes one launch of all 8."""
+    from refnlos.runtime import disk_cache
+    from refnlos.transport import deterministic as D
+    from refnlos.transport import setup_cache
+    from refnlos.transport.scene_data import TransportError
+
+    with pytest.raises(TransportError, match=r"bounce-3 quadrature nodes \(100000, host\).*"
+                                             r"larger capture.delta_t_m"):
+        D.check_quadrature_memory(100_000, 64, available=1 << 20)
+    assert D.check_quadrature_memory(1000, 8, available=1 << 30) == (
+        D.NODE_HOST_BYTES * 1000 + D.QUADRATURE_LANE_BYTES * 8000)
+    sc = _scene([TILTED, Segment((0.0, 0.2), (0.0, -0.2))], n_spads=8)
+    monkeypatch.setenv(disk_cache.ENV_DIR, "off")
+    setup_cache.clear()
+    one = render(sc, estimator="deterministic", mode="confocal", samples=1).H
+    launches = []
+    real = D._node_connections
+    monkeypatch.setattr(D, "_node_connections",
+                        lambda K, nodes, spots, **k: launches.append(len(nodes[0]) * len(spots))
+                        or real(K, nodes, spots, **k))
+    monkeypatch.setattr(D, "QUADRATURE_LANES_MAX", 3000)
+    setup_cache.clear()
+    split = render(sc, estimator="deterministic", mode="confocal", samples=1).H
+    n_nodes = launches[0]                 # 2401 nodes: one confocal spot per launch
+    assert launches == [n_nodes] * 8 and n_nodes <= 3000 < 2 * n_nodes, launches
+    assert np.max(np.abs(split - one)) <= 2e-6 * np.max(one)
+    assert np.max(one) > 0
