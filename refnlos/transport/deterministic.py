@@ -62,6 +62,8 @@ def third_bounce_quadrature(kernel, cell_m=None, extruded=False) -> np.ndarray:
         for a in range(0, n_spots, chunk):
             _node_connections(K, nodes, np.arange(a, min(n_spots, a + chunk)), spread=True)
             dr.eval(K.H)
+            if chunk < n_spots:     # several launches: Dr.Jit's allocation cache grew by ~40 B
+                _flush_allocations()   # per lane and launch (3.4 GB after 10 launches)
         return K.H.numpy().astype(np.float64).reshape(n_rows, n_spads, n_bins)
     # Extruded: every connection (node, spot, SPAD) is a contribution whose two legs get
     # their delays on the host; spots in chunks of at most EXTRUDED_CHUNK_PAIRS pairs.
@@ -82,6 +84,13 @@ def third_bounce_quadrature(kernel, cell_m=None, extruded=False) -> np.ndarray:
             H[0] += extruded_delays(value, t_flat, r1, r2, spad, n_spads, n_bins, dt,
                                     float(c.t_start[0]), workers=int(dr.thread_count()))
     return H
+
+
+def _flush_allocations() -> None:
+    """Return Dr.Jit's cached allocations (between launches of one quadrature)."""
+    flush = getattr(dr, "flush_malloc_cache", None)
+    if flush is not None:
+        flush()
 
 
 def _quadrature_segments(sd):
@@ -265,11 +274,11 @@ def _fft_functions(workers):
 
 #: Most lanes (node × spot) of one quadrature launch: larger sets of spots are split (the
 #: scenes of the tests and reports fit one launch).
-QUADRATURE_LANES_MAX = 1 << 23
+QUADRATURE_LANES_MAX = 1 << 21
 #: Planned bytes per quadrature lane (the studio measured 112–124 B on LLVM) and per node on
-#: the host (seven float64 columns, and their gathered float32 copies).
+#: the host (seven float64 columns, twice while they are concatenated: 113 B measured).
 QUADRATURE_LANE_BYTES = 160
-NODE_HOST_BYTES = 96
+NODE_HOST_BYTES = 128
 
 #: Most connections (node, spot, SPAD) of one extruded chunk (host memory ~200 B each).
 EXTRUDED_CHUNK_PAIRS = 1 << 20
