@@ -40,7 +40,8 @@ LAYERS = [
     ("io", ["refnlos.io"]),
     ("plot", ["refnlos.plot"]),
     ("api", ["refnlos.api", "refnlos.checkpointing"]),
-    ("apps", ["refnlos.cli", "refnlos.__main__", "refnlos.compare", "refnlos.studio"]),
+    ("apps", ["refnlos.cli", "refnlos.__main__", "refnlos.compare", "refnlos.studio",
+              "refnlos.bench"]),
     ("validation", ["validation"]),
 ]
 
