@@ -94,15 +94,20 @@ def make_capture(mode="single", S=8, T=60):
 
 
 def test_plot_H_axes_are_spads_and_metres(tmp_path):
+    """H against the SPAD position (m; 8 SPADs from y = -0.5 to 0.5, cells 1/7 m tall, so the
+    picture spans -0.5 - 1/14 .. 0.5 + 1/14) and time (OPL m from t_start 0.4 to 0.4 + 60 ×
+    0.01), in absolute values (no normalisation)."""
     cap = make_capture()
     ax = plot_H(cap)
     im = ax.get_images()[0]
     assert im.get_array().shape == (8, 60)
-    assert np.allclose(im.get_extent(), [0.4, 1.0, -0.5, 7.5])
-    assert np.max(im.get_array()) == pytest.approx(1.0)
+    h = 0.5 / 7
+    assert np.allclose(im.get_extent(), [0.4, 1.0, -0.5 - h, 0.5 + h], rtol=0, atol=1e-12)
+    assert np.array_equal(np.asarray(im.get_array()), cap.H.astype(np.float64))
+    assert ax.get_ylabel() == "SPAD position y (m)"
     ex = make_capture("exhaustive")
     ax = plot_H(ex, laser_index=2)
-    assert np.allclose(ax.get_images()[0].get_array(), ex.H[2] / ex.H[2].max())
+    assert np.allclose(ax.get_images()[0].get_array(), ex.H[2])
     with pytest.raises(ValueError, match="laser_index"):
         plot_H(ex, laser_index=3)
     save_H_png(cap, tmp_path / "h.png", tone="log")
@@ -122,8 +127,8 @@ def test_plot_reconstruction_extent_and_overlay(tmp_path):
     ax = plot_reconstruction(rec, overlay_scene=sc)
     im = ax.get_images()[0]
     assert np.allclose(im.get_extent(), [-1.025, 1.025, -0.525, 0.525])
-    assert im.get_array()[15, 30] == 1.0 and im.origin == "lower"
-    assert len(ax.collections) == 1  # the overlay
+    assert im.get_array()[15, 30] == 3.0 and im.origin == "lower"
+    assert len(ax.collections) == 1  # the overlay's hidden geometry
     assert ax.get_title() == "confocal / none"
     save_reconstruction_png(rec, tmp_path / "r.png", overlay_scene=sc)
     pic, _ = rgb_set(tmp_path / "r.png")
