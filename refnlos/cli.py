@@ -194,20 +194,30 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Backproject / filter a capture (tal HDF5) onto a voxel grid.")
     p.add_argument("input", help="capture file (.h5, tal format)")
     p.add_argument("-o", "--output", required=True, action="append",
-                   help="output image: .npy (float), .npz/.h5 (float + grid + parameters), .png; "
+                   help="output image: .npy (float), .npz/.h5 (float + grid + parameters), .png "
+                        "(a figure: metre axes, colour bar, relay wall, SPADs and laser spot); "
                         "repeat for several")
     _add_recon_options(p)
     p.add_argument("--backend", **_option(Backend), default=None, help="Dr.Jit backend")
+    p.add_argument("--raw", action="store_true",
+                   help="write .png outputs as the bare Flatland-style picture (one pixel per "
+                        "voxel, 'hot', normalised by the maximum, no axes) instead of the figure")
 
     p = sub.add_parser("run", help="render + reconstruct a scene, writing capture, image and PNG",
                        description="The main job: render CONFIG, reconstruct it with the scene's "
                                    "reconstruction settings (overridable), write OUTDIR/"
-                                   "capture.h5, OUTDIR/image.npz, OUTDIR/image.png and "
+                                   "capture.h5, OUTDIR/image.npz, OUTDIR/image.png (a figure: "
+                                   "metre axes, colour bar with quantity and unit, relay wall, "
+                                   "SPADs, laser spot, the region behind the wall hatched), "
+                                   "OUTDIR/image_raw.png (the bare Flatland-style picture) and "
                                    "OUTDIR/scene.png.")
     p.add_argument("config", help="scene: .toml, Flatland .json or built-in name")
     p.add_argument("-o", "--output", required=True, help="output folder")
     _add_render_options(p)
     _add_recon_options(p)
+    p.add_argument("--raw", action="store_true",
+                   help="write image.png as the bare Flatland-style picture (no figure, no "
+                        "image_raw.png)")
 
     p = sub.add_parser("noise", help="apply sensor noise (jitter, Poisson, dark counts, pile-up)",
                        description="Read a capture, apply SPAD noise, write a new capture.")
@@ -251,8 +261,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene: .toml, Flatland .json or built-in name (default: Bunny)")
     p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0 = any free)")
     p.add_argument("--host", default="127.0.0.1",
-                   help="interface to listen on (default 127.0.0.1; anything else is warned "
-                        "about: the studio has no login)")
+                   help="interface to listen on (default 127.0.0.1; beyond loopback every "
+                        "request needs the token of the printed URL)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also accept this name in the Host header (repeat; '.example.org' "
+                        "accepts its subdomains), e.g. the name of a reverse proxy; loopback "
+                        "names and, beyond loopback, the machine's names and addresses are "
+                        "accepted anyway")
+    p.add_argument("--token", default=None,
+                   help="the token requests must carry (16-256 characters of A-Za-z0-9_.~-; "
+                        "default: a random one beyond loopback, none on loopback)")
+    p.add_argument("--memory-budget", default=None, metavar="SIZE",
+                   help="memory all tabs together may plan to use, e.g. 4GiB, 512MB or 25%% "
+                        "(of the machine; default 50%%)")
 
     p = sub.add_parser("validate", help="run the validation suite and write its report")
     g = p.add_mutually_exclusive_group()
@@ -260,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--full", action="store_true", help="every case at full sample counts")
     p.add_argument("-o", "--output", default="validation/report", help="report folder")
     p.add_argument("--case", action="append", default=None, help="run only this case (repeat)")
+    p.add_argument("--compare", default=None, metavar="BASE.json",
+                   help="a baseline results.json of an earlier run: flag the cases whose "
+                        "metric moved beyond its own noise toward failing (exit 1), also "
+                        "inside the tolerance (docs/regression.md)")
 
     p = sub.add_parser("paper", help="reproduce the Flatland paper's figures")
     p.add_argument("--figure", action="append", default=None,
@@ -289,6 +314,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "their worker is restarted")
     p.add_argument("--report-only", action="store_true",
                    help="only regenerate OUTDIR/README.md and plots from OUTDIR's table")
+    p.add_argument("--baseline", default=None, metavar="OLD/results.parquet",
+                   help="an earlier run's table: flag per method and metric (and scene) the "
+                        "changes whose bootstrap interval excludes zero; worse exits 1; writes "
+                        "OUTDIR/baseline.md (docs/regression.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
 
     p = sub.add_parser("dataset", help="generate captures + ground truth in HDF5 shards",
@@ -307,6 +336,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="LocalCluster workers (0: no Dask)")
     p.add_argument("--cache", default=None, metavar="DIR", help="render cache folder")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
+
+    from .bench.cli import add_parser as add_bench_parser
+
+    add_bench_parser(sub)   # refnlos bench run | compare | continuous | history | ...
+
+    from .io.flatland_cli import add_cli_parsers as add_flatland_parsers
+
+    add_flatland_parsers(sub)   # refnlos import-flatland | export-flatland
     return ap
 
 
@@ -430,16 +467,15 @@ def _check_finite_image(rec, what: str = "reconstruction") -> None:
                        "written); check --extent / --grid / --wavelength-m against the capture")
 
 
-def _write_images(paths: List[str], rec, tone: str, overlay_scene=None) -> None:
-    from . import api
+def _write_images(paths: List[str], rec, tone: str, overlay_scene=None, *, setup=None,
+                  raw: bool = False) -> None:
+    """Data files as ``save_image``; ``.png`` as the figure of :mod:`refnlos.plot.outputs`
+    (``setup``: the capture / scene whose wall, SPADs and laser spot are drawn), or the bare
+    picture with ``raw``."""
+    from .plot.outputs import write_image_files
 
     _check_finite_image(rec)
-    for out in paths:
-        kw = {"tone": tone} if out.lower().endswith(".png") else {}
-        if overlay_scene is not None and out.lower().endswith(".png"):
-            kw["overlay"] = overlay_scene
-        api.save_image(out, rec, **kw)
-        print(f"wrote {out}")
+    write_image_files(paths, rec, tone=tone, overlay_scene=overlay_scene, setup=setup, raw=raw)
 
 
 def _locks(paths):
@@ -552,65 +588,11 @@ def cmd_reconstruct(args) -> int:
         scene = _scene_from_capture(cap)
         overlay = api.load_scene(args.overlay) if args.overlay else None
         rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
-        _write_images(args.output, rec, args.tone, overlay)
+        from .plot.setup import setup_of
+
+        _write_images(args.output, rec, args.tone, overlay, setup=setup_of(cap, scene),
+                      raw=args.raw)
     return 0
-
-
-def _scene_png_child(scene, path: str) -> None:
-    """Body of the process that draws ``scene.png`` (:func:`_draw_scene_png`)."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
-    from .plot.scene import save_scene_png
-
-    save_scene_png(scene, path, cache=True)
-
-
-def _draw_scene_png(scene, path: Path):
-    """Start drawing ``path`` (the scene's picture) in a forked process that runs beside the
-    render, and return it; :func:`_drawn` waits for it. The picture does not depend on the
-    render, and making it (matplotlib's import and the PNG) takes ~1.1 s, about half of a
-    ``refnlos run`` of the fig6 Bunny to 1 %. Where a fork is not safe, the picture is drawn
-    here, before the render, and None is returned: no ``fork`` (Windows) or macOS (its system
-    libraries do not survive it), or another thread or Dr.Jit (its thread pool) already
-    running in this process (as when ``main()`` is called from a program or a test).
-    A scene drawn before with the same code comes from the set-up cache: no process, no
-    matplotlib (:func:`refnlos.plot.scene.cached_scene_png`)."""
-    import threading
-
-    from .plot.scene import cached_scene_png
-
-    if cached_scene_png(scene, path):
-        print(f"wrote {path}")
-        return None
-    if sys.platform.startswith("linux") and "drjit" not in sys.modules and \
-            threading.active_count() == 1:
-        import multiprocessing as mp
-
-        sys.stdout.flush()   # nothing buffered is copied into the child (and written twice)
-        sys.stderr.flush()
-        proc = mp.get_context("fork").Process(target=_scene_png_child, args=(scene, str(path)),
-                                              name="refnlos scene.png", daemon=True)
-        proc.start()
-        return proc
-    from .plot.scene import save_scene_png
-
-    save_scene_png(scene, path, cache=True)
-    print(f"wrote {path}")
-    return None
-
-
-def _drawn(proc, scene, path: Path) -> None:
-    """Wait for the drawing process of :func:`_draw_scene_png`; when it failed, draw the
-    picture here (its error is then raised as any other)."""
-    if proc is None:
-        return
-    proc.join()
-    if proc.exitcode != 0:
-        from .plot.scene import save_scene_png
-
-        save_scene_png(scene, path, cache=True)
-    print(f"wrote {path}")
 
 
 def cmd_run(args) -> int:
@@ -627,14 +609,19 @@ def cmd_run(args) -> int:
     _validated_overrides(scene, args)
     out = check_output_folder(args.output, inputs=[source])
     overlay = api.load_scene(args.overlay) if args.overlay else None
-    with _locks([out / "capture.h5"]):
+    from .plot.outputs import RunPictures
+
+    with _locks([out / "capture.h5"]), \
+            RunPictures(scene, out, overlay_scene=overlay, raw=args.raw) as pictures:
         text, fmt = api.scene_source_text(args.config)
-        drawing = _draw_scene_png(scene, out / "scene.png")
+        # scene.png from the set-up cache, or drawn beside the render by a forked picture
+        # worker that then also draws image.png (refnlos/plot/outputs.py)
+        pictures.start()
         try:
             with stop_signals_raise():
                 cap = api.render(scene, interruptible=True, **_render_kwargs(args))
         finally:
-            _drawn(drawing, scene, out / "scene.png")
+            pictures.scene_done()
         cap.metadata.update(scene_text=text, scene_format=fmt)
         partial = bool(cap.metadata.get("interrupted"))
         if partial and cap.samples == 0:
@@ -645,8 +632,10 @@ def cmd_run(args) -> int:
         print(f"wrote {out / 'capture.h5'}: H {cap.H.shape}, {cap.samples} paths per laser "
               f"spot, {cap.metadata.get('elapsed_s', float('nan')):.2f} s{note}")
         rec = api.reconstruct(cap, **_recon_kwargs(args, scene))
-        _write_images([str(out / "image.npz"), str(out / "image.png")], rec, args.tone,
-                      overlay)
+        _check_finite_image(rec)
+        from .plot.setup import setup_of
+
+        pictures.write_images(rec, tone=args.tone, setup=setup_of(cap, scene))
     if partial:
         print(f"refnlos run: interrupted: {out} holds a partial result ({cap.samples} paths "
               "per laser spot)", file=sys.stderr)
@@ -796,9 +785,13 @@ def cmd_scenes(args) -> int:
 def cmd_studio(args) -> int:
     from .studio import serve  # imports the web stack only for this command
 
+    from .studio.budget import parse_size
+
     try:
-        return serve(args.config, host=args.host, port=args.port)
-    except OSError as e:
+        budget = None if args.memory_budget is None else parse_size(args.memory_budget)
+        return serve(args.config, host=args.host, port=args.port,
+                     allow_hosts=args.allow_host, token=args.token, memory_budget=budget)
+    except (OSError, ValueError) as e:
         raise CLIError(str(e)) from None
 
 
@@ -831,6 +824,12 @@ def _checkout_module(name: str, command: str):
 
 def cmd_validate(args) -> int:
     suite = _checkout_module("suite", "validate")
+    if args.compare:
+        from .bench.cli import load_validation_baseline, validation_against
+
+        base = load_validation_baseline(args.compare)   # a bad baseline fails before the suite
+        rc = suite.main(full=args.full, output=args.output, cases=args.case)
+        return max(rc, validation_against(base, Path(args.output) / "results.json"))
     return suite.main(full=args.full, output=args.output, cases=args.case)
 
 
@@ -842,11 +841,16 @@ def cmd_paper(args) -> int:
 def cmd_compare(args) -> int:
     from . import compare
 
+    baseline = None
+    if args.baseline:
+        from .bench.cli import load_quality_baseline, quality_against
+
+        baseline = load_quality_baseline(args.baseline)   # before any work
     if args.report_only:
         from .compare.report import write_report
 
         print(f"wrote {write_report(args.output)}")
-        return 0
+        return quality_against(baseline, args.baseline, args.output) if args.baseline else 0
     if not args.study:
         raise CLIError("study: give a study file (or --report-only to rebuild a report)")
     study = compare.load_study(args.study)   # every error before any work
@@ -863,6 +867,8 @@ def cmd_compare(args) -> int:
     print(f"compare: {r['cells']} cells ({r['computed']} computed, {r['skipped']} resumed, "
           f"{r['errors']} failed) in {r['elapsed_s']:.1f} s; wrote {r['table']} and "
           f"{Path(args.output) / 'README.md'}")
+    if args.baseline:
+        return quality_against(baseline, args.baseline, args.output)
     return 0
 
 
@@ -891,6 +897,31 @@ COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run
             "noise": cmd_noise, "show": cmd_show, "info": cmd_info, "scenes": cmd_scenes,
             "live": cmd_live, "studio": cmd_studio, "validate": cmd_validate, "paper": cmd_paper,
             "compare": cmd_compare, "dataset": cmd_dataset}
+
+
+def cmd_bench(args) -> int:
+    from .bench.cli import main as bench_main
+
+    return bench_main(args)
+
+
+COMMANDS["bench"] = cmd_bench
+
+
+def cmd_import_flatland(args) -> int:
+    from .io.flatland_cli import cmd_import_flatland as run
+
+    return run(args)
+
+
+def cmd_export_flatland(args) -> int:
+    from .io.flatland_cli import cmd_export_flatland as run
+
+    return run(args)
+
+
+COMMANDS["import-flatland"] = cmd_import_flatland
+COMMANDS["export-flatland"] = cmd_export_flatland
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -954,7 +985,6 @@ def _run_command(args) -> int:
     a full disk, missing memory, a closed pipe, signals) ends in one line on stderr and a
     documented exit status: 2 user error, 1 environment problem, 128 + signal when a render
     was stopped (its partial result kept), 141 for a closed output pipe."""
-    import errno
 
     from .checkpointing import RenderInterrupted, exit_status_for
     from .scene.errors import SceneError
@@ -996,10 +1026,15 @@ def _run_command(args) -> int:
             pass
         return 141
     except tuple(known) as e:
-        print(f"{name}: error: {e}", file=sys.stderr)
+        env = _environment_cause(e)
+        if env is not None:     # a file error caused by the machine (full disk, read-only)
+            print(f"{name}: error: {_os_error_line(env, getattr(e, 'path', None))}",
+                  file=sys.stderr)
+            return 1
+        print(f"{name}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except ValueError as e:  # parameter validation errors name the parameter
-        print(f"{name}: error: {e}", file=sys.stderr)
+        print(f"{name}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except MemoryError as e:
         print(f"{name}: error: out of memory{': ' + str(e) if str(e) else ''}",
@@ -1013,16 +1048,56 @@ def _run_command(args) -> int:
         print(f"{name}: interrupted", file=sys.stderr)
         return 130
     except OSError as e:  # the environment: read-only folder, full disk, a lock, ...
-        what = e.strerror or str(e)
-        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
-        hint = {errno.ENOSPC: "; free some space or write elsewhere",
-                errno.EROFS: "; choose a writable folder",
-                errno.EACCES: "; choose a writable folder",
-                errno.EDQUOT: "; free some space or write elsewhere"}.get(e.errno, "")
-        print(f"{name}: error: {what}{where}{hint}", file=sys.stderr)
+        print(f"{name}: error: {_os_error_line(e)}", file=sys.stderr)
         return 1
     finally:
         warnings.showwarning = saved
+
+
+#: errno values that are the machine's state, not the user's input (exit status 1)
+_ENVIRONMENT_ERRNOS = {28, 30, 13, 122, 5, 12, 24}   # ENOSPC EROFS EACCES EDQUOT EIO ENOMEM EMFILE
+
+
+def _errno_of(e: OSError):
+    """``e.errno``, or the ``errno = N`` that HDF5 writes into its message."""
+    import re
+
+    if e.errno is not None:
+        return e.errno
+    m = re.search(r"errno = (\d+)", str(e))
+    return int(m.group(1)) if m else None
+
+
+def _environment_cause(e: BaseException):
+    """The OSError of the machine (full disk, read-only, ...) that caused ``e``, or None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and _errno_of(e) in _ENVIRONMENT_ERRNOS:
+            return e
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _os_error_line(e: OSError, path=None) -> str:
+    """One line for an OSError: what, where, and what to do."""
+    import errno
+    import os
+
+    code = _errno_of(e)
+    what = (os.strerror(code) if code in _ENVIRONMENT_ERRNOS else None) or e.strerror or str(e)
+    where = e.filename or path
+    where = f" ({where})" if where else ""
+    hint = {errno.ENOSPC: "; free some space or write elsewhere",
+            errno.EROFS: "; choose a writable folder",
+            errno.EACCES: "; choose a writable folder",
+            errno.EDQUOT: "; free some space or write elsewhere"}.get(code, "")
+    return _one_line(f"{what}{where}{hint}")
+
+
+def _one_line(e) -> str:
+    """An error message on one line (HDF5's carry newlines)."""
+    return " ".join(str(e).split())
 
 
 def signal_name(signum: int) -> str:

@@ -195,6 +195,41 @@ def test_unusable_output_locations_fail_before_work(capsys, files, tmp_path):
     assert time.perf_counter() - t0 < 5.0          # refused before the long render
 
 
+def test_trailing_slash_names_a_folder_not_the_file(capsys, files, tmp_path):
+    """``-o existing.h5/`` wrote existing.h5 (Path() drops the slash, #35 item 8)."""
+    d, scene, cap = files
+    out = tmp_path / "x.h5"
+    rc, _, err = cli(capsys, "render", scene, "-o", str(out) + "/")
+    one_line(rc, err, "ends with '/'", f"e.g. {out}")
+    assert not out.exists()
+
+
+def test_full_disk_is_an_environment_error(capsys, files, tmp_path, monkeypatch):
+    """A full disk exits 1 in one line (the README's rule), not 2 with HDF5's multi-line text.
+    HDF5 raises OSError without errno and puts ``errno = 28`` in its message (as it did on a
+    200 KiB tmpfs, #35 item 8); a plain OSError(ENOSPC) is the same."""
+    import refnlos.io.hdf5 as h5
+
+    d, scene, cap = files
+    h5py_text = ("Can't synchronously write data (file write failed: time = Fri Dec 25\n, "
+                 "filename = 'x', file descriptor = 4, errno = 28, error message = 'No space "
+                 "left on device')")
+    for exc in (OSError(h5py_text), OSError(errno.ENOSPC, "No space left on device")):
+        real = h5.write_capture
+
+        def full(path, capture, *a, _exc=exc, **k):
+            try:
+                raise _exc
+            except OSError as e:
+                raise CaptureFileError(path, None, f"cannot write the file ({e})") from e
+
+        monkeypatch.setattr(h5, "write_capture", full)
+        rc, _, err = cli(capsys, "render", scene, "-o", tmp_path / "c.h5", "--samples", "1000",
+                         "--no-progress")
+        monkeypatch.setattr(h5, "write_capture", real)
+        one_line(rc, err, "No space left on device", "free some space", status=1)
+
+
 # == 3. resume only the same render =============================================================
 def test_resume_refuses_other_mode_estimator_or_edited_scene(tmp_path, capsys):
     scene_file = tmp_path / "s.toml"

@@ -37,11 +37,13 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "validation/cases_mitsuba.py", "validation/cases_resolution.py",
         "validation/cases_tal.py", "validation/convergence.py", "validation/extruded_mitsuba.py",
         "validation/tal_interop.py", "validation/suite.py", "validation/report.py",
-        "validation/plots.py"),
+        "validation/plots.py",
+        "refnlos/plot/_figure.py"),         # save_figure of every case's figure
     "docs/paper/README.md": ENGINE + (
         "validation/paper.py", "validation/paper",        # one module, or the split package
         "validation/analytic.py",                         # laser_spot
         "refnlos/io/images.py",                         # tone_map of the display-only checks
+        "refnlos/plot",                                 # plot_reconstruction / plot_H / plot_scene
         "scenes/flatland"),
     "benchmarks/RESULTS.md": ENGINE + (
         "validation/extruded_mitsuba.py",   # the mitransient peer's scene builder
@@ -53,7 +55,9 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "benchmarks/bench_imaging.py",
         "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",
         "benchmarks/bench_mitransient.py", "benchmarks/bench_specialise.py",
-        "benchmarks/bench_throughput.py"),
+        "benchmarks/bench_throughput.py",
+        # bench_auto times `refnlos run` end to end: the CLI and the pictures it draws
+        "refnlos/cli.py", "refnlos/plot"),
     # the method-comparison study (`refnlos compare docs/comparison/study.toml`): the engine, the
     # comparison harness that runs and scores it, and the study's own definition
     "docs/comparison/README.md": ENGINE + ("refnlos/compare", "docs/comparison/study.toml"),

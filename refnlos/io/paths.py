@@ -89,6 +89,11 @@ def check_output_file(path: PathLike, *, suffixes: Sequence[str], what: str,
     text = os.fspath(path)
     if not text.strip():
         raise OutputPathError(f"{option}: the output file name is empty")
+    if text.endswith(("/", os.sep)):    # Path() would drop the slash and write the file
+        stem = text.rstrip("/" + os.sep) or "out"
+        example = stem if stem.lower().endswith(tuple(suffixes)) else stem + suffixes[0]
+        raise OutputPathError(f"{option} {text}: ends with '/', which names a folder; give a "
+                              f"file name (e.g. {example})")
     p = Path(text)
     if p.is_dir():
         raise OutputPathError(f"{option} {text}: is an existing folder; give a file name "
