@@ -15,6 +15,14 @@ chromium-driver) and measures, as the page sees it:
    0 compiled after the first render.
 3. **updates per second on the Line** at 256×144: frames the page receives per second of a
    steady render, and while an edit arrives every 50 ms (a continuous drag). Goal ≥ 10/s.
+4. **issue #34's latencies** (``--issue34``; ``--issue34-only`` runs only these), page clock
+   (``performance.now()`` from the page sending a message to the page receiving its answer),
+   ``--reps`` times each: the Bunny at 910×512, one real mouse drag, last edit → first image
+   (goal ≤ 0.9 s); the Line at 227×128, edit → first image (≤ 0.15 s); a gate-time scrub after
+   the render ended → the re-imaged frame (≤ 0.2 s); a filter switch → its first frame
+   (≤ 1 s); Stop while a steady-state image is being computed → the page shows "stopped"
+   (≤ 0.2 s; the steady-state image made to take ~4 s so that Stop lands in it), and an edit
+   in the same situation → its first frame.
 
 Prints a table (medians with the 10–90 % range) and optionally writes JSON. The machine's other
 load changes the figures: quote them with the machine's state.
@@ -129,6 +137,10 @@ def main(argv=None) -> int:
     ap.add_argument("--edits", type=int, default=15, help="geometry edits on the Bunny")
     ap.add_argument("--seconds", type=float, default=8.0, help="window of the updates/s count")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--issue34", action="store_true", help="also measure issue #34's latencies")
+    ap.add_argument("--issue34-only", action="store_true",
+                    help="measure only issue #34's latencies")
+    ap.add_argument("--reps", type=int, default=8, help="repetitions of each issue #34 figure")
     ap.add_argument("--recompile-repro", action="store_true",
                     help="only the API-level reproduction of the kernel recompilations (no "
                          "browser): render_progressive on the Bunny shifted by 0-1 cm, twice "
@@ -137,6 +149,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.recompile_repro:
         return _recompile_repro()
+    if args.issue34_only:
+        return _issue34_main(args)
 
     import drjit as dr
     from selenium.webdriver.common.action_chains import ActionChains
@@ -217,6 +231,8 @@ def main(argv=None) -> int:
         el = time.perf_counter() - t0
         res["line_updates_per_s_while_dragging"] = out[0] / el
         res["line_distinct_edits_shown_per_s_while_dragging"] = out[1] / el
+        if args.issue34:
+            res["issue34"] = issue34(d, srv, args.reps)
         res["browser_errors"] = [l["message"] for l in d.get_log("browser")
                                  if l["level"] == "SEVERE"]
     finally:
@@ -243,6 +259,199 @@ def main(argv=None) -> int:
           f"dragging {res['line_updates_per_s_while_dragging']:.1f} "
           f"({res['line_distinct_edits_shown_per_s_while_dragging']:.1f} distinct edits/s)   "
           "goal >= 10/s")
+    print(f"  load average (1, 5, 15 min) at start {res['loadavg_start']}, at end "
+          f"{res['loadavg_end']} (2 cores)")
+    if "issue34" in res:
+        _print34(res["issue34"])
+    if res["browser_errors"]:
+        print("  browser errors:", res["browser_errors"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+# ---------------------------------------------------------------------------- issue #34
+def _fmt(s):
+    return (f"{s['median']:.3f} s (10-90 %: {s['p10']:.3f}-{s['p90']:.3f}, "
+            f"min {s['min']:.3f}, max {s['max']:.3f}, n={s['n']})")
+
+
+def _summ2(xs):
+    d = _summ(xs)
+    d.update(min=min(xs), max=max(xs))
+    return d
+
+
+def issue34(d, srv, reps: int) -> dict:
+    """Issue #34's "Done when" latencies through the page (see the module docstring)."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from studio_helpers import wait_for
+
+    from refnlos.studio import session as session_module
+
+    js = d.execute_script
+    out: dict = {}
+
+    def first_frame(seq, timeout=60):
+        return wait_for(lambda: js(
+            "const l = studio.latency.find((r) => r.seq === arguments[0]); return l || null;",
+            seq), timeout, f"the first frame of edit {seq}")
+
+    def open_scene(name, grid, samples=None):
+        js("const s = document.getElementById('builtin'); s.value = arguments[0];"
+           "s.dispatchEvent(new Event('change'));", name)
+        wait_for(lambda: js("return studio.scene.name") == name, 30, name)
+        js("edit((sc) => { sc.reconstruction.resolution = arguments[0];"
+           " if (arguments[1]) sc.capture.samples = arguments[1]; });", grid, samples)
+        first_frame(js("return studio.seq"))
+
+    def choose(selector, value):
+        js("const s = document.querySelector(arguments[0]); s.value = arguments[1];"
+           "s.dispatchEvent(new Event('change'));", selector, value)
+
+    # 1. the Bunny at 910 x 512: real mouse drags, last edit -> first image
+    open_scene("Bunny", [910, 512])
+    time.sleep(1.0)
+    drag = []
+    svg = d.find_element("id", "scene")
+    for i in range(reps):
+        # grab the Bunny on its outline (the midpoint of its first segment), as any page can
+        seq0 = js("return studio.seq")
+        x, y = js("const r = studio.scene.objects[0].segments[0];"
+                  "return [px((r[0] + r[2]) / 2), py((r[1] + r[3]) / 2)];")
+        w, h = svg.size["width"], svg.size["height"]
+        sgn = -1 if i % 2 == 0 else 1
+        ActionChains(d).move_to_element_with_offset(svg, x - w / 2, y - h / 2).click_and_hold() \
+            .move_by_offset(10 * sgn, 0).move_by_offset(10 * sgn, 0).release().perform()
+        seq = js("return studio.seq")
+        if seq == seq0:
+            raise RuntimeError("the drag did not edit the scene")
+        drag.append(first_frame(seq)["page_s"])
+        time.sleep(0.5)
+    out["bunny_910x512_drag_last_edit_to_first_image_page_s"] = _summ2(drag)
+
+    # 2. the Line at 227 x 128: edit -> first image
+    open_scene("Line", [227, 128], 100_000_000)
+    time.sleep(1.0)
+    line, line_srv = [], []
+    for i in range(reps):
+        js("edit((sc) => translate(sc.objects[0], arguments[0], 0));", 0.01 * (-1) ** i)
+        lat = first_frame(js("return studio.seq"))
+        line.append(lat["page_s"])
+        line_srv.append(lat["server_s"])
+        time.sleep(0.3)
+    out["line_227x128_edit_to_first_image_page_s"] = _summ2(line)
+    out["line_227x128_edit_to_first_image_server_s"] = _summ2(line_srv)
+
+    # 3. a gate scrub after the render ended -> the re-imaged frame (Line 227 x 128)
+    js("edit((sc) => { sc.capture.samples = 50000; });")
+    # (studio.state: this page's status line; "#conn" carried it before issue #34)
+    wait_for(lambda: "done" in js("return studio.state || document.getElementById('conn')"
+                                  ".textContent"), 120, "the render to end")
+    choose("select[data-path='reconstruction.camera']", "time-gated")
+    first_frame(js("return studio.seq"))
+    gate, gate_srv = [], []
+    for i in range(reps):
+        js("const g = document.getElementById('gate'); g.value = arguments[0];"
+           "g.dispatchEvent(new Event('input'));", 0.6 + 0.15 * i)
+        lat = first_frame(js("return studio.seq"))
+        gate.append(lat["page_s"])
+        gate_srv.append(lat["server_s"])
+        time.sleep(0.2)
+    out["gate_reimage_after_render_page_s"] = _summ2(gate)
+    out["gate_reimage_after_render_server_s"] = _summ2(gate_srv)
+
+    # 4. filter switches (after the render; Line 227 x 128)
+    choose("select[data-path='reconstruction.camera']", "confocal")
+    first_frame(js("return studio.seq"))
+    filt = []
+    order = ["laplacian", "log", "none", "phasor"]
+    for i in range(reps):
+        choose("select[data-path='reconstruction.filter']", order[i % len(order)])
+        filt.append(first_frame(js("return studio.seq"))["page_s"])
+        time.sleep(0.2)
+    out["filter_switch_page_s"] = _summ2(filt)
+
+    # 5. Stop (and an edit) while a steady-state image is being computed (Line 910 x 512;
+    #    the image planned at ~4 s so that Stop lands inside it)
+    if not js("return !!document.getElementById('busy')"):
+        out["stop_during_steady_state_image_page_s"] = None    # a page before issue #34
+        return out
+    old = session_module.STEADY_FRAME_S
+    session_module.STEADY_FRAME_S = 4.0
+    try:
+        js("edit((sc) => { sc.reconstruction.resolution = [910, 512]; sc.capture.samples = "
+           "100000000; });")
+        first_frame(js("return studio.seq"))
+        choose("select[data-path='reconstruction.camera']", "steady-state")
+        stop, edit_s = [], []
+        for i in range(reps):
+            js("edit((sc) => { sc.capture.seed = arguments[0]; });", 100 + i)   # a new render
+            wait_for(lambda: js("return !document.getElementById('busy').hidden"), 60, "busy")
+            time.sleep(0.4)
+            if i % 2 == 0:
+                js("""window._t = {}; const st = document.getElementById('state');
+                      window._ob = new MutationObserver(() => {
+                        if (st.textContent === 'stopped' && !_t.stopped) _t.stopped = performance.now(); });
+                      _ob.observe(st, {childList: true, characterData: true, subtree: true});
+                      _t.click = performance.now(); document.getElementById('stop').click();""")
+                t = wait_for(lambda: js("return window._t.stopped ? window._t.stopped - "
+                                        "window._t.click : null"), 30, "stopped")
+                js("window._ob.disconnect();")
+                stop.append(t / 1000.0)
+            else:    # an edit (the camera back to confocal) while the image is computed
+                choose("select[data-path='reconstruction.camera']", "confocal")
+                edit_s.append(first_frame(js("return studio.seq"))["page_s"])
+                choose("select[data-path='reconstruction.camera']", "steady-state")
+            time.sleep(0.3)
+        out["stop_during_steady_state_image_page_s"] = _summ2(stop)
+        if edit_s:
+            out["edit_during_steady_state_image_to_first_image_page_s"] = _summ2(edit_s)
+    finally:
+        session_module.STEADY_FRAME_S = old
+    return out
+
+
+def _print34(r):
+    goals = {"bunny_910x512_drag_last_edit_to_first_image_page_s": 0.9,
+             "line_227x128_edit_to_first_image_page_s": 0.15,
+             "line_227x128_edit_to_first_image_server_s": None,
+             "gate_reimage_after_render_page_s": 0.2,
+             "gate_reimage_after_render_server_s": None, "filter_switch_page_s": 1.0,
+             "stop_during_steady_state_image_page_s": 0.2,
+             "edit_during_steady_state_image_to_first_image_page_s": None}
+    print("issue #34 latencies (page clock; headless chromium):")
+    for k, goal in goals.items():
+        if r.get(k):
+            print(f"  {k}: {_fmt(r[k])}" + (f"   goal <= {goal} s" if goal else ""))
+        elif k in r:
+            print(f"  {k}: not measurable (no cancellable imaging on this page)")
+
+
+def _issue34_main(args) -> int:
+    import dataclasses as dc
+
+    from studio_helpers import make_driver, wait_for
+
+    from refnlos import api
+    from refnlos.studio import StudioServer
+
+    line = api.load_scene("Line")
+    line = line.replace(reconstruction=dc.replace(line.reconstruction, resolution=(227, 128)))
+    srv = StudioServer(line, "127.0.0.1", 0).start()
+    d = make_driver()
+    res = {"loadavg_start": _loadavg()}
+    try:
+        d.get(srv.url)
+        wait_for(lambda: d.execute_script("return studio.frames >= 3"), 120, "first frames")
+        res.update(issue34(d, srv, args.reps))
+        res["browser_errors"] = [l["message"] for l in d.get_log("browser")
+                                 if l["level"] == "SEVERE"]
+    finally:
+        d.quit()
+        srv.stop()
+    res["loadavg_end"] = _loadavg()
+    _print34(res)
     print(f"  load average (1, 5, 15 min) at start {res['loadavg_start']}, at end "
           f"{res['loadavg_end']} (2 cores)")
     if res["browser_errors"]:

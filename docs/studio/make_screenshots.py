@@ -30,22 +30,38 @@ def wait_samples(d, n, timeout=120):
 
 
 def main() -> int:
+    from selenium.webdriver.support.ui import Select
+
     bunny = api.load_scene("Bunny")
     bunny = bunny.replace(reconstruction=dataclasses.replace(
         bunny.reconstruction, resolution=(455, 256), extent=(-0.2, 1.4, -0.6, 0.6)))
     srv = StudioServer(bunny, "127.0.0.1", 0).start()
-    d = make_driver(1320, 980)
+    d = make_driver(1320, 1290)
     try:
         d.get(srv.url)
         wait_samples(d, 300_000)
+        # the Bunny with the fluence under the schematic and its true geometry over the
+        # reconstruction (metre axes, colour bar with quantity and unit, wall / SPADs / laser
+        # spot, the mirror region behind the wall hatched)
         d.find_element("id", "fluence").click()
-        wait_for(lambda: d.execute_script("return !!studio.fluenceURL"), 60, "fluence")
+        d.find_element("id", "overlay").click()
+        wait_for(lambda: d.execute_script(
+            "return !!studio.fluenceURL && !!(studio.plot.recon && "
+            "studio.plot.recon.overlay.geometry)"), 60, "fluence and overlay")
         time.sleep(1.5)
         d.save_screenshot(str(OUT / "studio_bunny.png"))
         print("wrote", OUT / "studio_bunny.png")
+        # a signed image: the Laplacian filter on the diverging map centred on zero (√ tone)
+        Select(d.find_element("id", "tone")).select_by_visible_text("sqrt")
+        Select(d.find_element("css selector", "[data-path='reconstruction.filter']")) \
+            .select_by_visible_text("laplacian")
+        wait_for(lambda: d.execute_script(
+            "return studio.plot.recon && studio.plot.recon.cmap === 'RdBu_r'"), 30, "laplacian")
+        time.sleep(1.0)
+        d.save_screenshot(str(OUT / "studio_signed.png"))
+        print("wrote", OUT / "studio_signed.png")
+        Select(d.find_element("id", "tone")).select_by_visible_text("linear")
         # editing: select a shape of the Line scene, add a mirror box, time-gated camera, phase
-        from selenium.webdriver.support.ui import Select
-
         Select(d.find_element("id", "builtin")).select_by_visible_text("Three segments")
         wait_for(lambda: d.execute_script("return studio.scene.name") == "Three segments", 30,
                  "scene")
@@ -61,11 +77,12 @@ def main() -> int:
         d.save_screenshot(str(OUT / "studio_editing.png"))
         print("wrote", OUT / "studio_editing.png")
         Select(d.find_element("id", "show")).select_by_value("phase")
-        wait_for(lambda: d.execute_script("return !!studio.lastFrame.arrays.phase"), 30, "phase")
+        wait_for(lambda: d.execute_script("return !!studio.lastFrame.arrays.phase && "
+                                          "studio.plot.recon.part === 'phase'"), 30, "phase")
         time.sleep(0.5)
         d.save_screenshot(str(OUT / "studio_phase.png"))
         print("wrote", OUT / "studio_phase.png")
-        # a scene without a relay wall: its fluence only
+        # a scene without a relay wall: its fluence only (capture and reconstruction hidden)
         Select(d.find_element("id", "builtin")).select_by_visible_text("Lenses")
         wait_for(lambda: d.execute_script(
             "return studio.scene.name === 'Lenses' && studio.lastFrame.header.seq === studio.seq"

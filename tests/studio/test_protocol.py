@@ -239,3 +239,82 @@ def test_engine_lock_serves_in_arrival_order():
     for t in ts:
         t.join(10)
     assert order == list("ababab")
+
+
+# ---------------------------------------------------------------------------- issue #34
+@pytest.mark.parametrize("name", ["Line", "Circle", "Box", "Three segments", "Infinity mirror",
+                                  "Rotated segment", "Two boxes", "Bunny", "Lenses", "Prism",
+                                  "Cornell box"])
+def test_every_builtin_opens_through_the_file_guard(name):
+    # The Bunny's segments CSV is read with os.open + os.fdopen: the guard saw the path, and
+    # refused the descriptor ("the scene asks the server to read a file"): the page's menu
+    # could not open the Bunny.
+    out = parse_message(json.dumps({"type": "open", "seq": 4, "name": name}))
+    assert out["scene"] == api.load_scene(name)
+
+
+def test_a_json_null_is_named_in_json_words():
+    with pytest.raises(MessageError) as e:
+        parse_message(_scene_msg(lambda d: d["objects"][0].update(
+            material={"type": "dielectric", "ior": None})))
+    assert str(e.value).startswith("scene: objects[0].material.ior = null:")
+    assert "None" not in str(e.value)
+
+
+def test_a_flatland_upload_with_null_is_named_in_json_words():
+    from refnlos.studio.protocol import scene_from_upload
+
+    src = json.loads((ROOT / "scenes/flatland/article_scenes/fig10/Diffuse.json")
+                     .read_text(encoding="utf-8-sig"))
+    src["scene"] = {"name": "Line modified", "hidden_mat": "Dielectric", "hidden_ior": None,
+                    "feature_size": "40 cm", "wall_mat": "Diffuse"}
+    with pytest.raises(MessageError) as e:
+        scene_from_upload("glass.json", json.dumps(src))
+    assert "hidden_ior = null" in str(e.value) and "NoneType" not in str(e.value)
+
+
+@pytest.mark.parametrize("extent, ok", [([-1e6, 1.78, -1.0, 1.0], False),
+                                        ([-1.78, 1.78, -1.0, 1e3], False),
+                                        ([-17.0, 17.0, -9.0, 9.0], True),
+                                        ([0.0, 1.0, 0.0, 0.5], True)])
+def test_an_extent_far_outside_the_scene_is_refused(extent, ok):
+    msg = _scene_msg(lambda d: d["reconstruction"].update(extent=extent))
+    if ok:
+        assert parse_message(msg)["scene"].reconstruction.extent == tuple(extent)
+    else:
+        with pytest.raises(MessageError) as e:
+            parse_message(msg)
+        assert "reconstruction.extent" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_facet_message_uses_flatlands_rule_on_one_page_object():
+    from refnlos.scene.facets import facet_segment
+
+    d = scene_to_message(api.load_scene("Three segments"))
+    out = parse_message(json.dumps({"type": "facet", "seq": 2, "scene": d, "object": 1,
+                                    "feature_size_m": 0.04}))
+    src = api.load_scene("Three segments")
+    s = out["scene"]
+    assert s.objects[0] == src.objects[0] and s.objects[2] == src.objects[2]
+    assert s.objects[1].points == facet_segment(src.objects[1].p0, src.objects[1].p1, 0.04)
+    # a segments object (the Bunny) is one page object: its index is the page's
+    b = scene_to_message(api.load_scene("Bunny"))
+    out = parse_message(json.dumps({"type": "facet", "seq": 2, "scene": b, "object": 0,
+                                    "feature_size_m": 0.002}))
+    assert len(out["scene"].objects) == 779
+    for bad, needle in [({"object": 5}, "facet.object"), ({"object": True}, "facet.object"),
+                        ({"feature_size_m": 0}, "facet.feature_size_m"),
+                        ({"feature_size_m": 1e-9}, "more than the studio makes")]:
+        m = {"type": "facet", "seq": 2, "scene": d, "object": 1, "feature_size_m": 0.04}
+        m.update(bad)
+        with pytest.raises(MessageError) as e:
+            parse_message(json.dumps(m))
+        assert needle in str(e.value)
+
+
+def test_view_message_takes_the_overlay_flag():
+    out = parse_message('{"type": "view", "fluence": false, "phase": true, "overlay": true}')
+    assert out == {"type": "view", "fluence": False, "phase": True, "overlay": True}
+    assert parse_message('{"type": "view", "fluence": false, "phase": false}')["overlay"] is False
+    with pytest.raises(MessageError):
+        parse_message('{"type": "view", "fluence": false, "phase": false, "overlay": 1}')
