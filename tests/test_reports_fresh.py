@@ -68,7 +68,7 @@ def test_report_is_fresh(report):
 
 def test_measured_paths_are_precise(tmp_path):
     """A change under refnlos/studio is not measured by any report, one under refnlos/compare
-    only by the comparison study; a change to the engine is measured by all four (pathspec matching checked with git itself)."""
+    only by the comparison study, the CLI only by RESULTS.md; a change to the engine is measured by all four (pathspec matching checked with git itself)."""
     for report, paths in P.MEASURED_PATHS.items():
         def matched(path):
             out = _git("ls-files", "--", *paths).stdout.split()
@@ -76,7 +76,9 @@ def test_measured_paths_are_precise(tmp_path):
         assert matched("refnlos/transport/render.py"), report
         assert matched("refnlos/scene/model.py"), report
         measured = _git("ls-files", "--", *paths).stdout.split()
-        assert not any(p.startswith(("refnlos/studio", "refnlos/cli.py")) for p in measured), report
+        assert not any(p.startswith("refnlos/studio") for p in measured), report
+        # the CLI only by RESULTS.md, whose bench_auto times `refnlos run` end to end
+        assert ("refnlos/cli.py" in measured) == (report == "benchmarks/RESULTS.md"), report
         # the comparison harness is measured by the comparison study only
         assert (any(p.startswith("refnlos/compare/") for p in measured)
                 == (report == "docs/comparison/README.md")), report
