@@ -263,8 +263,18 @@ function onFrame(buf) {
   if (f.arrays.image) {
     drawRecon();
     // H and the kernel plot change with the render (not with a re-imaging): drawn when they do
+    // (during a render at most 10 times a second, and the last state always: H changes little
+    // from batch to batch; the reconstruction is drawn every frame)
     const hk = [h.render, h.samples, h.batches, S.tone, h.H_max].join(":");
-    if (hk !== S.hKey) { S.hKey = hk; drawH(); }
+    if (hk !== S.hKey) {
+      const now = performance.now(), newRender = h.render !== S.hRender;
+      clearTimeout(S.hTimer);
+      if (newRender || h.final || now - (S.hDrawnAt || 0) >= 100) {
+        S.hKey = hk; S.hRender = h.render; S.hDrawnAt = now; drawH();
+      } else {
+        S.hTimer = setTimeout(() => { S.hKey = hk; S.hDrawnAt = performance.now(); drawH(); }, 100);
+      }
+    }
     const kr = f.arrays.kernel_re ? f.arrays.kernel_re.data : null;
     const kk = kr ? [h.kernel_half_m, kr.length, kr[kr.length >> 1], kr[(kr.length >> 1) + 3], kr[kr.length >> 2]].join(":") : "none";
     if (kk !== S.kKey) { S.kKey = kk; drawKernel(); }
@@ -895,10 +905,9 @@ function wallFrameMap(a0, a1, b0, b1) {
 }
 function moveWall(sc, p0, p1) {
   const w = sc.wall, m = wallFrameMap(w.p0, w.p1, p0, p1);
-  const onWall = (q) => { const r = m(q); return r; };
-  if (sc.spads.points) sc.spads.points = sc.spads.points.map(onWall);
-  else { sc.spads.start = onWall(sc.spads.start); sc.spads.end = onWall(sc.spads.end); }
-  if (sc.capture && sc.capture.laser_points) sc.capture.laser_points = sc.capture.laser_points.map(onWall);
+  if (sc.spads.points) sc.spads.points = sc.spads.points.map(m);
+  else { sc.spads.start = m(sc.spads.start); sc.spads.end = m(sc.spads.end); }
+  if (sc.capture && sc.capture.laser_points) sc.capture.laser_points = sc.capture.laser_points.map(m);
   sc.laser.target = m(sc.laser.target);
   w.p0 = p0; w.p1 = p1;
 }
@@ -1450,7 +1459,6 @@ function applyInput(inp, undoable, live) {
       sc.emitters[i] = convertEmitter(sc.emitters[i], v);
       return;
     }
-    const rec = sc.reconstruction;
     const old = getPath(sc, path);
     setPath(sc, path, v);
     if (path === "reconstruction.camera") note = cameraChanged(sc, old, v);
