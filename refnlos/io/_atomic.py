@@ -188,3 +188,16 @@ def output_lock(path: PathLike) -> Iterator[Path]:
             with contextlib.suppress(OSError):
                 os.unlink(lock)
             os.close(fd)
+
+
+def output_locks(paths) -> "contextlib.ExitStack":
+    """One ExitStack holding the writer lock (:func:`output_lock`) of every path in ``paths``;
+    when one is held elsewhere, the locks taken so far are released and the error raised."""
+    stack = contextlib.ExitStack()
+    try:
+        for p in paths:
+            stack.enter_context(output_lock(p))
+    except BaseException:
+        stack.close()
+        raise
+    return stack

@@ -94,18 +94,10 @@ def add_cli_parsers(sub) -> None:
 
 
 def _output_lock(paths):
-    import contextlib
+    """The writer locks of ``paths`` (:func:`refnlos.io._atomic.output_locks`)."""
+    from ._atomic import output_locks
 
-    from ._atomic import output_lock
-
-    stack = contextlib.ExitStack()
-    try:
-        for p in paths:
-            stack.enter_context(output_lock(p))
-    except BaseException:
-        stack.close()
-        raise
-    return stack
+    return output_locks(paths)
 
 
 def cmd_import_flatland(args) -> int:
