@@ -136,7 +136,7 @@ def reconstruct(capture: Capture, *, camera: str = "confocal", filter: str = "ph
                 extent: Sequence[float] = (-1.78, 1.78, -1.0, 1.0), gate_time_m: float = 0.0,
                 interpolation: str = "linear", log_size_px: int = 45,
                 log_sigma_px: float = 1.5, support_sigmas: float = 3.0,
-                phasor_method: str = "fft", laser_delta: float = 1.0,
+                phasor_method: str = "fft", laser_delta: Optional[float] = None,
                 steady_gate_stride: int = 1, backend: Optional[str] = None):
     """Image the hidden scene from a capture: backprojection with Flatland's cameras
     (``confocal``, ``time-gated``, ``steady-state``) and filters (``none``, ``phasor``,

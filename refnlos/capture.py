@@ -105,6 +105,18 @@ class Capture:
         """Time-integrated H: ∫ L_o dt summed over bins (the H array with its time axis summed)."""
         return self.H.astype(np.float64).sum(axis=-1)
 
+    @property
+    def light_spread(self) -> str:
+        """How the light device emitted (:class:`~refnlos.options.LightSpread`;
+        ``metadata["light_spread"]``, ``"laser"`` when absent)."""
+        return str(self.metadata.get("light_spread", "laser"))
+
+    @property
+    def laser_delta(self) -> float:
+        """δ of the imaging delays: 1 when the device → laser-spot distance is part of the
+        recorded time of every path (a laser), 0 for another spread (its paths start anywhere)."""
+        return 1.0 if self.light_spread == "laser" else 0.0
+
     def replace(self, **changes) -> "Capture":
         """A copy with the given fields replaced (metadata is copied, not shared)."""
         changes.setdefault("metadata", dict(self.metadata))

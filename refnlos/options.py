@@ -25,7 +25,8 @@ import re
 from typing import Dict, Optional, Tuple
 
 __all__ = ["normalise", "Choice", "Estimator", "CaptureMode", "Camera", "Filter", "ToneMap",
-           "Backend", "Interpolation", "PhasorMethod", "MaterialKind", "LensShape", "OPTIONS"]
+           "Backend", "Interpolation", "PhasorMethod", "MaterialKind", "LensShape", "LightSpread",
+           "OPTIONS"]
 
 
 def normalise(name: str) -> str:
@@ -105,6 +106,19 @@ class CaptureMode(Choice):
     SINGLE = "single"
     CONFOCAL = "confocal"
     EXHAUSTIVE = "exhaustive"
+
+
+class LightSpread(Choice):
+    """How the light device of an NLOS scene emits (Flatland's ``light_source.spread``,
+    REFERENCE §10): ``laser`` (one ray at the laser spot), ``point`` (isotropic), ``cone``
+    (uniform in angle about the aim), ``beam`` (collimated, uniform across a width) or ``area``
+    (a Lambertian strip across a width, facing the aim)."""
+
+    LASER = "laser"
+    POINT = "point"
+    CONE = "cone"
+    BEAM = "beam"
+    AREA = "area"
 
 
 class Camera(Choice):
@@ -220,7 +234,7 @@ _ALIASES: Dict[type, Dict[str, str]] = {
 #: Field name used in error messages (the keyword argument / scene key of the option).
 _FIELDS = {Estimator: "estimator", CaptureMode: "mode", Camera: "camera", Filter: "filter",
            ToneMap: "tone", Backend: "backend", Interpolation: "interpolation",
-           PhasorMethod: "phasor_method", LensShape: "shape"}
+           PhasorMethod: "phasor_method", LensShape: "shape", LightSpread: "spread"}
 
 #: Every option, by its field name.
 OPTIONS = {f: c for c, f in _FIELDS.items()}

@@ -100,11 +100,12 @@ class Rows:
     grid: Optional[RowGrid] = None
 
 
-def capture_rows(capture, H=None, laser_delta: float = 1.0) -> Rows:
+def capture_rows(capture, H=None, laser_delta: Optional[float] = None) -> Rows:
     """Flatten a :class:`refnlos.capture.Capture` into rows. ``H`` (same shape as ``capture.H``,
     possibly complex after filtering) replaces ``capture.H`` when given."""
     H = capture.H if H is None else H
     F = 1.0 if capture.first_and_last else 0.0
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     x_s0, x_l0 = capture.sensor_origin, capture.laser_origin
     s = np.asarray(capture.spad_points, dtype=np.float64)
     d_s = np.linalg.norm(s - x_s0, axis=1)

@@ -17,13 +17,15 @@ FFT, crop to the SPADs × the depth range.
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from refnlos.imaging.planar import device_delays, planar_wall, resample_rows, to_image
 from refnlos.imaging.reconstruction import Reconstruction
 
 
-def confocal_tau_data(capture, laser_delta: float = 1.0, max_depth_m=None):
+def confocal_tau_data(capture, laser_delta: Optional[float] = None, max_depth_m=None):
     """(wall, ψ[j, m], τ_m): confocal rows on the one-way distance grid τ_m = mΔt/2."""
     if capture.mode != "confocal":
         raise ValueError(f"capture.mode: this solver needs a 'confocal' capture, got "
@@ -31,6 +33,7 @@ def confocal_tau_data(capture, laser_delta: float = 1.0, max_depth_m=None):
     if not np.all(np.isfinite(capture.H)):
         raise ValueError("capture.H: contains NaN or inf values")
     wall = planar_wall(capture)
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     kappa = device_delays(capture, laser_delta)[wall.order]
     dtau = capture.delta_t_m / 2.0
     t_end = capture.t_start_m + capture.n_bins * capture.delta_t_m
@@ -48,7 +51,7 @@ def confocal_tau_data(capture, laser_delta: float = 1.0, max_depth_m=None):
     return wall, psi, tau
 
 
-def reconstruct_fk(capture, *, laser_delta: float = 1.0, max_depth_m=None,
+def reconstruct_fk(capture, *, laser_delta: Optional[float] = None, max_depth_m=None,
                    amplitude_scaling: bool = True) -> Reconstruction:
     """f-k migration of a confocal capture on a vertical wall with evenly spaced SPADs.
 
@@ -66,6 +69,7 @@ def reconstruct_fk(capture, *, laser_delta: float = 1.0, max_depth_m=None,
     """
     import scipy.fft  # here, not at module level: ~0.15 s of every import
 
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     wall, psi, tau = confocal_tau_data(capture, laser_delta, max_depth_m)
     N, M = psi.shape
     if amplitude_scaling:

@@ -25,6 +25,8 @@ for lateral offsets |j| < N, normalised to unit L2 norm; arrays zero-padded to (
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from refnlos.imaging.fk import confocal_tau_data
@@ -33,7 +35,7 @@ from refnlos.imaging.reconstruction import Reconstruction
 
 
 def reconstruct_lct(capture, *, snr: float = 1e-1, method: str = "wiener",
-                    laser_delta: float = 1.0, max_depth_m=None,
+                    laser_delta: Optional[float] = None, max_depth_m=None,
                     alpha: float = 2.0) -> Reconstruction:
     """2D LCT of a confocal capture on a vertical wall with evenly spaced SPADs.
 
@@ -57,6 +59,7 @@ def reconstruct_lct(capture, *, snr: float = 1e-1, method: str = "wiener",
         raise ValueError(f"method: {method!r} is not one of 'wiener', 'backprojection'")
     if not (np.isfinite(snr) and snr > 0):
         raise ValueError(f"snr: {snr!r} must be a positive number")
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     wall, _, tau = confocal_tau_data(capture, laser_delta, max_depth_m)
     N, M = capture.n_spads, len(tau)
     h = wall.spacing_m

@@ -189,7 +189,7 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
                 extent: Sequence[float] = DEFAULT_EXTENT, gate_time_m: float = 0.0,
                 interpolation: str = "linear", log_size_px: int = 45,
                 log_sigma_px: float = 1.5, support_sigmas: float = 3.0,
-                phasor_method: str = "fft", laser_delta: float = 1.0,
+                phasor_method: str = "fft", laser_delta: Optional[float] = None,
                 steady_gate_stride: int = 1, backend: Optional[str] = None) -> Reconstruction:
     """Backprojection reconstruction of a capture (Flatland's cameras and filters).
 
@@ -210,7 +210,9 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
     log_size_px, log_sigma_px : LoG kernel size and σ in pixels.
     support_sigmas : half-width of the phasor kernel in σ.
     phasor_method : ``fft`` or ``direct`` time convolution (identical to float rounding).
-    laser_delta : δ, 1 for a laser device (its distance to the spot is part of the OPL), else 0.
+    laser_delta : δ, 1 for a laser device (its distance to the spot is part of the OPL), else 0;
+        None: the capture's (:attr:`~refnlos.capture.Capture.laser_delta`: 0 for a light spread
+        other than ``laser``, as Flatland's backprojection drops that distance).
     steady_gate_stride : steady-state only, evaluate every k-th gate (1 = all).
     backend : ``llvm``, ``cuda`` or None (``$REFNLOS_BACKEND``, default llvm).
 
@@ -231,6 +233,7 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
         raise ValueError(f"steady_gate_stride: {steady_gate_stride!r} must be an integer >= 1")
     Hf = _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas,
                      params.get("phasor_method", phasor_method))
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     rows = capture_rows(capture, Hf, laser_delta=laser_delta)
     out = backproject(
         rows, x_m, y_m, delta_t_m=capture.delta_t_m, t_start_m=capture.t_start_m,
@@ -240,6 +243,11 @@ def reconstruct(capture, *, camera: str = "confocal", filter: str = "phasor",
     field, mag, phase = out if len(out) == 3 else out + (None,)
     params.update(gate_time_m=float(gate_time_m), laser_delta=float(laser_delta),
                   steady_gate_stride=int(steady_gate_stride), samples=int(capture.samples))
+    if camera == "confocal" and capture.light_spread != "laser":
+        # Flatland's disclaimer: "the confocal virtual camera model only supports laser
+        # emitters" (the distance |x_l − x_v| assumes every path entered at the laser spot).
+        params["note"] = (f"the confocal camera assumes a laser; this capture's light spread "
+                          f"is {capture.light_spread!r} (use the time-gated camera)")
     return _finish(field, mag[0], x_m, y_m, camera, filt, params, log_size_px, log_sigma_px,
                    phase)
 
@@ -264,7 +272,7 @@ def reconstruct_video(capture, gate_times_m: Sequence[float], *, camera: str = "
                       extent: Sequence[float] = DEFAULT_EXTENT, interpolation: str = "linear",
                       log_size_px: int = 45, log_sigma_px: float = 1.5,
                       support_sigmas: float = 3.0, phasor_method: str = "fft",
-                      laser_delta: float = 1.0,
+                      laser_delta: Optional[float] = None,
                       backend: Optional[str] = None) -> VideoReconstruction:
     """Frames of the time-gated (or confocal) camera at the gate times ``gate_times_m`` (OPL
     metres), in one kernel launch. Parameters as in :func:`reconstruct`; frames are magnitudes
@@ -281,6 +289,7 @@ def reconstruct_video(capture, gate_times_m: Sequence[float], *, camera: str = "
         raise ValueError(f"gate_times_m: needs one or more finite OPLs in metres, got {gates!r}")
     Hf = _filtered_H(capture, filt, wavelength_m, sigma, support_sigmas,
                      params.get("phasor_method", phasor_method))
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     rows = capture_rows(capture, Hf, laser_delta=laser_delta)
     _, mag = backproject(rows, x_m, y_m, delta_t_m=capture.delta_t_m,
                          t_start_m=capture.t_start_m, camera=camera, gate_times_m=gates,

@@ -7,6 +7,8 @@ Wall frame: lateral coordinate a along the wall tangent u, depth z ≥ 0 along t
 """
 from __future__ import annotations
 
+from typing import Optional
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,9 +48,10 @@ def planar_wall(capture, rtol: float = 1e-3) -> PlanarWall:
     return PlanarWall(order, a, h, float(np.mean(s[:, 0])), float(np.sign(nx)))
 
 
-def device_delays(capture, laser_delta: float = 1.0) -> np.ndarray:
+def device_delays(capture, laser_delta: Optional[float] = None) -> np.ndarray:
     """κ_s per SPAD (in capture order): the recorded device distances, 0 if not first_and_last.
     Single: |s − x_s0| + δ|x_l − x_l0|; confocal: |s − x_s0| + δ|s − x_l0|."""
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     if not capture.first_and_last:
         return np.zeros(capture.n_spads)
     s = capture.spad_points

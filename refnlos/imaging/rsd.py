@@ -68,7 +68,7 @@ def reconstruct_rsd(capture, *, wavelength_m: float = 0.03, sigma_m: float = 0.0
                     cycles: Optional[float] = None,
                     depths_m: Optional[Sequence[float]] = None,
                     depth_range_m=(0.05, 1.5), depth_step_m: Optional[float] = None,
-                    pad: Optional[int] = None, laser_delta: float = 1.0,
+                    pad: Optional[int] = None, laser_delta: Optional[float] = None,
                     freq_threshold: float = 1e-3, depth_chunk: int = 16) -> Reconstruction:
     """Phasor-field RSD reconstruction of a ``single`` or ``confocal`` capture (module docstring).
 
@@ -123,6 +123,7 @@ def reconstruct_rsd(capture, *, wavelength_m: float = 0.03, sigma_m: float = 0.0
 
     # temporal spectra with device delays removed
     H = capture.H[wall.order].astype(np.float64)
+    laser_delta = capture.laser_delta if laser_delta is None else float(laser_delta)
     kappa = device_delays(capture, laser_delta)[wall.order]
     nt = capture.n_bins
     L_t = scipy.fft.next_fast_len(nt + int(np.ceil(6 * sigma / dt)) + 1)

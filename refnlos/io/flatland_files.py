@@ -735,7 +735,9 @@ def config_for(capture=None, image=None, *, paths: Optional[int] = None,
         look = scene.laser.target if scene is not None else tuple(capture.laser_points[0])
         k0 = _t_start_bins(capture)
         nbins = k0 + capture.n_bins
-        out["light_source"] = {"spread": "Laser",
+        spread = scene.laser.spread if scene is not None else getattr(capture, "light_spread",
+                                                                         "laser")
+        out["light_source"] = {"spread": str(spread).capitalize(),
                                "origin": [float(v) for v in capture.laser_origin],
                                "look_at": [float(v) for v in look]}
         out["capture"] = {
@@ -753,7 +755,8 @@ def config_for(capture=None, image=None, *, paths: Optional[int] = None,
         c = scene.capture
         out["scene"] = {"name": scene.name}
         sp = scene.spads
-        out["light_source"] = {"spread": "Laser", "origin": list(scene.laser.origin),
+        out["light_source"] = {"spread": scene.laser.spread.capitalize(),
+                               "origin": list(scene.laser.origin),
                                "look_at": list(scene.laser.target)}
         out["capture"] = {
             "method": "Confocal" if c.mode == "confocal" else "Non-confocal",

@@ -28,7 +28,9 @@ MISSING: Any = _Missing()
 
 def format_value(value: Any, limit: int = 60) -> str:
     """A short, TOML-like rendering of ``value`` for error messages."""
-    if isinstance(value, bool):
+    if value is None:             # JSON's null (a TOML file has none; a dict or JSON may)
+        text = "null"
+    elif isinstance(value, bool):
         text = "true" if value else "false"
     elif isinstance(value, int) and value.bit_length() > 200:
         text = f"<an integer of {value.bit_length()} bits>"

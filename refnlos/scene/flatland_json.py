@@ -24,8 +24,9 @@ Mapping to the scene model (following Flatland's ``SceneData`` and ``SceneGenera
   shader), ``wall_mat`` (Diffuse ρ = 0.5 or RoughMirror with ``wall_roughness``) and
   ``feature_size`` (facets: :mod:`refnlos.scene.facets`; Flatland computes n from the scene
   length 0.4 m or 0.5 m for modified scenes and applies it to every segment).
-- ``light_source``: ``spread`` must be ``Laser``; ``origin`` → laser device, ``look_at`` → its
-  target. ``capture.origin`` (when present) → sensor device, else the laser origin.
+- ``light_source``: ``spread`` (``Laser``, or ``Point``, ``Cone``, ``Beam``, ``Area`` for a
+  Non-confocal capture: :class:`~refnlos.scene.model.LaserDevice`, with Flatland's cone angle
+  0.3π and source width 0.4 m); ``origin`` → light device, ``look_at`` → its target. ``capture.origin`` (when present) → sensor device, else the laser origin.
 - ``capture``: ``Non-confocal`` → mode ``single``, ``Confocal`` → ``confocal``; ``num_spads``
   SPADs at the cell centres of ``spad_boundaries`` (y on the wall x = 1.2);
   n_bins = max_time / delta_t (9.999 / 0.003 = 3333); ``bounces_saved`` → [bounce_min,
@@ -80,6 +81,12 @@ _FILTER_KEYS = ("type", "wl", "sigma")
 # writes); each maps to the refnlos.options name of the same meaning (tests/test_options.py).
 #: (The material names are the registered types' ``flatland_name``: _flatland_types.)
 _SPREADS = ("Point", "Cone", "Beam", "Laser", "Area")
+#: Flatland's spread names → refnlos's (:class:`~refnlos.options.LightSpread`)
+_SPREAD_OF = {"Point": "point", "Cone": "cone", "Beam": "beam", "Laser": "laser", "Area": "area"}
+#: Flatland's cone width (``computeSpread``: 0.3π) and the spatial width of its Beam and Area
+#: sources (0.4 scene units = metres), REFERENCE §10
+FLATLAND_CONE_RAD = 0.3 * math.pi
+FLATLAND_SOURCE_WIDTH_M = 0.4
 _METHODS = {"Non-confocal": "single", "Confocal": "confocal"}
 _CAMERAS = {"Confocal": "confocal", "Time-gated": "time-gated", "Steady-state": "steady-state",
             "Transient": "time-gated", "Conventional": "steady-state"}
@@ -294,18 +301,19 @@ def _scene(data: Any, source: str) -> Scene:
 
     lt = top.table("light_source", _LIGHT)
     spread = _choice(lt, "spread", _SPREADS)
-    if spread != "Laser":
-        raise SceneError("is not supported: refnlos captures NLOS data with a laser (a single "
-                         "ray); Flatland's other spreads light the wall without a laser spot",
-                         field="light_source.spread", value=spread, allowed=["Laser"])
     origin = lt.point("origin")
     look_at = lt.point("look_at")
     if origin == look_at:
-        raise SceneError("equals light_source.origin: the laser needs a direction",
+        raise SceneError("equals light_source.origin: the light source needs a direction",
                          field="light_source.look_at", value=list(look_at))
 
     ct = top.table("capture", _CAPTURE)
     mode = _METHODS[_choice(ct, "method", list(_METHODS))]
+    if spread != "Laser" and mode != "single":
+        raise SceneError(f"is {spread!r}, but a Confocal capture scans a laser spot over the "
+                         "wall; refnlos captures the other spreads Non-confocal only",
+                         field="light_source.spread", value=spread,
+                         fix='use "spread": "Laser", or capture "method": "Non-confocal"')
     sensor_origin = ct.point("origin") if ct.has("origin") else origin
     n_spads = ct.integer("num_spads", what="a number of SPADs")
     if not 1 <= n_spads <= MAX_SPADS:
@@ -384,7 +392,8 @@ def _scene(data: Any, source: str) -> Scene:
                        material=wall_material),
         spads=SpadArray(count=n_spads, start=(FLATLAND_WALL_X_M, lo),
                         end=(FLATLAND_WALL_X_M, hi)),
-        laser=LaserDevice(origin=origin, target=look_at),
+        laser=LaserDevice(origin=origin, target=look_at, spread=_SPREAD_OF[spread],
+                          spread_rad=FLATLAND_CONE_RAD, width_m=FLATLAND_SOURCE_WIDTH_M),
         sensor=SensorDevice(origin=sensor_origin),
         capture=CaptureSettings(mode=mode, delta_t_m=dt, t_start_m=0.0, n_bins=n_bins,
                                 bounce_min=bmin, bounce_max=bmax, first_and_last=True,

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional, Tuple, Union
 
-from ..options import Camera, CaptureMode, Estimator, Filter, LensShape
+from ..options import Camera, CaptureMode, Estimator, Filter, LensShape, LightSpread
 
 Point = Tuple[float, float]
 
@@ -311,13 +311,48 @@ class SpadArray:
         return min(math.dist(a, b) for a, b in zip(pts[:-1], pts[1:]))
 
 
+LIGHT_SPREADS = LightSpread.values()
+
+
 @dataclass(frozen=True)
 class LaserDevice:
-    """The laser device x0 and the point it aims at (the laser spot x1 on the wall, for a single
-    capture)."""
+    """The light device x0 and the point it aims at (the laser spot x1 on the wall, for a single
+    capture).
+
+    ``spread`` is how it emits (Flatland's ``light_source.spread``, :class:`LightSpread`):
+    ``laser`` (default) is one ray from ``origin`` to ``target``; the others start each light
+    path with a ray drawn from the device, aimed at ``target``, and vertex x1 is wherever that
+    ray first hits (the wall or a hidden object):
+
+    - ``point``: isotropic from ``origin`` (uniform in angle over 2π);
+    - ``cone``: from ``origin``, uniform in angle over the full angle ``spread_rad`` about the aim
+      (Flatland: 0.3π);
+    - ``beam``: collimated along the aim, uniform across ``width_m`` (Flatland: 0.4 m) centred
+      at ``origin``;
+    - ``area``: a Lambertian (cosine) strip of width ``width_m`` centred at ``origin``, facing
+      the aim (Flatland samples it uniform in angle over π; refnlos emits the physical cosine
+      distribution, as its ``AreaEmitter`` does).
+
+    H is normalised per unit emitted power whatever the spread (REFERENCE §2); Flatland's
+    per-spread display powers (0.1, 0.03, 0.03, 0.05, 0.1) are not applied. Only ``single``
+    captures allow a spread other than ``laser`` (confocal and exhaustive captures move a laser
+    spot), and the imaging of such a capture drops the device → spot distance (δ = 0), as
+    Flatland's backprojection does.
+    """
 
     origin: Point = (0.0, -0.6)
     target: Point = (1.1988720173535785, 0.0)
+    spread: str = "laser"
+    spread_rad: float = 0.3 * math.pi
+    width_m: float = 0.4
+
+    def __post_init__(self):
+        _canonicalise(self, spread=LightSpread)
+
+    @property
+    def is_laser(self) -> bool:
+        """One ray at the laser spot (``spread == "laser"``)."""
+        return self.spread == LightSpread.LASER.value
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,8 @@ import tomllib
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-from ..options import Camera, CaptureMode, Choice, Estimator, Filter, LensShape, MaterialKind
+from ..options import (Camera, CaptureMode, Choice, Estimator, Filter, LensShape, LightSpread,
+                       MaterialKind)
 from .errors import decode_scene_text, MISSING, SceneError, did_you_mean, join_path
 from ..materials import registry as _materials
 from .model import (MATERIAL_TYPES, AreaEmitter, BeamEmitter, Box, CaptureSettings, Circle,
@@ -51,7 +52,7 @@ FORMAT_VERSION = 1
 PathLike = Union[str, "os.PathLike[str]"]
 
 _TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-               list: "an array", dict: "a table"}
+               list: "an array", dict: "a table", type(None): "null"}
 
 
 def _float(v) -> float:
@@ -683,10 +684,13 @@ def _scene_from_dict(data, base_dir, default_name, source) -> Scene:
         spads = SpadArray(count=st.integer("count", ds.count), start=st.point("start", ds.start),
                           end=st.point("end", ds.end), points=pts)
 
-    lt = top.table("laser", ("origin", "target"))
+    lt = top.table("laser", ("origin", "target", "spread", "spread_rad", "width_m"))
     dl = LaserDevice()
-    laser = dl if lt is None else LaserDevice(origin=lt.point("origin", dl.origin),
-                                              target=lt.point("target", dl.target))
+    laser = dl if lt is None else LaserDevice(
+        origin=lt.point("origin", dl.origin), target=lt.point("target", dl.target),
+        spread=lt.enum("spread", LightSpread, dl.spread),
+        spread_rad=lt.number("spread_rad", dl.spread_rad),
+        width_m=lt.number("width_m", dl.width_m, unit="length"))
     snt = top.table("sensor", ("origin",))
     # Flatland: the sensor device sits at the laser device unless placed.
     sensor = SensorDevice(origin=laser.origin) if snt is None else \
@@ -885,8 +889,15 @@ def dumps_toml(scene: Scene) -> str:
         out += [f"start = {_pt(sp.start)}", f"end = {_pt(sp.end)}"]
     if sp.points is not None:
         out.append(f"points = {_pts(sp.points)}")
-    out += ["", "[laser]", f"origin = {_pt(scene.laser.origin)}",
-            f"target = {_pt(scene.laser.target)}",
+    lz, dlz = scene.laser, LaserDevice()
+    out += ["", "[laser]", f"origin = {_pt(lz.origin)}", f"target = {_pt(lz.target)}"]
+    if not lz.is_laser:
+        out.append(f"spread = {_toml_str(lz.spread)}")
+    if lz.spread_rad != dlz.spread_rad:
+        out.append(f"spread_rad = {_fnum(lz.spread_rad)}")
+    if lz.width_m != dlz.width_m:
+        out.append(f"width_m = {_fnum(lz.width_m)}")
+    out += [
             "", "[sensor]", f"origin = {_pt(scene.sensor.origin)}"]
     c = scene.capture
     out += ["", "[capture]", f"mode = {_toml_str(c.mode)}", f"delta_t_m = {_fnum(c.delta_t_m)}",

@@ -15,7 +15,8 @@ from .errors import MISSING, SceneError, did_you_mean
 import numpy as np
 
 from .geometry import GeometryError, shape_edges
-from .model import (CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS, FILTERS, LENS_SHAPES, AreaEmitter,
+from .model import (CAMERA_MODELS, CAPTURE_MODES, ESTIMATORS, FILTERS, LENS_SHAPES, LIGHT_SPREADS,
+                    AreaEmitter,
                     BeamEmitter, Box, CaptureSettings, Circle, ConeEmitter,
                     LaserDevice, LaserEmitter, Lens, PointEmitter, Polygon, Polyline,
                     Prism, ReconstructionSettings, RelayWall, Scene,
@@ -279,6 +280,22 @@ def validate_emitter(e, path: str = "emitter") -> None:
 # --------------------------------------------------------------------------------------------
 
 
+def validate_spread(laser: LaserDevice, capture) -> None:
+    """The light device's ``spread`` (:class:`~refnlos.options.LightSpread`), its cone angle and
+    width, and the capture modes it allows (a spread other than ``laser`` has no laser spot to
+    move: ``single`` captures only)."""
+    if laser.spread not in LIGHT_SPREADS:
+        raise _err("laser.spread", laser.spread, "is not a light spread",
+                   allowed=list(LIGHT_SPREADS))
+    check_number(laser.spread_rad, "laser.spread_rad", lo=0.0, lo_open=True, hi=2 * math.pi,
+                 what="a full cone angle in (0, 2π] radians", example="0.942")
+    check_positive(laser.width_m, "laser.width_m", "a positive emitter width in metres", "0.4")
+    if laser.spread != "laser" and getattr(capture, "mode", "single") != "single":
+        raise _err("laser.spread", laser.spread,
+                   f"is not a laser, and a {capture.mode} capture moves a laser spot over the "
+                   "wall", fix='use spread = "laser", or mode = "single"')
+
+
 def _dist_to_segment(p, a, b) -> float:
     ax, ay = a
     bx, by = b
@@ -467,6 +484,7 @@ def _validate(scene: Scene, check_objects: bool) -> None:
     if tuple(scene.laser.origin) == tuple(scene.laser.target):
         raise _err("laser.target", scene.laser.target, "equals laser.origin: the laser needs "
                                                         "a direction")
+    validate_spread(scene.laser, scene.capture)
     if not isinstance(scene.sensor, SensorDevice):
         raise _err("sensor", scene.sensor, "must be a sensor device table")
     check_point(scene.sensor.origin, "sensor.origin")

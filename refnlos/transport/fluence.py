@@ -41,9 +41,7 @@ def _emitter_table(scene: Scene):
         if scene.wall is None:
             raise TransportError("scene.emitters: render_fluence needs an emitter (or an NLOS "
                                  "scene with a laser device)")
-        lo = scene.laser
-        ang = math.degrees(math.atan2(lo.target[1] - lo.origin[1], lo.target[0] - lo.origin[0]))
-        ems = [LaserEmitter(position=lo.origin, direction_deg=ang)]
+        ems = [device_emitter(scene.laser)]
     for e in ems:
         if not e.power_w > 0:
             raise TransportError(f"emitter {e!r}: power_w must be > 0")
@@ -66,6 +64,24 @@ def _emitter_table(scene: Scene):
         else:
             raise TransportError(f"emitter {e!r}: unsupported type")
     return np.array(rows, float)
+
+
+def device_emitter(lo) -> "Emitter":
+    """The emitter of an NLOS scene's light device (:class:`~refnlos.scene.model.LaserDevice`,
+    by its ``spread``), aimed from its origin at its target."""
+    ang = math.degrees(math.atan2(lo.target[1] - lo.origin[1], lo.target[0] - lo.origin[0]))
+    if lo.spread == "point":
+        return PointEmitter(position=lo.origin)
+    if lo.spread == "cone":
+        return ConeEmitter(position=lo.origin, direction_deg=ang, spread_rad=lo.spread_rad)
+    if lo.spread == "beam":
+        return BeamEmitter(position=lo.origin, direction_deg=ang, width_m=lo.width_m)
+    if lo.spread == "area":   # a strip across the aim, facing it (its left normal)
+        a = math.radians(ang)
+        t = (math.sin(a) * lo.width_m / 2, -math.cos(a) * lo.width_m / 2)
+        return AreaEmitter(p0=(lo.origin[0] - t[0], lo.origin[1] - t[1]),
+                           p1=(lo.origin[0] + t[0], lo.origin[1] + t[1]))
+    return LaserEmitter(position=lo.origin, direction_deg=ang)
 
 
 def render_fluence(scene: Scene, resolution: Tuple[int, int] = (512, 288), *,

@@ -134,6 +134,8 @@ class KernelContext:
     extruded: bool = False
     wavelength_um: Any = None   # fixed wavelength of dispersive renders (None: sampled)
     tp: Any = None              # uploaded TemporalSpec (None: no temporal terms)
+    spread: Any = None          # light spread (name, opaque cone angle, opaque width); None:
+    #                             the laser (paths start at its spot)
     # outputs
     H: Any = None               # (rows × SPADs × bins) accumulator
     acc64: bool = False         # H in float64

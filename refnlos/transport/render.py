@@ -334,15 +334,15 @@ def check_rel_error(rel_error):
 
 
 def resolve_estimator(estimator: str, bounce_min: int, bounce_max: int, *,
-                      extruded: bool = False, temporal: bool = False):
+                      extruded: bool = False, temporal: bool = False, laser: bool = True):
     """(engine estimator, {bounce order: estimator}) of a requested ``estimator``.
 
     ``auto`` takes, per bounce order, the cheapest estimator for a given accuracy: the
     quadrature of :mod:`refnlos.transport.deterministic` for the third bounce (the order it
     covers; exact up to its cell size, no variance) and the unbiased connection to every SPAD
     for the other orders; the engine then runs ``deterministic``. Where the quadrature does not
-    apply (bounce 3 outside [bounce_min, bounce_max], temporal profiles) ``auto`` is
-    ``connect``. With ``extruded`` the quadrature adds the line-source delays of its two legs
+    apply (bounce 3 outside [bounce_min, bounce_max], temporal profiles, a light spread other
+    than a laser: ``laser=False``) ``auto`` is ``connect``. With ``extruded`` the quadrature adds the line-source delays of its two legs
     (:func:`refnlos.transport.deterministic.extruded_delays`). ``vicinity`` is used only when
     asked for (Flatland emulation). Bounce-3 paths through a delta vertex (mirror, glass) are
     deposited by the vicinity rule under ``connect`` and ``deterministic`` alike
@@ -350,8 +350,8 @@ def resolve_estimator(estimator: str, bounce_min: int, bounce_max: int, *,
     """
     est = estimator
     if estimator == "auto":
-        est = "deterministic" if (bounce_min <= 3 <= bounce_max and not temporal) \
-            else "connect"
+        est = "deterministic" if (bounce_min <= 3 <= bounce_max and not temporal
+                                  and laser) else "connect"
     per = {}
     for k in range(int(bounce_min), int(bounce_max) + 1):
         if est == "deterministic":
@@ -469,9 +469,23 @@ class _Run:
         self.temporal = build_temporal(
             scene, emitter_profile=emitter_profile, sensor_profile=sensor_profile,
             scattering_delays=scattering_delays, bounce_max=cap.bounce_max)
+        # The light device's spread (LaserDevice.spread): paths start at the laser spot, or
+        # at the first hit of a ray drawn from the device (tracer._start_spread).
+        lz = scene.laser
+        self.spread = None if lz.is_laser or not scene.is_nlos else \
+            (lz.spread, float(lz.spread_rad), float(lz.width_m))
+        if self.spread is not None and self.mode != "single":
+            raise TransportError(
+                f"laser.spread: {lz.spread!r} is not a laser, and a {self.mode} capture moves "
+                "a laser spot over the wall; use mode='single' or spread 'laser'")
+        if self.spread is not None and self.estimator == "deterministic":
+            raise TransportError(
+                f"estimator: 'deterministic' (the bounce-3 quadrature from the laser spot) "
+                f"needs a laser; laser.spread is {lz.spread!r}: use estimator='connect' "
+                "(or 'auto', which then is connect)")
         self.used, self.per_bounce = resolve_estimator(
             self.estimator, cap.bounce_min, cap.bounce_max, extruded=self.extruded,
-            temporal=self.temporal is not None)
+            temporal=self.temporal is not None, laser=self.spread is None)
         n_lanes = int(lanes) if lanes else default_lanes(self.backend)
         if batch_size is None:
             batch_size = max(1, min(self.samples, DEFAULT_LANES // n_spots))
@@ -516,6 +530,8 @@ class _Run:
             lanes=lanes, extruded=self.extruded, occluder_lists=occluder_lists,
             wavelength_nm=wavelength_nm, accumulate64=bool(reproducible),
             temporal=self.temporal, cells=cells, compact=compact)
+        if self.spread is not None:   # (absent for a laser: the laser kernels' keys as before)
+            self._kernel_kw["spread"] = self.spread
         # What the kernel would report, known before it is built.
         self.n_rows, self.n_bins = n_rows, int(cap.n_bins)
         self.lanes = n_lanes
@@ -772,6 +788,10 @@ class _Run:
             meta["inside_hits"] = int(self.backhits)
         if self.offset != (0.0, 0.0):
             meta["traced_offset_m"] = list(self.offset)
+        if self.spread is not None:
+            # the imaging of this capture drops |x0 − x_l| (Capture.laser_delta = 0)
+            meta.update(light_spread=self.spread[0], light_spread_rad=self.spread[1],
+                        light_width_m=self.spread[2])
         return Capture(
             H=H, mode=self.mode, spad_points=back(sd.spads),
             spad_normals=sd.spad_normals,

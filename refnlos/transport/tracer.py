@@ -428,8 +428,13 @@ class Kernel:
                  t_start_m, n_bins, first_and_last, capture_radius_m, specialise=True,
                  tally=False, lanes=None, skip_bounce=0, extruded=False, occluder_lists=True,
                  wavelength_nm=None, accumulate64=False, temporal=None, cells=True,
-                 compact=True):
+                 compact=True, spread=None):
         self.T, self.sd = T, sd
+        # The light device's spread (refnlos.options.LightSpread) other than "laser":
+        # (name, full cone angle rad, width m); None: the laser, paths start at its spot.
+        self.spread = None if spread is None or spread[0] == "laser" else \
+            (str(spread[0]), dr_opaque_float(T, float(spread[1])),
+             dr_opaque_float(T, float(spread[2])))
         self.temporal = None if temporal is None else temporal.upload(T)
         self.extruded = bool(extruded)
         self.accumulate64 = bool(accumulate64)
@@ -526,7 +531,7 @@ class Kernel:
             non_delta=[t for t in self.materials if not t.is_delta],
             transmissive=[t for t in self.materials if t.transmissive],
             wall_type=self.wall_type, tally=self.tally, extruded=self.extruded,
-            wavelength_um=self.wavelength_um, tp=self.temporal)
+            wavelength_um=self.wavelength_um, tp=self.temporal, spread=self.spread)
         for k, v in overrides.items():
             setattr(K, k, v)
         return K
@@ -986,11 +991,12 @@ def _trace_paths(K, rng, trng=None):
     path = UInt32(0) + 0 * K.first               # the lane's current path (0 .. count − 1)
     # Vertex x_k of the current path: laser spot l, position x, incoming travel direction d,
     # OPL so far tau (m), the segment hit and the parameter on it.
-    l, x, d, tau, seg, hit_u = _start_path(K, K.first)
+    l, x, d, tau, seg, hit_u, beta = _start_path(K, K.first, rng, K.count > 0)
     if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
         tau = tau + K.tp.emitter_delay(trng)     # emitter delay (second RNG stream)
-    beta = dr.full(Float, 1.0, dr.width(l))      # flux arriving at x_k (unit laser power)
-    k = UInt32(1) + 0 * l                        # vertex number (x1: the laser spot)
+    #                                              beta: flux arriving at x_k (unit power)
+    k = UInt32(1) + 0 * l                        # vertex number (x1: the laser spot, or
+    #                                              a spread's first hit)
     n_cur = dr.full(Float, 1.0, dr.width(l))     # refractive index of the current medium
     prev_delta = dr.full(Bool, True, dr.width(l))  # x_{k−1} was a delta vertex (or the laser)
     chain = dr.zeros(Float, dr.width(l))         # extruded: in-plane OPL since the last
@@ -1097,7 +1103,7 @@ def _trace_paths(K, rng, trng=None):
         _reseed(K, rng, regen, K.first + path, K.seeds)
         if dr.hint(trng is not None, mode='scalar'):
             _reseed(K, trng, regen, K.first + path, K.tseeds)
-        l2, x2, d2, tau2, seg2, u2_ = _start_path(K, K.first + path)
+        l2, x2, d2, tau2, seg2, u2_, beta2 = _start_path(K, K.first + path, rng, regen)
         if dr.hint(_temporal(K, "emitter") is not None, mode='scalar'):
             tau2 = tau2 + K.tp.emitter_delay(trng)
         l = dr.select(regen, l2, l)
@@ -1110,7 +1116,7 @@ def _trace_paths(K, rng, trng=None):
             lam = dr.select(regen, sample_wavelength(K, rng), lam)
         seg = dr.select(regen, seg2, seg)
         hit_u = dr.select(regen, u2_, hit_u)
-        beta = dr.select(regen, 1.0, beta)
+        beta = dr.select(regen, beta2, beta)
         k = dr.select(regen, 1, k)
         n_cur = dr.select(regen, 1.0, n_cur)
         prev_delta |= regen
@@ -1177,9 +1183,15 @@ def _transmissive_kinds():
     return [t.kind for t in _materials.types() if t.transmissive]
 
 
-def _start_path(K, P):
-    """Initial state of path number P: laser spot l = P // paths_per_spot, x = x_l (vertex 1 on
-    the wall), d = the laser direction, τ = |x0 − x_l| (if first_and_last)."""
+def _start_path(K, P, rng, active):
+    """Initial state of path number P: (l, x, d, τ, segment, parameter, β).
+
+    Laser: spot l = P // paths_per_spot, x = x_l (vertex 1 on the wall), d = the laser
+    direction, τ = |x0 − x_l| (if first_and_last), β = 1; no random number is drawn. Another
+    spread (``K.spread``): :func:`_start_spread`, whose draws advance only the ``active``
+    lanes' streams."""
+    if dr.hint(K.spread is not None, mode='scalar'):
+        return _start_spread(K, P, rng, active)
     g, c = K.g, K.c
     l = P // K.per_spot
     x = dr.gather(K.Array2f, g.spots, l)
@@ -1191,4 +1203,49 @@ def _start_path(K, P):
     q0 = dr.gather(g.Array4f, g.seg_pe, seg)
     il = dr.gather(K.Float, g.seg_aux, 2 * seg)
     hit_u = ((x[0] - q0[0]) * q0[2] + (x[1] - q0[1]) * q0[3]) * il * il  # x1 on the wall
-    return l, x, d, tau, seg, hit_u
+    return l, x, d, tau, seg, hit_u, dr.full(K.Float, 1.0, dr.width(l))
+
+
+def _start_spread(K, P, rng, active):
+    """:func:`_start_path` of a light device with a spread (``K.spread`` = (name, full cone
+    angle, width); :class:`~refnlos.scene.model.LaserDevice`): a ray from the device aimed at
+    the laser spot x_l, traced to its first hit x1 (any segment). Two uniform numbers per path:
+
+    - ``point``: direction uniform in angle over 2π from x0;
+    - ``cone``: uniform in angle over the full angle about the aim, from x0;
+    - ``beam``: from x0 + (u − ½)·width·p (p ⊥ aim), along the aim;
+    - ``area``: from the same strip, cosine-distributed about the aim (sin θ = 2u − 1).
+
+    β = 1 per path (unit emitted power); a ray that hits nothing before the scene box carries
+    β = 0 and ends at its first vertex (placed on the wall, so it deposits nothing)."""
+    g, c = K.g, K.c
+    Float, Array2f = K.Float, K.Array2f
+    name, angle, width = K.spread
+    l = P // K.per_spot
+    spot = dr.gather(Array2f, g.spots, l)
+    aim = dr.normalize(spot - c.laser_origin)
+    perp = Array2f(-aim[1], aim[0])
+    u1 = rng.next_float32(active)
+    u2 = rng.next_float32(active)
+    o = Array2f(c.laser_origin)
+    if dr.hint(name == "point", mode='scalar'):
+        sn, cs = dr.sincos(2.0 * dr.pi * u1)
+        w = Array2f(cs, sn)
+    elif dr.hint(name == "cone", mode='scalar'):
+        sn, cs = dr.sincos((u1 - 0.5) * angle)
+        w = cs * aim + sn * perp
+    else:   # beam, area: a strip of the given width across the aim
+        o = o + ((u1 - 0.5) * width) * perp
+        if dr.hint(name == "beam", mode='scalar'):
+            w = Array2f(aim)
+        else:
+            sn = dr.fma(2.0, u2, -1.0)
+            w = dr.safe_sqrt(1.0 - sn * sn) * aim + sn * perp
+    t_box = box_exit(K, c.box_min, c.box_max, o, w) + BOX_EXIT_SLACK_M
+    t, hit, u = intersect(g, o, w, t_box, K.UInt32(NO_HIT), active)
+    found = active & (hit != NO_HIT)
+    x = dr.select(found, o + t * w, spot)
+    seg = dr.select(found, hit, K.UInt32(g.wall_id) + 0 * l)
+    beta = dr.select(found, Float(1.0), Float(0.0))
+    tau = c.fal * dr.select(found, dr.norm(x - o), 0.0)
+    return l, x, w, tau, seg, dr.select(found, u, 0.0), beta

@@ -225,6 +225,32 @@ def test_the_relay_wall_material_and_roughness(page, server):
              and s.scene.wall.material.albedo == 0.8, 20, "a diffuse wall of albedo 0.8")
 
 
+def test_the_nlos_light_spreads(page, server):
+    """Flatland's light-source spreads for an NLOS scene: the menu edits laser.spread, shows
+    the parameter of the chosen spread only, and the render traces it (its capture says so)."""
+    s = server.sessions[js(page, "return studio.sid")]
+    menu = 'select[data-path="laser.spread"]'
+    assert js(page, "return [...document.querySelector(arguments[0]).options]"
+                    ".map((o) => o.value)", menu) == ["laser", "point", "cone", "beam", "area"]
+    assert js(page, "return document.querySelector(arguments[0]).value", menu) == "laser"
+    angle, width = 'input[data-path="laser.spread_rad"]', 'input[data-path="laser.width_m"]'
+    assert not shown(page, angle) and not shown(page, width)
+    choose(page, menu, "cone")
+    wait_for(lambda: s.scene.laser.spread == "cone", 20, "a cone spread")
+    assert shown(page, angle) and not shown(page, width)
+    set_field(page, angle, 0.5)
+    wait_for(lambda: s.scene.laser.spread_rad == 0.5, 20, "the cone angle")
+    wait_for(lambda: s.capture is not None and s.capture.light_spread == "cone"
+             and s.capture.metadata.get("light_spread_rad") == 0.5, 60, "a cone capture")
+    choose(page, menu, "beam")
+    wait_for(lambda: s.scene.laser.spread == "beam", 20, "a beam spread")
+    assert shown(page, width) and not shown(page, angle)
+    choose(page, menu, "laser")
+    wait_for(lambda: s.scene.laser.spread == "laser", 20, "the laser again")
+    wait_for(lambda: s.capture is not None and s.capture.light_spread == "laser", 60,
+             "a laser capture")
+
+
 def test_flatland_facets_of_a_custom_shape(page, server):
     s = server.sessions[js(page, "return studio.sid")]
     js(page, "studio.sel = 0; refresh();")

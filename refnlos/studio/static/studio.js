@@ -1389,7 +1389,8 @@ function updateForms() {
   for (const inp of document.querySelectorAll("[data-path]")) {
     const b = S.bad[inp.dataset.path];
     if (b && b.text !== undefined && inp.tagName === "INPUT") { inp.value = b.text; continue; }
-    const v = getPath(sc, inp.dataset.path);
+    let v = getPath(sc, inp.dataset.path);
+    if (v === undefined && inp.dataset.default !== undefined) v = inp.dataset.default;   // omitted: the default
     if (v !== undefined && document.activeElement !== inp && inp.value !== String(v)) inp.value = v;
   }
   const r = sc.reconstruction || {};
@@ -1595,6 +1596,10 @@ function updateEmitterRows() {
   const sc = S.scene, box = $("emitter-rows");
   const nlos = !!(sc.wall && sc.wall.p0);
   $("laser-note").hidden = !nlos;
+  const spread = (sc.laser && sc.laser.spread) || "laser";
+  for (const l of document.querySelectorAll("[data-spread]")) l.hidden = !l.dataset.spread.split(" ").includes(spread);
+  setText("spread-note", spread === "laser" ? "" :
+    `paths start where a ray of the ${spread} spread first hits; single captures only; imaging drops |x0 − x_l|`);
   const ems = sc.emitters || [];
   const key = JSON.stringify(ems.map((e) => e.type));
   if (box.dataset.key !== key) {
