@@ -7,6 +7,8 @@ one ``--benchmark-json`` file. Nothing here is imported by the package or by ``t
 """
 from __future__ import annotations
 
+import contextlib
+
 import dataclasses
 import json
 import os
@@ -244,3 +246,27 @@ def run_python(code: str, env_extra=None, timeout=600) -> dict:
 def fresh_home():
     """A temporary HOME (Dr.Jit keeps its kernel cache in ~/.drjit) as a TemporaryDirectory."""
     return tempfile.TemporaryDirectory(prefix="refnlos-bench-home-")
+
+
+@contextlib.contextmanager
+def new_scene(on=True):
+    """Every setup cache (memory and disk) empty for the block: the quadrature H, occluder
+    lists, direction cells, BVH and prepared scene are rebuilt, as for a scene the engine has
+    never seen (issue #32: a benchmark of an answer times its computation, not a lookup).
+    Dr.Jit's compiled kernels are kept (compiling before timing is fair)."""
+    if not on:
+        yield
+        return
+    from refnlos.runtime import disk_cache
+    from refnlos.transport import setup_cache
+
+    old = os.environ.get(disk_cache.ENV_DIR)
+    os.environ[disk_cache.ENV_DIR] = "off"
+    setup_cache.clear()
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(disk_cache.ENV_DIR, None)
+        else:
+            os.environ[disk_cache.ENV_DIR] = old

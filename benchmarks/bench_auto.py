@@ -7,9 +7,11 @@ curves and the times to 1 % / 5 % use it); also recorded: the per-SPAD relative
 ``sqrt(mean_s ((S_s − S_ref,s) / S_ref,s)²)`` (what ``rel_error`` targets; dominated by the
 darkest SPADs behind glass) and the transient relative L2 error of H. At each sample count the
 estimators are timed interleaved (their order rotated every repeat), so their ratios are side
-by side. Time: the wall time of a warm
-``refnlos.render`` call (same scene and sample count rendered once before, so compiled kernels
-and geometry caches are warm — fixed costs per call included), median over the repeats.
+by side. Time: the wall time of a ``refnlos.render`` call on a new scene (the same scene and
+sample count rendered once before, so the kernels are compiled, but every setup cache —
+quadrature H, thinning pilot, occluder lists, direction cells, BVH, prepared scene, memory and
+disk — emptied before each timed call: the set-up is computed, issue #32), fixed costs per
+call included, median over the repeats.
 
 References, independent of the estimator under test where one exists:
 
@@ -40,7 +42,8 @@ import pytest
 
 import refnlos
 
-from _common import (ROOT, SHORT_REPEATS, SHORT_S, SMOKE, interp_time_to, median, reps_for,
+from _common import (ROOT, SHORT_REPEATS, SHORT_S, SMOKE, interp_time_to, median, new_scene,
+                     reps_for,
                      rel_l2, scene, shrink, size, spread, with_capture, with_spads)
 
 TIME_CAP_S = size(3.0, 0.05)
@@ -149,10 +152,12 @@ def test_auto_accuracy_vs_time(record, key):
             # the same estimator)
             k = rep % len(live)
             for e in live[k:] + live[:k]:
-                t0 = time.perf_counter()
-                cap = refnlos.render(sc, samples=n, estimator=e, seed=2000 + rep)
+                with new_scene():      # its set-up computed (no cache of an earlier render)
+                    t0 = time.perf_counter()
+                    cap = refnlos.render(sc, samples=n, estimator=e, seed=2000 + rep)
+                    dt = time.perf_counter() - t0
                 r = runs[e]
-                r["times"].append(time.perf_counter() - t0)
+                r["times"].append(dt)
                 r["engine"].append(float(cap.metadata.get("elapsed_s", float("nan"))))
                 r["errs"].append(steady_rms(cap.H, ref))
                 r["rel"].append(steady_rel_rms(cap.H, ref))
@@ -202,52 +207,64 @@ def _fig6():
 
 def test_fig6_end_to_end(record):
     """The paper's fig6 non-confocal Bunny as configured (its samples, bounces 3–11, its
-    910×512 phasor reconstruction) with the default estimator: warm in one process, and as a
-    fresh ``refnlos run`` process (Dr.Jit's kernel cache warm; refnlos's set-up cache on disk
-    cold once, then warm; refnlos's bytecode compiled, as an installed package has it), also
-    with ``--rel-error 0.01``."""
+    910×512 phasor reconstruction) with the default estimator, as a new scene (every setup
+    cache emptied: its set-up computed; kernels compiled) in one process, and as a fresh
+    ``refnlos run`` process (Dr.Jit's kernel cache warm; refnlos's set-up cache off;
+    refnlos's bytecode compiled, as an installed package has it), also with
+    ``--rel-error 0.01``. Re-renders with the set-up cached (memory, or a disk cache filled by
+    an earlier process) are recorded apart: a lookup, not a computation."""
     sc = _fig6()
-    refnlos.reconstruct(refnlos.render(sc))           # warm-up
-    walls, renders, engines, recons = [], [], [], []
+    refnlos.reconstruct(refnlos.render(sc))           # warm-up (kernels compiled)
+    walls, renders, engines, recons, cached = [], [], [], [], []
     for rep in range(FIG6_ROUNDS):
-        t0 = time.perf_counter()
-        cap = refnlos.render(sc, seed=100 + rep)
-        t1 = time.perf_counter()
-        refnlos.reconstruct(cap)
-        t2 = time.perf_counter()
+        with new_scene():          # every setup cache empty: the scene's set-up computed
+            t0 = time.perf_counter()
+            cap = refnlos.render(sc, seed=100 + rep)
+            t1 = time.perf_counter()
+            refnlos.reconstruct(cap)
+            t2 = time.perf_counter()
         walls.append(t2 - t0)
         renders.append(t1 - t0)
         recons.append(t2 - t1)
         engines.append(float(cap.metadata.get("elapsed_s", float("nan"))))
+        # the same scene again, its set-up (quadrature H, occluder lists) cached: a lookup
+        t0 = time.perf_counter()
+        refnlos.reconstruct(refnlos.render(sc, seed=100 + rep))
+        cached.append(time.perf_counter() - t0)
     # the same with an accuracy target instead of the configured path count
     refnlos.render(sc, rel_error=0.01)                # warm-up
     tgt_walls, tgt_paths, tgt_est = [], [], []
     for rep in range(3 if not SMOKE else 1):
-        t0 = time.perf_counter()
-        c = refnlos.render(sc, seed=200 + rep, rel_error=0.01)
-        refnlos.reconstruct(c)
-        tgt_walls.append(time.perf_counter() - t0)
+        with new_scene():
+            t0 = time.perf_counter()
+            c = refnlos.render(sc, seed=200 + rep, rel_error=0.01)
+            refnlos.reconstruct(c)
+            tgt_walls.append(time.perf_counter() - t0)
         tgt_paths.append(int(c.samples))
         tgt_est.append(float(c.metadata.get("rel_error_estimate", float("nan"))))
     cli, cli_tgt, cli_cold = [], [], None
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     cfg = FIG6
+    cli_cached = []
     with tempfile.TemporaryDirectory(prefix="refnlos-fig6-") as d:
-        # a private set-up cache (refnlos.runtime.disk_cache): the first process finds it
-        # empty (direction cells and quadrature built), the next ones find them on disk
-        env["REFNLOS_SETUP_CACHE_DIR"] = str(Path(d) / "setup-cache")
+        # The timed processes run with the set-up cache off (each computes its scene's set-up:
+        # a new scene); one pass with a private cache on disk (refnlos.runtime.disk_cache),
+        # filled by its first process, is the labelled "cached: lookup" row.
+        env["REFNLOS_SETUP_CACHE_DIR"] = "off"
+        cache_dir = str(Path(d) / "setup-cache")
         if SMOKE:
             cfg = Path(d) / "fig6.toml"
             from refnlos.scene.toml_io import dumps_toml
 
             cfg.write_text(dumps_toml(sc), encoding="utf-8")
 
-        def run(rep, *extra):
+        def run(rep, *extra, cache=None):
             t0 = time.perf_counter()
+            e = env if cache is None else dict(env, REFNLOS_SETUP_CACHE_DIR=cache)
             p = subprocess.run([sys.executable, "-m", "refnlos", "run", str(cfg), "-o",
                                 str(Path(d) / f"run{rep}"), *extra], capture_output=True,
-                               text=True, env=env, cwd=d, timeout=600)
+                               text=True, env=e, cwd=d, timeout=600)
             assert p.returncode == 0, p.stderr[-2000:]
             return time.perf_counter() - t0
 
@@ -264,11 +281,18 @@ def test_fig6_end_to_end(record):
         for rep in range(FIG6_CLI_ROUNDS):
             cli.append(run(rep))
             cli_tgt.append(run(f"t{rep}", "--rel-error", "0.01"))
+        run("fill", cache=cache_dir)       # fills the private cache
+        for rep in range(FIG6_CLI_ROUNDS):
+            cli_cached.append(run(f"c{rep}", cache=cache_dir))
     record.update(kind="fig6_e2e", scene=sc.name, estimator=cap.metadata.get("estimator"),
                   estimator_used=cap.metadata.get("estimator_used"),
                   samples=int(cap.samples), resolution=list(sc.reconstruction.resolution),
                   wall_s=median(walls), wall_spread=spread(walls), render_s=median(renders),
                   engine_s=median(engines), reconstruct_s=median(recons),
+                  cache_state="new scene: every setup cache emptied before each timed "
+                              "round; REFNLOS_SETUP_CACHE_DIR=off for the timed processes",
+                  cached_wall_s=median(cached), cached_walls=cached,
+                  cli_cached_s=median(cli_cached), cli_cached_runs=cli_cached,
                   cli_s=median(cli), cli_spread=spread(cli), walls=walls, cli_runs=cli,
                   cli_setup_cache_cold_s=cli_cold, cli_no_bytecode_s=cli_src,
                   cli_rel_error_s=median(cli_tgt),

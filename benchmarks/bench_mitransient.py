@@ -16,9 +16,13 @@ when the engine has no extruded mode, whose steady state is the same), mitransie
 - **Transient** H[s, t] (only with the extruded mode): reference = one long refnlos extruded
   ``connect`` render; its own error, from two independent halves, is recorded as ``ref_error``
   and removed in quadrature from the measured errors (``transient_error``; raw values are
-  kept). refnlos's curves: its default (``auto`` = the extruded bounce-3 quadrature), warm as
-  the steady one and again with every setup cache emptied before each call ("new scene"), and
-  plain ``connect``.
+  kept). refnlos's curves: its default (``auto`` = the extruded bounce-3 quadrature) and plain
+  ``connect``.
+
+Every refnlos call of the compared curves renders a new scene: each setup cache (memory and
+disk) is emptied before it (:func:`_new_scene`), so a time is what computing the answer costs,
+not a lookup (issue #32). The ``*_cached`` curves re-render the warm-up's scene with its stored
+quadrature H; they are reported apart, as "cached: lookup", with no target and no ratio.
 
 The Bunny (:func:`test_refnlos_vs_mitransient_bunny`: 779 segments, 128 SPADs, bounce 3)
 compares the same way: the steady state against a long refnlos ``connect`` render (the
@@ -41,16 +45,14 @@ a surface point at height |z| > h_min = √(t_max² − (2 d)²) (d = the hidden
 from the wall) arrives after t_max, so HALF_HEIGHT_M = 10 m ≥ h_min (9.7 m for the Line) is
 the smallest round height that is unbiased for the transient.
 """
-import contextlib
-import os
 import time
 
 import numpy as np
 import pytest
 
 import refnlos
-from _common import (REPEATS, SMOKE, interp_time_to, median, rel_l2, reps_for, scene, shrink,
-                     size, with_capture)
+from _common import (REPEATS, SMOKE, interp_time_to, median, new_scene as _new_scene, rel_l2,
+                     reps_for, scene, shrink, size, with_capture)
 
 HALF_HEIGHT_M = 10.0
 STEADY_HALF_HEIGHTS_M = size((10.0, 2.0, 0.5), (10.0, 0.5))
@@ -62,42 +64,23 @@ STOP = size(0.003, 10.0)
 
 
 #: (summary quantity, refnlos curve): the default estimator (auto) and plain connect, steady
-#: (the flatland render) and transient (extruded); "new scene": every setup cache emptied
-#: before each call (the quadrature rebuilt: a user's first render of a scene).
+#: (the flatland render) and transient (extruded). Every one of these calls renders a new
+#: scene: each setup cache (memory and disk: quadrature H, occluder lists, direction cells,
+#: BVH, prepared scene) is emptied before it, so its time is the computation of the answer
+#: (issue #32). "cached: lookup" rows re-render the scene of the warm-up call with its stored
+#: quadrature H: a lookup, reported apart, never a target nor a ratio against mitransient.
 QUANTITIES = (("steady", "refnlos_steady"), ("steady (connect)", "refnlos_steady_connect"),
               ("transient", "refnlos_transient"),
-              ("transient (auto, new scene)", "refnlos_transient_new_scene"),
-              ("transient (connect)", "refnlos_transient_connect"))
-
-
-@contextlib.contextmanager
-def _new_scene(on=True):
-    """Every setup cache (memory and disk) empty for the block: the quadrature, occluder
-    lists, BVH and prepared scene are rebuilt, as for a scene never rendered before."""
-    if not on:
-        yield
-        return
-    from refnlos.runtime import disk_cache
-    from refnlos.transport import setup_cache
-
-    old = os.environ.get(disk_cache.ENV_DIR)
-    os.environ[disk_cache.ENV_DIR] = "off"
-    setup_cache.clear()
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop(disk_cache.ENV_DIR, None)
-        else:
-            os.environ[disk_cache.ENV_DIR] = old
+              ("transient (connect)", "refnlos_transient_connect"),
+              ("steady (auto, cached: lookup)", "refnlos_steady_cached"),
+              ("transient (auto, cached: lookup)", "refnlos_transient_cached"))
 
 
 def _transient_curves(sc, ref, corrected):
     """The three refnlos transient curves of ``sc`` against ``ref`` (``corrected``: the error
-    with the reference's own removed): auto (warm: its quadrature cached after the warm-up
-    call, as the steady auto curve), auto with every setup cache emptied before each call, and
-    connect."""
-    def with_(estimator, new_scene=False):
+    with the reference's own removed): auto and connect, each call a new scene (every setup
+    cache emptied before it), and auto re-rendering its cached quadrature ("cached: lookup")."""
+    def with_(estimator, new_scene=True):
         def fn(n, seed):
             with _new_scene(new_scene):
                 H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed,
@@ -107,8 +90,8 @@ def _transient_curves(sc, ref, corrected):
         return fn
 
     return {"refnlos_transient": _curve(with_("auto"), R_N0, R_NMAX, "transient_error"),
-            "refnlos_transient_new_scene": _curve(with_("auto", True), R_N0, R_NMAX,
-                                                  "transient_error"),
+            "refnlos_transient_cached": _curve(with_("auto", False), R_N0, R_NMAX,
+                                               "transient_error"),
             "refnlos_transient_connect": _curve(with_("connect"), 4 * R_N0, R_NMAX,
                                                 "transient_error")}
 
@@ -186,9 +169,10 @@ def test_refnlos_vs_mitransient(record):
     # REFERENCE §7; the extruded transient's heavy delay tail leaves the 10 m window), with
     # refnlos's default estimator (auto: the bounce-3 quadrature) and with plain connect
     # (Monte Carlo against Monte Carlo)
-    def refnlos_steady_with(estimator):
+    def refnlos_steady_with(estimator, new_scene=True):
         def fn(n, seed):
-            H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
+            with _new_scene(new_scene):
+                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
             return {"steady_error": rel_l2(H.sum(-1), ref_steady)}
         return fn
 
@@ -207,6 +191,8 @@ def test_refnlos_vs_mitransient(record):
 
     curves = {"refnlos_steady": _curve(refnlos_steady_with("auto"), R_N0, R_NMAX,
                                        "steady_error"),
+              "refnlos_steady_cached": _curve(refnlos_steady_with("auto", False), R_N0,
+                                              R_NMAX, "steady_error"),
               "refnlos_steady_connect": _curve(refnlos_steady_with("connect"), R_N0, R_NMAX,
                                                "steady_error")}
     if extruded:
@@ -371,9 +357,10 @@ def test_refnlos_vs_mitransient_bunny(record):
         err = ref_err if err is None else err
         return float(np.sqrt(max(e * e - err * err, 0.0)))
 
-    def refnlos_with(estimator):
+    def refnlos_with(estimator, new_scene=True):
         def fn(n, seed):
-            H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
+            with _new_scene(new_scene):
+                H = refnlos.render(sc, samples=n, estimator=estimator, threads=2, seed=seed).H
             e = rel_l2(np.asarray(H, np.float64).sum(-1), ref)
             return {"steady_error_raw": e, "steady_error": corrected(e)}
         return fn
@@ -387,6 +374,8 @@ def test_refnlos_vs_mitransient_bunny(record):
                 "transient_error_raw": et, "transient_error": corrected(et, ref_err_t)}
 
     curves = {"refnlos_steady": _curve(refnlos_with("auto"), R_N0, R_NMAX, "steady_error"),
+              "refnlos_steady_cached": _curve(refnlos_with("auto", False), R_N0, R_NMAX,
+                                              "steady_error"),
               "refnlos_steady_connect": _curve(refnlos_with("connect"), R_N0, R_NMAX,
                                                "steady_error"),
               **_transient_curves(sc, ref_t, lambda e: corrected(e, ref_err_t)),

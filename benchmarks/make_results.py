@@ -54,7 +54,9 @@ def run_suites(out: Path, smoke: bool, k: str | None) -> tuple[Path, float, str]
     records = res / "records.json"
     if records.exists():
         records.unlink()
-    env = dict(os.environ, REFNLOS_BENCH_RECORD=str(records))
+    # no benchmark reads a result from refnlos's set-up cache on disk (issue #32); the rows
+    # that time a cached re-render on purpose pass their own cache folder and say so
+    env = dict(os.environ, REFNLOS_BENCH_RECORD=str(records), REFNLOS_SETUP_CACHE_DIR="off")
     cmd = [sys.executable, "-m", "pytest", str(HERE), "-q", "-p", "no:cacheprovider",
            "-W", "ignore::DeprecationWarning"]
     if smoke:
@@ -333,13 +335,24 @@ def _auto_headline(K):
                      + f" ({key}, {lvl} %, best: {best}; ratio of the medians {qm:.3g}×)",
                      _ok(1 / q, 1 / TARGETS["auto_vs_best"])])
     for r in K.get("fig6_e2e", []):
-        rows.append(["fig6 Bunny end to end (render + 910×512), warm", f"≤ {TARGETS['fig6_warm_s']:g} s",
+        rows.append(["fig6 Bunny end to end (render + 910×512), new scene (setup caches "
+                     "emptied; kernels compiled)", f"≤ {TARGETS['fig6_warm_s']:g} s",
                      with_spread(fmt_s(r["wall_s"]), r.get("walls"), f=fmt_s),
                      _ok(1 / r["wall_s"], 1 / TARGETS["fig6_warm_s"])])
-        rows.append(["fig6 Bunny end to end, fresh `refnlos run` process",
+        rows.append(["fig6 Bunny end to end, fresh `refnlos run` process, set-up cache off",
                      f"≤ {TARGETS['fig6_cli_s']:g} s",
                      with_spread(fmt_s(r["cli_s"]), r.get("cli_runs"), f=fmt_s),
                      _ok(1 / r["cli_s"], 1 / TARGETS["fig6_cli_s"])])
+        if r.get("cached_wall_s"):
+            rows.append(["fig6 re-render of the same scene, set-up cached in memory "
+                         "(*cached: lookup*, not a computation)", "(no target)",
+                         with_spread(fmt_s(r["cached_wall_s"]), r.get("cached_walls"),
+                                     f=fmt_s), ""])
+        if r.get("cli_cached_s"):
+            rows.append(["fig6 fresh `refnlos run`, set-up cache on disk filled by an earlier "
+                         "process (*cached: lookup*)", "(no target)",
+                         with_spread(fmt_s(r["cli_cached_s"]), r.get("cli_cached_runs"),
+                                     f=fmt_s), ""])
         if r.get("cli_rel_error_s"):
             rows.append(["fig6 Bunny end to end with `--rel-error 0.01`, fresh `refnlos run` "
                          "process", f"≤ {TARGETS['fig6_cli_s']:g} s",
@@ -347,7 +360,8 @@ def _auto_headline(K):
                                      f=fmt_s), _ok(1 / r["cli_rel_error_s"],
                                                    1 / TARGETS["fig6_cli_s"])])
         if r.get("rel_error_wall_s"):
-            rows.append(["fig6 Bunny end to end with `rel_error=0.01` (render + 910×512), warm",
+            rows.append(["fig6 Bunny end to end with `rel_error=0.01` (render + 910×512), new "
+                         "scene",
                          f"≤ {TARGETS['fig6_warm_s']:g} s",
                          with_spread(fmt_s(r["rel_error_wall_s"]), r.get("rel_error_walls"),
                                      f=fmt_s) + f" ({median_int(r['rel_error_paths']):,} paths)",
@@ -370,8 +384,10 @@ def auto_section(K) -> list:
               "signal, against the reference named per scene (its own error, estimated from two "
               "independent halves, in the last column); *per-SPAD relative*: the rms of each "
               "SPAD's relative steady error (what `rel_error` targets; dominated by the darkest "
-              "SPADs). Time: the wall time of a warm `render()` call (scene and sample count "
-              "rendered once before: compiled kernels and geometry caches warm; everything else "
+              "SPADs). Time: the wall time of a `render()` call on a new scene (scene and sample "
+              "count rendered once before, so the kernels are compiled, but every setup cache — "
+              "quadrature H, thinning pilot, occluder lists, direction cells, BVH, prepared "
+              "scene, memory and disk — emptied before each timed call; everything else "
               "per call included), median over the seeds [min–max] (11 seeds while a render "
               "takes < 0.5 s, then 3); at each sample count the "
               "estimators are timed interleaved, their order rotated every repeat (side by side). Samples ×4 per step from 1 000 "
@@ -413,20 +429,23 @@ def auto_section(K) -> list:
     for r in K.get("fig6_e2e", []):
         md.append(f"**fig6 Bunny end to end** ({r['scene']}, its configuration: {r['samples']:,} "
                   f"paths, bounces 3–11, {r['resolution'][0]}×{r['resolution'][1]} phasor; "
-                  f"estimator `{r.get('estimator')}` → `{r.get('estimator_used') or r.get('estimator')}`): warm in one process "
+                  f"estimator `{r.get('estimator')}` → `{r.get('estimator_used') or r.get('estimator')}`): a new scene in one process "
+                  "(every setup cache emptied, kernels compiled) "
                   f"{with_spread(fmt_s(r['wall_s']), r.get('walls'), f=fmt_s)} (render "
                   f"{fmt_s(r['render_s'])} of which engine {fmt_s(r['engine_s'])}, reconstruction "
                   f"{fmt_s(r['reconstruct_s'])}); as a fresh `refnlos run` process (Dr.Jit's "
-                  f"kernel cache and refnlos's set-up cache on disk warm, refnlos's bytecode "
+                  f"kernel cache warm, refnlos's set-up cache off, refnlos's bytecode "
                   f"compiled as `pip install` leaves it) "
                   f"{with_spread(fmt_s(r['cli_s']), r.get('cli_runs'), f=fmt_s)}" + (
                       f" ({fmt_s(r['cli_no_bytecode_s'])} without the bytecode: this "
                       "machine's environment sets PYTHONDONTWRITEBYTECODE, so a checkout "
                       "compiles every module in every process)"
                       if r.get("cli_no_bytecode_s") else "") + (
-                      f", {fmt_s(r['cli_setup_cache_cold_s'])} for the first process, which "
-                      "finds the set-up cache empty (builds the direction cells and the "
-                      "quadrature)" if r.get("cli_setup_cache_cold_s") else "") + (
+                      f", {fmt_s(r['cli_setup_cache_cold_s'])} for the first process" if
+                      r.get("cli_setup_cache_cold_s") else "") + (
+                      f"; *cached: lookup* (a disk cache filled by an earlier process, not a "
+                      f"computation) {fmt_s(r['cli_cached_s'])}" if r.get("cli_cached_s")
+                      else "") + (
                       f"; with `--rel-error 0.01` "
                       f"{with_spread(fmt_s(r['cli_rel_error_s']), r.get('cli_rel_error_runs'), f=fmt_s)}"
                       if r.get("cli_rel_error_s") else "") + "." + (
@@ -531,10 +550,10 @@ def plot_mitransient(m, path):
     fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 4.2),
                              squeeze=False)
     for ax, q in zip(axes[0], quantities):
-        series = [("refnlos default (auto: quadrature)", c[f"refnlos_{q}"], "o-")]
-        if f"refnlos_{q}_new_scene" in c:
-            series.append(("refnlos auto, new scene (setup caches emptied)",
-                           c[f"refnlos_{q}_new_scene"], "D-"))
+        series = [("refnlos default (auto), new scene", c[f"refnlos_{q}"], "o-")]
+        if f"refnlos_{q}_cached" in c:   # a lookup, drawn apart (grey, dotted)
+            series.append(("refnlos auto, cached: lookup (not a computation)",
+                           c[f"refnlos_{q}_cached"], "D:"))
         if f"refnlos_{q}_connect" in c:
             series.append(("refnlos connect", c[f"refnlos_{q}_connect"], "^-"))
         series.append(("mitransient", c["mitransient"], "s-"))
@@ -663,12 +682,13 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
         for key, s in rec["summary"].items():
             q, tgt = key.split("@")
             rr, ex = _mt_ratio(s)
-            info = _mt_informational(q)
+            if _mt_cached(q):   # a lookup: never a headline, a target or a ratio (#32)
+                continue
             head.append([f"refnlos vs mitransient, {rec.get('scene', 'Line')}, {q} H to "
-                         f"{float(tgt):.0%}",
-                         "(informational)" if info else f"≥ {TARGETS['mitransient']:.0f}×",
+                         f"{float(tgt):.0%}, new scene",
+                         f"≥ {TARGETS['mitransient']:.0f}×",
                          ratio(rr) + (" (extrapolated)" if ex else ""),
-                         "" if info else _ok(rr, TARGETS["mitransient"])])
+                         _ok(rr, TARGETS["mitransient"])])
     for r in rates:
         tgt = TARGETS["recon_small"] if r["voxels"] <= 256 * 144 else TARGETS["recon_large"]
         head.append([f"reconstructions/s, confocal + phasor, {r['resolution'][0]}×"
@@ -858,15 +878,18 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "bias). refnlos: the flatland render, whose time integral *is* the 3D steady "
                   "state (REFERENCE §7), with its default estimator (`auto`: the bounce-3 "
                   "quadrature, rows *steady*) and with plain `connect` (Monte Carlo against "
-                  "Monte Carlo, rows *steady (connect)*).")
+                  "Monte Carlo, rows *steady (connect)*). Every refnlos call of these rows "
+                  "renders a new scene: each setup cache (memory and disk: the quadrature H, "
+                  "occluder lists, direction cells, BVH, prepared scene) is emptied before it, "
+                  "so its time is the computation of the answer; the rows *(auto, cached: "
+                  "lookup)* re-render the scene with its stored quadrature H and are a lookup, "
+                  "shown apart with no target and no ratio.")
         if mt["extruded"]:
             md.append("- **Transient** H[s, t]: refnlos `render(..., extruded=True)` (per-segment "
                       "line-source delays) with its default estimator (`auto`: the bounce-3 "
                       "quadrature, each leg's delay law added by FFT convolution; rows "
-                      "*transient*), the same with every setup cache emptied before each call "
-                      "(rows *transient (auto, new scene)*: the quadrature rebuilt, as for a "
-                      "scene never rendered before) and plain `connect` (rows *transient "
-                      "(connect)*). Reference = a long refnlos extruded `connect` render "
+                      "*transient*) and plain `connect` (rows *transient (connect)*), each call "
+                      "a new scene as above. Reference = a long refnlos extruded `connect` render "
                       f"({mt['ref_paths']:,} paths); its own error, {mt['ref_error']:.2g} (from "
                       "two independent halves), is removed in quadrature from every measured "
                       "error (raw values in the records; the quadrature's raw error is the "
@@ -922,7 +945,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                   "mitransient's reference is that × κ, the finite-height factor of the "
                   f"unoccluded analytic steady state ({mb['kappa_min']:.5f} … "
                   f"{mb['kappa_max']:.5f}). Transient: refnlos `render(..., extruded=True)` "
-                  "(auto: the extruded quadrature, warm and as a new scene; and connect) "
+                  "(auto: the extruded quadrature; and connect; each call a new scene, every "
+                  "setup cache emptied) "
                   "against a long extruded connect render of as many paths (its own error "
                   f"{mb.get('ref_error_transient', float('nan')):.2g}, removed likewise); "
                   f"±{mb['half_height_m']:g} m holds every path of the "
@@ -1159,10 +1183,16 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
 
 
 def _mt_summary_table(summary) -> str:
-    """The times to each target and their ratio (extrapolated values marked)."""
-    rows = []
+    """The times to each target and their ratio (extrapolated values marked), new scenes
+    only; the cached lookups follow in a table of their own, without mitransient."""
+    rows, cached = [], []
     for key, s in summary.items():
         q, tgt = key.split("@")
+        if _mt_cached(q):
+            r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
+            cached.append([q, f"{float(tgt):.0%}", fmt_s(r_t) if r_t else
+                           (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")])
+            continue
         r_t, r_x = s["refnlos_s"], s.get("refnlos_extrapolated_s")
         m_t, m_x = s["mitransient_s"], s.get("mitransient_extrapolated_s")
         r_txt = fmt_s(r_t) if r_t else (f"≈ {fmt_s(r_x)} (extrap.)" if r_x else "—")
@@ -1170,20 +1200,24 @@ def _mt_summary_table(summary) -> str:
         rr = _mt_ratio(s)
         rows.append([q, f"{float(tgt):.0%}", r_txt, m_txt,
                      ratio(rr[0]) + (" (extrap.)" if rr[1] else "")])
-    return table(["H", "rel. L2 target", "refnlos", "mitransient", "mitransient / refnlos"],
-                 rows)
+    out = table(["H (new scene)", "rel. L2 target", "refnlos", "mitransient",
+                 "mitransient / refnlos"], rows)
+    if cached:
+        out += ("\nCached re-renders (a lookup of the stored quadrature H of the scene just "
+                "rendered, not a computation; no target, no ratio):\n\n"
+                + table(["H", "rel. L2 target", "refnlos, cached: lookup"], cached))
+    return out
 
 
 def _new_scene_note(rec) -> str:
-    """What the transient's first render of a scene costs, from the "new scene" curve."""
-    pts = (rec.get("curves") or {}).get("refnlos_transient_new_scene")
+    """What the transient's render of a new scene costs, from its smallest point."""
+    pts = (rec.get("curves") or {}).get("refnlos_transient")
     q = rec.get("extruded_quadrature") or {}
     if not pts:
         return ""
     t = pts[0]["time_s"]
-    txt = (f"\n*transient (auto, new scene)* is informational (no target: the target counts the "
-           f"warm render, as the steady rows do): every setup cache emptied before each call, "
-           f"the first render of a scene takes {fmt_s(t)}")
+    txt = (f"\nThe transient `auto` render of a new scene (every setup cache emptied) takes "
+           f"{fmt_s(t)} at its smallest point")
     if q.get("seconds"):
         txt += (f", of which the extruded delays' FFT convolutions took {fmt_s(q['seconds'])} "
                 f"({q.get('pairs', 0):,} node–SPAD connections, {q.get('class_pairs', 0):,} "
@@ -1193,10 +1227,9 @@ def _new_scene_note(rec) -> str:
     return txt + ".\n"
 
 
-def _mt_informational(quantity) -> bool:
-    """Rows without the ≥ 100× target: the first render of a new scene (every setup cache
-    empty; the target counts the warm render, as the steady rows do)."""
-    return "new scene" in quantity
+def _mt_cached(quantity) -> bool:
+    """Rows of a cached re-render ("cached: lookup"): no headline, no target, no ratio."""
+    return "cached" in quantity
 
 
 def _mt_ratio(s):
@@ -1239,7 +1272,7 @@ def analysis(K) -> str:
             continue
         for key, s in mt["summary"].items():
             rr, ex = _mt_ratio(s)
-            if _mt_informational(key.split("@")[0]):
+            if _mt_cached(key.split("@")[0]):
                 continue
             if rr is not None and rr < TARGETS["mitransient"]:
                 q, tgt = key.split("@")
@@ -1293,13 +1326,14 @@ def analysis(K) -> str:
     for r in K.get("fig6_e2e", []):
         if r["wall_s"] > TARGETS["fig6_warm_s"]:
             out.append(
-                f"- **fig6 end to end {fmt_s(r['wall_s'])} > {TARGETS['fig6_warm_s']:g} s warm**: the "
+                f"- **fig6 end to end {fmt_s(r['wall_s'])} > {TARGETS['fig6_warm_s']:g} s (new "
+                f"scene)**: the "
                 f"render is {fmt_s(r['render_s'])}, of which the engine {fmt_s(r['engine_s'])} — "
                 f"the configuration's {r['samples']:,} paths, whose bounces 4–11 `auto` still "
-                "traces with `connect` (the quadrature covers bounce 3 only); fixed costs are "
-                "gone (wall ≈ engine). The accuracy target (`rel_error`) row shows what the "
-                "same answer to 1 % costs; the fresh process adds start-up (imports, "
-                "kernel tracing, the set-up cache read from disk).")
+                "traces with `connect` (the quadrature covers bounce 3 only), and the scene's "
+                "set-up (quadrature, occluder tables, direction cells: issue #32). The accuracy "
+                "target (`rel_error`) row shows what the same answer to 1 % costs; the fresh "
+                "process adds start-up (imports, kernel tracing).")
     for r in K.get("imaging_yardstick", []):
         if r["ratio"] > 1.0:
             out.append(
@@ -1336,10 +1370,11 @@ def analysis(K) -> str:
         if r.get("cli_s") and r["cli_s"] > TARGETS["fig6_cli_s"]:
             out.append(
                 f"- **fig6 end to end as a fresh process {fmt_s(r['cli_s'])} > "
-                f"{TARGETS['fig6_cli_s']:g} s**: the warm end to end takes {fmt_s(r['wall_s'])}; "
+                f"{TARGETS['fig6_cli_s']:g} s**: the in-process end to end takes "
+                f"{fmt_s(r['wall_s'])}; "
                 "the rest is the process's start-up (the Python interpreter, the imports of "
                 "NumPy, Dr.Jit and h5py, tracing the kernels that Dr.Jit then finds in "
-                "its cache, reading the set-up cache from disk) and writing the four output "
+                "its cache) and writing the output "
                 "files.")
         if r.get("cli_rel_error_s") and r["cli_rel_error_s"] > TARGETS["fig6_cli_s"]:
             out.append(
@@ -1349,7 +1384,7 @@ def analysis(K) -> str:
                 "and output files (see the fresh-process row).")
         if r.get("rel_error_wall_s") and r["rel_error_wall_s"] > TARGETS["fig6_warm_s"]:
             out.append(
-                f"- **fig6 with `rel_error=0.01` warm {fmt_s(r['rel_error_wall_s'])} > "
+                f"- **fig6 with `rel_error=0.01` (new scene) {fmt_s(r['rel_error_wall_s'])} > "
                 f"{TARGETS['fig6_warm_s']:g} s**: more batches were needed than usual to "
                 "estimate the error below the target (paths in the row).")
         q = r["render_s"] / r["engine_s"] if r.get("engine_s") else None

@@ -245,6 +245,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
+    p = sub.add_parser("cache", help="show or empty refnlos's set-up cache on disk",
+                       description="The set-up cache keeps what a render's set-up computed "
+                       "for a geometry (direction cells, shadow tables, the bounce-3 quadrature "
+                       "H, the thinning pilot), keyed by a SHA-1 of the exact inputs and of the "
+                       "engine (refnlos version and the source of refnlos/transport, materials, "
+                       "runtime), so a changed scene, option or version never reads an old "
+                       "entry. Folder: $REFNLOS_SETUP_CACHE_DIR, else $XDG_CACHE_HOME/refnlos/"
+                       "setup, else ~/.cache/refnlos/setup ('off' turns it off); at most "
+                       "$REFNLOS_SETUP_CACHE_MAX_MB (default 512) MB, least recently used "
+                       "removed. Validation and benchmarks do not read it. A comparison "
+                       "study's result cache is its own --cache folder.")
+    p.add_argument("action", choices=("info", "clear"), help="info: where it is, what it "
+                   "holds; clear: remove every file of it")
+    p.add_argument("--json", action="store_true", help="info as JSON")
+
     p = sub.add_parser("live", help="progressive render + reconstruction, refreshing an image",
                        description="Render CONFIG in batches and rewrite OUTPUT (a .png) with the "
                                    "reconstruction of the running estimate after each batch.")
@@ -782,6 +797,33 @@ def cmd_scenes(args) -> int:
     return 0
 
 
+def cmd_cache(args) -> int:
+    import json as _json
+
+    from .runtime import disk_cache
+
+    if args.action == "clear":
+        n = disk_cache.clear()
+        d = disk_cache.cache_dir()
+        print(f"set-up cache {'off' if d is None else d}: removed {n} files")
+        return 0
+    st = disk_cache.info()
+    if args.json:
+        print(_json.dumps(st, indent=1))
+        return 0
+    if not st["enabled"]:
+        print(f"set-up cache: off (${st['env']})")
+        return 0
+    print(f"set-up cache: {st['folder']}")
+    print(f"  {st['files']} files, {st['bytes'] / (1 << 20):.1f} MB of at most "
+          f"{st['max_bytes'] / (1 << 20):.0f} MB (least recently used removed beyond)")
+    for kind, k in sorted(st["kinds"].items()):
+        print(f"  {kind}: {k['files']} files, {k['bytes'] / (1 << 20):.2f} MB")
+    print(f"  engine fingerprint {st['engine_fingerprint'][:12]} (entries of other versions "
+          "are never read)")
+    return 0
+
+
 def cmd_studio(args) -> int:
     from .studio import serve  # imports the web stack only for this command
 
@@ -896,7 +938,7 @@ def cmd_dataset(args) -> int:
 COMMANDS = {"render": cmd_render, "reconstruct": cmd_reconstruct, "run": cmd_run,
             "noise": cmd_noise, "show": cmd_show, "info": cmd_info, "scenes": cmd_scenes,
             "live": cmd_live, "studio": cmd_studio, "validate": cmd_validate, "paper": cmd_paper,
-            "compare": cmd_compare, "dataset": cmd_dataset}
+            "compare": cmd_compare, "dataset": cmd_dataset, "cache": cmd_cache}
 
 
 def cmd_bench(args) -> int:

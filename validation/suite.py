@@ -8,6 +8,7 @@ that raises) makes the command exit non-zero.
 from __future__ import annotations
 
 import importlib
+import os
 import time
 import traceback
 from pathlib import Path
@@ -55,8 +56,27 @@ def run_cases(names: Optional[List[str]] = None, *, full: bool = False,
                                          for s in names)]
     if names and not selected:
         raise ValueError(f"--case: no case matches {names}; cases: {', '.join(sorted(_CASES))}")
+    # Validation never reads a result from a cache (issue #32): the set-up cache on disk is
+    # off for the run, and the in-memory set-up caches are emptied before every case, so each
+    # case computes its quadrature, shadow tables and cells itself.
+    from refnlos.runtime import disk_cache
+    from refnlos.transport import setup_cache
+
+    old_dir = os.environ.get(disk_cache.ENV_DIR)
+    os.environ[disk_cache.ENV_DIR] = "off"
+    try:
+        return _run_selected(selected, full, output, setup_cache)
+    finally:
+        if old_dir is None:
+            os.environ.pop(disk_cache.ENV_DIR, None)
+        else:
+            os.environ[disk_cache.ENV_DIR] = old_dir
+
+
+def _run_selected(selected, full, output, setup_cache) -> List[CaseResult]:
     results: List[CaseResult] = []
     for name in selected:
+        setup_cache.clear()
         t0 = time.perf_counter()
         try:
             res = _CASES[name](full, output)

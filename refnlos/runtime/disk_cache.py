@@ -175,10 +175,7 @@ def store(kind: str, key: str, arrays: Dict[str, np.ndarray]) -> bool:
 
 def _prune(d: Path) -> None:
     """Remove the least recently used files while the folder is over the size limit."""
-    try:
-        limit = float(os.environ.get(ENV_MAX_MB, DEFAULT_MAX_MB)) * (1 << 20)
-    except ValueError:
-        limit = DEFAULT_MAX_MB * (1 << 20)
+    limit = max_bytes()
     try:
         files = [(f.stat().st_mtime, f.stat().st_size, f) for f in d.glob("*.npz")
                  if not f.name.startswith(".")]
@@ -195,13 +192,57 @@ def _prune(d: Path) -> None:
             pass
 
 
-def clear() -> None:
-    """Remove every file of the cache folder (this engine version's and others')."""
+def max_bytes() -> int:
+    """The folder's size bound (``$REFNLOS_SETUP_CACHE_MAX_MB``, default 512 MB) in bytes."""
+    try:
+        return int(float(os.environ.get(ENV_MAX_MB, DEFAULT_MAX_MB)) * (1 << 20))
+    except ValueError:
+        return DEFAULT_MAX_MB << 20
+
+
+def info() -> dict:
+    """What the cache holds: its folder (None when off), the size bound, and per kind of
+    result (``quadrature``, ``occluders``, ``cells``, ...) the files and bytes, with how many
+    of them this engine version can read (its fingerprint is in the file name's hash, so the
+    others are only counted as files of the kind)."""
+    d = cache_dir()
+    out = {"folder": None if d is None else str(d), "enabled": d is not None,
+           "env": ENV_DIR, "max_bytes": max_bytes(), "engine_fingerprint": engine_fingerprint(),
+           "files": 0, "bytes": 0, "kinds": {}}
+    if d is None or not d.is_dir():
+        return out
+    for f in sorted(d.glob("*.npz")):
+        if f.name.startswith("."):
+            continue
+        try:
+            size = f.stat().st_size
+        except OSError:
+            continue
+        kind = f.name.rsplit("-", 1)[0]
+        k = out["kinds"].setdefault(kind, {"files": 0, "bytes": 0})
+        k["files"] += 1
+        k["bytes"] += size
+        out["files"] += 1
+        out["bytes"] += size
+    return out
+
+
+def clear() -> int:
+    """Remove every file of the cache folder (this engine version's and others'); returns
+    how many were removed."""
     d = cache_dir()
     if d is None or not d.is_dir():
-        return
+        return 0
+    n = 0
     for f in d.glob("*.npz"):
+        try:
+            f.unlink()
+            n += 1
+        except OSError:
+            pass
+    for f in d.glob(".*.tmp.npz"):      # a writer interrupted before its rename
         try:
             f.unlink()
         except OSError:
             pass
+    return n
