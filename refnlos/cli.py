@@ -494,19 +494,11 @@ def _write_images(paths: List[str], rec, tone: str, overlay_scene=None, *, setup
 
 
 def _locks(paths):
-    """One ExitStack holding the writer lock of every path."""
-    import contextlib
+    """One ExitStack holding the writer lock of every path
+    (:func:`refnlos.io._atomic.output_locks`)."""
+    from .io._atomic import output_locks
 
-    from .io._atomic import output_lock
-
-    stack = contextlib.ExitStack()
-    try:
-        for p in paths:
-            stack.enter_context(output_lock(p))
-    except BaseException:
-        stack.close()
-        raise
-    return stack
+    return output_locks(paths)
 
 
 def _interrupted_status(meta) -> int:
