@@ -101,17 +101,13 @@ OCCLUDER_ENTRIES_MAX = 1 << 23
 OCCLUDER_BEHIND_M = 1e-7
 
 
-def _shadow_candidates(T, g, n_seg, n_spads, cap):
-    """Every (pair, occluder) shadow interval of :func:`build_occluder_intervals`, compacted:
-    (number found, pair index, t_a, t_b), the arrays holding the first ``cap``."""
+def _shadow_terms(T, g, i, s, j):
+    """The exact test of :func:`build_occluder_intervals` for (segment i, SPAD s, occluder j)
+    triples (UInt32 arrays of one width): (ok, t_lo, t_hi), occluder j's shadow [t_lo, t_hi]
+    on segment i seen from SPAD s where ``ok``. The brute-force and the culled candidate
+    builds share it, so both compute every triple with the same float32 arithmetic."""
     dr = T.dr
-    Float, UInt32 = T.Float, T.UInt32
-    n_pairs = n_seg * n_spads
-    lane = dr.arange(UInt32, n_pairs * n_seg)
-    pair = lane // n_seg
-    j = lane - pair * n_seg
-    i = pair // n_spads
-    s = pair - i * n_spads
+    Float = T.Float
     qi = dr.gather(g.Array4f, g.seg_pe, i)
     qj = dr.gather(g.Array4f, g.seg_pe, j)
     cull = dr.gather(g.Array2f, g.seg_aux, j)[1]
@@ -143,8 +139,8 @@ def _shadow_candidates(T, g, n_seg, n_spads, cap):
     dg = g1 - g0
     h_top = h_s * (1.0 - 1e-6)
     inv = dr.select(dr.abs(dg) > 0, 1.0 / dg, 0.0)
-    lo = dr.zeros(Float, dr.width(lane))
-    hi = dr.full(Float, 1.0, dr.width(lane))
+    lo = dr.zeros(Float, dr.width(i))
+    hi = dr.full(Float, 1.0, dr.width(i))
     for bound, rising in ((0.0, True), (h_top, False)):
         lc = (bound - g0) * inv                     # where g crosses the bound
         # keep the part above 0 (rising) / below h_top (not rising)
@@ -173,6 +169,23 @@ def _shadow_candidates(T, g, n_seg, n_spads, cap):
     # all cross it the same way; a crossing from inside is not a hit.
     Pm = 0.5 * (Pa + Pb)
     ok &= (t_hi >= t_lo) & (cull * cross(xs - Pm, D) <= 0)
+    return ok, t_lo, t_hi
+
+
+def _shadow_candidates_bruteforce(T, g, n_seg, n_spads, cap):
+    """Every (pair, occluder) shadow interval of :func:`build_occluder_intervals`, compacted:
+    (number found, pair index, t_a, t_b), the arrays holding the first ``cap``, in no fixed
+    order. The reference of :func:`_shadow_candidates` (tests): one lane per (segment, SPAD,
+    segment) triple."""
+    dr = T.dr
+    Float, UInt32 = T.Float, T.UInt32
+    n_pairs = n_seg * n_spads
+    lane = dr.arange(UInt32, n_pairs * n_seg)
+    pair = lane // n_seg
+    j = lane - pair * n_seg
+    i = pair // n_spads
+    s = pair - i * n_spads
+    ok, t_lo, t_hi = _shadow_terms(T, g, i, s, j)
     count = dr.zeros(UInt32, 1)
     out_pair = dr.zeros(UInt32, cap)
     out_t = dr.zeros(Float, 2 * cap)
@@ -183,6 +196,127 @@ def _shadow_candidates(T, g, n_seg, n_spads, cap):
     dr.scatter(out_t, T.Array2f(t_lo, t_hi), slot, keep)   # (one scatter per target)
     dr.eval(count, out_pair, out_t)
     return int(count[0]), out_pair, out_t
+
+
+#: Margin (metres, plus ``_CULL_ULPS`` float32 units of the scene's largest coordinate) of
+#: the broad phase of :func:`_shadow_candidates`: far above the float32 rounding of the exact
+#: test's positions (a few units), so no triple the exact test keeps is culled.
+_CULL_MARGIN_M = 1e-6
+_CULL_ULPS = 512
+
+
+def _angular_intervals(pe, xs, grow_m, margin_m):
+    """Per (SPAD s, segment k): the interval of polar angles (radians, lo <= hi, lo in
+    [-pi, pi), hi < lo + 2 pi) of segment k grown by ``grow_m`` at both ends seen from x_s,
+    widened by ``margin_m`` seen from k's nearest point; the full circle where that point is
+    within 100 margins of x_s. Also the nearest and farthest distances and the distance of
+    x_s to k's line (float64, (n_spads, n_seg) arrays)."""
+    p0, e = pe[:, :2], pe[:, 2:]
+    L = np.linalg.norm(e, axis=1)
+    dn = e / np.maximum(L, 1e-300)[:, None]
+    a = (p0 - grow_m * dn)[None]                     # (1, n, 2)
+    b = (p0 + e + grow_m * dn)[None]
+    va = a - xs[:, None]                             # (S, n, 2)
+    vb = b - xs[:, None]
+    a0 = np.arctan2(va[..., 1], va[..., 0])
+    d = np.arctan2(vb[..., 1], vb[..., 0]) - a0
+    d = d - 2 * np.pi * np.floor((d + np.pi) / (2 * np.pi))        # in [-pi, pi)
+    lo = a0 + np.minimum(d, 0.0)
+    hi = a0 + np.maximum(d, 0.0)
+    # nearest point of the grown segment to x_s
+    ab = b - a
+    l2 = np.maximum((ab * ab).sum(-1), 1e-300)
+    u = np.clip(((xs[:, None] - a) * ab).sum(-1) / l2, 0.0, 1.0)
+    near = a + u[..., None] * ab - xs[:, None]
+    dmin = np.hypot(near[..., 0], near[..., 1])
+    dmax = np.maximum(np.hypot(va[..., 0], va[..., 1]), np.hypot(vb[..., 0], vb[..., 1]))
+    w = 2.0 * margin_m / np.maximum(dmin, 1e-300) + 1e-9
+    full = dmin <= 100.0 * margin_m
+    lo = np.where(full, -np.pi, lo - w)
+    hi = np.where(full, np.pi, hi + w)
+    shift = 2 * np.pi * np.floor((lo + np.pi) / (2 * np.pi))        # lo into [-pi, pi)
+    lo, hi = lo - shift, hi - shift
+    hl = np.abs(np.cross(e[None], xs[:, None] - p0[None])) / np.maximum(L, 1e-300)
+    return lo, hi, dmin, dmax, hl
+
+
+def _candidate_triples(pe, xs, wall_id, margin_m):
+    """The broad phase of :func:`_shadow_candidates`: (segment i, SPAD s, occluder j) triples,
+    int64 arrays sorted by (i, s, j), a superset of those the exact test keeps.
+
+    Occluder j can shadow segment i seen from x_s only through a point of the triangle
+    (x_s, ends of i) (its part in the strip between i's line and x_s, projected from x_s
+    onto i): its angular interval seen from x_s meets i's, and its nearest point is no
+    farther from x_s than i's farthest. Both are tested with margins far above the exact
+    test's float32 rounding (the margin along a ray is scaled by 1 / sin of the angle
+    between i's line and x_s, for rounding across a grazing line); the angular overlaps are
+    enumerated per SPAD by sorting the interval starts (O(n log n + overlaps))."""
+    n_seg, n_spads = len(pe), len(xs)
+    lo, hi, dmin, dmax, hl = _angular_intervals(pe, xs, SEGMENT_TOL_M + margin_m, margin_m)
+    S = np.broadcast_to(np.arange(n_spads)[:, None], lo.shape)
+    K = np.broadcast_to(np.arange(n_seg)[None], lo.shape)
+    use = np.ones(lo.shape, bool)
+    if 0 <= wall_id < n_seg:
+        use[:, wall_id] = False                      # neither a shadowed segment nor occluder
+    wrap = use & (hi > np.pi)
+    # intervals across the cut at pi in two pieces
+    s_ = np.concatenate([S[use], S[wrap]])
+    k_ = np.concatenate([K[use], K[wrap]])
+    lo_ = np.concatenate([lo[use], lo[wrap] * 0.0 - np.pi])
+    hi_ = np.concatenate([np.minimum(hi[use], np.pi), hi[wrap] - 2 * np.pi])
+    if len(s_) == 0:
+        z = np.zeros(0, np.int64)
+        return z, z, z
+    # one sorted key per SPAD block: s * 8 + (angle + pi), angles + pi in [0, 2 pi]
+    klo = s_ * 8.0 + (lo_ + np.pi)
+    khi = s_ * 8.0 + (hi_ + np.pi)
+    order = np.argsort(klo, kind="stable")
+    klo, khi, s_, k_ = klo[order], khi[order], s_[order], k_[order]
+    end = np.searchsorted(klo, khi, side="right")
+    cnt = np.maximum(end - np.arange(len(klo)) - 1, 0)
+    total = int(cnt.sum())
+    a = np.repeat(np.arange(len(klo)), cnt)
+    b = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + a + 1
+    # interval b starts inside a: a and b overlap, both ways round
+    s = np.concatenate([s_[a], s_[a]])
+    i = np.concatenate([k_[a], k_[b]])
+    j = np.concatenate([k_[b], k_[a]])
+    keep = i != j
+    s, i, j = s[keep], i[keep], j[keep]
+    m_ray = margin_m * (2.0 + 2.0 * dmax[s, i] / np.maximum(hl[s, i], 1e-300))
+    keep = dmin[s, j] <= dmax[s, i] + m_ray
+    s, i, j = s[keep], i[keep], j[keep]
+    lane = np.unique((i * n_spads + s) * n_seg + j)   # the brute-force lane order, no repeats
+    pair = lane // n_seg
+    return pair // n_spads, pair % n_spads, lane % n_seg
+
+
+def _shadow_candidates(T, g, n_seg, n_spads):
+    """Every (pair, occluder) shadow interval of :func:`build_occluder_intervals`: NumPy
+    (pair index (n,) int64, [t_a, t_b] (n, 2) float32), in increasing (pair, occluder) order.
+
+    The same triples and float32 values as :func:`_shadow_candidates_bruteforce` (which runs
+    the exact test on all n_seg² n_spads triples): a broad phase (:func:`_candidate_triples`,
+    float64, conservative) keeps the few triples that can pass, and the exact test
+    :func:`_shadow_terms` runs on those only."""
+    dr = T.dr
+    UInt32 = T.UInt32
+    pe = np.asarray(g.seg_pe.numpy(), np.float64).reshape(-1, 4)[:n_seg]
+    xs = np.asarray(g.spads.numpy(), np.float64).reshape(-1, 2)[:n_spads]
+    wall_id = g.wall_index()
+    scale = max(float(np.abs(pe[:, :2]).max(initial=0.0)),
+                float(np.abs(pe[:, :2] + pe[:, 2:]).max(initial=0.0)),
+                float(np.abs(xs).max(initial=0.0)), 1.0)
+    margin = _CULL_MARGIN_M + _CULL_ULPS * scale * 2.0 ** -24
+    i, s, j = _candidate_triples(pe, xs, wall_id, margin)
+    if len(i) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+    ok, t_lo, t_hi = _shadow_terms(T, g, UInt32(i.astype(np.uint32)),
+                                   UInt32(s.astype(np.uint32)), UInt32(j.astype(np.uint32)))
+    dr.eval(ok, t_lo, t_hi)
+    keep = ok.numpy().astype(bool)
+    t = np.stack([t_lo.numpy()[keep], t_hi.numpy()[keep]], 1).astype(np.float32)
+    return (i[keep] * n_spads + s[keep]).astype(np.int64), t
 
 
 def merge_intervals(n_pairs, pair, t):
@@ -299,13 +433,10 @@ def build_occluder_intervals(T, g, n_seg, n_spads):
     n_pairs = n_seg * n_spads
     if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
         return None
-    cap = 4 * n_pairs + 1024
-    n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, cap)
-    if n > OCCLUDER_ENTRIES_MAX:
+    pair, t = _shadow_candidates(T, g, n_seg, n_spads)
+    if len(pair) > OCCLUDER_ENTRIES_MAX:
         return None
-    if n > cap:
-        n, pair, t = _shadow_candidates(T, g, n_seg, n_spads, n)
-    return merge_intervals(n_pairs, pair.numpy()[:n], t.numpy()[:2 * n])
+    return merge_intervals(n_pairs, pair, t)
 
 
 def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:

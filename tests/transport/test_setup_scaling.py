@@ -1,0 +1,111 @@
+"""Scene set-up that does not grow as N² (issue #32): the culled shadow-candidate build gives
+exactly the brute-force candidates (same triples, same float32 interval ends), hence the same
+merged shadow intervals; and the set-up time of a ring grows far below quadratically."""
+import os
+import time
+
+import numpy as np
+import pytest
+
+from refnlos.scene.model import (Box, CaptureSettings, Diffuse, Polygon, Scene, Segment,
+                                 SpadArray)
+from refnlos.transport import tracer
+from refnlos.transport.render import _Run
+
+from _bunny import bunny_polygon_points
+
+PTS = bunny_polygon_points()
+
+
+def _ring(n, r=0.2, c=(0.5, 0.0), phase=0.0, wave=0.0):
+    """A closed ring of n diffuse segments; ``wave``: radius modulation (0: convex)."""
+    a = phase + 2 * np.pi * np.arange(n) / n
+    rr = r * (1.0 + wave * np.sin(7 * a))
+    return Polygon(tuple((c[0] + q * np.cos(t), c[1] + q * np.sin(t)) for q, t in zip(rr, a)),
+                   Diffuse(0.6))
+
+
+def _scene(objects, n_spads=64):
+    return Scene(name="s", objects=tuple(objects), spads=SpadArray(count=n_spads),
+                 capture=CaptureSettings(bounce_min=3, bounce_max=4))
+
+
+def _kernel_g(sc):
+    run = _Run(sc, 1, 0, "connect", None, None, None, None, occluder_lists=False)
+    return run.T, run.kernel.g
+
+
+def _bruteforce(T, g, n_seg, n_spads):
+    cap = 4 * n_seg * n_spads + 1024
+    n, pair, t = tracer._shadow_candidates_bruteforce(T, g, n_seg, n_spads, cap)
+    if n > cap:
+        n, pair, t = tracer._shadow_candidates_bruteforce(T, g, n_seg, n_spads, n)
+    return pair.numpy()[:n].astype(np.int64), t.numpy()[:2 * n].reshape(-1, 2)
+
+
+def _check_exact(sc):
+    T, g = _kernel_g(sc)
+    n_seg = len(g.seg_pe.numpy()) // 4
+    n_spads = len(g.spads.numpy()) // 2
+    pa, ta = _bruteforce(T, g, n_seg, n_spads)
+    pb, tb = tracer._shadow_candidates(T, g, n_seg, n_spads)
+    assert len(pa) > 0
+    # the brute force's order is that of its atomic counter: compare as sorted multisets
+    oa = np.lexsort((ta[:, 1], ta[:, 0], pa))
+    ob = np.lexsort((tb[:, 1], tb[:, 0], pb))
+    assert np.array_equal(pa[oa], pb[ob])
+    assert np.array_equal(ta[oa].view(np.uint32), tb[ob].view(np.uint32))
+    ha, iva = tracer.merge_intervals(n_seg * n_spads, pa, ta)
+    hb, ivb = tracer.merge_intervals(n_seg * n_spads, pb, tb)
+    assert np.array_equal(ha, hb) and np.array_equal(iva.view(np.uint32), ivb.view(np.uint32))
+    # the build itself (what the renders upload)
+    hc, ivc = tracer.build_occluder_intervals(T, g, n_seg, n_spads)
+    assert np.array_equal(ha, hc) and np.array_equal(iva.view(np.uint32), ivc.view(np.uint32))
+    return len(pa)
+
+
+@pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
+def test_bunny_candidates_equal_bruteforce():
+    assert _check_exact(_scene([Polygon(tuple(map(tuple, PTS)), Diffuse(0.5))])) > 1000
+
+
+def test_ring_candidates_equal_bruteforce():
+    # a convex ring shadows nothing of itself; a wavy one does
+    _check_exact(_scene([_ring(400, wave=0.2), _ring(100, r=0.03, c=(0.45, 0.05))]))
+
+
+def test_random_segments_candidates_equal_bruteforce():
+    rng = np.random.default_rng(7)
+    c = rng.uniform([0.2, -0.4], [0.9, 0.4], (300, 2))
+    d = rng.normal(size=(300, 2)) * 0.03
+    segs = [Segment(tuple(a - b), tuple(a + b), Diffuse(0.5)) for a, b in zip(c, d)]
+    # and some sharing end points (chains), touching the line of SPADs' neighbours
+    segs += [Segment((0.3, 0.1 * k), (0.3, 0.1 * k + 0.1), Diffuse(0.5)) for k in range(-3, 3)]
+    _check_exact(_scene(segs))
+
+
+def test_closed_boxes_candidates_equal_bruteforce():
+    # closed opaque shapes: back-face culling of the shadow candidates
+    boxes = [Box(0.3 + 0.12 * (k % 4), 0.34 + 0.12 * (k % 4), -0.3 + 0.15 * (k // 4),
+                 -0.25 + 0.15 * (k // 4), Diffuse(0.5), rotation_deg=17.0 * k)
+             for k in range(16)]
+    _check_exact(_scene(boxes + [_ring(64, r=0.05, c=(0.8, 0.3))]))
+
+
+def _setup_time(n):
+    os.environ["REFNLOS_SETUP_CACHE_DIR"] = "off"
+    from refnlos.transport import direction_cells, setup_cache
+    setup_cache.clear()
+    direction_cells._cache.clear()
+    t0 = time.perf_counter()
+    _Run(_scene([_ring(n, phase=1e-3 * n)]), 1, 0, "connect", None, None, None, None)
+    return time.perf_counter() - t0
+
+
+@pytest.mark.slow
+def test_ring_setup_scales_below_quadratic(monkeypatch):
+    monkeypatch.setenv("REFNLOS_SETUP_CACHE_DIR", "off")
+    _setup_time(200)                                  # kernels compiled at another N
+    t400 = min(_setup_time(400) for _ in range(2))
+    t1600 = min(_setup_time(1600) for _ in range(2))
+    assert t1600 / t400 < 8.0, (t400, t1600)
