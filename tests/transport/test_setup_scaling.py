@@ -92,20 +92,49 @@ def test_closed_boxes_candidates_equal_bruteforce():
     _check_exact(_scene(boxes + [_ring(64, r=0.05, c=(0.8, 0.3))]))
 
 
-def _setup_time(n):
-    os.environ["REFNLOS_SETUP_CACHE_DIR"] = "off"
-    from refnlos.transport import direction_cells, setup_cache
-    setup_cache.clear()
-    direction_cells._cache.clear()
-    t0 = time.perf_counter()
-    _Run(_scene([_ring(n, phase=1e-3 * n)]), 1, 0, "connect", None, None, None, None)
-    return time.perf_counter() - t0
+def _candidate_time(n, reps=3):
+    """Best of ``reps`` times (seconds) of the shadow-interval build of a new ring of n
+    segments with 64 SPADs (each time moved, so nothing is reused)."""
+    best = np.inf
+    for r in range(reps):
+        sc = _scene([_ring(n, phase=1e-3 * r + 1e-6 * n)])
+        run = _Run(sc, 1, 0, "connect", None, None, None, None, occluder_lists=False,
+                   cells=False)
+        g = run.kernel.g
+        n_seg = len(g.seg_pe.numpy()) // 4
+        t0 = time.perf_counter()
+        tracer._shadow_candidates(run.T, g, n_seg, 64)   # (past OCCLUDER_BUILD_MAX too)
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
-@pytest.mark.slow
-def test_ring_setup_scales_below_quadratic(monkeypatch):
+def test_ring_shadow_candidates_scale_below_quadratic():
+    """The brute force ran n_seg² × n_spads lanes: 16× the time for 4× the segments
+    (measured 8.6× from N = 400 to 1600, where its fixed costs still count, 2 loaded cores).
+    The culled build's work grows as N log N plus the overlapping pairs, which a ring has
+    O(N) of (5× the triples from 400 to 1600, ~5× the time)."""
+    _candidate_time(200, reps=1)                      # kernels compiled at another N
+    t800 = _candidate_time(800)
+    t3200 = _candidate_time(3200)
+    assert t3200 / t800 < 8.0, (t800, t3200)
+
+
+def _old_candidates(T, g, n_seg, n_spads):
+    return _bruteforce(T, g, n_seg, n_spads)
+
+
+@pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
+def test_render_bit_identical_to_bruteforce_build(monkeypatch):
+    """A connect render whose shadow intervals come from the brute force is bit for bit the
+    render of the culled build."""
+    from refnlos.transport import render, setup_cache
+
     monkeypatch.setenv("REFNLOS_SETUP_CACHE_DIR", "off")
-    _setup_time(200)                                  # kernels compiled at another N
-    t400 = min(_setup_time(400) for _ in range(2))
-    t1600 = min(_setup_time(1600) for _ in range(2))
-    assert t1600 / t400 < 8.0, (t400, t1600)
+    sc = _scene([Polygon(tuple(map(tuple, PTS + 3e-4)), Diffuse(0.5))], n_spads=32)
+    setup_cache.clear()
+    a = render(sc, samples=4000, seed=3, estimator="connect")
+    setup_cache.clear()
+    monkeypatch.setattr(tracer, "_shadow_candidates", _old_candidates)
+    b = render(sc, samples=4000, seed=3, estimator="connect")
+    setup_cache.clear()
+    assert a.H.sum() > 0 and np.array_equal(a.H, b.H)
