@@ -126,15 +126,16 @@ def _old_candidates(T, g, n_seg, n_spads):
 @pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
 def test_render_bit_identical_to_bruteforce_build(monkeypatch):
     """A connect render whose shadow intervals come from the brute force is bit for bit the
-    render of the culled build."""
+    render of the culled build (``reproducible``: without it the float atomics of H differ
+    from run to run in the last bits, whatever the set-up)."""
     from refnlos.transport import render, setup_cache
 
     monkeypatch.setenv("REFNLOS_SETUP_CACHE_DIR", "off")
     sc = _scene([Polygon(tuple(map(tuple, PTS + 3e-4)), Diffuse(0.5))], n_spads=32)
     setup_cache.clear()
-    a = render(sc, samples=4000, seed=3, estimator="connect")
+    a = render(sc, samples=4000, seed=3, estimator="connect", reproducible=True)
     setup_cache.clear()
     monkeypatch.setattr(tracer, "_shadow_candidates", _old_candidates)
-    b = render(sc, samples=4000, seed=3, estimator="connect")
+    b = render(sc, samples=4000, seed=3, estimator="connect", reproducible=True)
     setup_cache.clear()
     assert a.H.sum() > 0 and np.array_equal(a.H, b.H)
