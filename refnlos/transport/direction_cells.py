@@ -1,7 +1,7 @@
 """Direction cells: exact candidate lists for rays that leave a segment.
 
 Built once per geometry: one float64 Dr.Jit kernel for the (origin piece, target) pair terms,
-NumPy radix sorts for the lists.
+one NumPy sort of 64-bit (cell, entry word) keys for the lists.
 
 Every ray of the path loop starts on a segment (the laser spot on the relay wall, or the
 previous hit). Its possible first hits depend only on *where* on that segment it starts and
@@ -150,6 +150,56 @@ def _pairs(T, A, Bp, oseg, P, Q, targets, n_bins, pad_m):
             lb_scale)
 
 
+def _lists(k, j, b_lo, count, lbq, n_org, n_bins):
+    """The cells' lists from the pairs of :func:`_pairs`: (entry (n,) uint32, start
+    (n_org n_bins + 1,) uint32). A list holds the entry word ``j | lbq << 16`` of every pair
+    (k, j) whose bins cover its bin, in increasing bound lbq, then increasing j.
+
+    The entries of a cell (k, b) are sorted by (lbq, j) and the cells follow each other, so
+    the order is that of the 64-bit key ``(k n_bins + b) << 32 | word`` (all keys distinct:
+    a pair covers a bin once): one sort of the keys, whose low half is then the entry.
+    (:func:`_lists_reference`, the stable radix sorts this replaces, gives the same arrays.)"""
+    count = np.asarray(count, np.int64)
+    word = (np.asarray(j, np.int64) | (np.asarray(lbq, np.int64) << 16)).astype(np.uint32)
+    # per entry: its pair's first cell, plus its bin offset (mod n_bins)
+    n = int(count.sum())
+    off = np.arange(n, dtype=np.int64)
+    off -= np.repeat(np.cumsum(count) - count, count)
+    off += np.repeat(np.asarray(b_lo, np.int64), count)
+    off %= n_bins
+    off += np.repeat(np.asarray(k, np.int64) * n_bins, count)       # the cell
+    key = off.astype(np.uint64)
+    key <<= np.uint64(32)
+    key |= np.repeat(word, count).astype(np.uint64)
+    key.sort()
+    entry = (key & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+    per_cell = np.bincount((key >> np.uint64(32)).astype(np.int64), minlength=n_org * n_bins)
+    start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.uint32)
+    return entry, start
+
+
+def _lists_reference(k, j, b_lo, count, lbq, n_org, n_bins):
+    """:func:`_lists` as it was built before (three stable radix sorts); the tests' reference."""
+    # Pairs in increasing bound, expanded to (cell, pair) entries, then stably grouped by
+    # cell (two 16-bit radix passes: bin, then origin): each list is in increasing bound.
+    by_lb = np.argsort(lbq.astype(np.uint16), kind="stable")
+    count, b_lo, k = count[by_lb], b_lo[by_lb].astype(np.int32), k[by_lb].astype(np.int32)
+    word = (j[by_lb] | (lbq[by_lb] << 16)).astype(np.uint32)
+    rep = np.repeat(np.arange(len(count), dtype=np.int32), count)
+    bins = np.arange(len(rep), dtype=np.int32)
+    bins -= np.repeat((np.cumsum(count) - count).astype(np.int32), count)
+    bins += b_lo[rep]
+    bins %= n_bins
+    kk = k[rep]
+    srt = np.argsort(bins.astype(np.uint16), kind="stable")
+    srt = srt[np.argsort(kk[srt].astype(np.uint16), kind="stable")] if n_org <= 65536 else \
+        srt[np.argsort(kk[srt], kind="stable")]
+    entry = word[rep[srt]]
+    per_cell = np.bincount(kk.astype(np.int64) * n_bins + bins, minlength=n_org * n_bins)
+    start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.uint32)
+    return entry, start
+
+
 def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: int = N_BINS,
           piece_m: float = PIECE_M, pad_m: float = PAD_M, end_margin_m: float = END_MARGIN_M):
     """Direction cells of the segments p0[i] + [0, 1] e[i] (metres), or None when the scene is
@@ -207,23 +257,7 @@ def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: i
 
     if int(count.sum()) > MAX_ENTRIES:
         return None
-    # Pairs in increasing bound, expanded to (cell, pair) entries, then stably grouped by
-    # cell (two 16-bit radix passes: bin, then origin): each list is in increasing bound.
-    by_lb = np.argsort(lbq.astype(np.uint16), kind="stable")
-    count, b_lo, k = count[by_lb], b_lo[by_lb].astype(np.int32), k[by_lb].astype(np.int32)
-    word = (j[by_lb] | (lbq[by_lb] << 16)).astype(np.uint32)
-    rep = np.repeat(np.arange(len(count), dtype=np.int32), count)
-    bins = np.arange(len(rep), dtype=np.int32)
-    bins -= np.repeat((np.cumsum(count) - count).astype(np.int32), count)
-    bins += b_lo[rep]
-    bins %= n_bins
-    kk = k[rep]
-    srt = np.argsort(bins.astype(np.uint16), kind="stable")
-    srt = srt[np.argsort(kk[srt].astype(np.uint16), kind="stable")] if n_org <= 65536 else \
-        srt[np.argsort(kk[srt], kind="stable")]
-    entry = word[rep[srt]]
-    per_cell = np.bincount(kk.astype(np.int64) * n_bins + bins, minlength=n_org * n_bins)
-    start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.uint32)
+    entry, start = _lists(k, j, b_lo, count, lbq, n_org, n_bins)
     origin = np.stack([first, pieces], 1).astype(np.uint32)
     return DirectionCells(origin=origin, start=start, entry=entry, lb_scale_m=lb_scale,
                           n_bins=n_bins)
@@ -262,7 +296,7 @@ def _to_disk(key, cells):
 def cached_build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None):
     """:func:`build` with the default parameters, memoised on the geometry (the last
     ``CACHE_SIZE`` distinct geometries): repeated renders of one scene build it once
-    (~0.4 s for the Bunny on 2 cores), and a fresh process finds it on disk
+    (~0.2 s for the Bunny on 2 cores), and a fresh process finds it on disk
     (:mod:`refnlos.runtime.disk_cache`)."""
     p0 = np.ascontiguousarray(p0, float)
     e = np.ascontiguousarray(e, float)

@@ -4,8 +4,9 @@ A warm render of a scene that was rendered before (same segments, same SPADs, sa
 reuses what its set-up computed then, instead of recomputing it:
 
 - the connect estimator's shadow-ray occluder lists
-  (:func:`refnlos.transport.tracer.build_occluder_intervals`; ~0.8 s for the Bunny with 128 SPADs
-  on 2 cores: one kernel of segments × SPADs × segments lanes; also kept on disk);
+  (:func:`refnlos.transport.tracer.build_occluder_intervals`; ~0.03 s for the Bunny with 64 SPADs
+  on 2 cores since its broad phase, 0.13 s by the former segments × SPADs × segments kernel;
+  also kept on disk);
 - the BVH over the hidden segments (:func:`refnlos.transport.bvh.build`: a Python build,
   ~20 ms for the Bunny's 779 segments, the largest fixed cost of a warm render);
 - the scene's physically-suspicious notes (:func:`refnlos.scene.validate.suspicious_scene_notes`,

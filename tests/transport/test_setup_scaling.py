@@ -139,3 +139,40 @@ def test_render_bit_identical_to_bruteforce_build(monkeypatch):
     b = render(sc, samples=4000, seed=3, estimator="connect", reproducible=True)
     setup_cache.clear()
     assert a.H.sum() > 0 and np.array_equal(a.H, b.H)
+
+
+def _cells_exact(sc):
+    """direction_cells.build with its lists by one sort of 64-bit keys equals the build with
+    the stable radix sorts it replaced (_lists_reference)."""
+    from refnlos.transport import direction_cells as dc
+
+    T, g = _kernel_g(sc)
+    pe = np.asarray(g.seg_pe.numpy(), np.float64).reshape(-1, 4)
+    w = g.wall_index()
+    a = dc.build(pe[:, :2], pe[:, 2:], w, T=T)
+    new = dc._lists
+    try:
+        dc._lists = dc._lists_reference
+        b = dc.build(pe[:, :2], pe[:, 2:], w, T=T)
+    finally:
+        dc._lists = new
+    assert a is not None and a.n_entries > 0
+    assert np.array_equal(a.origin, b.origin) and np.array_equal(a.start, b.start)
+    assert np.array_equal(a.entry, b.entry) and a.lb_scale_m == b.lb_scale_m
+    assert a.entry.dtype == b.entry.dtype and a.start.dtype == b.start.dtype
+
+
+@pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
+def test_bunny_direction_cells_equal_reference():
+    _cells_exact(_scene([Polygon(tuple(map(tuple, PTS)), Diffuse(0.5))]))
+
+
+def test_ring_random_boxes_direction_cells_equal_reference():
+    rng = np.random.default_rng(11)
+    c = rng.uniform([0.2, -0.4], [0.9, 0.4], (150, 2))
+    d = rng.normal(size=(150, 2)) * 0.01
+    segs = [Segment(tuple(a - b), tuple(a + b), Diffuse(0.5)) for a, b in zip(c, d)]
+    boxes = [Box(0.3 + 0.12 * k, 0.34 + 0.12 * k, -0.1, -0.05, Diffuse(0.5),
+                 rotation_deg=23.0 * k) for k in range(4)]
+    _cells_exact(_scene([_ring(400, wave=0.2)]))
+    _cells_exact(_scene(segs + boxes))
