@@ -3,8 +3,10 @@ build, side by side in one process (a by-hand script, not run by the tests).
 
     REFNLOS_SETUP_CACHE_DIR=off PYTHONPATH=. python3 benchmarks/bench_setup_scaling.py [N ...]
 
-"before" swaps the brute-force candidate build (tracer._shadow_candidates_bruteforce, one
-lane per segment x SPAD x segment triple) back in; "after" is the code as it is. Each
+"before" swaps the former code back in: the brute-force candidate build
+(tracer._shadow_candidates_bruteforce, one lane per segment x SPAD x segment triple) and the
+direction cells' former list sorts (direction_cells._lists_reference); "after" is the code as
+it is. Each
 configuration is rendered 3 times (connect estimator, 1e4 paths, 64 SPADs), each time on a
 scene moved by a new 0.1 mm step so no cache can hit, after a warm-up render at another size
 (compiled kernels). Columns: median (min-max) seconds of the shadow candidates, of the
@@ -29,13 +31,15 @@ from refnlos.transport import direction_cells, render, setup_cache, tracer  # no
 from _bunny import bunny_polygon_points  # noqa: E402
 
 _NEW = tracer._shadow_candidates
+_NEW_LISTS = direction_cells._lists
 
 
-def _old(T, g, n_seg, n_spads):
+def _old(T, g, n_seg, n_spads, limit=None):
+    """The former build_occluder_intervals' candidates (brute force, retried at the size)."""
     cap = 4 * n_seg * n_spads + 1024
     n, pair, t = tracer._shadow_candidates_bruteforce(T, g, n_seg, n_spads, cap)
-    if n > tracer.OCCLUDER_ENTRIES_MAX:
-        return np.zeros(n + 1, np.int64), None        # (the caller then uses the BVH only)
+    if limit is not None and n > limit:
+        return None                                   # (the caller then uses the BVH only)
     if n > cap:
         n, pair, t = tracer._shadow_candidates_bruteforce(T, g, n_seg, n_spads, n)
     return pair.numpy()[:n].astype(np.int64), t.numpy()[:2 * n].reshape(-1, 2)
@@ -74,6 +78,7 @@ def bunny(step):
 
 def one(points, impl):
     tracer._shadow_candidates = _timed("cand", _old if impl == "before" else _NEW)
+    direction_cells._lists = direction_cells._lists_reference if impl == "before" else _NEW_LISTS
     setup_cache.clear()
     direction_cells._cache.clear()
     clock["cand"] = clock["cells"] = 0.0

@@ -240,9 +240,15 @@ def _angular_intervals(pe, xs, grow_m, margin_m):
     return lo, hi, dmin, dmax, hl
 
 
-def _candidate_triples(pe, xs, wall_id, margin_m):
-    """The broad phase of :func:`_shadow_candidates`: (segment i, SPAD s, occluder j) triples,
-    int64 arrays sorted by (i, s, j), a superset of those the exact test keeps.
+#: Most angular overlaps the broad phase of :func:`_shadow_candidates` expands at once
+#: (each gives two triples; ~100 bytes each while they are filtered and tested).
+_CULL_CHUNK = 1 << 20
+
+
+def _candidate_triples(pe, xs, wall_id, margin_m, chunk=_CULL_CHUNK):
+    """The broad phase of :func:`_shadow_candidates`: yields (segment i, SPAD s, occluder j)
+    triples in chunks (int64 arrays, each chunk sorted by (i, s, j) without repeats; a triple
+    may repeat in another chunk), together a superset of those the exact test keeps.
 
     Occluder j can shadow segment i seen from x_s only through a point of the triangle
     (x_s, ends of i) (its part in the strip between i's line and x_s, projected from x_s
@@ -250,7 +256,8 @@ def _candidate_triples(pe, xs, wall_id, margin_m):
     farther from x_s than i's farthest. Both are tested with margins far above the exact
     test's float32 rounding (the margin along a ray is scaled by 1 / sin of the angle
     between i's line and x_s, for rounding across a grazing line); the angular overlaps are
-    enumerated per SPAD by sorting the interval starts (O(n log n + overlaps))."""
+    enumerated per SPAD by sorting the interval starts (O(n log n + overlaps)), at most
+    ``chunk`` at a time."""
     n_seg, n_spads = len(pe), len(xs)
     lo, hi, dmin, dmax, hl = _angular_intervals(pe, xs, SEGMENT_TOL_M + margin_m, margin_m)
     S = np.broadcast_to(np.arange(n_spads)[:, None], lo.shape)
@@ -262,11 +269,10 @@ def _candidate_triples(pe, xs, wall_id, margin_m):
     # intervals across the cut at pi in two pieces
     s_ = np.concatenate([S[use], S[wrap]])
     k_ = np.concatenate([K[use], K[wrap]])
-    lo_ = np.concatenate([lo[use], lo[wrap] * 0.0 - np.pi])
+    lo_ = np.concatenate([lo[use], np.full(int(wrap.sum()), -np.pi)])
     hi_ = np.concatenate([np.minimum(hi[use], np.pi), hi[wrap] - 2 * np.pi])
     if len(s_) == 0:
-        z = np.zeros(0, np.int64)
-        return z, z, z
+        return
     # one sorted key per SPAD block: s * 8 + (angle + pi), angles + pi in [0, 2 pi]
     klo = s_ * 8.0 + (lo_ + np.pi)
     khi = s_ * 8.0 + (hi_ + np.pi)
@@ -274,26 +280,35 @@ def _candidate_triples(pe, xs, wall_id, margin_m):
     klo, khi, s_, k_ = klo[order], khi[order], s_[order], k_[order]
     end = np.searchsorted(klo, khi, side="right")
     cnt = np.maximum(end - np.arange(len(klo)) - 1, 0)
-    total = int(cnt.sum())
-    a = np.repeat(np.arange(len(klo)), cnt)
-    b = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + a + 1
-    # interval b starts inside a: a and b overlap, both ways round
-    s = np.concatenate([s_[a], s_[a]])
-    i = np.concatenate([k_[a], k_[b]])
-    j = np.concatenate([k_[b], k_[a]])
-    keep = i != j
-    s, i, j = s[keep], i[keep], j[keep]
-    m_ray = margin_m * (2.0 + 2.0 * dmax[s, i] / np.maximum(hl[s, i], 1e-300))
-    keep = dmin[s, j] <= dmax[s, i] + m_ray
-    s, i, j = s[keep], i[keep], j[keep]
-    lane = np.unique((i * n_spads + s) * n_seg + j)   # the brute-force lane order, no repeats
-    pair = lane // n_seg
-    return pair // n_spads, pair % n_spads, lane % n_seg
+    # chunks of the interval starts a whose overlaps sum to at most `chunk` (or one a)
+    csum = np.cumsum(cnt)
+    cut = np.searchsorted(csum, np.arange(chunk, int(csum[-1]) + chunk, chunk), side="right")
+    cut = np.unique(np.concatenate([[0], np.minimum(cut, len(cnt)), [len(cnt)]]))
+    for a0, a1 in zip(cut[:-1], cut[1:]):
+        c = cnt[a0:a1]
+        total = int(c.sum())
+        if total == 0:
+            continue
+        a = np.repeat(np.arange(a0, a1), c)
+        b = np.arange(total) - np.repeat(np.cumsum(c) - c, c) + a + 1
+        # interval b starts inside a: a and b overlap, both ways round
+        s = np.concatenate([s_[a], s_[a]])
+        i = np.concatenate([k_[a], k_[b]])
+        j = np.concatenate([k_[b], k_[a]])
+        del a, b
+        keep = i != j
+        s, i, j = s[keep], i[keep], j[keep]
+        m_ray = margin_m * (2.0 + 2.0 * dmax[s, i] / np.maximum(hl[s, i], 1e-300))
+        keep = dmin[s, j] <= dmax[s, i] + m_ray
+        lane = np.unique((i[keep] * n_spads + s[keep]) * n_seg + j[keep])
+        pair = lane // n_seg
+        yield pair // n_spads, pair % n_spads, lane % n_seg
 
 
-def _shadow_candidates(T, g, n_seg, n_spads):
+def _shadow_candidates(T, g, n_seg, n_spads, limit=None):
     """Every (pair, occluder) shadow interval of :func:`build_occluder_intervals`: NumPy
-    (pair index (n,) int64, [t_a, t_b] (n, 2) float32), in increasing (pair, occluder) order.
+    (pair index (n,) int64, [t_a, t_b] (n, 2) float32), in increasing (pair, occluder) order;
+    None when more than ``limit`` are found.
 
     The same triples and float32 values as :func:`_shadow_candidates_bruteforce` (which runs
     the exact test on all n_seg² n_spads triples): a broad phase (:func:`_candidate_triples`,
@@ -308,15 +323,24 @@ def _shadow_candidates(T, g, n_seg, n_spads):
                 float(np.abs(pe[:, :2] + pe[:, 2:]).max(initial=0.0)),
                 float(np.abs(xs).max(initial=0.0)), 1.0)
     margin = _CULL_MARGIN_M + _CULL_ULPS * scale * 2.0 ** -24
-    i, s, j = _candidate_triples(pe, xs, wall_id, margin)
-    if len(i) == 0:
+    lanes, ts, found = [], [], 0
+    for i, s, j in _candidate_triples(pe, xs, wall_id, margin, _CULL_CHUNK):
+        ok, t_lo, t_hi = _shadow_terms(T, g, UInt32(i.astype(np.uint32)),
+                                       UInt32(s.astype(np.uint32)), UInt32(j.astype(np.uint32)))
+        dr.eval(ok, t_lo, t_hi)
+        keep = ok.numpy().astype(bool)
+        lanes.append(((i * n_spads + s) * n_seg + j)[keep])
+        ts.append(np.stack([t_lo.numpy()[keep], t_hi.numpy()[keep]], 1).astype(np.float32))
+        found += len(lanes[-1])
+        if limit is not None and found > 4 * limit:     # (repeats across chunks: at most 4)
+            return None
+    if not lanes:
         return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
-    ok, t_lo, t_hi = _shadow_terms(T, g, UInt32(i.astype(np.uint32)),
-                                   UInt32(s.astype(np.uint32)), UInt32(j.astype(np.uint32)))
-    dr.eval(ok, t_lo, t_hi)
-    keep = ok.numpy().astype(bool)
-    t = np.stack([t_lo.numpy()[keep], t_hi.numpy()[keep]], 1).astype(np.float32)
-    return (i[keep] * n_spads + s[keep]).astype(np.int64), t
+    lane, first = np.unique(np.concatenate(lanes), return_index=True)
+    t = np.concatenate(ts)[first]
+    if limit is not None and len(lane) > limit:
+        return None
+    return lane // n_seg, t
 
 
 def merge_intervals(n_pairs, pair, t):
@@ -433,10 +457,10 @@ def build_occluder_intervals(T, g, n_seg, n_spads):
     n_pairs = n_seg * n_spads
     if n_pairs * n_seg > OCCLUDER_BUILD_MAX or n_pairs == 0:
         return None
-    pair, t = _shadow_candidates(T, g, n_seg, n_spads)
-    if len(pair) > OCCLUDER_ENTRIES_MAX:
+    found = _shadow_candidates(T, g, n_seg, n_spads, limit=OCCLUDER_ENTRIES_MAX)
+    if found is None:
         return None
-    return merge_intervals(n_pairs, pair, t)
+    return merge_intervals(n_pairs, *found)
 
 
 def upload(T, sd: SceneData, cells: bool = True) -> SceneArrays:

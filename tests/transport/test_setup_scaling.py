@@ -69,8 +69,12 @@ def test_bunny_candidates_equal_bruteforce():
     assert _check_exact(_scene([Polygon(tuple(map(tuple, PTS)), Diffuse(0.5))])) > 1000
 
 
-def test_ring_candidates_equal_bruteforce():
-    # a convex ring shadows nothing of itself; a wavy one does
+@pytest.mark.parametrize("chunk", [None, 5000])
+def test_ring_candidates_equal_bruteforce(chunk, monkeypatch):
+    # a convex ring shadows nothing of itself; a wavy one does. chunk: the broad phase in
+    # small chunks (triples repeated across chunks are counted once)
+    if chunk:
+        monkeypatch.setattr(tracer, "_CULL_CHUNK", chunk)
     _check_exact(_scene([_ring(400, wave=0.2), _ring(100, r=0.03, c=(0.45, 0.05))]))
 
 
@@ -119,8 +123,9 @@ def test_ring_shadow_candidates_scale_below_quadratic():
     assert t3200 / t800 < 8.0, (t800, t3200)
 
 
-def _old_candidates(T, g, n_seg, n_spads):
-    return _bruteforce(T, g, n_seg, n_spads)
+def _old_candidates(T, g, n_seg, n_spads, limit=None):
+    pair, t = _bruteforce(T, g, n_seg, n_spads)
+    return None if limit is not None and len(pair) > limit else (pair, t)
 
 
 @pytest.mark.skipif(PTS is None, reason="Bunny CSV not available")
