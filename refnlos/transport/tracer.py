@@ -243,10 +243,14 @@ def _angular_intervals(pe, xs, grow_m, margin_m):
 #: Most angular overlaps the broad phase of :func:`_shadow_candidates` expands at once
 #: (each gives two triples; ~100 bytes each while they are filtered and tested).
 _CULL_CHUNK = 1 << 20
+#: A scene whose angular overlaps give more triples than this share of the brute force's
+#: n_seg² n_spads uses the brute force (measured: ~8 times its cost per triple).
+_CULL_FRACTION = 1.0 / 8
 
 
 def _candidate_triples(pe, xs, wall_id, margin_m, chunk=_CULL_CHUNK):
-    """The broad phase of :func:`_shadow_candidates`: yields (segment i, SPAD s, occluder j)
+    """The broad phase of :func:`_shadow_candidates`: yields first the number of triples the
+    angular overlaps give (before the distance test), then (segment i, SPAD s, occluder j)
     triples in chunks (int64 arrays, each chunk sorted by (i, s, j) without repeats; a triple
     may repeat in another chunk), together a superset of those the exact test keeps.
 
@@ -272,6 +276,7 @@ def _candidate_triples(pe, xs, wall_id, margin_m, chunk=_CULL_CHUNK):
     lo_ = np.concatenate([lo[use], np.full(int(wrap.sum()), -np.pi)])
     hi_ = np.concatenate([np.minimum(hi[use], np.pi), hi[wrap] - 2 * np.pi])
     if len(s_) == 0:
+        yield 0
         return
     # one sorted key per SPAD block: s * 8 + (angle + pi), angles + pi in [0, 2 pi]
     klo = s_ * 8.0 + (lo_ + np.pi)
@@ -280,6 +285,7 @@ def _candidate_triples(pe, xs, wall_id, margin_m, chunk=_CULL_CHUNK):
     klo, khi, s_, k_ = klo[order], khi[order], s_[order], k_[order]
     end = np.searchsorted(klo, khi, side="right")
     cnt = np.maximum(end - np.arange(len(klo)) - 1, 0)
+    yield 2 * int(cnt.sum())          # first: how many triples the overlaps give, at most
     # chunks of the interval starts a whose overlaps sum to at most `chunk` (or one a)
     csum = np.cumsum(cnt)
     cut = np.searchsorted(csum, np.arange(chunk, int(csum[-1]) + chunk, chunk), side="right")
@@ -313,7 +319,8 @@ def _shadow_candidates(T, g, n_seg, n_spads, limit=None):
     The same triples and float32 values as :func:`_shadow_candidates_bruteforce` (which runs
     the exact test on all n_seg² n_spads triples): a broad phase (:func:`_candidate_triples`,
     float64, conservative) keeps the few triples that can pass, and the exact test
-    :func:`_shadow_terms` runs on those only."""
+    :func:`_shadow_terms` runs on those only; a dense scene, where the broad phase would keep
+    more than ``_CULL_FRACTION`` of them, runs the brute force (then in (pair, t) order)."""
     dr = T.dr
     UInt32 = T.UInt32
     pe = np.asarray(g.seg_pe.numpy(), np.float64).reshape(-1, 4)[:n_seg]
@@ -323,8 +330,21 @@ def _shadow_candidates(T, g, n_seg, n_spads, limit=None):
                 float(np.abs(pe[:, :2] + pe[:, 2:]).max(initial=0.0)),
                 float(np.abs(xs).max(initial=0.0)), 1.0)
     margin = _CULL_MARGIN_M + _CULL_ULPS * scale * 2.0 ** -24
+    chunks = _candidate_triples(pe, xs, wall_id, margin, _CULL_CHUNK)
+    if next(chunks) > _CULL_FRACTION * n_seg * n_seg * n_spads:
+        # (a dense scene: the broad phase would not save work) the brute force, whose
+        # found triples are the same
+        cap = 4 * n_seg * n_spads + 1024
+        n, pair, t = _shadow_candidates_bruteforce(T, g, n_seg, n_spads, cap)
+        if limit is not None and n > limit:
+            return None
+        if n > cap:
+            n, pair, t = _shadow_candidates_bruteforce(T, g, n_seg, n_spads, n)
+        pair, t = pair.numpy()[:n].astype(np.int64), t.numpy()[:2 * n].reshape(-1, 2)
+        order = np.lexsort((t[:, 1], t[:, 0], pair))           # (a fixed order)
+        return pair[order], t[order]
     lanes, ts, found = [], [], 0
-    for i, s, j in _candidate_triples(pe, xs, wall_id, margin, _CULL_CHUNK):
+    for i, s, j in chunks:
         ok, t_lo, t_hi = _shadow_terms(T, g, UInt32(i.astype(np.uint32)),
                                        UInt32(s.astype(np.uint32)), UInt32(j.astype(np.uint32)))
         dr.eval(ok, t_lo, t_hi)

@@ -78,7 +78,11 @@ def test_ring_candidates_equal_bruteforce(chunk, monkeypatch):
     _check_exact(_scene([_ring(400, wave=0.2), _ring(100, r=0.03, c=(0.45, 0.05))]))
 
 
-def test_random_segments_candidates_equal_bruteforce():
+@pytest.mark.parametrize("fraction", [None, 0.0])
+def test_random_segments_candidates_equal_bruteforce(fraction, monkeypatch):
+    # fraction 0: the path of dense scenes (the brute force inside _shadow_candidates)
+    if fraction is not None:
+        monkeypatch.setattr(tracer, "_CULL_FRACTION", fraction)
     rng = np.random.default_rng(7)
     c = rng.uniform([0.2, -0.4], [0.9, 0.4], (300, 2))
     d = rng.normal(size=(300, 2)) * 0.03
