@@ -112,5 +112,25 @@ def main(sizes):
                   f"{fmt(r[:, 2]):>24} {fmt(r.sum(1)):>24}", flush=True)
 
 
+def past_guards(sizes):
+    """The culled candidate build alone (tracer._shadow_candidates, called directly), also
+    where OCCLUDER_BUILD_MAX keeps renders on the BVH (N >= ~2048 with 64 SPADs)."""
+    from refnlos.transport.render import _Run
+
+    print("shadow candidates alone (after), median (min-max) of 3:")
+    for n in sizes:
+        ts = []
+        for _ in range(3):
+            run = _Run(_scene(ring(n, len(ts) + 7)), 1, 0, "connect", None, None, None, None,
+                       occluder_lists=False, cells=False)
+            g = run.kernel.g
+            t0 = time.perf_counter()
+            _NEW(run.T, g, len(g.seg_pe.numpy()) // 4, 64)
+            ts.append(time.perf_counter() - t0)
+        print(f"  ring{n:<6d} {fmt(ts)}", flush=True)
+
+
 if __name__ == "__main__":
-    main([int(a) for a in sys.argv[1:]] or [100, 400, 1600, 3200])
+    sizes = [int(a) for a in sys.argv[1:]] or [100, 400, 1600, 3200]
+    main(sizes)
+    past_guards(sizes)
