@@ -1,7 +1,6 @@
 """Scene set-up that does not grow as N² (issue #32): the culled shadow-candidate build gives
 exactly the brute-force candidates (same triples, same float32 interval ends), hence the same
 merged shadow intervals; and the set-up time of a ring grows far below quadratically."""
-import os
 import time
 
 import numpy as np
