@@ -573,6 +573,89 @@ def plot_mitransient(m, path):
     plt.close(fig)
 
 
+_PHASE_NAMES = (("prepare", "prepare"), ("bvh", "BVH"), ("shadow_tables", "shadow tables"),
+                ("direction_cells", "direction cells"), ("quadrature", "quadrature"),
+                ("trace", "trace and rest"))
+
+
+def plot_scaling(rec, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = rec["rows"]
+    n = [r["n_segments"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for key, name in _PHASE_NAMES:
+        v = [max(r[key + "_s"], 1e-5) for r in rows]
+        ax.loglog(n, v, "o-", ms=3, label=name)
+    ax.loglog(n, [r["setup_s"] for r in rows], "k-", lw=2,
+              label=f"set-up (slope {rec['setup_slope']:.2f})")
+    ax.set_xlabel("segments N")
+    ax.set_ylabel("seconds per render (new scene)")
+    ax.set_title(f"new-scene cost per phase, {rec['paths']:,} paths, 64 SPADs", fontsize=9)
+    ax.grid(True, which="both", alpha=0.2)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def new_scene_section(K, out) -> list:
+    """Issue #32: the set-up of a new scene against N, and the workloads' throughput."""
+    md = []
+    sc = (K.get("setup_scaling") or [None])[0]
+    wl = K.get("workload", [])
+    if not (sc or wl):
+        return md
+    md.append("## New scenes: set-up against N, and the workloads\n")
+    if sc:
+        md.append(f"`benchmarks/bench_scaling.py`: {sc['what']}; {sc['paths']:,} paths; "
+                  f"{sc['cache_state']}. Median of {sc['rounds']} scenes per N (each a new "
+                  "random scene). Phases are timed by wrapping the engine's functions (nested "
+                  "time counted once); *trace and rest* is the rest of the render (its paths, H, the "
+                  "kernel's set-up). The shadow tables "
+                  "and direction cells are switched off past their size guards (the render "
+                  "then uses BVH shadow rays and BVH traversal).\n")
+        rows = []
+        for r in sc["rows"]:
+            rows.append([f"{r['n_segments']:,}"] + [fmt_s(r[k + "_s"]) for k, _ in _PHASE_NAMES]
+                        + [fmt_s(r["setup_s"]), fmt_s(r["total_s"]),
+                           f"{r['setup_s'] / r['trace_s']:.2g}" if r["trace_s"] > 0 else "—"])
+        md.append(table(["N"] + [n for _, n in _PHASE_NAMES] +
+                        ["set-up", "render", "set-up / trace"], rows))
+        md.append(f"\nLog-log slope of the set-up time in N: **{sc['setup_slope']:.2f}** "
+                  f"(target ≤ 1.2); over N ≥ 1000 only: {_slope(sc['rows'], 1000):.2f}.\n")
+        try:
+            plot_scaling(sc, out / "scaling.png")
+            md.append("![set-up scaling](scaling.png)\n")
+        except Exception as e:  # a plot must not lose the report
+            md.append(f"(plot failed: {e})\n")
+    if wl:
+        md.append("`benchmarks/bench_workloads.py`: each workload as its own `refnlos` "
+                  "process, refnlos's set-up cache off, a new output folder and an empty "
+                  "render cache (every scene new); Dr.Jit's kernel cache warm from one untimed "
+                  "run on other scenes; peak memory = the process's peak resident set.\n")
+        md.append(table(["workload", "what", "items", "wall (median [min–max])", "per second",
+                         "peak RSS"],
+                        [[w["workload"], w["what"], f"{w['count']} {w['items']}",
+                          with_spread(fmt_s(w["wall_s"]), w.get("walls"), f=fmt_s),
+                          f"{w['per_second']:.3g} {w['items']}/s",
+                          f"{w['peak_rss_mib']:.0f} MiB"] for w in wl]))
+        md.append("\nThe studio's edit → image latency on the Bunny (each edit moves it: a new "
+                  "scene) is measured in a browser by `benchmarks/bench_studio.py`; its "
+                  "figures are in `docs/studio/README.md`.\n")
+    return md
+
+
+def _slope(rows, n_min):
+    import numpy as np
+    r = [x for x in rows if x["n_segments"] >= n_min]
+    if len(r) < 2:
+        return float("nan")
+    return float(np.polyfit(np.log([x["n_segments"] for x in r]),
+                            np.log([max(x["setup_s"], 1e-6) for x in r]), 1)[0])
+
+
 def plot_imaging_memory(mi, rates, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -1133,6 +1216,8 @@ def build_report(records, out: Path, runtime_s, command, failures, smoke):
                           "built once per geometry and process, then reused).\n")
         md.append("")
 
+    # ---- new scenes: set-up scaling, workloads (issue #32)
+    md += new_scene_section(K, out)
     # ---- memory
     mr, mimg, mo = K.get("memory_render", []), K.get("memory_imaging", []), K.get(
         "memory_oversize", [])

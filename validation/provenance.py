@@ -55,7 +55,8 @@ MEASURED_PATHS: Dict[str, Tuple[str, ...]] = {
         "benchmarks/bench_imaging.py",
         "benchmarks/bench_jit.py", "benchmarks/bench_memory.py",
         "benchmarks/bench_mitransient.py", "benchmarks/bench_specialise.py",
-        "benchmarks/bench_throughput.py",
+        "benchmarks/bench_throughput.py", "benchmarks/bench_scaling.py",
+        "benchmarks/bench_workloads.py",
         # bench_auto times `refnlos run` end to end: the CLI and the pictures it draws
         "refnlos/cli.py", "refnlos/plot"),
     # the method-comparison study (`refnlos compare docs/comparison/study.toml`): the engine, the

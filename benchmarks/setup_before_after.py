@@ -1,7 +1,7 @@
 """Set-up time of a new scene (no cache) before and after issue #32's culled shadow-candidate
 build, side by side in one process (a by-hand script, not run by the tests).
 
-    REFNLOS_SETUP_CACHE_DIR=off PYTHONPATH=. python3 benchmarks/bench_setup_scaling.py [N ...]
+    REFNLOS_SETUP_CACHE_DIR=off PYTHONPATH=. python3 benchmarks/setup_before_after.py [N ...]
 
 "before" swaps the former code back in: the brute-force candidate build
 (tracer._shadow_candidates_bruteforce, one lane per segment x SPAD x segment triple) and the
