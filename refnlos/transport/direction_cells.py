@@ -200,6 +200,34 @@ def _lists_reference(k, j, b_lo, count, lbq, n_org, n_bins):
     return entry, start
 
 
+#: Paths per origin–target pair from which a render builds its direction cells when the caller
+#: leaves the choice to it (``render(cells=None)``): the build costs ∝ the pairs, the paths it
+#: speeds up save ∝ their count. Measured on the Bunny (779 segments, 6.1e5 pairs) on a new
+#: scene, 2 cores: the cells' build (~0.25 s) paid off past ~0.9e6 connect paths, ~1e6
+#: vicinity paths (BVH traversal 0.093 / 0.173 / 0.691 s against cells 0.40 / 0.41 / 0.64 s at
+#: 1e4 / 1e5 / 1e6 connect paths; benchmarks/RESULTS.md measures the consequence).
+PATHS_PER_PAIR = 1.5
+
+
+def pair_count(p0: np.ndarray, e: np.ndarray, wall_id: int = -1,
+               piece_m: float = PIECE_M) -> int:
+    """The origin–target pairs :func:`build` would compute for these segments (cheap: no
+    geometry beyond the lengths)."""
+    L = np.linalg.norm(np.asarray(e, float), axis=1)
+    if len(L) == 0:
+        return 0
+    pieces = np.clip(np.ceil(L / piece_m), 1, MAX_PIECES).astype(np.int64)
+    n_targets = len(L) - (1 if 0 <= wall_id < len(L) else 0)
+    return int(pieces.sum()) * n_targets
+
+
+def worth_building(n_paths: int, p0: np.ndarray, e: np.ndarray, wall_id: int = -1) -> bool:
+    """Whether a render of ``n_paths`` paths (all spots) gains from building the direction
+    cells of a new scene: ``n_paths ≥ PATHS_PER_PAIR × pairs`` (the BVH traverses the same
+    closest hits without them)."""
+    return n_paths >= PATHS_PER_PAIR * pair_count(p0, e, wall_id)
+
+
 def build(p0: np.ndarray, e: np.ndarray, wall_id: int = -1, *, T=None, n_bins: int = N_BINS,
           piece_m: float = PIECE_M, pad_m: float = PAD_M, end_margin_m: float = END_MARGIN_M):
     """Direction cells of the segments p0[i] + [0, 1] e[i] (metres), or None when the scene is

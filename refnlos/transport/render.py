@@ -411,7 +411,7 @@ class _Run:
                  threads, specialise=True, bvh=None, tally=False, lanes=None, first_batch=0,
                  extruded=False, available_memory=None, occluder_lists=True,
                  wavelength_nm=None, reproducible=False, emitter_profile=None,
-                 sensor_profile=None, scattering_delays=None, cells=True, extra_memory=(),
+                 sensor_profile=None, scattering_delays=None, cells=None, extra_memory=(),
                  interruptible=False, rel_error=None, internal_force_trace=False,
                  compact=True, connection_probability=None):
         if not isinstance(scene, Scene):
@@ -547,6 +547,15 @@ class _Run:
                                       for t in _materials.types() if t.is_delta)
         self.trace = not (det and cap.bounce_min == cap.bounce_max == 3 and not tally
                           and not delta and not internal_force_trace)
+        if cells is None:
+            # Direction cells only where they pay for their build on this render's paths
+            # (direction_cells.worth_building; none when no path is traced). The BVH finds
+            # the same closest hits; the cells are faster per ray, their build ∝ pairs.
+            from . import direction_cells as _cells
+
+            cells = self.trace and self.sd.bvh is not None and _cells.worth_building(
+                self.samples * n_spots, self.sd.p0, self.sd.e, self.sd.wall_id)
+        self._kernel_kw["cells"] = bool(cells)
         if connection_probability is not None and not (
                 isinstance(connection_probability, (int, float, np.floating, np.integer))
                 and not isinstance(connection_probability, bool)
@@ -762,6 +771,7 @@ class _Run:
             paths_traced=int(paths) if self.trace else 0,
             capture_radius_m=cap.capture_radius_m, interrupted=bool(interrupted),
             threads=self.threads, bvh=sd.bvh is not None, first_batch=self.first_batch,
+            direction_cells=bool(self._kernel_kw.get("cells")),
             reproducible=self.reproducible, lanes=self.lanes,
             batches_done=int(batches_done), extruded=self.extruded,
             # specialisation: the material / effect branches compiled into the kernel, and
@@ -1044,7 +1054,11 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         ``bvh``: None (automatic: brute force up to 24 segments, else a median-split BVH),
         False, ``"median"`` or ``"sah"``. ``cells=False``: the path loop's rays traverse the
         BVH instead of the direction cells (:mod:`refnlos.transport.direction_cells`); both
-        give the same closest hits.
+        give the same closest hits. ``cells=None`` (default): the cells are built where they
+        pay for their build on this render's paths
+        (:func:`refnlos.transport.direction_cells.worth_building`: paths of all spots ≥
+        1.5 × origin–target pairs; never when no path is traced); ``metadata
+        ["direction_cells"]`` says which.
     compact : bool (keyword; comparisons and tests)
         ``False``: the connect estimator connects inside the path loop instead of recording
         the connecting vertices for a second launch (:class:`refnlos.transport.tracer.

@@ -117,7 +117,7 @@ def test_first_hit_is_in_its_cell_list(which):
     if which == "bunny" and PTS is None:
         pytest.skip("Bunny CSV not available")
     sc = _bunny_scene() if which == "bunny" else _soup(1)
-    run = _Run(sc, 1, 0, "vicinity", None, None, None, None)
+    run = _Run(sc, 1, 0, "vicinity", None, None, None, None, cells=True)
     p0, e, wall = _kernel_arrays(run.sd)
     cells = run.kernel.g.cells
     assert cells is not None
@@ -146,7 +146,7 @@ def test_intersect_cells_equals_brute_force(which):
     if which == "bunny" and PTS is None:
         pytest.skip("Bunny CSV not available")
     sc = _bunny_scene() if which == "bunny" else _soup(4)
-    run = _Run(sc, 1, 0, "vicinity", None, None, None, None)
+    run = _Run(sc, 1, 0, "vicinity", None, None, None, None, cells=True)
     T, g = run.T, run.kernel.g
     p0, e, wall = _kernel_arrays(run.sd)
     o, d, i, u = _spawned_rays(p0, e, 30_000, 5)
@@ -226,7 +226,7 @@ def test_rays_aimed_at_end_points_find_the_brute_force_hit():
     """Adversarial rays (spawn margins, piece boundaries, aimed at end points and just past
     them, jitter down to 1e-7 rad) on the soup: no mismatch beyond a 1 µm tie. (Without the
     angular widening of the lists ~100 of them miss.)"""
-    run = _Run(_soup(4), 1, 0, "vicinity", None, None, None, None)
+    run = _Run(_soup(4), 1, 0, "vicinity", None, None, None, None, cells=True)
     p0, e, _ = _kernel_arrays(run.sd)
     o, d, i, u = _aimed_rays(p0, e, np.random.default_rng(8))
     assert len(o) > 300_000
@@ -236,7 +236,7 @@ def test_rays_aimed_at_end_points_find_the_brute_force_hit():
 @needs_bunny
 @pytest.mark.slow
 def test_bunny_rays_aimed_at_neighbours_find_the_brute_force_hit():
-    run = _Run(_bunny_scene(), 1, 0, "vicinity", None, None, None, None)
+    run = _Run(_bunny_scene(), 1, 0, "vicinity", None, None, None, None, cells=True)
     p0, e, _ = _kernel_arrays(run.sd)
     o, d, i, u = _aimed_rays(p0, e, np.random.default_rng(9), near_m=0.02)
     assert _mismatches(run, o, d, i, u) == 0
@@ -267,7 +267,7 @@ def test_render_with_cells_equals_render_with_bvh():
 def test_too_large_scene_falls_back_to_the_bvh(monkeypatch, limit):
     monkeypatch.setattr(dc, limit, 100)
     sc = _soup(2)
-    run = _Run(sc, 1, 0, "vicinity", None, None, None, None)
+    run = _Run(sc, 1, 0, "vicinity", None, None, None, None, cells=True)
     assert run.kernel.g.cells is None and run.kernel.g.bvh is not None
     cap = refnlos.render(sc, samples=2000, estimator="vicinity", seed=1)
     assert np.isfinite(cap.H).all()

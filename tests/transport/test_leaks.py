@@ -64,7 +64,7 @@ def _leaks_from_wall(poly_pts, n_rays, seed):
     """Rays spawned on the relay wall as the tracer spawns them (a wall point, 1 µm off it),
     aimed at interior points of the Bunny, through the direction cells. Returns leaks."""
     run = _Run(_scene(Polygon(tuple(map(tuple, poly_pts)), Diffuse(0.5))), 1, 0, "vicinity",
-               None, None, None, None)
+               None, None, None, None, cells=True)
     T, g, sd = run.T, run.kernel.g, run.kernel.sd
     assert g.cells is not None
     wall = int(np.nonzero(sd.bvh.order == sd.wall_id)[0][0])
