@@ -1,5 +1,5 @@
 """What the acceleration structures buy on the Bunny (779 segments + the relay wall): path
-vertices/s of the same vicinity render with the direction cells (the default for the path
+vertices/s of the same vicinity render with the direction cells (built for the path
 loop's rays, :mod:`refnlos.transport.direction_cells`), the median-split threaded BVH alone,
 the SAH-built BVH alone and brute force (every segment tested per ray), interleaved in one
 process, threads = 2, medians over the runs; kernels compiled (and cells built) first.
@@ -20,7 +20,7 @@ AB_REPEATS = size(max(REPEATS, 5), 1)
 #: paths per render: ≈ 0.1-0.5 s of kernel time for the cells and BVH variants (brute force
 #: gets fewer).
 PATHS = dict(cells=1_500_000, median=1_500_000, sah=1_500_000, brute=60_000)
-VARIANTS = dict(cells=dict(bvh="median"), median=dict(bvh="median", cells=False),
+VARIANTS = dict(cells=dict(bvh="median", cells=True), median=dict(bvh="median", cells=False),
                 sah=dict(bvh="sah", cells=False), brute=dict(bvh=False))
 
 
