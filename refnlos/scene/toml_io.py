@@ -317,6 +317,15 @@ _SHAPE_KEYS = {
              "rotation_deg"),
     "prism": ("center", "side_m", "rotation_deg"),
 }
+#: Shape type name (as the loader normalises it, :func:`canonical_type_name`) → its keys
+#: besides ``type`` and ``material`` (public: the studio checks messages against it).
+SHAPE_KEYS = _SHAPE_KEYS
+
+
+def canonical_type_name(word: str) -> str:
+    """The loader's spelling of a type name: lower case, runs of spaces, ``-`` and ``_`` as one
+    ``_`` (``"Segments CSV"``, ``"segments-csv"`` → ``"segments_csv"``)."""
+    return _norm(word)
 
 
 #: largest segments file read (64 MiB: ~10^6 segments)

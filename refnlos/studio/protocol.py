@@ -8,7 +8,7 @@ scene file. The page never names a file on the server, and the studio builds sce
 file access at all**:
 
 - object types are canonicalised exactly as the loader does
-  (:func:`refnlos.scene.toml_io._norm`: ``"Segments CSV"``, ``"segments-csv"`` and
+  (:func:`refnlos.scene.toml_io.canonical_type_name`: ``"Segments CSV"``, ``"segments-csv"`` and
   ``" segments_csv"`` are all ``segments_csv``) and only the inline types
   (:data:`INLINE_OBJECT_TYPES`) pass; ``segments_csv`` (which reads a path), or any other type,
   is refused before the loader sees the scene;
@@ -63,8 +63,8 @@ from ..scene.errors import SceneError, did_you_mean
 from ..scene.flatland_json import loads_flatland_json
 from ..scene.model import Scene, Segment
 from ..scene.validate import MAX_COORDINATE_M, MAX_POINTS
-from ..scene.toml_io import _SHAPE_KEYS, scene_from_dict
-from ..scene.toml_io import _norm as canonical_type_name   # the loader's own normalisation
+from ..scene.toml_io import SHAPE_KEYS as _SHAPE_KEYS, scene_from_dict
+from ..scene.toml_io import canonical_type_name   # the loader's own normalisation
 
 __all__ = ["MessageError", "ServerFileRefused", "studio_builtins", "message_type",
            "MAX_MESSAGE_BYTES", "MAX_SAMPLES_STUDIO", "MAX_VOXELS_STUDIO", "MAX_H_ENTRIES_STUDIO",
