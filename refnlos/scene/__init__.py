@@ -34,7 +34,8 @@ __all__ = [
     "Polyline", "Polygon", "Box", "Circle", "Lens", "LENS_SHAPES", "Prism", "Shape",
     "SHAPE_TYPES", "shape_kind", "PointEmitter", "ConeEmitter", "BeamEmitter", "LaserEmitter",
     "AreaEmitter", "Emitter", "EMITTER_TYPES", "RelayWall", "SpadArray", "LaserDevice",
-    "LIGHT_SPREADS", "SensorDevice", "CAPTURE_MODES", "ESTIMATORS", "CaptureSettings", "CAMERA_MODELS",
+    "LIGHT_SPREADS", "SensorDevice", "CAPTURE_MODES", "ESTIMATORS", "CaptureSettings",
+    "CAMERA_MODELS",
     "FILTERS", "ReconstructionSettings", "SceneBounds", "Scene",
 ]
 

@@ -26,7 +26,8 @@ Mapping to the scene model (following Flatland's ``SceneData`` and ``SceneGenera
   length 0.4 m or 0.5 m for modified scenes and applies it to every segment).
 - ``light_source``: ``spread`` (``Laser``, or ``Point``, ``Cone``, ``Beam``, ``Area`` for a
   Non-confocal capture: :class:`~refnlos.scene.model.LaserDevice`, with Flatland's cone angle
-  0.3π and source width 0.4 m); ``origin`` → light device, ``look_at`` → its target. ``capture.origin`` (when present) → sensor device, else the laser origin.
+  0.3π and source width 0.4 m); ``origin`` → light device, ``look_at`` → its target.
+  ``capture.origin`` (when present) → sensor device, else the laser origin.
 - ``capture``: ``Non-confocal`` → mode ``single``, ``Confocal`` → ``confocal``; ``num_spads``
   SPADs at the cell centres of ``spad_boundaries`` (y on the wall x = 1.2);
   n_bins = max_time / delta_t (9.999 / 0.003 = 3333); ``bounces_saved`` → [bounce_min,

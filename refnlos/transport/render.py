@@ -342,7 +342,8 @@ def resolve_estimator(estimator: str, bounce_min: int, bounce_max: int, *,
     covers; exact up to its cell size, no variance) and the unbiased connection to every SPAD
     for the other orders; the engine then runs ``deterministic``. Where the quadrature does not
     apply (bounce 3 outside [bounce_min, bounce_max], temporal profiles, a light spread other
-    than a laser: ``laser=False``) ``auto`` is ``connect``. With ``extruded`` the quadrature adds the line-source delays of its two legs
+    than a laser: ``laser=False``) ``auto`` is ``connect``. With ``extruded`` the quadrature
+    adds the line-source delays of its two legs
     (:func:`refnlos.transport.deterministic.extruded_delays`). ``vicinity`` is used only when
     asked for (Flatland emulation). Bounce-3 paths through a delta vertex (mirror, glass) are
     deposited by the vicinity rule under ``connect`` and ``deterministic`` alike
