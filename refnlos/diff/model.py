@@ -148,10 +148,12 @@ class Parameters:
         p.values = np.asarray(values, np.float64).reshape(len(self.values)).copy()
         return p
 
-    def scene(self, values=None) -> Scene:
-        """The scene with the free parameters set to ``values`` (default: ``self.values``)."""
+    def scene(self, values=None, base: Optional[Scene] = None) -> Scene:
+        """The scene with the free parameters set to ``values`` (default: ``self.values``);
+        ``base``: the scene to set them in (default: the scene they were read from)."""
         v = self.values if values is None else np.asarray(values, np.float64)
-        objs = list(self.base.objects)
+        base = self.base if base is None else base
+        objs = list(base.objects)
         for (k, field, i, c), x in zip(self.keys, v):
             obj = objs[k]
             x = float(x)
@@ -169,7 +171,7 @@ class Parameters:
                 else:
                     obj = dataclasses.replace(obj, **{field: tuple(pt)})
             objs[k] = obj
-        return self.base.replace(objects=tuple(objs))
+        return base.replace(objects=tuple(objs))
 
 
 def parameters(scene: Scene, free: Sequence[str] = DEFAULT_FREE) -> Parameters:
@@ -240,7 +242,7 @@ class _Structure:
                 raise ValueError(f"scene.objects[{k}].material: refnlos.diff supports Diffuse "
                                  f"only (got {type(obj.material).__name__})")
             alb = coord(k, "albedo", None, None, float(obj.material.albedo))
-            cur = theta.scene(values).objects[k]
+            cur = theta.scene(values, base=scene).objects[k]
             if isinstance(obj, Segment):
                 pts = [point(k, "p0", None, cur.p0), point(k, "p1", None, cur.p1)]
                 closed = False
@@ -569,7 +571,7 @@ def fit(capture_H, init_scene: Scene, free: Sequence[str] = DEFAULT_FREE,
         A = J.T @ J
         g = J.T @ r
         D = np.diag(np.maximum(np.diag(A), 1e-300))
-        step_ok = False
+        step_ok, new = False, cur
         for _ in range(10):
             try:
                 delta = np.linalg.solve(A + lam * D, -g)
