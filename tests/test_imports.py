@@ -35,6 +35,7 @@ LAYERS = [
     ("scene", ["refnlos.scene"]),
     ("capture", ["refnlos.capture"]),
     ("transport", ["refnlos.transport"]),
+    ("diff", ["refnlos.diff"]),           # differentiable bounce-3 model (issue #33)
     ("noise", ["refnlos.noise"]),
     ("imaging", ["refnlos.imaging"]),
     ("io", ["refnlos.io"]),
