@@ -31,7 +31,7 @@ import refnlos
 from refnlos.runtime import disk_cache
 from refnlos.transport import direction_cells as dc, setup_cache
 sc = refnlos.load_scene(sys.argv[1])
-cap = refnlos.render(sc, samples=2048, seed=3, threads=1, reproducible=True)
+cap = refnlos.render(sc, samples=2048, seed=3, threads=1, reproducible=True, cells=True)
 np.save(sys.argv[2], cap.H)
 cells = next(iter(dc._cache.values()))
 head, iv, ranges, entries = next(iter(setup_cache._occluders.values()))
