@@ -63,7 +63,7 @@ def render(scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
            reproducible: bool = False, emitter_profile=None, sensor_profile=None,
-           scattering_delays=None, rel_error: Optional[float] = None,
+           scattering_delays=None, rel_error: Optional[float] = None, client=None,
            **internal) -> Capture:
     """Render the NLOS measurement H of ``scene`` (full reference:
     :func:`refnlos.transport.render`).
@@ -74,7 +74,9 @@ def render(scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
     :mod:`refnlos.options`), ``batch_size``, ``threads``, ``progress``, ``callback``,
     ``first_batch`` (resume), ``extruded`` (3D line source), ``reproducible`` (bitwise-identical
     H), ``emitter_profile`` / ``sensor_profile`` / ``scattering_delays`` (temporal terms),
-    ``rel_error`` (stop at this estimated relative standard error of H).
+    ``rel_error`` (stop at this estimated relative standard error of H), ``client`` (a Dask
+    client: the batches run on its workers, summed here in batch order, bitwise the H of one
+    machine; ``checkpoint=PATH`` resumes; docs/distributed.md).
     """
     kw = _forward(locals(), "scene")  # before any other local name exists
     from .transport import render as _render

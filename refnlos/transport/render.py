@@ -783,6 +783,20 @@ class _Run:
             first_and_last=cap.first_and_last, samples=int(paths), metadata=meta)
 
 
+def trace_batch(run: "_Run", b: int, n: int):
+    """Batch ``b`` of ``run`` (``n`` paths per spot) traced alone: the same kernel launch, with
+    the same random stream ``batch_seed(run.seed, b)``, as :meth:`_Run.batches` makes for it.
+    Returns (H, vertices, inside hits, flux): the kernel's un-normalised H of the batch (None
+    when the Monte Carlo part is zero, ``run.trace`` False). The seam of
+    :mod:`refnlos.transport.distributed`."""
+    if not run.trace:
+        return None, 0, 0, None
+    s, q = batch_seed(run.seed, int(b))
+    H, nv = run._launch(int(n), s, q)
+    k = run.kernel
+    return H, nv, int(k.last_backhits), k.last_flux
+
+
 def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
                        estimator: Optional[str] = None, mode: Optional[str] = None,
                        backend: Optional[str] = None, batch_size: Optional[int] = None,
@@ -906,7 +920,7 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
            threads: Optional[int] = None, progress: bool = False,
            callback: Optional[Callable] = None, first_batch: int = 0, extruded: bool = False,
            reproducible: bool = False, emitter_profile=None, sensor_profile=None,
-           scattering_delays=None, rel_error: Optional[float] = None,
+           scattering_delays=None, rel_error: Optional[float] = None, client=None,
            **internal) -> Capture:
     """Simulate the transient NLOS capture H of ``scene``.
 
@@ -1030,6 +1044,13 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
         the connecting vertices for a second launch (:class:`refnlos.transport.tracer.
         ConnectionRecords`); the same deposits, summed in another order.
 
+    client : distributed.Client, optional
+        Trace the batches as tasks of this Dask client and sum them in batch order on this
+        machine (:func:`refnlos.transport.distributed.render_distributed`; its ``checkpoint``
+        and ``batches_per_task`` keywords pass through): bitwise the H of one machine where
+        that is reproducible (``threads=1`` or ``reproducible=True``), see
+        ``docs/distributed.md``.
+
     Returns
     -------
     Capture
@@ -1042,6 +1063,16 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     Memory is checked before anything is allocated (:func:`check_render_memory`, against
     ``MemAvailable``). Reproducibility: see ``docs/reproducibility.md``.
     """
+    if client is not None:
+        from .distributed import render_distributed
+
+        return render_distributed(
+            scene, client, samples=samples, seed=seed, estimator=estimator, mode=mode,
+            backend=backend, batch_size=batch_size, threads=threads, progress=progress,
+            callback=callback, first_batch=first_batch, extruded=extruded,
+            reproducible=reproducible, emitter_profile=emitter_profile,
+            sensor_profile=sensor_profile, scattering_delays=scattering_delays,
+            rel_error=rel_error, **internal)
     run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
