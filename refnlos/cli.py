@@ -159,6 +159,18 @@ def _add_recon_options(p: argparse.ArgumentParser) -> None:
                    help="draw this scene's geometry over the PNG")
 
 
+def _add_dask_options(p: argparse.ArgumentParser) -> None:
+    """--scheduler / --workers of render and run: the batches as Dask tasks, summed in batch
+    order here (bitwise the H of one machine, docs/distributed.md); same meaning as in
+    `refnlos compare`."""
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="trace the batches on an existing Dask scheduler, e.g. "
+                        "tcp://127.0.0.1:8786 (docs/distributed.md)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="trace the batches on a LocalCluster of this many worker processes "
+                        "(one thread each; 0 or absent: no Dask)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(
         prog="refnlos",
@@ -189,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fluence", default=None, metavar="IMAGE",
                    help="also write the steady-state fluence picture (.png) or time-gated "
                         "frames (.gif/.mp4) of the scene")
+    _add_dask_options(p)
 
     p = sub.add_parser("reconstruct", help="image the hidden scene from a capture file",
                        description="Backproject / filter a capture (tal HDF5) onto a voxel grid.")
@@ -218,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raw", action="store_true",
                    help="write image.png as the bare Flatland-style picture (no figure, no "
                         "image_raw.png)")
+    _add_dask_options(p)
 
     p = sub.add_parser("noise", help="apply sensor noise (jitter, Poisson, dark counts, pile-up)",
                        description="Read a capture, apply SPAD noise, write a new capture.")
@@ -530,11 +544,15 @@ def cmd_render(args) -> int:
                           what="a fluence picture (.png) or time-gated frames",
                           inputs=[source, args.output], option="--fluence")
     status = 0
-    if args.output is not None:
+    if args.output is not None and _dask_wanted(args):
+        text, fmt = api.scene_source_text(args.config)
+        cap = _render_file_on_dask(scene, args, text, fmt)
+    elif args.output is not None:
         text, fmt = api.scene_source_text(args.config)
         cap = render_to_file(scene, args.output, scene_text=text, scene_format=fmt,
                              checkpoint_s=args.checkpoint_s, resume=args.resume,
                              **_render_kwargs(args))
+    if args.output is not None:
         done = cap.metadata.get("interrupted") and cap.metadata.get("partial", True)
         state = (f" (interrupted by {cap.metadata.get('interrupted_by', 'SIGINT')}: partial "
                  f"result of {cap.samples} of {cap.metadata.get('samples_requested', '?')} "
@@ -546,6 +564,73 @@ def cmd_render(args) -> int:
         with _locks([args.fluence]):
             _write_fluence(scene, args)
     return status
+
+
+def _dask_wanted(args) -> bool:
+    """--scheduler or --workers N >= 1 given (checked: not both, N >= 0)."""
+    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
+    if workers is not None and workers < 0:
+        raise CLIError(f"--workers: {workers} must be >= 0 (0: no Dask)")
+    if scheduler is not None and workers:
+        raise CLIError("--workers: give either --scheduler (its workers trace the batches) or "
+                       "--workers (a LocalCluster), not both")
+    return scheduler is not None or bool(workers)
+
+
+def _dask_client(args):
+    """A context giving the Dask client of --scheduler / --workers (the helper of `refnlos
+    compare`); a LocalCluster of ours is closed at the end."""
+    import contextlib
+
+    from .compare.execute import _client
+
+    @contextlib.contextmanager
+    def ctx():
+        try:
+            client, cluster = _client(args.scheduler, args.workers)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        try:
+            yield client
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+    return ctx()
+
+
+def _render_file_on_dask(scene, args, text, fmt):
+    """`refnlos render --workers/--scheduler`: the batches on Dask, a checkpoint of the
+    batches beside OUTPUT (OUTPUT.batches.npz, removed when the render is complete) that
+    --resume continues on any cluster size, bitwise the H of one machine."""
+    import os
+
+    from . import api
+    from .checkpointing import RenderInterrupted, stop_signals_raise
+
+    ck = str(args.output) + ".batches.npz"
+    with _locks([args.output]), stop_signals_raise():
+        if not args.resume and os.path.exists(ck):
+            os.remove(ck)
+        elif args.resume and not os.path.exists(ck):
+            raise CLIError(f"--resume: {ck} does not exist (a render with --workers / "
+                           "--scheduler keeps its finished batches there)")
+        with _dask_client(args) as client:
+            kw = _render_kwargs(args)
+            cap = api.render(scene, client=client, checkpoint=ck,
+                             checkpoint_s=args.checkpoint_s, **kw)
+        if cap.metadata.get("interrupted") and cap.samples == 0:
+            import signal
+
+            raise RenderInterrupted(getattr(signal, cap.metadata.get("interrupted_by",
+                                                                     "SIGINT")))
+        cap.metadata.update(scene_text=text or "", scene_format=fmt or "",
+                            samples_requested=int(args.samples or scene.capture.samples))
+        api.save_capture(args.output, cap)
+        if not cap.metadata.get("interrupted"):
+            os.remove(ck)
+    return cap
 
 
 def _write_fluence(scene, args) -> None:
@@ -619,7 +704,11 @@ def cmd_run(args) -> int:
         pictures.start()
         try:
             with stop_signals_raise():
-                cap = api.render(scene, interruptible=True, **_render_kwargs(args))
+                if _dask_wanted(args):
+                    with _dask_client(args) as client:
+                        cap = api.render(scene, client=client, **_render_kwargs(args))
+                else:
+                    cap = api.render(scene, interruptible=True, **_render_kwargs(args))
         finally:
             pictures.scene_done()
         cap.metadata.update(scene_text=text, scene_format=fmt)
