@@ -24,6 +24,12 @@ written to PATH (``.npz``, atomically), and a later call with the same checkpoin
 the missing batches, on any cluster size, still bitwise identical. Workers whose Dask
 ``memory_limit`` is below a batch's memory estimate get no task (:func:`check_worker_memory`);
 with none left the render is refused before any task starts.
+
+The engine (``_Run``, :func:`~refnlos.transport.render.trace_batch`, the memory check) is
+handed in by :mod:`refnlos.transport.render` (:func:`~refnlos.transport.render.
+distributed_engine`), as ``batch_seed`` is to :mod:`refnlos.transport.thinning`: this module
+imports nothing of it, so ``render(client=)`` forwards here without an import cycle. Call
+:func:`refnlos.transport.render.render_distributed` (or ``render(client=)``).
 """
 from __future__ import annotations
 
@@ -39,8 +45,6 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .render import (_Run, _info, batch_seed, check_render_memory, REL_ERROR_MIN_BATCHES,
-                     rel_error_estimate, trace_batch)
 from .scene_data import TransportError
 from .tracer import record_buffer_bytes
 
@@ -70,12 +74,12 @@ def _peak_rss() -> int:
         return 0
 
 
-def _worker_run(token: str, spec: dict) -> _Run:
+def _worker_run(engine, token: str, spec: dict):
     with _RUNS_LOCK:
         run = _RUNS.get(token)
         if run is None:
             kw = dict(spec["internal"])
-            run = _Run(spec["scene"], spec["samples"], spec["seed"], spec["estimator"],
+            run = engine.Run(spec["scene"], spec["samples"], spec["seed"], spec["estimator"],
                        spec["mode"], spec["backend"], spec["batch_size"], spec["threads"],
                        first_batch=spec["first_batch"], extruded=spec["extruded"],
                        reproducible=spec["reproducible"],
@@ -100,7 +104,7 @@ def _worker_limit() -> Optional[int]:
         return None
 
 
-def trace_task(token: str, spec: dict, batches) -> dict:
+def trace_task(engine, token: str, spec: dict, batches) -> dict:
     """The Dask task: trace ``batches`` [(batch index, paths per spot), ...] of the render
     ``spec`` on this worker; returns {"batches": [(b, n, H, vertices, backhits, flux)],
     "worker", "peak_rss", "busy_s"}. H is the kernel's un-normalised batch sum (None when the
@@ -112,10 +116,10 @@ def trace_task(token: str, spec: dict, batches) -> dict:
             f"worker memory_limit {limit / 2**20:.0f} MiB is below one batch's need "
             f"({spec['batch_bytes'] / 2**20:.0f} MiB); reduce batch_size or capture.n_bins, or "
             "give the workers more memory (dask worker --memory-limit)")
-    run = _worker_run(token, spec)
+    run = _worker_run(engine, token, spec)
     out = []
     for b, n in batches:
-        H, nv, hits, flux = trace_batch(run, b, n)
+        H, nv, hits, flux = engine.trace_batch(run, b, n)
         out.append((int(b), int(n), H, int(nv), int(hits), flux))
     try:
         from distributed import get_worker
@@ -130,7 +134,7 @@ def trace_task(token: str, spec: dict, batches) -> dict:
 # ----------------------------------------------------------------------------- client side
 
 
-def batch_memory_bytes(run: _Run) -> int:
+def batch_memory_bytes(engine, run) -> int:
     """What one worker needs for a batch of ``run`` (its _Run's allocations as
     :func:`check_render_memory` counts them, plus the batch H it sends back)."""
     cap = run.scene.capture
@@ -142,13 +146,13 @@ def batch_memory_bytes(run: _Run) -> int:
             run.sd.features.get("has_dispersion", False))))
     kb = 8 if run.reproducible else 4
     records.append(("batch H sent to the client", kb * run.n_rows * n_spads * run.n_bins))
-    return check_render_memory(
+    return engine.check_render_memory(
         run.mode, run.n_rows, n_spads, run.n_bins, run.lanes,
         deterministic=run.H_det is not None, kernel_float64=run.reproducible,
         available=1 << 62, extra=records)
 
 
-def check_worker_memory(run: _Run, workers: dict) -> list:
+def check_worker_memory(engine, run, workers: dict) -> list:
     """The addresses of ``workers`` ({address: scheduler info with ``memory_limit``}) whose
     memory limit fits one batch of ``run`` (0 / None: no limit). Warns about the others;
     raises :class:`WorkerMemoryError` (naming the fields and the fix) when none fits."""
@@ -167,7 +171,7 @@ def check_worker_memory(run: _Run, workers: dict) -> list:
             fit.append(addr)
             continue
         try:
-            check_render_memory(run.mode, run.n_rows, n_spads, run.n_bins, run.lanes,
+            engine.check_render_memory(run.mode, run.n_rows, n_spads, run.n_bins, run.lanes,
                                 deterministic=run.H_det is not None,
                                 kernel_float64=run.reproducible, available=limit,
                                 extra=extra)
@@ -197,7 +201,7 @@ def _scheduler_workers(client) -> dict:
     return dict(info.get("workers", {}))
 
 
-def render_token(run: _Run, spec: dict) -> str:
+def render_token(run, spec: dict) -> str:
     """SHA-256 (hex) of everything that decides the batches of a render: the scene, seed,
     estimator, mode, backend, batch size, first batch and options (checkpoints of another
     render are refused)."""
@@ -320,7 +324,7 @@ class _DaskBar:
             pass
 
 
-def render_distributed(scene, client, *, samples: Optional[int] = None,
+def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
                        seed: Optional[int] = None, estimator: Optional[str] = None,
                        mode: Optional[str] = None, backend: Optional[str] = None,
                        batch_size: Optional[int] = None, threads: Optional[int] = None,
@@ -353,7 +357,7 @@ def render_distributed(scene, client, *, samples: Optional[int] = None,
             batches_per_task, bool) or batches_per_task < 1:
         raise TransportError(f"batches_per_task: {batches_per_task!r} must be an integer >= 1")
     t0 = time.perf_counter()
-    run = _Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
+    run = engine.Run(scene, samples, seed, estimator, mode, backend, batch_size, threads,
                first_batch=first_batch, extruded=extruded, reproducible=reproducible,
                emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                scattering_delays=scattering_delays, rel_error=rel_error, **internal)
@@ -367,7 +371,7 @@ def render_distributed(scene, client, *, samples: Optional[int] = None,
                 emitter_profile=emitter_profile, sensor_profile=sensor_profile,
                 scattering_delays=scattering_delays, internal=wint)
     token = render_token(run, spec)
-    spec["batch_bytes"] = batch_memory_bytes(run) if run.trace else 0
+    spec["batch_bytes"] = batch_memory_bytes(engine, run) if run.trace else 0
     sizes = {run.first_batch + i: min(run.batch_size, run.samples - i * run.batch_size)
              for i in range(run.n_batches)}
     order = sorted(sizes)
@@ -406,14 +410,14 @@ def render_distributed(scene, client, *, samples: Optional[int] = None,
             st["flux"] = flux if st["flux"] is None else st["flux"] + flux
         st["next"] += 1
         if callback is not None:
-            callback(_info(run, b, st["paths"], st["vertices"], time.perf_counter() - t0))
+            callback(engine.info(run, b, st["paths"], st["vertices"], time.perf_counter() - t0))
 
     def drain() -> bool:
         """Add the batches now contiguous; True when a rel_error target is reached."""
         while st["next"] < len(order) and order[st["next"]] in st["extra"]:
             add(st["extra"].pop(order[st["next"]]))
-            if run.rel_error is not None and st["next"] >= REL_ERROR_MIN_BATCHES:
-                run.rel_estimate = rel_error_estimate(sums, st["paths"], det_steady)
+            if run.rel_error is not None and st["next"] >= engine.REL_ERROR_MIN_BATCHES:
+                run.rel_estimate = engine.rel_error_estimate(sums, st["paths"], det_steady)
                 if run.rel_estimate <= run.rel_error:
                     return True
         return False
@@ -421,14 +425,14 @@ def render_distributed(scene, client, *, samples: Optional[int] = None,
     try:
         stop = drain()
         if todo and not stop and run.trace:
-            fit = check_worker_memory(run, _scheduler_workers(client))
+            fit = check_worker_memory(engine, run, _scheduler_workers(client))
             restrict = dict(workers=fit, allow_other_workers=False) if fit and len(fit) < len(
                 _scheduler_workers(client)) else {}
             [spec_f] = client.scatter([spec], broadcast=False, hash=False)
             groups = [todo[i:i + batches_per_task]
                       for i in range(0, len(todo), batches_per_task)]
             for g in groups:
-                f = client.submit(trace_task, token, spec_f, [(b, sizes[b]) for b in g],
+                f = client.submit(trace_task, engine, token, spec_f, [(b, sizes[b]) for b in g],
                                   key=f"refnlos-batch-{token[:16]}-{g[0]}-{len(g)}",
                                   pure=False, retries=2, **restrict)
                 futures.append(f)

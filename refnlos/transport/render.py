@@ -797,6 +797,28 @@ def trace_batch(run: "_Run", b: int, n: int):
     return H, nv, int(k.last_backhits), k.last_flux
 
 
+def distributed_engine() -> SimpleNamespace:
+    """What :mod:`refnlos.transport.distributed` runs a render with (handed in, so that module
+    imports nothing of this one): the ``_Run`` class, :func:`trace_batch`, the memory check,
+    the callback namespace and the ``rel_error`` statistic. Picklable (by reference)."""
+    return SimpleNamespace(Run=_Run, trace_batch=trace_batch,
+                           check_render_memory=check_render_memory, info=_info,
+                           rel_error_estimate=rel_error_estimate,
+                           REL_ERROR_MIN_BATCHES=REL_ERROR_MIN_BATCHES)
+
+
+def render_distributed(scene: Scene, client, **kwargs) -> Capture:
+    """:func:`render` with its batches as tasks of the Dask ``client``, summed here in batch
+    order in float64: bitwise the H of one machine where that is reproducible (``threads=1``
+    or ``reproducible=True``). Keywords: those of :func:`render` plus ``checkpoint`` (a
+    ``.npz`` path: finished batches kept, resumed on any cluster size), ``checkpoint_s`` and
+    ``batches_per_task``; see :func:`refnlos.transport.distributed.run_distributed` and
+    ``docs/distributed.md``."""
+    from .distributed import run_distributed
+
+    return run_distributed(distributed_engine(), scene, client, **kwargs)
+
+
 def render_progressive(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] = None,
                        estimator: Optional[str] = None, mode: Optional[str] = None,
                        backend: Optional[str] = None, batch_size: Optional[int] = None,
@@ -1064,8 +1086,6 @@ def render(scene: Scene, *, samples: Optional[int] = None, seed: Optional[int] =
     ``MemAvailable``). Reproducibility: see ``docs/reproducibility.md``.
     """
     if client is not None:
-        from .distributed import render_distributed
-
         return render_distributed(
             scene, client, samples=samples, seed=seed, estimator=estimator, mode=mode,
             backend=backend, batch_size=batch_size, threads=threads, progress=progress,
