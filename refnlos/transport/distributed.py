@@ -422,17 +422,20 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
                     return True
         return False
 
+    signals = stop_signals_raise()
     try:
+        signals.__enter__()
         stop = drain()
         if todo and not stop and run.trace:
             fit = check_worker_memory(engine, run, _scheduler_workers(client))
             restrict = dict(workers=fit, allow_other_workers=False) if fit and len(fit) < len(
                 _scheduler_workers(client)) else {}
-            [spec_f] = client.scatter([spec], broadcast=False, hash=False)
+            # the spec (scene and options, a few kB) travels in each task, not scattered:
+            # data scattered to a worker that dies is lost, a task's arguments are not
             groups = [todo[i:i + batches_per_task]
                       for i in range(0, len(todo), batches_per_task)]
             for g in groups:
-                f = client.submit(trace_task, engine, token, spec_f, [(b, sizes[b]) for b in g],
+                f = client.submit(trace_task, engine, token, spec, [(b, sizes[b]) for b in g],
                                   key=f"refnlos-batch-{token[:16]}-{g[0]}-{len(g)}",
                                   pure=False, retries=2, **restrict)
                 futures.append(f)
@@ -469,7 +472,15 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
     except KeyboardInterrupt as e:
         interrupted = True
         signum = getattr(e, "signum", None)
+    except BaseException:
+        # a task that failed for good (KilledWorker after repeated worker deaths, an error):
+        # the finished batches stay in the checkpoint for a later run
+        if checkpoint is not None:
+            with contextlib.suppress(Exception):
+                _write_checkpoint(checkpoint, token, st)
+        raise
     finally:
+        signals.__exit__(None, None, None)
         if futures:
             try:
                 client.cancel(futures)

@@ -51,6 +51,7 @@ def test_two_workers_give_the_single_machine_H(scene, client, estimator):
     assert np.array_equal(two.H, one.H)
     assert two.samples == one.samples and two.metadata["batches_done"] == 10
     assert two.metadata["estimator_used"] == one.metadata["estimator_used"]
+    assert two.metadata["paths_traced"] == one.metadata["paths_traced"] == 20_000
     workers = two.metadata["workers"]
     assert sum(w["batches"] for w in workers.values()) == 10
     assert all(w["peak_rss_bytes"] > 0 for w in workers.values())
@@ -152,3 +153,21 @@ def test_cli_render_with_workers_writes_the_same_H(tmp_path, capsys):
     rc = main(common + ["-o", str(tmp_path / "x.h5"), "--workers", "2", "--scheduler",
                         "tcp://127.0.0.1:1"])
     assert rc == 2 and "not both" in capsys.readouterr().err
+
+
+def test_sigterm_keeps_the_finished_batches(scene, client, tmp_path):
+    ck = tmp_path / "term.batches.npz"
+    n = []
+    before = signal.getsignal(signal.SIGTERM)
+
+    def term(info):
+        n.append(info.batch)
+        if len(n) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)   # the handler raises here
+
+    part = render(scene, client=client, checkpoint=ck, callback=term, **KW)
+    assert part.metadata["interrupted_by"] == "SIGTERM" and part.metadata["batches_done"] >= 2
+    assert signal.getsignal(signal.SIGTERM) is before   # the handler is put back
+    full = render(scene, client=client, checkpoint=ck, **KW)
+    assert np.array_equal(full.H, render(scene, **KW).H)
