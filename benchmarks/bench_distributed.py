@@ -8,7 +8,7 @@ Measures, on this machine:
 
 1. wall time of a built-in scene (default the Bunny; auto estimator) on one machine (``render``, all
    cores) and on a LocalCluster of 1 worker (all cores) and of 2 workers (1 thread each),
-   median and spread of ``--rounds`` rounds, interleaved; cluster start-up is not counted
+   median and spread of ``--rounds`` rounds, interleaved (order rotated every round); cluster start-up is not counted
    (a warm cluster, one warm-up render each);
 2. the per-task overheads: the round trip of an empty task (submit, wait, result: latency),
    the scheduler's throughput for many empty tasks (tasks/s), the time the client needs to
@@ -70,7 +70,9 @@ def main(argv=None) -> int:
     render(scene, client=k2, threads=1, **warm)
     times = {k: [] for k in cases}
     for r in range(a.rounds):
-        for name, fn in cases.items():
+        names = list(cases)
+        for name in names[r % len(names):] + names[:r % len(names)]:   # order rotated
+            fn = cases[name]
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)

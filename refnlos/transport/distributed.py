@@ -40,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 import warnings
 from typing import Callable, Optional
 
@@ -333,7 +334,7 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
                        emitter_profile=None, sensor_profile=None, scattering_delays=None,
                        rel_error: Optional[float] = None, checkpoint=None,
                        checkpoint_s: float = CHECKPOINT_S, batches_per_task: int = 1,
-                       **internal):
+                       window_batches: Optional[int] = None, **internal):
     """:func:`refnlos.transport.render` with its batches run as tasks of the Dask ``client``.
 
     Same parameters and result as ``render`` (bitwise the same H where one machine is
@@ -346,9 +347,12 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
     batches_per_task : int
         Consecutive batches per Dask task (fewer, longer tasks; each batch is still added on
         its own, in order).
+    window_batches : int, optional
+        Batches submitted ahead of the in-order sum (default 4 per worker and task, at least
+        8): the client holds at most this many batch H's out of order.
 
     ``metadata["workers"]``: per worker address its batches, busy seconds, peak RSS bytes and
-    memory limit; ``metadata["distributed"]``: tasks, recomputed / duplicate results.
+    memory limit; ``metadata["distributed"]``: tasks, duplicate results dropped, batches resumed.
     """
     from distributed import as_completed
 
@@ -386,7 +390,7 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
     done = st["next"]               # batches summed in order (indices order[:done])
     todo = [b for b in order[done:] if b not in st["extra"]]
     workers_meta: dict = {}
-    dist_meta = dict(tasks=0, duplicates=0, recomputed_batches=0, resumed_batches=done + len(
+    dist_meta = dict(tasks=0, duplicates=0, resumed_batches=done + len(
         st["extra"]), batches_per_task=int(batches_per_task))
     sums = []
     det_steady = None if run.H_det is None or run.rel_error is None else run.H_det.sum(-1)
@@ -394,7 +398,6 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
     futures = []
     bar = None
     last_write = time.monotonic()
-    seen_tasks: dict = {}
 
     def add(rec):
         b, n, H, nv, hits, flux = rec
@@ -432,18 +435,37 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
                 _scheduler_workers(client)) else {}
             # the spec (scene and options, a few kB) travels in each task, not scattered:
             # data scattered to a worker that dies is lost, a task's arguments are not
+            call = uuid.uuid4().hex[:8]    # keys unique per call: never an old task's result
             groups = [todo[i:i + batches_per_task]
                       for i in range(0, len(todo), batches_per_task)]
-            for g in groups:
-                f = client.submit(trace_task, engine, token, spec, [(b, sizes[b]) for b in g],
-                                  key=f"refnlos-batch-{token[:16]}-{g[0]}-{len(g)}",
-                                  pure=False, retries=2, **restrict)
-                futures.append(f)
-            dist_meta["tasks"] = len(futures)
+            # a window of tasks ahead of the in-order sum: bounds the batches the client holds
+            # out of order (and the scheduler's queue) whatever the render's length
+            n_workers = max(1, len(fit) if fit else len(_scheduler_workers(client)))
+            window = max(int(window_batches or 0), 4 * n_workers * batches_per_task, 8)
+            nxt = [0]
+
+            def submit_more(ac=None):
+                while nxt[0] < len(groups) and \
+                        groups[nxt[0]][0] - run.first_batch - st["next"] < window:
+                    g = groups[nxt[0]]
+                    f = client.submit(trace_task, engine, token, spec,
+                                      [(b, sizes[b]) for b in g],
+                                      key=f"refnlos-batch-{token[:12]}-{call}-{g[0]}-{len(g)}",
+                                      pure=False, retries=2, **restrict)
+                    futures.append(f)
+                    nxt[0] += 1
+                    if ac is not None:
+                        ac.add(f)
+
+            submit_more()
+            dist_meta["tasks"] = len(groups)
             if progress:
                 bar = _DaskBar(run, len(order), st["next"] + len(st["extra"]))
-            for f, res in as_completed(futures, with_results=True):
-                seen_tasks[f.key] = seen_tasks.get(f.key, 0) + 1
+            # results fetched one by one (as_completed(with_results=True) can wait forever
+            # for a result already in memory: dask/distributed#7331, seen here in a benchmark)
+            ac = as_completed(list(futures))
+            for f in ac:
+                res = f.result()
                 w = workers_meta.setdefault(res["worker"], dict(batches=0, busy_s=0.0,
                                                                 peak_rss_bytes=0))
                 w["batches"] += len(res["batches"])
@@ -458,7 +480,10 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
                     if bar is not None:
                         bar.update(res["worker"])
                 f.release()
+                futures.remove(f)
                 stop = drain()
+                if not stop:
+                    submit_more(ac)
                 if checkpoint is not None and checkpoint_s and \
                         time.monotonic() - last_write >= checkpoint_s:
                     _write_checkpoint(checkpoint, token, st)
@@ -501,7 +526,6 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
     limits = {a: i.get("memory_limit") for a, i in _safe_workers(client).items()}
     for a, w in workers_meta.items():
         w["memory_limit"] = limits.get(a)
-    dist_meta["recomputed_batches"] = sum(v - 1 for v in seen_tasks.values())
     dist_meta["batches_in_checkpoint"] = len(st["extra"]) if interrupted else 0
     cap.metadata["workers"] = workers_meta
     cap.metadata["distributed"] = dist_meta

@@ -171,3 +171,13 @@ def test_sigterm_keeps_the_finished_batches(scene, client, tmp_path):
     assert signal.getsignal(signal.SIGTERM) is before   # the handler is put back
     full = render(scene, client=client, checkpoint=ck, **KW)
     assert np.array_equal(full.H, render(scene, **KW).H)
+
+
+def test_rel_error_stops_at_the_same_batch(scene, client):
+    kw = dict(samples=40_000, batch_size=1_000, seed=3, threads=1, estimator="connect",
+              rel_error=0.2)
+    one = render(scene, **kw)
+    two = render(scene, client=client, **kw)
+    assert two.metadata["batches_done"] == one.metadata["batches_done"]
+    assert two.metadata["rel_error_estimate"] == one.metadata["rel_error_estimate"]
+    assert np.array_equal(two.H, one.H)
