@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     os.environ["PYTHONPATH"] = os.pathsep.join(
         [ROOT] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
     sys.path.insert(0, ROOT)
+    import distributed
     from distributed import Client, LocalCluster
 
     from refnlos import api
@@ -78,7 +79,7 @@ def main(argv=None) -> int:
             times[name].append(time.perf_counter() - t)
             print(f"round {r}: {name}: {times[name][-1]:.2f} s", flush=True)
     out["render_s"] = {k: dict(median=statistics.median(v), min=min(v), max=max(v), all=v)
-                       for k, v in times.items()}
+                       for k, v in times.items() if v}
 
     # per-task overheads on the 2-worker cluster
     n = 200
@@ -99,14 +100,29 @@ def main(argv=None) -> int:
     one = render(scene, client=k2, threads=1, **dict(kw, samples=a.batch_size * 4))
     busy = sum(w["busy_s"] for w in one.metadata["workers"].values()) / 4
     out["batch_trace_s_1thread"] = busy
-    H = np.zeros((1,) + one.H.shape, np.float32)
-    fut = k2.scatter(H)
-    t = time.perf_counter()
-    for _ in range(20):
-        acc = np.zeros(H.shape)
-        acc += k2.submit(_noop, fut, pure=False).result()
-    out["client_receive_and_add_H_s"] = (time.perf_counter() - t) / 20 - \
-        out["empty_task_round_trip_s"]["median"]
+    # c: fetch one finished batch-sized result from a worker and add it (as the client does),
+    # minus fetching a finished empty result
+    shape = (1,) + one.H.shape
+    H = np.zeros(shape, np.float32)
+
+    def fetch(make, add):
+        ts = []
+        for _ in range(20):
+            f = k2.submit(make, pure=False)
+            distributed.wait(f)
+            acc = np.zeros(shape)
+            t = time.perf_counter()
+            r = f.result()
+            if add:
+                acc += r
+            ts.append(time.perf_counter() - t)
+            del f
+        return statistics.median(ts)
+
+    full = fetch(lambda: np.zeros(shape, np.float32), True)
+    empty = fetch(lambda: None, False)
+    out["client_receive_and_add_H_s"] = full - empty
+    out["client_fetch_empty_result_s"] = empty
     out["H_bytes_per_batch"] = int(H.nbytes)
     out["paths_per_s_per_worker"] = a.batch_size / busy
     # model: overhead share of a batch of t_b seconds on W workers
@@ -116,10 +132,12 @@ def main(argv=None) -> int:
     #   share = l / t_b + W (1/R + c) / t_b  <= 5 %  =>  t_b >= 20 (l + W (1/R + c))
     lat_m = out["empty_task_round_trip_s"]["median"]
     R = out["scheduler_tasks_per_s"]
-    c = max(out["client_receive_and_add_H_s"], 0.0)
+    # the client fetches results one at a time: its per-batch cost is the fetch round trip
+    # plus receiving and adding the H
+    c = out["client_fetch_empty_result_s"] + max(out["client_receive_and_add_H_s"], 0.0)
     out["model"] = ("overhead share = l / t_b + W (1/R + c) / t_b; 5 % => t_b >= 20 (l + W "
                     "(1/R + c)); l: empty-task round trip, R: scheduler tasks/s, c: client "
-                    "receive + add of one batch H")
+                    "fetch + receive + add of one batch H, serial on the client")
     out["batch_for_5pct"] = {}
     for W in (10, 100, 1000):
         tb = 20 * (lat_m + W * (1 / R + c))

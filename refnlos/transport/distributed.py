@@ -461,27 +461,31 @@ def run_distributed(engine, scene, client, *, samples: Optional[int] = None,
             dist_meta["tasks"] = len(groups)
             if progress:
                 bar = _DaskBar(run, len(order), st["next"] + len(st["extra"]))
-            # results fetched one by one (as_completed(with_results=True) can wait forever
-            # for a result already in memory: dask/distributed#7331, seen here in a benchmark)
+            # results fetched by the group of tasks finished together, one gather each (fewer
+            # client round trips); not as_completed(with_results=True), which can wait forever
+            # for a result already in memory (dask/distributed#7331, seen here in a benchmark)
             ac = as_completed(list(futures))
-            for f in ac:
-                res = f.result()
-                w = workers_meta.setdefault(res["worker"], dict(batches=0, busy_s=0.0,
-                                                                peak_rss_bytes=0))
-                w["batches"] += len(res["batches"])
-                w["busy_s"] += float(res["busy_s"])
-                w["peak_rss_bytes"] = max(w["peak_rss_bytes"], int(res["peak_rss"]))
-                for rec in res["batches"]:
-                    b = rec[0]
-                    if b in st["extra"] or b - run.first_batch < st["next"]:
-                        dist_meta["duplicates"] += 1     # never counted twice
-                        continue
-                    st["extra"][b] = rec
-                    if bar is not None:
-                        bar.update(res["worker"])
-                f.release()
-                futures.remove(f)
-                stop = drain()
+            for done_fs in ac.batches():
+                stop = False
+                for f, res in zip(done_fs, client.gather(done_fs)):
+                    w = workers_meta.setdefault(res["worker"], dict(batches=0, busy_s=0.0,
+                                                                    peak_rss_bytes=0))
+                    w["batches"] += len(res["batches"])
+                    w["busy_s"] += float(res["busy_s"])
+                    w["peak_rss_bytes"] = max(w["peak_rss_bytes"], int(res["peak_rss"]))
+                    for rec in res["batches"]:
+                        b = rec[0]
+                        if b in st["extra"] or b - run.first_batch < st["next"]:
+                            dist_meta["duplicates"] += 1     # never counted twice
+                            continue
+                        st["extra"][b] = rec
+                        if bar is not None:
+                            bar.update(res["worker"])
+                    f.release()
+                    futures.remove(f)
+                    stop = drain() or stop
+                    if stop:
+                        break
                 if not stop:
                     submit_more(ac)
                 if checkpoint is not None and checkpoint_s and \

@@ -74,23 +74,22 @@ def test_float32_atomics_with_threads_differ_by_rounding_only(scene, client):
 
 
 def test_a_killed_worker_changes_nothing(scene, client):
-    one = render(scene, estimator="connect", **dict(KW, batch_size=1000))
+    one = render(scene, estimator="connect", **dict(KW, batch_size=500))
     pids = client.run(os.getpid)
     killed = []
 
-    def kill(info):
-        if not killed:
-            busy = [a for a, t in client.processing().items() if t]
-            addr = (busy or list(pids))[0]
-            os.kill(pids[addr], signal.SIGKILL)
-            killed.append((addr, bool(busy)))
+    def kill(info):   # the first time a worker has batches in flight
+        busy = [a for a, t in client.processing().items() if t and a in pids]
+        if not killed and busy:
+            os.kill(pids[busy[0]], signal.SIGKILL)
+            killed.append(busy[0])
             time.sleep(0.5)
 
     two = render(scene, estimator="connect", client=client, callback=kill,
-                 **dict(KW, batch_size=1000))
-    assert killed and killed[0][1], "the killed worker had batches in flight"
+                 **dict(KW, batch_size=500))
+    assert killed, "no worker had batches in flight"
     assert np.array_equal(two.H, one.H)
-    assert two.metadata["batches_done"] == 20 and two.samples == one.samples
+    assert two.metadata["batches_done"] == 40 and two.samples == one.samples
     client.wait_for_workers(2, timeout=60)   # the nanny restarts it for the next tests
 
 
@@ -181,3 +180,30 @@ def test_rel_error_stops_at_the_same_batch(scene, client):
     assert two.metadata["batches_done"] == one.metadata["batches_done"]
     assert two.metadata["rel_error_estimate"] == one.metadata["rel_error_estimate"]
     assert np.array_equal(two.H, one.H)
+
+
+def test_cli_resume_continues_the_batches_on_dask(scene, client, tmp_path, capsys):
+    """An interrupted distributed render's OUTPUT.batches.npz, continued by `refnlos render
+    --workers 1 --resume`: the H of one uninterrupted machine."""
+    from refnlos.cli import main
+
+    out = tmp_path / "r.h5"
+    kw = dict(samples=20_000, batch_size=2_500, seed=0, threads=1)
+    n = []
+
+    def stop(info):
+        n.append(1)
+        if len(n) == 2:
+            raise KeyboardInterrupt
+
+    part = render(scene, client=client, checkpoint=str(out) + ".batches.npz", callback=stop,
+                  **kw)
+    assert part.metadata["interrupted"]
+    args = ["render", "Line", "-o", str(out), "--samples", "20000", "--batch-size", "2500",
+            "--threads", "1", "--seed", "0", "--no-progress", "--workers", "1"]
+    assert main(args + ["--resume"]) == 0
+    got = api.load_capture(out)
+    assert got.metadata["distributed"]["resumed_batches"] >= 2
+    assert np.array_equal(got.H, render(scene, **kw).H)
+    assert main(args[:-2] + ["-o", str(tmp_path / "none.h5"), "--workers", "1", "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err
