@@ -569,8 +569,9 @@ def cmd_render(args) -> int:
 def _dask_wanted(args) -> bool:
     """--scheduler or --workers N >= 1 given (checked: not both, N >= 0)."""
     workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
-    if workers is not None and workers < 0:
-        raise CLIError(f"--workers: {workers} must be >= 0 (0: no Dask)")
+    if workers is not None and not 0 <= workers <= 1024:
+        raise CLIError(f"--workers: {workers} must be in [0, 1024] (LocalCluster worker "
+                       "processes on this machine; 0: no Dask; a larger cluster: --scheduler)")
     if scheduler is not None and workers:
         raise CLIError("--workers: give either --scheduler (its workers trace the batches) or "
                        "--workers (a LocalCluster), not both")
