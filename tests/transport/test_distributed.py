@@ -207,3 +207,23 @@ def test_cli_resume_continues_the_batches_on_dask(scene, client, tmp_path, capsy
     assert np.array_equal(got.H, render(scene, **kw).H)
     assert main(args[:-2] + ["-o", str(tmp_path / "none.h5"), "--workers", "1", "--resume"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_one_progress_line_over_all_workers(scene, client, capsys):
+    render(scene, client=client, progress=True, **KW)
+    err = capsys.readouterr().err
+    last = err.rstrip("\n").split("\r")[-1]
+    assert "10/10 batches" in last and "paths/s" in last and "workers" in last
+    assert err.count("\n") == 1        # one line, redrawn in place
+
+
+def test_cli_run_with_workers(tmp_path):
+    from refnlos.cli import main
+
+    args = ["run", "Line", "--samples", "20000", "--batch-size", "2500", "--threads", "1",
+            "--no-progress", "--grid", "24x16"]
+    assert main(args + ["-o", str(tmp_path / "a")]) == 0
+    assert main(args + ["-o", str(tmp_path / "b"), "--workers", "2"]) == 0
+    a = api.load_capture(tmp_path / "a" / "capture.h5")
+    b = api.load_capture(tmp_path / "b" / "capture.h5")
+    assert np.array_equal(a.H, b.H) and "workers" in b.metadata
