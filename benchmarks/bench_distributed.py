@@ -6,10 +6,10 @@ RESULTS.md.
 
 Measures, on this machine:
 
-1. wall time of a built-in scene (default the Bunny; auto estimator) on one machine (``render``, all
-   cores) and on a LocalCluster of 1 worker (all cores) and of 2 workers (1 thread each),
-   median and spread of ``--rounds`` rounds, interleaved (order rotated every round); cluster start-up is not counted
-   (a warm cluster, one warm-up render each);
+1. wall time of a built-in scene (default the Bunny; auto estimator) on one machine
+   (``render``, all cores) and on a LocalCluster of 1 worker (all cores) and of 2 workers
+   (1 thread each), median and spread of ``--rounds`` rounds, interleaved (order rotated
+   every round); cluster start-up is not counted (a warm cluster, one warm-up render each);
 2. the per-task overheads: the round trip of an empty task (submit, wait, result: latency),
    the scheduler's throughput for many empty tasks (tasks/s), the time the client needs to
    receive and add one batch's H, and a batch's own trace time;

@@ -207,7 +207,8 @@ def render_token(run, spec: dict) -> str:
     estimator, mode, backend, batch size, first batch and options (checkpoints of another
     render are refused)."""
     parts = [repr(spec["scene"]), run.seed, run.estimator, run.mode, run.backend,
-             run.batch_size, run.samples, spec["first_batch"], spec["extruded"], spec["reproducible"],
+             run.batch_size, run.samples, spec["first_batch"], spec["extruded"],
+             spec["reproducible"],
              repr(spec["emitter_profile"]), repr(spec["sensor_profile"]),
              repr(spec["scattering_delays"]), sorted((k, repr(v)) for k, v in
                                                      spec["internal"].items()),
