@@ -4,7 +4,8 @@ Each workload runs as its own ``refnlos`` process (the command a user types), wi
 set-up cache off (``REFNLOS_SETUP_CACHE_DIR=off``), a new output folder and a new, empty render
 cache: every scene is new, every figure is a computation. Dr.Jit's kernel cache is warm (one
 untimed run of the same command first, on other scenes: compiling is not the workload).
-Peak memory is the child's peak resident set (``wait4``'s ``ru_maxrss``).
+Peak memory is the command's peak resident set (``ru_maxrss`` read by a small launcher
+process, :data:`_LAUNCH`).
 
 - ``refnlos dataset``: random-segment scenes (3 segments each, 64 confocal SPADs × 3333 bins,
   10⁴ paths per spot, 128×128 ground truth), written to HDF5 shards: scenes per second.
@@ -31,19 +32,30 @@ DATASET_SCENES = size(24, 2)
 STUDY_SEEDS = size(4, 1)
 
 
+#: A small launcher that starts the command and prints its peak RSS (kB). Not ``wait4`` from
+#: here: Linux carries the exec-ing process's high-water RSS into the child's ``ru_maxrss``
+#: (the benchmark process is GBs, so every child read as its size); the launcher is small, so
+#: its child's figure is its own.
+_LAUNCH = (
+    "import os, subprocess, sys\n"
+    "p = subprocess.Popen(sys.argv[1:])\n"
+    "_, st, ru = os.wait4(p.pid, 0)\n"
+    "print('PEAK_RSS_KB', ru.ru_maxrss, file=sys.stderr)\n"
+    "sys.exit(os.waitstatus_to_exitcode(st))\n")
+
+
 def _run(args, cwd):
     """(wall s, peak RSS MiB) of ``python -m refnlos *args`` as a new process."""
     env = dict(os.environ, REFNLOS_SETUP_CACHE_DIR="off")
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "refnlos", *args], cwd=cwd, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    out = p.stdout.read()
-    _, status, ru = os.wait4(p.pid, 0)
-    p.returncode = os.waitstatus_to_exitcode(status)
+    p = subprocess.run([sys.executable, "-c", _LAUNCH, sys.executable, "-m", "refnlos", *args],
+                       cwd=cwd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    assert p.returncode == 0, out.decode(errors="replace")[-3000:]
-    return wall, ru.ru_maxrss / 1024.0
+    assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
+    kb = [int(line.split()[1]) for line in p.stderr.splitlines()
+          if line.startswith("PEAK_RSS_KB ")]
+    return wall, kb[-1] / 1024.0
 
 
 def _dataset_spec(folder: Path, seed: int, count: int) -> Path:

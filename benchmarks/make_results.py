@@ -1288,7 +1288,7 @@ def _mt_summary_table(summary) -> str:
     out = table(["H (new scene)", "rel. L2 target", "refnlos", "mitransient",
                  "mitransient / refnlos"], rows)
     if cached:
-        out += ("\nCached re-renders (a lookup of the stored quadrature H of the scene just "
+        out += ("\n\nCached re-renders (a lookup of the stored quadrature H of the scene just "
                 "rendered, not a computation; no target, no ratio):\n\n"
                 + table(["H", "rel. L2 target", "refnlos, cached: lookup"], cached))
     return out

@@ -115,15 +115,31 @@ def _candidate_time(n, reps=3):
     return best
 
 
+def _broad_phase_triples(n):
+    """(triples the broad phase yields, n_seg² × n_spads) for a new ring of n segments with
+    64 SPADs: the work of the culled build, counted (no clock: the default test run must
+    not depend on the machine's load; the times are benchmarks/setup_before_after.py's)."""
+    sc = _scene([_ring(n, phase=1e-6 * n)])
+    run = _Run(sc, 1, 0, "connect", None, None, None, None, occluder_lists=False, cells=False)
+    g = run.kernel.g
+    n_seg = len(g.seg_pe.numpy()) // 4
+    pe = np.asarray(g.seg_pe.numpy(), np.float64).reshape(-1, 4)[:n_seg]
+    xs = np.asarray(g.spads.numpy(), np.float64).reshape(-1, 2)[:64]
+    chunks = tracer._candidate_triples(pe, xs, g.wall_index(), tracer._CULL_MARGIN_M)
+    next(chunks)
+    kept = sum(len(c[0]) if isinstance(c, tuple) else len(c) for c in chunks)
+    return kept, n_seg * n_seg * 64
+
+
 def test_ring_shadow_candidates_scale_below_quadratic():
-    """The brute force ran n_seg² × n_spads lanes: 16× the time for 4× the segments
-    (measured 8.6× from N = 400 to 1600, where its fixed costs still count, 2 loaded cores).
-    The culled build's work grows as N log N plus the overlapping pairs, which a ring has
-    O(N) of (5× the triples from 400 to 1600, ~5× the time)."""
-    _candidate_time(200, reps=1)                      # kernels compiled at another N
-    t800 = _candidate_time(800)
-    t3200 = _candidate_time(3200)
-    assert t3200 / t800 < 8.0, (t800, t3200)
+    """The brute force tests n_seg² × n_spads triples: 16× the work for 4× the segments. The
+    culled build's exact test runs only on the broad phase's triples, which a ring has O(N)
+    of: counted from N = 800 to 3200, their number grows far less than 16× (measured ~4–5×;
+    asserted < 8×), and is a small share of the brute force's."""
+    k800, all800 = _broad_phase_triples(800)
+    k3200, all3200 = _broad_phase_triples(3200)
+    assert k3200 / k800 < 8.0, (k800, k3200)
+    assert k3200 < 0.01 * all3200, (k3200, all3200)
 
 
 def _old_candidates(T, g, n_seg, n_spads, limit=None):
