@@ -14,6 +14,31 @@ def chromium_paths():
     return (browser, driver) if browser and driver else None
 
 
+@pytest.fixture(scope="module")
+def line_server():
+    """A studio server of the built-in Line at 256 × 144 on a free loopback port (one per test
+    module; the browser tests of the defects and of the pictures share it)."""
+    import dataclasses
+
+    from refnlos import api
+    from refnlos.studio import StudioServer
+
+    line = api.load_scene("Line")
+    line = line.replace(reconstruction=dataclasses.replace(line.reconstruction,
+                                                           resolution=(256, 144)))
+    srv = StudioServer(line, "127.0.0.1", 0).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless chromium per test module (:func:`make_driver`)."""
+    d = make_driver()
+    yield d
+    d.quit()
+
+
 def make_driver(width=1500, height=1100):
     paths = chromium_paths()
     if paths is None:

@@ -9,7 +9,6 @@ the benchmark (``benchmarks/bench_studio.py``) measures them.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -17,9 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from refnlos import api
 
-from studio_helpers import make_driver, wait_for
+from studio_helpers import browser, line_server, wait_for
 
 pytest.importorskip("selenium")
 
@@ -29,23 +27,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:extent. the grid")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def server():
-    from refnlos.studio import StudioServer
-
-    line = api.load_scene("Line")
-    line = line.replace(reconstruction=dataclasses.replace(line.reconstruction,
-                                                           resolution=(256, 144)))
-    srv = StudioServer(line, "127.0.0.1", 0).start()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture(scope="module")
-def driver():
-    d = make_driver()
-    yield d
-    d.quit()
+# the Line server and the browser of studio_helpers (shared with the other browser tests)
+server, driver = line_server, browser
 
 
 @pytest.fixture

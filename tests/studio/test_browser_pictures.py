@@ -11,7 +11,6 @@ colour map, colour-bar label, overlay items) and from the canvas pixels.
 """
 from __future__ import annotations
 
-import dataclasses
 import io
 import math
 import time
@@ -20,9 +19,8 @@ import urllib.request
 import numpy as np
 import pytest
 
-from refnlos import api
 
-from studio_helpers import make_driver, wait_for
+from studio_helpers import browser, line_server, wait_for
 from test_browser_defects import choose, header, js, open_builtin, set_field, shown, wait_frame
 
 pytest.importorskip("selenium")
@@ -32,23 +30,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:extent. the grid")
 C = 299_792_458.0
 
 
-@pytest.fixture(scope="module")
-def server():
-    from refnlos.studio import StudioServer
-
-    line = api.load_scene("Line")
-    line = line.replace(reconstruction=dataclasses.replace(line.reconstruction,
-                                                           resolution=(256, 144)))
-    srv = StudioServer(line, "127.0.0.1", 0).start()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture(scope="module")
-def driver():
-    d = make_driver()
-    yield d
-    d.quit()
+# the Line server and the browser of studio_helpers (shared with the other browser tests)
+server, driver = line_server, browser
 
 
 @pytest.fixture
